@@ -1,0 +1,281 @@
+"""The I-DQN learner every method shares (SPEC section 2), batched over learners.
+
+Row b of every array is one learner, keyed by ``(seeds[b], agents[b])``. The sweep engine
+holds all (seed, agent) learners in one instance; an agent node holds one row. A step
+calls, in this order: :meth:`decide`; for advice, :meth:`ask` (advisee), :meth:`answer`
+(advisors, once per query) and :meth:`adopt` (advisee); after the environment step,
+:meth:`share`; then :meth:`end_step` with the step's own and received experiences.
+
+Step timing (SPEC section 4): every decision and answer in step t uses the state as it
+stood at the end of step t-1. State that step t changes (``M``, visit counts, the give
+budget, counters, networks) is staged and committed in :meth:`end_step`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from agent_node import transfer
+from agent_node.methods import Phase
+from agent_node.policy import epsilon_greedy, greedy
+from agent_node.qnet import QNet, forward, init_qnet, sgd_step
+from agent_node.replay import Minibatch, ReplayBuffer, Transitions
+from protocol.keyed_random import Purpose, uniforms
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The shared learner; every field marked [choice] in SPEC section 2 is here."""
+
+    hidden: int = 36
+    lr: float = 0.5
+    gamma: float = 0.5  # [choice]
+    buffer_size: int = 10_000  # [choice]
+    batch_size: int = 32  # [choice]
+    target_sync: int = 100  # [choice] learning steps between target-network copies
+    eps_start: float = 0.5
+    eps_end: float = 0.005
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "buffer_size", "batch_size", "target_sync"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0 <= self.gamma < 1:
+            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
+
+
+@dataclass
+class Decision:
+    """A learner's own choice in one step, before any advice."""
+
+    q: np.ndarray  # (B, 5) float32: Q(o, .) of the online network
+    action: np.ndarray  # (B,) int64: epsilon-greedy over feasible actions
+    max_q: np.ndarray  # (B,) float64: M after this choice (committed at the end of the step)
+    significance: np.ndarray  # (B,) float64: h = Q(o, a_own) / M
+
+
+@dataclass
+class Answers:
+    """Advisors' answers to one query each: (B,) arrays, or (B, K) when gathered per advisee."""
+
+    gives: np.ndarray  # bool: an answer is sent
+    action: np.ndarray  # int64: the advised action (greedy over the advisee's mask)
+    successes: np.ndarray  # int64: l_j (KT rules)
+    significance: np.ndarray  # float64: h_j (KT rules)
+
+
+@dataclass
+class Incoming:
+    """Experiences received from one sender per receiving row, in sender-id order."""
+
+    sender: np.ndarray  # (B,) int64 agent id of the sender
+    valid: np.ndarray  # (B,) bool: row b received one from this sender
+    transitions: Transitions
+    q: np.ndarray  # (B,) float64: the Q the sender attached (Eq. 12 slot)
+
+
+class VisitCounts:
+    """n(s) per learner for the AdHoc rules; MNT observations are discrete, so the bytes are the key."""
+
+    def __init__(self, batch: int) -> None:
+        self._counts: list[dict[bytes, int]] = [{} for _ in range(batch)]
+
+    @staticmethod
+    def keys(obs: np.ndarray) -> list[bytes]:
+        """One key per row of ``obs`` (B, D)."""
+        return [row.tobytes() for row in np.ascontiguousarray(obs, dtype=np.float32)]
+
+    def get(self, keys: Sequence[bytes]) -> np.ndarray:
+        """n(s) of row b for state ``keys[b]``."""
+        return np.array([c.get(k, 0) for c, k in zip(self._counts, keys)], dtype=np.int64)
+
+    def add(self, rows: np.ndarray, keys: Sequence[bytes]) -> None:
+        """Count one visit of ``keys[b]`` for every row b in ``rows``."""
+        for b in np.flatnonzero(rows):
+            counts = self._counts[b]
+            counts[keys[b]] = counts.get(keys[b], 0) + 1
+
+
+class BatchedLearner:
+    """B independent I-DQN learners and their transfer state."""
+
+    def __init__(
+        self,
+        cfg: LearnerConfig,
+        transfer_cfg: transfer.TransferConfig,
+        obs_dim: int,
+        seeds: np.ndarray,
+        agents: np.ndarray,
+        n_agents: int,
+    ) -> None:
+        self.cfg, self.transfer_cfg = cfg, transfer_cfg
+        self.seeds = np.asarray(seeds, dtype=np.int64)
+        self.agents = np.asarray(agents, dtype=np.int64)
+        self.n_agents = n_agents
+        b = len(self.seeds)
+        self.online: QNet = init_qnet(self.seeds, self.agents, obs_dim, cfg.hidden)
+        self.target: QNet = self.online.clone()
+        self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim)
+        self.tau = np.zeros(b, dtype=np.int64)  # learning steps (updates made)
+        self.successes = np.zeros(b, dtype=np.int64)  # l: episodes that reached the target
+        self.max_q = np.zeros(b, dtype=np.float64)  # M: largest own chosen Q so far
+        self.q_slots = np.zeros((b, n_agents), dtype=np.float64)  # Eq. 12: latest Q heard per sender
+        self.visits = VisitCounts(b)
+        self.ask_budget = np.full(b, transfer_cfg.adhoc_ask_budget, dtype=np.int64)
+        self.give_budget = np.full(b, transfer_cfg.adhoc_give_budget, dtype=np.int64)
+        self._advised: list[set[bytes]] = [set() for _ in range(b)]
+        self._pending_max_q = self.max_q.copy()
+        self._pending_given = np.zeros(b, dtype=np.int64)
+        self._keys: list[bytes] | None = None
+
+    # ------------------------------------------------------------------ acting
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Q(o, .) of row b's online network for ``obs[b]`` (B, D) -> (B, 5) float32 (one row per network)."""
+        with torch.no_grad():
+            x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).unsqueeze(1)
+            return forward(self.online, x).squeeze(1).numpy()
+
+    def start_episode(self) -> None:
+        """Forget which states were advised this episode (AdHoc: at most once per state per episode)."""
+        for s in self._advised:
+            s.clear()
+
+    def decide(self, obs: np.ndarray, mask: np.ndarray, active: np.ndarray, episode: int, step: int,
+               eps: float) -> Decision:
+        """Own epsilon-greedy choice; stages ``M = max(M, Q(o, a_own))`` and ``h = Q(o, a_own) / M``."""
+        q = self.q_values(obs)
+        u = uniforms(self.seeds, self.agents, episode, step, Purpose.EXPLORE, 2)
+        action = epsilon_greedy(q, mask, eps, u)
+        q_own = q[np.arange(len(action)), action].astype(np.float64)
+        max_q = np.where(active, np.maximum(self.max_q, q_own), self.max_q)
+        self._pending_max_q = max_q
+        self._keys = None
+        return Decision(q, action, max_q, transfer.self_significance(q_own, max_q))
+
+    def _state_keys(self, obs: np.ndarray) -> list[bytes]:
+        if self._keys is None:
+            self._keys = VisitCounts.keys(obs)
+        return self._keys
+
+    def ask(self, kind: str, obs: np.ndarray, active: np.ndarray, episode: int, step: int) -> np.ndarray:
+        """(B,) bool: the learner queries the others this step."""
+        if kind == "kt":
+            return active.copy()  # [choice] ask probability 1
+        keys = self._state_keys(obs)
+        fresh = np.array([k not in adv for k, adv in zip(keys, self._advised)], dtype=bool)
+        p = transfer.adhoc_ask_probability(self.visits.get(keys), self.transfer_cfg.adhoc_v_ask)
+        u = uniforms(self.seeds, self.agents, episode, step, Purpose.ASK, 1)[:, 0]
+        return active & fresh & (self.ask_budget > 0) & (u < p)
+
+    def answer(self, kind: str, obs: np.ndarray, mask: np.ndarray, successes: np.ndarray,
+               significance: np.ndarray, advisee: np.ndarray, valid: np.ndarray,
+               episode: int, step: int) -> Answers:
+        """Row b answers a query of agent ``advisee[b]`` about ``obs[b]`` where ``valid[b]``.
+
+        KT rules (Eq. 14, checked at the advisor): answer when ``l_i < l_j`` and ``h_i < h_j``.
+        AdHoc rules: answer with probability P_give while the give budget lasts.
+        """
+        q = self.q_values(obs)
+        action = greedy(q, mask)
+        if kind == "kt":
+            q_a = q[np.arange(len(action)), action].astype(np.float64)
+            h_j = transfer.advisor_significance(q_a, self.max_q)
+            gives = valid & transfer.advice_qualifies(successes, significance, self.successes, h_j)
+            return Answers(gives, action, self.successes.copy(), h_j)
+        visits = self.visits.get(VisitCounts.keys(obs))
+        tc = self.transfer_cfg
+        if kind == "adhoc-visit":
+            p = transfer.adhoc_visit_give_probability(visits, tc.adhoc_v_give_visit)
+        elif kind == "adhoc-td":
+            p = transfer.adhoc_td_give_probability(visits, q, mask, tc.adhoc_v_give_td)
+        else:
+            raise ValueError(f"unknown advice kind {kind!r}")
+        u = uniforms(self.seeds, self.agents, episode, step, Purpose.GIVE, self.n_agents)
+        u = np.take_along_axis(u, np.asarray(advisee, dtype=np.int64)[:, None], axis=1)[:, 0]
+        gives = valid & (self.give_budget > 0) & (u < p)
+        self._pending_given += gives
+        zeros = np.zeros(len(action))
+        return Answers(gives, action, zeros.astype(np.int64), zeros)
+
+    def adopt(self, kind: str, decision: Decision, obs: np.ndarray, mask: np.ndarray, answers: Answers,
+              mutate: bool, episode: int, step: int) -> np.ndarray:
+        """The executed action (B,) from the answers gathered per advisee (B, K), K ordered by advisor id."""
+        if kind == "kt":
+            best = transfer.rank_advice(answers.gives, answers.successes, answers.significance)
+        else:
+            best_action = transfer.majority_vote(answers.action, answers.gives)
+            adopted = best_action >= 0
+            self.ask_budget -= adopted
+            keys = self._state_keys(obs)
+            for b in np.flatnonzero(adopted):
+                self._advised[b].add(keys[b])
+            return np.where(adopted, best_action, decision.action)
+        adopted = best >= 0
+        advised = np.take_along_axis(answers.action, np.maximum(best, 0)[:, None], axis=1)[:, 0]
+        executed = np.where(adopted, advised, decision.action)
+        if mutate:
+            u = uniforms(self.seeds, self.agents, episode, step, Purpose.MUTATION, 2)
+            executed = transfer.mutate_advice(executed, adopted, mask, u, self.transfer_cfg.etl_mutation)
+        return executed
+
+    # --------------------------------------------------------------- after step
+    def share(self, q_executed: np.ndarray, acted: np.ndarray) -> np.ndarray:
+        """(B,) bool: broadcast this step's experience (Eq. 11-13), with tau and Qbar of step t-1."""
+        return acted & transfer.share_trigger(q_executed, self.tau, self.q_slots, self.transfer_cfg)
+
+    def end_step(self, phase: Phase, own: Transitions, acted: np.ndarray, incoming: Sequence[Incoming],
+                 reached_target: np.ndarray, obs: np.ndarray, episode: int, step: int) -> None:
+        """Store own then received experiences, learn, and commit the step's staged state."""
+        if phase.learning == "replay":
+            self.buffer.add(acted, own)
+            for inc in incoming:
+                self.buffer.add(inc.valid, inc.transitions)
+        for inc in incoming:
+            rows = np.flatnonzero(inc.valid)
+            self.q_slots[rows, inc.sender[rows]] = inc.q[rows]
+        self._learn(phase, own, acted, episode, step)
+        self.successes += reached_target
+        self.max_q = self._pending_max_q
+        self.give_budget = np.maximum(self.give_budget - self._pending_given, 0)
+        self._pending_given = np.zeros_like(self._pending_given)
+        if phase.advice in ("adhoc-td", "adhoc-visit"):
+            self.visits.add(acted, self._state_keys(obs))
+
+    def _learn(self, phase: Phase, own: Transitions, acted: np.ndarray, episode: int, step: int) -> None:
+        """One SGD step for every learner that acted: a replay minibatch, or its latest transition (Eq. 21)."""
+        cfg = self.cfg
+        if phase.learning == "replay":
+            rows = np.flatnonzero(acted & (self.buffer.size >= cfg.batch_size))
+            if rows.size == 0:
+                return
+            u = uniforms(self.seeds[rows], self.agents[rows], episode, step, Purpose.REPLAY, cfg.batch_size)
+            batch = self.buffer.sample(rows, u)
+        else:
+            rows = np.flatnonzero(acted)
+            if rows.size == 0:
+                return
+            packed = torch.from_numpy(own.take(rows).pack()).unsqueeze(1)
+            batch = Minibatch.unpack(packed, self.buffer.obs_dim)
+        # Learners that do not learn this step are left out; every network's numbers depend only on its slice.
+        every = rows.size == len(self.tau)
+        index = torch.from_numpy(rows)
+        online = self.online if every else self.online.select(index)
+        target = self.target if every else self.target.select(index)
+        with torch.no_grad():
+            q_next = forward(target, batch.next_obs).masked_fill(~batch.next_mask, -torch.inf).amax(2)
+            q_next = torch.where(batch.next_mask.any(2) & ~batch.terminal, q_next, torch.zeros_like(q_next))
+            y = batch.reward + cfg.gamma * q_next
+            sgd_step(online, batch.obs, batch.action, y, cfg.lr)
+        if not every:
+            self.online.put(index, online)
+        self.tau[rows] += 1
+        sync = rows[self.tau[rows] % cfg.target_sync == 0]
+        if sync.size:
+            sync_index = torch.from_numpy(sync)
+            self.target.put(sync_index, self.online.select(sync_index))

@@ -1,0 +1,80 @@
+"""First-in-first-out replay buffers, one per learner, batched over the learner axis."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Transitions:
+    """One transition per learner row: ``<o, a, r, o', next mask, terminal>`` (SPEC section 2)."""
+
+    obs: np.ndarray  # (B, D) float32
+    action: np.ndarray  # (B,) int64
+    reward: np.ndarray  # (B,) float32
+    next_obs: np.ndarray  # (B, D) float32
+    next_mask: np.ndarray  # (B, 5) bool: feasible actions in o'
+    terminal: np.ndarray  # (B,) bool: target, mine or collision (a time-out is not terminal)
+
+    def take(self, index: np.ndarray) -> "Transitions":
+        """Rows ``index`` of every field."""
+        return Transitions(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+    def pack(self) -> np.ndarray:
+        """(B, 2D + 8) float32 rows ``[obs, next_obs, action, reward, next_mask(5), terminal]``."""
+        return np.concatenate(
+            [self.obs, self.next_obs, self.action[:, None], self.reward[:, None], self.next_mask,
+             self.terminal[:, None]], axis=1, dtype=np.float32)
+
+
+@dataclass
+class Minibatch:
+    """Transitions as tensors with a sample axis: (k, K, ...)."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+    next_mask: torch.Tensor
+    terminal: torch.Tensor
+
+    @staticmethod
+    def unpack(packed: torch.Tensor, obs_dim: int) -> "Minibatch":
+        """Split rows laid out as by :meth:`Transitions.pack`."""
+        d = obs_dim
+        return Minibatch(packed[..., :d], packed[..., 2 * d].long(), packed[..., 2 * d + 1],
+                         packed[..., d : 2 * d], packed[..., 2 * d + 2 : 2 * d + 7] > 0.5,
+                         packed[..., 2 * d + 7] > 0.5)
+
+
+class ReplayBuffer:
+    """B ring buffers of ``capacity`` transitions; the oldest is overwritten first.
+
+    Storage is one float32 tensor (B * capacity, 2D + 8) so that a minibatch is one gather.
+    """
+
+    def __init__(self, batch: int, capacity: int, obs_dim: int) -> None:
+        self.capacity, self.obs_dim = capacity, obs_dim
+        self.data = torch.zeros((batch * capacity, 2 * obs_dim + 8), dtype=torch.float32)
+        self.size = np.zeros(batch, dtype=np.int64)
+        self.ptr = np.zeros(batch, dtype=np.int64)
+
+    def add(self, rows: np.ndarray, tr: Transitions) -> None:
+        """Append row b of ``tr`` to buffer b for every b with ``rows[b]``."""
+        idx = np.flatnonzero(rows)
+        if idx.size == 0:
+            return
+        pos = self.ptr[idx]
+        self.data[torch.from_numpy(idx * self.capacity + pos)] = torch.from_numpy(tr.take(idx).pack())
+        self.ptr[idx] = (pos + 1) % self.capacity
+        self.size[idx] = np.minimum(self.size[idx] + 1, self.capacity)
+
+    def sample(self, rows: np.ndarray, u: np.ndarray) -> Minibatch:
+        """Minibatches with replacement for buffers ``rows`` (k,): entry ``floor(u * size)``, u (k, K) in [0, 1)."""
+        pos = np.floor(u * self.size[rows, None]).astype(np.int64)
+        flat = torch.from_numpy((rows[:, None] * self.capacity + pos).reshape(-1))
+        packed = self.data.index_select(0, flat).view(len(rows), u.shape[1], -1)
+        return Minibatch.unpack(packed, self.obs_dim)

@@ -1,0 +1,112 @@
+"""The in-process sweep engine: S seeds x n agents of one method, batched in one process.
+
+Every (seed, agent) learner is one row of a :class:`BatchedLearner`; the S fields are one
+:class:`MNTBatch`. Messages are not sent but counted: each rule's decision is the same
+function call an agent node makes, and the engine wires its results through arrays in the
+order an agent node receives them (own experience first, then by sender id).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent_node.accounting import TRANSFER_KINDS, receivers
+from agent_node.learner import Answers, BatchedLearner, Incoming, LearnerConfig
+from agent_node.methods import Method
+from agent_node.policy import epsilon
+from agent_node.replay import Transitions
+from agent_node.transfer import TransferConfig
+from env_server.mnt_core import MNTBatch, MNTConfig, Outcome
+
+TERMINAL_OUTCOMES = (Outcome.TARGET, Outcome.MINE, Outcome.COLLISION)
+
+
+@dataclass
+class EpisodeResult:
+    """What one episode of every seed produced."""
+
+    outcomes: np.ndarray  # (S, n) int8 Outcome of each agent
+    messages: np.ndarray  # (S, 3) int64 transfer messages by kind (TRANSFER_KINDS order)
+    deliveries: np.ndarray  # (S,) int64
+    agent_steps: np.ndarray  # (S,) int64 steps of acting agents
+
+
+class SweepEngine:
+    """Runs episodes of one method for seeds ``seeds``, all batched."""
+
+    def __init__(self, env_cfg: MNTConfig, method: Method, n_episodes: int, seeds,
+                 learner_cfg: LearnerConfig | None = None, transfer_cfg: TransferConfig | None = None) -> None:
+        self.env_cfg, self.method, self.n_episodes = env_cfg, method, n_episodes
+        self.seeds = np.asarray(seeds, dtype=np.int64)
+        self.learner_cfg = learner_cfg or LearnerConfig()
+        s, n = len(self.seeds), env_cfg.n_agents
+        self.env = MNTBatch(env_cfg, s)
+        self.learner = BatchedLearner(
+            self.learner_cfg, transfer_cfg or TransferConfig(), env_cfg.obs_dim,
+            np.repeat(self.seeds, n), np.tile(np.arange(n), s), n,
+        )
+        rows = np.arange(s * n)
+        #: _peer[j][b]: the row of agent j in row b's seed.
+        self._peer = [(rows // n) * n + j for j in range(n)]
+        self._receivers = np.array([receivers(k, n) for k in TRANSFER_KINDS], dtype=np.int64)
+
+    def run_episode(self, episode: int) -> EpisodeResult:
+        """Play and learn one episode (0-based) in every seed's field."""
+        env, learner, cfg = self.env, self.learner, self.learner_cfg
+        s, n, dim = len(self.seeds), self.env_cfg.n_agents, self.env_cfg.obs_dim
+        b = s * n
+        phase = self.method.phase(episode)
+        eps = epsilon(episode, self.n_episodes, cfg.eps_start, cfg.eps_end)
+        env.reset(self.seeds, episode)
+        learner.start_episode()
+        messages = np.zeros((s, len(TRANSFER_KINDS)), dtype=np.int64)
+        agent_steps = np.zeros(s, dtype=np.int64)
+        rows = np.arange(b)
+        step = 0
+        while not env.field_done.all():
+            obs = env.observe().reshape(b, dim)
+            mask = env.action_mask().reshape(b, 5)
+            active = env.active.reshape(b)
+            agent_steps += env.active.sum(1)
+            decision = learner.decide(obs, mask, active, episode, step, eps)
+            executed = decision.action
+            if phase.advice is not None:
+                asking = learner.ask(phase.advice, obs, active, episode, step)
+                answers = self._answers(phase.advice, obs, mask, asking, decision.significance, episode, step)
+                executed = learner.adopt(phase.advice, decision, obs, mask, answers, phase.mutate, episode, step)
+                messages[:, 1] += asking.reshape(s, n).sum(1)
+                messages[:, 2] += answers.gives.reshape(s, n * n).sum(1)
+            reward = env.step(executed.reshape(s, n)).reshape(b)
+            status = env.status.reshape(b)
+            own = Transitions(obs, executed, reward, env.observe().reshape(b, dim),
+                              env.feasible_mask().reshape(b, 5), np.isin(status, TERMINAL_OUTCOMES))
+            incoming: list[Incoming] = []
+            if phase.share:
+                q_exec = decision.q[rows, executed].astype(np.float64)
+                shared = learner.share(q_exec, active)
+                messages[:, 0] += shared.reshape(s, n).sum(1)
+                for j, src in enumerate(self._peer):
+                    valid = shared[src] & (learner.agents != j)
+                    incoming.append(Incoming(np.full(b, j), valid, own.take(src), q_exec[src]))
+            learner.end_step(phase, own, active, incoming, active & (status == Outcome.TARGET), obs, episode, step)
+            step += 1
+        return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps)
+
+    def _answers(self, kind: str, obs: np.ndarray, mask: np.ndarray, asking: np.ndarray,
+                 significance: np.ndarray, episode: int, step: int) -> Answers:
+        """Every advisor's answer to every asking agent of its seed, as (B, n): row advisee, column advisor."""
+        learner, n = self.learner, self.env_cfg.n_agents
+        b = len(asking)
+        out = Answers(np.zeros((b, n), bool), np.zeros((b, n), np.int64),
+                      np.zeros((b, n), np.int64), np.zeros((b, n), np.float64))
+        for i, src in enumerate(self._peer):  # advisee i; src[b] is its row in advisor row b's seed
+            valid = asking[src] & (learner.agents != i)
+            if not valid.any():
+                continue
+            ans = learner.answer(kind, obs[src], mask[src], learner.successes[src], significance[src],
+                                 np.full(b, i), valid, episode, step)
+            for field in ("gives", "action", "successes", "significance"):
+                getattr(out, field)[src, learner.agents] = getattr(ans, field)
+        return out
