@@ -101,6 +101,23 @@ class VisitCounts:
             counts = self._counts[b]
             counts[keys[b]] = counts.get(keys[b], 0) + 1
 
+    def to_arrays(self, obs_dim: int) -> dict[str, np.ndarray]:
+        """Plain arrays (row, observation, count) for a checkpoint."""
+        rows = [b for b, c in enumerate(self._counts) for _ in c]
+        obs = [np.frombuffer(k, dtype=np.float32) for c in self._counts for k in c]
+        return {
+            "visit_rows": np.array(rows, dtype=np.int64),
+            "visit_obs": np.stack(obs) if obs else np.zeros((0, obs_dim), np.float32),
+            "visit_counts": np.array([v for c in self._counts for v in c.values()], dtype=np.int64),
+        }
+
+    def load_arrays(self, rows: np.ndarray, obs: np.ndarray, counts: np.ndarray) -> None:
+        """Restore what :meth:`to_arrays` wrote."""
+        for c in self._counts:
+            c.clear()
+        for b, key, n in zip(rows.tolist(), self.keys(obs), counts.tolist()):
+            self._counts[b][key] = n
+
 
 class BatchedLearner:
     """B independent I-DQN learners and their transfer state."""
@@ -133,6 +150,36 @@ class BatchedLearner:
         self._pending_max_q = self.max_q.copy()
         self._pending_given = np.zeros(b, dtype=np.int64)
         self._keys: list[bytes] | None = None
+
+    # ------------------------------------------------------------- checkpoints
+    _ARRAYS = ("tau", "successes", "max_q", "q_slots", "ask_budget", "give_budget")
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Everything that evolves, as tensors (load with ``torch.load(..., weights_only=True)``).
+
+        Valid between episodes, when no staged state is pending.
+        """
+        state = {f"online.{i}": t for i, t in enumerate(self.online.tensors())}
+        state |= {f"target.{i}": t for i, t in enumerate(self.target.tensors())}
+        state |= {"buffer.data": self.buffer.data, "buffer.size": torch.from_numpy(self.buffer.size),
+                  "buffer.ptr": torch.from_numpy(self.buffer.ptr)}
+        state |= {name: torch.from_numpy(getattr(self, name)) for name in self._ARRAYS}
+        state |= {k: torch.from_numpy(v) for k, v in self.visits.to_arrays(self.buffer.obs_dim).items()}
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore a :meth:`state_dict` of a learner built with the same configuration."""
+        for net, prefix in ((self.online, "online"), (self.target, "target")):
+            for i, t in enumerate(net.tensors()):
+                t.copy_(state[f"{prefix}.{i}"])
+        self.buffer.data.copy_(state["buffer.data"])
+        self.buffer.size = state["buffer.size"].numpy().copy()
+        self.buffer.ptr = state["buffer.ptr"].numpy().copy()
+        for name in self._ARRAYS:
+            setattr(self, name, state[name].numpy().copy())
+        self._pending_max_q = self.max_q.copy()
+        self.visits.load_arrays(state["visit_rows"].numpy(), state["visit_obs"].numpy(),
+                                state["visit_counts"].numpy())
 
     # ------------------------------------------------------------------ acting
     def q_values(self, obs: np.ndarray) -> np.ndarray:
@@ -248,31 +295,37 @@ class BatchedLearner:
             self.visits.add(acted, self._state_keys(obs))
 
     def _learn(self, phase: Phase, own: Transitions, acted: np.ndarray, episode: int, step: int) -> None:
-        """One SGD step for every learner that acted: a replay minibatch, or its latest transition (Eq. 21)."""
+        """One SGD step for every learner that acted: a replay minibatch, or its latest transition (Eq. 21).
+
+        Each network's numbers depend only on its own slice, so the learners that do not learn this
+        step are either left out of the batch (when they are many) or carried with a zero step.
+        """
         cfg = self.cfg
-        if phase.learning == "replay":
-            rows = np.flatnonzero(acted & (self.buffer.size >= cfg.batch_size))
-            if rows.size == 0:
-                return
-            u = uniforms(self.seeds[rows], self.agents[rows], episode, step, Purpose.REPLAY, cfg.batch_size)
-            batch = self.buffer.sample(rows, u)
+        replay = phase.learning == "replay"
+        learning = acted & (self.buffer.size >= cfg.batch_size) if replay else acted
+        rows = np.flatnonzero(learning)
+        if rows.size == 0:
+            return
+        compact = 2 * rows.size <= len(learning)
+        batch_rows = rows if compact else np.arange(len(learning))
+        if replay:
+            u = uniforms(self.seeds[batch_rows], self.agents[batch_rows], episode, step, Purpose.REPLAY,
+                         cfg.batch_size)
+            batch = self.buffer.sample(batch_rows, u)
         else:
-            rows = np.flatnonzero(acted)
-            if rows.size == 0:
-                return
-            packed = torch.from_numpy(own.take(rows).pack()).unsqueeze(1)
+            packed = torch.from_numpy(own.take(batch_rows).pack()).unsqueeze(1)
             batch = Minibatch.unpack(packed, self.buffer.obs_dim)
-        # Learners that do not learn this step are left out; every network's numbers depend only on its slice.
-        every = rows.size == len(self.tau)
         index = torch.from_numpy(rows)
-        online = self.online if every else self.online.select(index)
-        target = self.target if every else self.target.select(index)
+        online = self.online.select(index) if compact else self.online
+        target = self.target.select(index) if compact else self.target
         with torch.no_grad():
             q_next = forward(target, batch.next_obs).masked_fill(~batch.next_mask, -torch.inf).amax(2)
             q_next = torch.where(batch.next_mask.any(2) & ~batch.terminal, q_next, torch.zeros_like(q_next))
             y = batch.reward + cfg.gamma * q_next
-            sgd_step(online, batch.obs, batch.action, y, cfg.lr)
-        if not every:
+            every = rows.size == len(learning)
+            sgd_step(online, batch.obs, batch.action, y, cfg.lr,
+                     None if compact or every else torch.from_numpy(learning))
+        if compact:
             self.online.put(index, online)
         self.tau[rows] += 1
         sync = rows[self.tau[rows] % cfg.target_sync == 0]

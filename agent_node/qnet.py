@@ -75,10 +75,13 @@ def forward(net: QNet, x: torch.Tensor) -> torch.Tensor:
     return torch.sigmoid(torch.baddbmm(net.b3, h2, net.w3))
 
 
-def sgd_step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor, lr: float) -> torch.Tensor:
-    """One plain SGD step, in place, on ``mean_k (y - Q(x_k, a_k))**2`` for every network of ``net``.
+def sgd_step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor, lr: float,
+             rows: torch.Tensor | None = None) -> torch.Tensor:
+    """One plain SGD step, in place, on ``mean_k (y - Q(x_k, a_k))**2`` for the networks of ``net``.
 
-    ``x`` (B, K, D), ``actions`` (B, K) int64, ``y`` (B, K) float32. Returns the loss (B,) before the step.
+    ``x`` (B, K, D), ``actions`` (B, K) int64, ``y`` (B, K) float32. With ``rows`` (B,) bool only those
+    networks change (the step of the others is scaled by 0, so their weights stay exactly as they were,
+    and ``lr * 1.0 == lr`` keeps the changed ones bitwise equal to an unmasked step). Returns the loss (B,).
     """
     k = x.shape[1]
     h1 = torch.sigmoid(torch.baddbmm(net.b1, x, net.w1))
@@ -99,6 +102,7 @@ def sgd_step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor,
         torch.bmm(h2.transpose(1, 2), dz3),
         dz3.sum(1, keepdim=True),
     )
+    scale = lr if rows is None else (rows.to(x.dtype) * lr).view(-1, 1, 1)
     for param, grad in zip(net.tensors(), grads):
-        param.sub_(grad * lr)
+        param.sub_(grad * scale)
     return (err * err).mean(1)

@@ -20,7 +20,8 @@ from agent_node.replay import Transitions
 from agent_node.transfer import TransferConfig
 from env_server.mnt_core import MNTBatch, MNTConfig, Outcome
 
-TERMINAL_OUTCOMES = (Outcome.TARGET, Outcome.MINE, Outcome.COLLISION)
+TERMINAL_OUTCOMES = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
+_TARGET = int(Outcome.TARGET)
 
 
 @dataclass
@@ -65,11 +66,11 @@ class SweepEngine:
         agent_steps = np.zeros(s, dtype=np.int64)
         rows = np.arange(b)
         step = 0
+        obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, 5)
         while not env.field_done.all():
-            obs = env.observe().reshape(b, dim)
-            mask = env.action_mask().reshape(b, 5)
             active = env.active.reshape(b)
-            agent_steps += env.active.sum(1)
+            mask = feasible & active[:, None]
+            agent_steps += active.reshape(s, n).sum(1)
             decision = learner.decide(obs, mask, active, episode, step, eps)
             executed = decision.action
             if phase.advice is not None:
@@ -80,8 +81,8 @@ class SweepEngine:
                 messages[:, 2] += answers.gives.reshape(s, n * n).sum(1)
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
-            own = Transitions(obs, executed, reward, env.observe().reshape(b, dim),
-                              env.feasible_mask().reshape(b, 5), np.isin(status, TERMINAL_OUTCOMES))
+            next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, 5)
+            own = Transitions(obs, executed, reward, next_obs, feasible, np.isin(status, TERMINAL_OUTCOMES))
             incoming: list[Incoming] = []
             if phase.share:
                 q_exec = decision.q[rows, executed].astype(np.float64)
@@ -90,7 +91,8 @@ class SweepEngine:
                 for j, src in enumerate(self._peer):
                     valid = shared[src] & (learner.agents != j)
                     incoming.append(Incoming(np.full(b, j), valid, own.take(src), q_exec[src]))
-            learner.end_step(phase, own, active, incoming, active & (status == Outcome.TARGET), obs, episode, step)
+            learner.end_step(phase, own, active, incoming, active & (status == _TARGET), obs, episode, step)
+            obs = next_obs  # the state does not change between the end of a step and the next observation
             step += 1
         return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps)
 

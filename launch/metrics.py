@@ -1,0 +1,140 @@
+"""Per-block metrics: one row per (method, seed, block of episodes), in a columnar file.
+
+Both runtimes write the same columns: ``kth sweep`` and ``kth run``. During a run the
+rows go to an Arrow IPC stream per method (appended block by block, readable up to the
+last finished block after a crash); the finished result is ``metrics.parquet``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.ipc
+import pyarrow.parquet as pq
+
+from agent_node.accounting import TRANSFER_KINDS
+from env_server.mnt_core import Outcome
+
+OUTCOME_COLUMNS = ("success", "mine", "collision", "timeout")
+_OUTCOME_OF = dict(zip(OUTCOME_COLUMNS, (Outcome.TARGET, Outcome.MINE, Outcome.COLLISION, Outcome.TIMEOUT)))
+
+SCHEMA = pa.schema(
+    [("method", pa.string()), ("seed", pa.int64()), ("block", pa.int64()), ("episode_start", pa.int64()),
+     ("episodes", pa.int64())]
+    + [(c, pa.float64()) for c in OUTCOME_COLUMNS]
+    + [(k, pa.int64()) for k in TRANSFER_KINDS]
+    + [("deliveries", pa.int64()), ("agent_steps", pa.int64())]
+)
+
+
+def block_table(method: str, seeds: np.ndarray, block: int, episode_start: int, outcomes: np.ndarray,
+                messages: np.ndarray, deliveries: np.ndarray, agent_steps: np.ndarray) -> pa.Table:
+    """Rows of one block for every seed.
+
+    ``outcomes`` (S, k, n) Outcome codes of k episodes; ``messages`` (S, k, 3) by TRANSFER_KINDS;
+    ``deliveries`` and ``agent_steps`` (S, k). Rates are fractions of the block's agent-episodes.
+    """
+    s, k, _ = outcomes.shape
+    cols = {
+        "method": [method] * s, "seed": np.asarray(seeds, np.int64), "block": np.full(s, block),
+        "episode_start": np.full(s, episode_start), "episodes": np.full(s, k),
+    }
+    for name, code in _OUTCOME_OF.items():
+        cols[name] = (outcomes == code).mean(axis=(1, 2))
+    for i, kind in enumerate(TRANSFER_KINDS):
+        cols[kind] = messages[:, :, i].sum(1)
+    cols["deliveries"] = deliveries.sum(1)
+    cols["agent_steps"] = agent_steps.sum(1)
+    return pa.table(cols, schema=SCHEMA)
+
+
+class BlockStream:
+    """Appends block tables to an Arrow IPC stream file, flushed after every block."""
+
+    def __init__(self, path: Path, keep_blocks: int | None = None) -> None:
+        """Open ``path``; with ``keep_blocks``, keep the rows of blocks < keep_blocks already there."""
+        self.path = Path(path)
+        kept = read_stream(self.path) if keep_blocks is not None and self.path.exists() else None
+        self._sink = pa.OSFile(str(self.path), "wb")
+        self._writer = pa.ipc.new_stream(self._sink, SCHEMA)
+        if kept is not None and kept.num_rows:
+            mask = np.asarray(kept.column("block")) < keep_blocks
+            self.write(kept.filter(pa.array(mask)))
+
+    def write(self, table: pa.Table) -> None:
+        """Append ``table`` and flush it to the file."""
+        self._writer.write_table(table)
+        self._sink.flush()
+
+    def close(self) -> None:
+        """Finish the stream."""
+        self._writer.close()
+        self._sink.close()
+
+
+def read_stream(path: Path) -> pa.Table:
+    """Every complete record batch of a block stream; a cut-off tail is ignored."""
+    batches = []
+    try:
+        with pa.ipc.open_stream(pa.OSFile(str(path), "rb")) as reader:
+            for batch in reader:
+                batches.append(batch)
+    except (pa.ArrowInvalid, OSError):
+        pass  # a stream cut by a crash ends at its last complete batch
+    return pa.Table.from_batches(batches, schema=SCHEMA)
+
+
+def write_parquet(tables: list[pa.Table], path: Path) -> pa.Table:
+    """Concatenate tables into one Parquet file; returns the table."""
+    table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
+    pq.write_table(table, str(path))
+    return table
+
+
+def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1) -> dict:
+    """Per-method summary over seeds (see the README's "Outputs").
+
+    ``success_mean``/``success_std``: mean and sample std over seeds of each seed's success rate over
+    the whole training; ``final_success_mean``: the same over the last ``final_fraction`` of the episodes.
+    Transfer messages and deliveries are per episode (all agents of a field together), averaged over seeds.
+    """
+    out: dict[str, dict] = {}
+    methods = list(dict.fromkeys(table.column("method").to_pylist()))
+    final_start = n_episodes - max(1, int(round(n_episodes * final_fraction)))
+    for method in methods:
+        t = table.filter(pa.compute.equal(table["method"], method))
+        seed = np.asarray(t["seed"])
+        episodes = np.asarray(t["episodes"], dtype=np.float64)
+        start = np.asarray(t["episode_start"])
+        seeds = np.unique(seed)
+
+        def per_seed(col: str, rows: np.ndarray | None = None) -> np.ndarray:
+            v = np.asarray(t[col], dtype=np.float64)
+            sel = np.ones(len(v), bool) if rows is None else rows
+            return np.array([np.average(v[(seed == s) & sel], weights=episodes[(seed == s) & sel])
+                             for s in seeds])
+
+        def sum_per_episode(col: str) -> float:
+            v = np.asarray(t[col], dtype=np.float64)
+            return float(np.mean([v[seed == s].sum() / episodes[seed == s].sum() for s in seeds]))
+
+        success = per_seed("success")
+        final = start >= final_start
+        if not final.any():
+            final = start == start.max()
+        entry = {
+            "seeds": len(seeds),
+            "episodes": int(episodes[seed == seeds[0]].sum()),
+            "success_mean": float(success.mean()),
+            "success_std": float(success.std(ddof=1)) if len(seeds) > 1 else 0.0,
+            "final_success_mean": float(per_seed("success", final).mean()),
+        }
+        for col in ("mine", "collision", "timeout"):
+            entry[f"{col}_mean"] = float(per_seed(col).mean())
+        entry["transfer_messages_per_episode"] = {k: sum_per_episode(k) for k in TRANSFER_KINDS}
+        entry["deliveries_per_episode"] = sum_per_episode("deliveries")
+        entry["agent_steps"] = int(np.asarray(t["agent_steps"]).sum())
+        out[method] = entry
+    return out

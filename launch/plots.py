@@ -1,0 +1,65 @@
+"""Figures in the manner of the paper's Figures 4 and 5: mean and one-std band over seeds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pyarrow as pa  # noqa: E402
+import pyarrow.compute as pc  # noqa: E402
+
+from agent_node.accounting import TRANSFER_KINDS  # noqa: E402
+
+
+def _curves(table: pa.Table, method: str, values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Episode mid-points of the blocks, and mean and std over seeds of ``values(rows)`` per block."""
+    t = table.filter(pc.equal(table["method"], method))
+    seeds = np.asarray(t["seed"])
+    blocks = np.asarray(t["block"])
+    v = values(t)
+    order = np.unique(blocks)
+    grid = np.array([[v[(seeds == s) & (blocks == b)][0] for b in order] for s in np.unique(seeds)])
+    start = np.array([np.asarray(t["episode_start"])[blocks == b][0] for b in order])
+    length = np.array([np.asarray(t["episodes"])[blocks == b][0] for b in order])
+    return start + length / 2.0, grid.mean(0), grid.std(0)
+
+
+def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: bool = False) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    for method in dict.fromkeys(table.column("method").to_pylist()):
+        x, mean, std = _curves(table, method, values)
+        line, = ax.plot(x, mean, label=method, lw=1.4)
+        ax.fill_between(x, np.maximum(mean - std, 1e-9 if log else -np.inf), mean + std,
+                        color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xlabel("episode")
+    ax.set_ylabel(ylabel)
+    if log:
+        ax.set_yscale("log")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(frameon=False, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_sweep(table: pa.Table, out: Path, title: str) -> None:
+    """Write ``success.png`` and ``messages.png`` into ``out``."""
+    out = Path(out)
+    _plot(table, out / "success.png", lambda t: np.asarray(t["success"]), "success rate (per block)",
+          f"Success rate, {title}")
+
+    def per_episode(t: pa.Table) -> np.ndarray:
+        total = sum(np.asarray(t[k], dtype=np.float64) for k in TRANSFER_KINDS)
+        return total / np.asarray(t["episodes"])
+
+    talking = pc.greater(sum(np.asarray(table[k], dtype=np.int64) for k in TRANSFER_KINDS), 0)
+    methods = set(table.filter(talking).column("method").to_pylist())
+    if methods:  # methods that never send a message have no curve on a log axis
+        talkers = table.filter(pc.is_in(table["method"], pa.array(sorted(methods))))
+        _plot(talkers, out / "messages.png", per_episode, "transfer messages per episode",
+              f"Communication ({' + '.join(TRANSFER_KINDS)}), {title}", log=True)

@@ -1,0 +1,260 @@
+"""A sweep: methods x seeds of one scenario, in blocks, with checkpoints and resume.
+
+Layout of a sweep directory::
+
+    config.json           the full configuration, seeds and versions
+    metrics/<m>.arrows    per-block rows of method m, appended as blocks finish
+    outcomes/<m>.npy      (seeds, episodes, agents) int8 outcome of every agent-episode
+    checkpoints/<m>.pt    learner state at the last checkpointed block (tensors only)
+    progress.json         blocks finished and checkpointed per method
+    metrics.parquet, summary.json, success.png, messages.png   when the sweep is complete
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from agent_node.learner import LearnerConfig
+from agent_node.methods import METHOD_NAMES, make_method
+from agent_node.transfer import TransferConfig
+from env_server.mnt_core import SCENARIOS, scenario_config
+from launch import metrics
+from launch.engine import SweepEngine
+from launch.run_info import versions, write_json
+
+
+@dataclass
+class SweepConfig:
+    """Everything that determines a sweep's results."""
+
+    scenario: str = "3a5m"
+    methods: list[str] = field(default_factory=lambda: ["idqn", "metl-es", "etl", "kt-hybrid"])
+    seeds: int = 30
+    seed: int = 0
+    episodes: int = 100_000
+    switch_episode: int | None = None
+    block: int = 100
+    env_overrides: dict = field(default_factory=dict)
+    learner: dict = field(default_factory=dict)
+    transfer: dict = field(default_factory=dict)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first problem; builds every object once to check it."""
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; known: {', '.join(SCENARIOS)}")
+        if not self.methods:
+            raise ValueError("no method given")
+        for m in self.methods:
+            if m not in METHOD_NAMES:
+                raise ValueError(f"unknown method {m!r}; known: {', '.join(METHOD_NAMES)}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"a method is listed twice: {self.methods}")
+        if self.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {self.seeds}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.block < 1:
+            raise ValueError(f"--block must be >= 1, got {self.block}")
+        if self.switch_episode is not None and "kt-hybrid" not in self.methods:
+            raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
+        scenario_config(self.scenario, **self.env_overrides)
+        LearnerConfig(**self.learner)
+        TransferConfig(**self.transfer)
+        for m in self.methods:
+            self.method(m)
+
+    def method(self, name: str):
+        """The method object, with KT-Hybrid's E defaulted to 10 % of the episodes."""
+        return make_method(name, self.episodes, self.switch_episode if name == "kt-hybrid" else None)
+
+    @property
+    def seed_list(self) -> np.ndarray:
+        """Seeds S .. S + seeds - 1."""
+        return np.arange(self.seed, self.seed + self.seeds)
+
+    def to_json(self) -> dict:
+        """Plain data, with the resolved switch episode."""
+        d = asdict(self)
+        if "kt-hybrid" in self.methods:
+            d["switch_episode"] = self.method("kt-hybrid").switch_episode
+        return d
+
+    @staticmethod
+    def from_json(d: dict) -> "SweepConfig":
+        """Inverse of :meth:`to_json`."""
+        return SweepConfig(**d)
+
+
+class SweepDirError(RuntimeError):
+    """The output directory cannot be used as asked."""
+
+
+def prepare_dir(out: Path, cfg: SweepConfig, force: bool) -> None:
+    """Create ``out`` for a new sweep; refuse to overwrite results unless ``force``."""
+    out = Path(out)
+    cfg_file = out / "config.json"
+    if cfg_file.exists() and not force:
+        old = json.loads(cfg_file.read_text()).get("config")
+        if old == cfg.to_json():
+            raise SweepDirError(f"{out} already holds this sweep; continue it with --resume {out} "
+                                f"or start again with --force")
+        raise SweepDirError(f"{out} holds a different sweep config; use another --out or --force to overwrite")
+    if out.exists() and any(out.iterdir()) and not cfg_file.exists() and not force:
+        raise SweepDirError(f"{out} is not empty and holds no sweep; use another --out or --force")
+    for sub in ("metrics", "outcomes", "checkpoints"):
+        d = out / sub
+        if d.exists():
+            for f in d.iterdir():
+                f.unlink()
+        d.mkdir(parents=True, exist_ok=True)
+    for f in ("progress.json", "summary.json", "metrics.parquet", "success.png", "messages.png"):
+        (out / f).unlink(missing_ok=True)
+    write_json(cfg_file, {"config": cfg.to_json(), "versions": versions()})
+
+
+def load_config(out: Path) -> SweepConfig:
+    """The config of an existing sweep dir, for --resume."""
+    cfg_file = Path(out) / "config.json"
+    if not cfg_file.exists():
+        raise SweepDirError(f"{out} holds no sweep (no config.json) to resume")
+    return SweepConfig.from_json(json.loads(cfg_file.read_text())["config"])
+
+
+class _Interrupt:
+    """First Ctrl-C: finish the current block, checkpoint, stop. Second: stop at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = None
+
+    def __enter__(self) -> "_Interrupt":
+        self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        tqdm.write("Ctrl-C: finishing the current block and saving a checkpoint (Ctrl-C again to stop now)")
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGINT, self._old)
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` did."""
+
+    complete: bool
+    agent_steps: int
+    wall_s: float
+
+
+def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True) -> SweepResult:
+    """Run (or continue) the sweep in ``out``; returns whether every method finished."""
+    out = Path(out)
+    progress_file = out / "progress.json"
+    state = json.loads(progress_file.read_text()) if progress_file.exists() else {}
+    n_blocks = -(-cfg.episodes // cfg.block)
+    env_cfg = scenario_config(cfg.scenario, **cfg.env_overrides)
+    total = len(cfg.methods) * cfg.episodes
+    done_eps = sum(min(state.get(m, {}).get("checkpoint_block", 0) * cfg.block, cfg.episodes) for m in cfg.methods)
+    bar = tqdm(total=total, initial=done_eps, unit="ep", disable=not progress, dynamic_ncols=True,
+               desc=f"{cfg.scenario} x{cfg.seeds} seeds")
+    agent_steps, t0 = 0, time.perf_counter()
+    with _Interrupt() as interrupt:
+        for name in cfg.methods:
+            entry = state.setdefault(name, {"checkpoint_block": 0, "complete": False})
+            if entry["complete"]:
+                continue
+            engine = SweepEngine(env_cfg, cfg.method(name), cfg.episodes, cfg.seed_list,
+                                 LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer))
+            start_block = entry["checkpoint_block"]
+            ckpt = out / "checkpoints" / f"{name}.pt"
+            if start_block:
+                engine.learner.load_state_dict(torch.load(ckpt, weights_only=True))
+            outcomes = _outcomes_file(out / "outcomes" / f"{name}.npy", (cfg.seeds, cfg.episodes, env_cfg.n_agents))
+            stream = metrics.BlockStream(out / "metrics" / f"{name}.arrows", keep_blocks=start_block)
+            last_ckpt = time.monotonic()
+            try:
+                for block in range(start_block, n_blocks):
+                    e0, e1 = block * cfg.block, min((block + 1) * cfg.block, cfg.episodes)
+                    results = []
+                    for e in range(e0, e1):
+                        results.append(engine.run_episode(e))
+                        bar.update(1)
+                    outcomes[:, e0:e1] = np.stack([r.outcomes for r in results], axis=1)
+                    stream.write(metrics.block_table(
+                        name, cfg.seed_list, block, e0, outcomes[:, e0:e1],
+                        np.stack([r.messages for r in results], axis=1),
+                        np.stack([r.deliveries for r in results], axis=1),
+                        np.stack([r.agent_steps for r in results], axis=1)))
+                    agent_steps += int(sum(r.agent_steps.sum() for r in results))
+                    bar.set_postfix(method=name, success=f"{np.mean([(r.outcomes == 1).mean() for r in results]):.3f}")
+                    finished = block + 1 == n_blocks
+                    due = time.monotonic() - last_ckpt > 60 * checkpoint_minutes
+                    if finished or due or interrupt.requested:
+                        outcomes.flush()
+                        if not finished:
+                            _save_checkpoint(ckpt, engine)
+                        entry.update(checkpoint_block=block + 1, complete=finished)
+                        write_json(progress_file, state)
+                        last_ckpt = time.monotonic()
+                    if interrupt.requested:
+                        break
+            finally:
+                stream.close()
+                del outcomes
+            if interrupt.requested:
+                break
+            ckpt.unlink(missing_ok=True)
+    bar.close()
+    complete = all(state.get(m, {}).get("complete") for m in cfg.methods)
+    wall = time.perf_counter() - t0
+    if complete:
+        finish(out, cfg, agent_steps, wall)
+    return SweepResult(complete, agent_steps, wall)
+
+
+def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
+    if path.exists():
+        return np.load(path, mmap_mode="r+")
+    return np.lib.format.open_memmap(path, mode="w+", dtype=np.int8, shape=shape)
+
+
+def _save_checkpoint(path: Path, engine: SweepEngine) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(engine.learner.state_dict(), tmp)
+    os.replace(tmp, path)
+
+
+def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict:
+    """Write metrics.parquet, summary.json and the plots of a complete sweep."""
+    from launch import plots
+
+    tables = [metrics.read_stream(out / "metrics" / f"{m}.arrows") for m in cfg.methods]
+    table = metrics.write_parquet(tables, out / "metrics.parquet")
+    summary = {
+        "scenario": cfg.scenario,
+        "methods": metrics.summarize(table, cfg.episodes),
+        "agent_steps": int(np.asarray(table["agent_steps"]).sum()),
+        "wall_s": wall_s,
+        "agent_steps_per_s": agent_steps / wall_s if wall_s > 0 else None,
+        "agent_steps_this_session": agent_steps,
+        "config": cfg.to_json(),
+        "versions": versions(),
+    }
+    write_json(out / "summary.json", summary)
+    plots.plot_sweep(table, out, title=f"{cfg.scenario}, {cfg.seeds} seeds")
+    return summary
