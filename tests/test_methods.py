@@ -76,3 +76,12 @@ def test_bad_methods_and_switches_rejected():
     for name in ("idqn", "metl-es", "etl", "adhoc-td", "adhoc-visit"):
         with pytest.raises(ValueError, match="no phase switch"):
             Method(name, 10)
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: agent_node/methods.py make_method() returns Method(name) for a method "
+                   "without a switch and silently drops a given switch_episode (e.g. `kth run --method idqn "
+                   "--switch-episode 5` via launch/cmd_run.py); it should raise like Method(name, E) does")
+@pytest.mark.parametrize("name", ["idqn", "metl-es", "etl", "adhoc-td", "adhoc-visit"])
+def test_make_method_rejects_a_switch_for_methods_without_one(name):
+    with pytest.raises(ValueError, match="no phase switch"):
+        make_method(name, 100, 10)
