@@ -605,8 +605,8 @@ def drive(lr, rows_of_seed1, steps, phase, rng_obs, hidden_learn=True):
         # the other seeds' rows act on some steps only, so that the learner runs with all rows, most
         # rows and few rows learning (whatever paths it takes for those)
         acted = np.zeros(b, bool)
-        acted[:2] = t % 2 == 0
-        acted[4:6] = t % 3 == 0
+        acted[:2] = t % 4 != 3
+        acted[4:6] = t % 2 == 0
         acted[rows_of_seed1] = True
         d = lr.decide(obs, mask, acted, 0, t, 0.3)
         qs.append(d.q[rows_of_seed1].copy())
@@ -616,29 +616,35 @@ def drive(lr, rows_of_seed1, steps, phase, rng_obs, hidden_learn=True):
     return np.array(qs)
 
 
-def _learner_pair(obs_dim, hidden, batch_size):
+def _learner_pair(obs_dim, hidden, batch_size, steps=40):
     big = make_learner(seeds=[0, 0, 1, 1, 2, 2], agents=[0, 1, 0, 1, 0, 1], n_agents=2, obs_dim=obs_dim,
                        hidden=hidden, batch_size=batch_size, buffer_size=64, target_sync=5)
     small = make_learner(seeds=[1, 1], agents=[0, 1], n_agents=2, obs_dim=obs_dim, hidden=hidden,
                          batch_size=batch_size, buffer_size=64, target_sync=5)
     rng = np.random.default_rng(5)
-    obs = rng.random((40, 2, obs_dim)).astype(np.float32)
+    obs = rng.random((steps, 2, obs_dim)).astype(np.float32)
     return big, small, obs
 
 
 def test_learner_replay_rows_equal_alone(one_thread):
     # replay minibatch 32: per-network slices of 32 x 32 hidden and 32 x 5 outputs
-    big, small, obs = _learner_pair(obs_dim=8, hidden=32, batch_size=32)
-    drive(big, [2, 3], 40, REPLAY, obs)
-    drive(small, [0, 1], 40, REPLAY, obs)
-    assert big.tau[2:4].tolist() == small.tau.tolist() and small.tau.min() > 0
+    # 100 steps; a row learns at each of its acting steps from its 32nd on (buffer holds 32):
+    #   seed 1 acts every step:         100 - 31 = 69 updates (steps 31..99)
+    #   seed 0 acts when t % 4 != 3:     75 - 31 = 44 updates (from step 41)
+    #   seed 2 acts on even steps:       50 - 31 = 19 updates (from step 62)
+    # so the big learner updates 2, 4 or 6 of its 6 rows at a time
+    big, small, obs = _learner_pair(obs_dim=8, hidden=32, batch_size=32, steps=100)
+    drive(big, [2, 3], 100, REPLAY, obs)
+    drive(small, [0, 1], 100, REPLAY, obs)
+    assert big.tau.tolist() == [44, 44, 69, 69, 19, 19]
+    assert big.tau[2:4].tolist() == small.tau.tolist()
     for p, q in zip(big.online.tensors(), small.online.tensors()):
         assert torch.equal(p[2:4], q)
     for p, q in zip(big.target.tensors(), small.target.tensors()):
         assert torch.equal(p[2:4], q)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: agent_node/qnet.py applies torch.sigmoid to (B, 1, H) tensors in "
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="BUG: agent_node/qnet.py applies torch.sigmoid to (B, 1, H) tensors in "
                    "forward()/sgd_step(); its vectorised and scalar-tail paths differ in the last bit, so "
                    "q_values() and online (batch-1) updates of a row depend on the batch it sits in")
 def test_learner_q_values_and_online_rows_equal_alone(one_thread):

@@ -78,7 +78,7 @@ def test_bad_methods_and_switches_rejected():
             Method(name, 10)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: agent_node/methods.py make_method() returns Method(name) for a method "
+@pytest.mark.xfail(strict=True, raises=pytest.fail.Exception, reason="BUG: agent_node/methods.py make_method() returns Method(name) for a method "
                    "without a switch and silently drops a given switch_episode (e.g. `kth run --method idqn "
                    "--switch-episode 5` via launch/cmd_run.py); it should raise like Method(name, E) does")
 @pytest.mark.parametrize("name", ["idqn", "metl-es", "etl", "adhoc-td", "adhoc-visit"])

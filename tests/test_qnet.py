@@ -199,10 +199,26 @@ SIGMOID_TAIL_BUG = (
 )
 
 
-@pytest.mark.xfail(strict=True, reason=SIGMOID_TAIL_BUG)
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=SIGMOID_TAIL_BUG)
 def test_batch_independence_single_sample():
     # K = 1: the shapes of decide()/answer() (one observation) and of KT-Hybrid's online update.
     _check_batch_independence(90, 1)
+
+
+def test_sgd_step_row_mask_moves_only_selected_networks():
+    # rows = (True, False, True): networks 0 and 2 take exactly the unmasked step, network 1 is unchanged
+    net = random_net(3)
+    before = net.clone()
+    plain = net.clone()
+    gen = torch.Generator().manual_seed(4)
+    x = torch.rand((3, 32, 28), generator=gen)
+    a = torch.randint(0, 5, (3, 32), generator=gen)
+    y = torch.rand((3, 32), generator=gen)
+    sgd_step(plain, x, a, y, 0.5)
+    sgd_step(net, x, a, y, 0.5, torch.tensor([True, False, True]))
+    for p, q, r in zip(net.tensors(), plain.tensors(), before.tensors()):
+        assert torch.equal(p[[0, 2]], q[[0, 2]])
+        assert torch.equal(p[1], r[1])
 
 
 def test_select_put_leaves_other_rows_bit_identical():
