@@ -7,10 +7,30 @@ is numpy over the leading field axis, with no Python loop over fields.
 Conventions: ``x`` grows right, ``y`` grows down; bearings 0..7 with 0 = north
 (y - 1), clockwise in 45 degree steps. Action ``a`` turns ``(a - 2) * 45``
 degrees, then moves one cell along the new bearing.
+
+How it is fast. An agent's *state* is ``s = cell * 8 + bearing`` (``cell = y * size + x``),
+and everything the field size fixes is a lookup table built once per (size, agent sonar)
+and shared by every batch:
+
+* per state: the state after each action (turn, then move if it stays on the field),
+  the 180 degree turn of a stuck state, the feasible actions, the distance to the edge
+  in the five sonar slots;
+* per (bearing, offset from the agent to an object), with offsets taken between linear
+  codes ``x * (2 size - 1) + y``: one row of small integers, one per output float of the
+  observation (see :class:`_Tables`).
+
+An observation is one gather of such rows (every mine, the target, every other agent,
+the edge), a minimum over them, and two exact float operations. Nothing is precomputed
+per layout, so a reset costs little more than drawing the layout. Agents are held
+agent-major internally, (n, R), so that numpy always loops over the long field axis.
+Results are bit-for-bit those of the straightforward formulation (tests/test_mnt_core.py
+checks them against a plain Python reference of SPEC section 1).
 """
 
 from __future__ import annotations
 
+import functools
+import numbers
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
@@ -41,6 +61,10 @@ OUTCOME_NAMES = tuple(o.name.lower() for o in Outcome)
 REWARD_MODES = ("immediate", "sparse")
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
 @dataclass(frozen=True)
 class MNTConfig:
     """Everything that fixes the task; named scenarios are presets of it."""
@@ -54,6 +78,14 @@ class MNTConfig:
     name: str = field(default="custom", compare=False)
 
     def __post_init__(self) -> None:
+        for name in ("n_agents", "n_mines", "size", "max_steps"):
+            value = getattr(self, name)
+            if not _is_int(value):
+                raise TypeError(f"{name} must be an integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        if not isinstance(self.agent_sonar, (bool, np.bool_)):
+            raise TypeError(f"agent_sonar must be True or False, got {self.agent_sonar!r}")
+        object.__setattr__(self, "agent_sonar", bool(self.agent_sonar))
         if self.n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {self.n_agents}")
         if self.n_mines < 0:
@@ -101,6 +133,7 @@ def scenario_config(scenario: str = "3a5m", **overrides) -> MNTConfig:
 
 
 _SIGN_BEARING = np.array([[7, 6, 5], [0, 0, 4], [1, 2, 3]], dtype=np.int64)  # [sign(dx)+1, sign(dy)+1]
+_SNAP = np.array([0, 0, 2, 4, 4, 4, 6, 0], dtype=np.int64)  # NE, NW -> N; SE, SW -> S; E, W kept
 
 
 def target_bearing(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
@@ -110,8 +143,7 @@ def target_bearing(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
 
 def first_bearing(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
     """Bearing to the target snapped to N or S (NE, NW -> N; SE, SW -> S; E, W kept)."""
-    b = target_bearing(dx, dy)
-    return np.where(np.isin(b, (1, 7)), 0, np.where(np.isin(b, (3, 5)), 4, b))
+    return _SNAP[target_bearing(dx, dy)]
 
 
 class _Geometry:
@@ -135,32 +167,210 @@ class _Geometry:
         self.wall = np.minimum(to_x, to_y)
 
 
+#: Sonar slot k (left .. right) of bearing b looks along absolute direction (b + 6 + k) % 8.
+_SLOT_DIRS = (np.arange(N_DIRECTIONS)[:, None] + 6 + np.arange(5)) % N_DIRECTIONS
+
+
+class _Tables:
+    """Read-only lookup tables for one field size and sonar setting (see the module docstring).
+
+    Observation lanes: the observation of an agent is first built as ``obs_dim``
+    small integers, one per output float, as the minimum over rows of ``rows``:
+    one row per object (mine, other agent, target) picked by the object's offset
+    and the agent's bearing, plus one row for the field's edge picked by the
+    agent's state. Sonar lanes hold a distance ``r`` (both the signal lane and
+    its complement lane), target lanes hold 1 (the relative bearing) or 2; rows
+    that do not speak to a lane hold the lane type's maximum there, which the
+    minimum ignores. The floats are then ``offset + numerator / lane``:
+    ``1 / r``, ``1 - 1 / r`` and ``-1 + 2 / {1, 2}`` = one-hot, all exact.
+    """
+
+    def __init__(self, size: int, agent_sonar: bool) -> None:
+        geo = _Geometry(size)
+        self.size = size
+        ss = size * size
+        # ---- per state s = (y * size + x) * 8 + bearing
+        s = np.arange(ss * N_DIRECTIONS)
+        cell, bearing = s // N_DIRECTIONS, s % N_DIRECTIONS
+        x, y = cell % size, cell // size
+        self.x_of, self.y_of, self.bearing_of = x, y, bearing
+        #: (states + 1, 5): feasible actions; the last row (no action) is for agents that are done.
+        self.feasible = np.concatenate([geo.feasible[x, y, bearing], np.zeros((1, N_ACTIONS), dtype=bool)])
+        self.done_state = ss * N_DIRECTIONS
+        turned = (bearing[:, None] + np.arange(N_ACTIONS) - 2) % N_DIRECTIONS
+        feasible = self.feasible[:-1]
+        nx = np.where(feasible, x[:, None] + DIRECTIONS[turned, 0], x[:, None])
+        ny = np.where(feasible, y[:, None] + DIRECTIONS[turned, 1], y[:, None])
+        #: (states * 5,): state after action a (turn, then move if feasible); index s * 5 + a.
+        self.next = ((ny * size + nx) * N_DIRECTIONS + turned).reshape(-1)
+        stuck = geo.stuck[x, y, bearing]
+        #: (states,): the state turned 180 degrees if it has no feasible action.
+        self.unstuck = np.where(stuck, cell * N_DIRECTIONS + (bearing + 4) % N_DIRECTIONS, s)
+
+        # ---- offsets between codes x * w + y; the sentinel code lies beyond every real offset
+        w = 2 * size - 1
+        self.code_w = w
+        maxcode = (size - 1) * w + (size - 1)
+        self.maxcode = maxcode
+        self.sentinel = 2 * maxcode + 1
+        span = 3 * maxcode + 2  # offsets -maxcode .. 2 * maxcode + 1
+        off = np.arange(span) - maxcode
+        real = off <= maxcode
+        dx = np.where(real, np.floor_divide(off + (size - 1), w), 0)
+        dy = np.where(real, off - dx * w, 0)  # off = dx * w + dy, |dy| <= size - 1
+        on_ray = real & ((dx == 0) | (dy == 0) | (np.abs(dx) == np.abs(dy))) & (off != 0)
+        cheb = np.maximum(np.abs(dx), np.abs(dy))
+        absolute = target_bearing(dx, dy)  # (span,)
+        #: (states,): the code of the state's cell.
+        self.code = x * w + y
+        #: (states,): add an object's code to get the index of its offset from the state.
+        self.base0 = maxcode - self.code
+        #: (states,): the same per bearing: index into tables of shape (8 * span, ...).
+        self.base = bearing * span + self.base0
+        #: (span,): first bearing towards a target at that offset (snapped to N or S).
+        self.first = _SNAP[absolute]
+        one = np.float32(1.0)
+        #: Reward of an agent at the offset from the target (its own offset is 0): per reward mode.
+        self.reward = {
+            "immediate": one / (one + np.where(real, cheb, 0).astype(np.float32)),
+            "sparse": (off == 0).astype(np.float32),
+        }
+
+        # ---- observation lanes
+        n_sonar = 2 if agent_sonar else 1
+        self.obs_dim = 10 * n_sonar + N_DIRECTIONS
+        width = 32  # lanes per row, padded: numpy gathers 32-byte rows fastest
+        self.lane_dtype = np.uint8 if size < 254 else np.uint16
+        neutral = np.iinfo(self.lane_dtype).max
+        slot = (absolute[None, :] - np.arange(N_DIRECTIONS)[:, None] + 2) % N_DIRECTIONS  # (8, span)
+        ray = np.full((N_DIRECTIONS, span, 5), neutral, dtype=self.lane_dtype)
+        for k in range(5):
+            hit = on_ray[None, :] & (slot == k)
+            ray[:, :, k] = np.where(hit, cheb[None, :], neutral)
+        ray = ray.reshape(N_DIRECTIONS * span, 5)
+        n_rows = 8 * span
+        #: Row offsets of the four parts of ``rows``: mines, agents, target (by offset), edge (by state).
+        self.part_mine, self.part_agent, self.part_target, self.part_edge = 0, n_rows, 2 * n_rows, 3 * n_rows
+        rows = np.full((3 * n_rows + ss * N_DIRECTIONS, width), neutral, dtype=self.lane_dtype)
+        rows[0:n_rows, 0:5] = rows[0:n_rows, 5:10] = ray
+        if agent_sonar:
+            rows[n_rows : 2 * n_rows, 10:15] = rows[n_rows : 2 * n_rows, 15:20] = ray
+        rel = (N_DIRECTIONS + absolute[None, :] - np.arange(N_DIRECTIONS)[:, None]) % N_DIRECTIONS
+        hot = rel.reshape(-1, 1) == np.arange(N_DIRECTIONS)
+        rows[2 * n_rows : 3 * n_rows, 10 * n_sonar : self.obs_dim] = np.where(hot, 1, 2)
+        edge = geo.wall[x[:, None], y[:, None], _SLOT_DIRS[bearing]]  # (states, 5)
+        for q in range(n_sonar):
+            rows[3 * n_rows :, 10 * q : 10 * q + 5] = rows[3 * n_rows :, 10 * q + 5 : 10 * q + 10] = edge
+        self.rows = rows if self.lane_dtype == np.uint8 else rows[:, : self.obs_dim].copy()
+        numerator = np.array(([1.0] * 5 + [-1.0] * 5) * n_sonar + [2.0] * N_DIRECTIONS, dtype=np.float32)
+        offset = np.array(([0.0] * 5 + [1.0] * 5) * n_sonar + [-1.0] * N_DIRECTIONS, dtype=np.float32)
+        self.numerator, self.offset = numerator, offset
+        for value in [*vars(self).values(), *self.reward.values()]:
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=16)
+def _tables(size: int, agent_sonar: bool) -> _Tables:
+    return _Tables(size, agent_sonar)
+
+
+#: Bytes of gathered observation lanes per chunk of fields in ``observe``.
+_OBSERVE_LANES = 1 << 20
+
+#: Fields per call when drawing layout bits (keeps each call's arrays in the CPU cache).
+_BITS_CHUNK = 128
+
+
+def _layout_cells(seeds: np.ndarray, episode, size: int, k: int) -> np.ndarray:
+    """(R, k) the first k cells of each field's keyed random permutation: the k smallest keys, in order.
+
+    Equal to ``argsort(bits)[:, :k]`` on distinct keys. The k smallest are found
+    on the upper 32 bits; fields where those tie at the boundary (about one in
+    10^4 resets of 1000 fields) take the exact 64-bit path.
+    """
+    r = seeds.shape[0]
+    episode = np.broadcast_to(np.asarray(episode, dtype=np.int64), (r,))
+    cells = np.empty((r, k), dtype=np.int64)
+    for lo in range(0, r, _BITS_CHUNK):
+        hi_ = min(r, lo + _BITS_CHUNK)
+        bits = random_bits(seeds[lo:hi_], FIELD, episode[lo:hi_], 0, Purpose.LAYOUT, size * size)
+        top = (bits >> np.uint64(32)).astype(np.uint32)
+        threshold = np.partition(top, k - 1, axis=1)[:, k - 1 : k]
+        flat = np.flatnonzero(top <= threshold)
+        if flat.size == (hi_ - lo) * k:  # every field has exactly k candidates
+            part = (flat % (size * size)).reshape(-1, k)
+        else:
+            part = np.argpartition(bits, k - 1, axis=1)[:, :k]
+        keys = np.take_along_axis(bits, part, axis=1)
+        cells[lo:hi_] = np.take_along_axis(part, np.argsort(keys, axis=1, kind="stable"), axis=1)
+    return cells
+
+
 class MNTBatch:
     """R fields stepped together. Arrays have a leading field axis R, then the agent axis n.
 
     State (read it, do not write it): ``x``, ``y``, ``bearing``, ``status`` (R, n) with
     ``status`` an :class:`Outcome`; ``target`` (R, 2) and ``mines`` (R, m, 2) as (x, y);
-    ``t`` (R,) steps taken this episode.
+    ``t`` (R,) steps taken this episode. ``status`` and ``t`` are updated in place;
+    ``x``, ``y``, ``bearing`` are new arrays after every step.
+
+    Internally agents are held agent-major, (n, R), so that every numpy operation
+    runs over the long field axis.
     """
 
     def __init__(self, config: MNTConfig, n_fields: int) -> None:
-        if n_fields < 1:
-            raise ValueError(f"n_fields must be >= 1, got {n_fields}")
+        if not _is_int(n_fields) or n_fields < 1:
+            raise ValueError(f"n_fields must be an integer >= 1, got {n_fields!r}")
         self.config = config
-        self.n_fields = n_fields
+        self.n_fields = n_fields = int(n_fields)
         r, n, m = n_fields, config.n_agents, config.n_mines
-        self.x = np.zeros((r, n), dtype=np.int64)
-        self.y = np.zeros((r, n), dtype=np.int64)
-        self.bearing = np.zeros((r, n), dtype=np.int64)
         self.status = np.zeros((r, n), dtype=np.int8)
         self.target = np.zeros((r, 2), dtype=np.int64)
         self.mines = np.zeros((r, m, 2), dtype=np.int64)
         self.t = np.zeros(r, dtype=np.int64)
-        self._geometry = _Geometry(config.size)
-        self._mine_sonar = np.zeros((N_DIRECTIONS, config.size, config.size, r), dtype=np.float32)
-        self._fields = np.arange(r)[:, None]
-        self._not_self = ~np.eye(n, dtype=bool)
-        self._onehot = np.eye(N_DIRECTIONS, dtype=np.float32)
+        tab = self._tab = _tables(config.size, config.agent_sonar)
+        self._reward = tab.reward[config.reward_mode]
+        ss = config.size * config.size
+        self._s = np.zeros((n, r), dtype=np.int64)  # agent states (cell * 8 + bearing), agent-major
+        self._status = np.zeros((n, r), dtype=np.int8)  # ``status``, agent-major
+        self._field_base = np.arange(r) * ss
+        #: (R * S * S,) int8: 0 empty, 1 target, 2 mine (the outcome of stepping on the cell).
+        self._kind = np.zeros(r * ss, dtype=np.int8)
+        self._target_code = np.zeros(r, dtype=np.int64)
+        #: Object codes (plus their part of ``rows``): mines, the target, then the agents.
+        n_objects = m + 1 + (n if config.agent_sonar else 0)
+        self._codes = np.zeros((n_objects, r), dtype=np.int64)
+        self._rows = np.zeros((n_objects + 1, r, n), dtype=np.int64)  # the last row: the edge
+        self._chunk = chunk = max(1, min(r, _OBSERVE_LANES // ((n_objects + 1) * n * tab.rows.shape[1])))
+        self._lanes = np.zeros((n_objects + 1, chunk, n, tab.rows.shape[1]), dtype=tab.lane_dtype)
+        self._least = np.zeros((chunk, n, tab.rows.shape[1]), dtype=tab.lane_dtype)
+        self._xyb = None  # (x, y, bearing) of the current state, made when first read
+        self._numerator = np.ascontiguousarray(np.broadcast_to(tab.numerator, (chunk, n, tab.obs_dim)))
+        self._offset = np.ascontiguousarray(np.broadcast_to(tab.offset, (chunk, n, tab.obs_dim)))
+        self._off_field = (-1 - np.arange(n))[:, None]  # distinct non-cells for agents not standing
+        self._not_self = ~np.eye(n, dtype=bool)[:, :, None]
+
+    def _xyb_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._xyb is None:
+            tab, s = self._tab, self._s.T
+            self._xyb = (tab.x_of.take(s), tab.y_of.take(s), tab.bearing_of.take(s))
+        return self._xyb
+
+    @property
+    def x(self) -> np.ndarray:
+        """(R, n) agent columns (a new array after every step)."""
+        return self._xyb_arrays()[0]
+
+    @property
+    def y(self) -> np.ndarray:
+        """(R, n) agent rows (a new array after every step)."""
+        return self._xyb_arrays()[1]
+
+    @property
+    def bearing(self) -> np.ndarray:
+        """(R, n) agent bearings 0..7 (a new array after every step)."""
+        return self._xyb_arrays()[2]
 
     @property
     def pos(self) -> np.ndarray:
@@ -171,118 +381,109 @@ class MNTBatch:
     def reset(self, seeds, episode) -> None:
         """Draw each field's layout from the keyed generator at (seed, episode)."""
         cfg = self.config
-        n, m, size = cfg.n_agents, cfg.n_mines, cfg.size
+        n, size = cfg.n_agents, cfg.size
         seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (self.n_fields,))
-        bits = random_bits(seeds, FIELD, episode, 0, Purpose.LAYOUT, size * size)
-        k = n + 1 + m  # the first k cells of a random permutation: the k smallest keys, in order
-        part = np.argpartition(bits, k - 1, axis=1)[:, :k]
-        cells = np.take_along_axis(part, np.argsort(np.take_along_axis(bits, part, axis=1), axis=1), axis=1)
-        xy = np.stack([cells % size, cells // size], axis=-1)
-        self._place(xy[:, :n], xy[:, n], xy[:, n + 1 :])
+        cells = _layout_cells(seeds, episode, size, n + 1 + cfg.n_mines)
+        self._place_cells(cells[:, :n], cells[:, n], cells[:, n + 1 :])
 
     def reset_layout(self, agents, target, mines) -> None:
         """Place given layouts: ``agents`` (R, n, 2), ``target`` (R, 2), ``mines`` (R, m, 2) as (x, y)."""
         cfg = self.config
         agents = _cells(agents, self.n_fields, "agents")
-        target = _cells(target, self.n_fields, "target").reshape(self.n_fields, 2)
+        target = _cells(target, self.n_fields, "target")
         mines = _cells(mines, self.n_fields, "mines")
+        if target.shape[1] != 1:
+            raise ValueError(f"layout target must be one [x, y] cell per field, got {target.shape[1]}")
         if agents.shape[1] != cfg.n_agents:
             raise ValueError(f"layout has {agents.shape[1]} agents, the scenario needs {cfg.n_agents}")
         if mines.shape[1] != cfg.n_mines:
             raise ValueError(f"layout has {mines.shape[1]} mines, the scenario needs {cfg.n_mines}")
-        cells = np.concatenate([agents, target[:, None], mines], axis=1)
+        cells = np.concatenate([agents, target, mines], axis=1)
         outside = (cells < 0) | (cells >= cfg.size)
         if outside.any():
             f, k = np.argwhere(outside.any(axis=-1))[0]
             raise ValueError(f"layout cell {cells[f, k].tolist()} is outside the {cfg.size}x{cfg.size} field")
         flat = cells[..., 1] * cfg.size + cells[..., 0]
-        for f in range(self.n_fields):
-            uniq, counts = np.unique(flat[f], return_counts=True)
-            if (counts > 1).any():
-                cell = int(uniq[counts > 1][0])
-                raise ValueError(
-                    f"layout puts two objects (agent, target, mine) on cell {[cell % cfg.size, cell // cfg.size]}"
-                )
-        self._place(agents, target, mines)
+        ordered = np.sort(flat, axis=1)
+        twice = ordered[:, 1:] == ordered[:, :-1]
+        if twice.any():
+            f, k = np.argwhere(twice)[0]
+            cell = int(ordered[f, k])
+            raise ValueError(
+                f"layout puts two objects (agent, target, mine) on cell {[cell % cfg.size, cell // cfg.size]}"
+            )
+        n = cfg.n_agents
+        self._place_cells(flat[:, :n], flat[:, n], flat[:, n + 1 :])
 
-    def _place(self, agents: np.ndarray, target: np.ndarray, mines: np.ndarray) -> None:
-        self.x[:], self.y[:] = agents[..., 0], agents[..., 1]
-        self.target[:] = target
-        self.mines[:] = mines
-        self.status[:] = Outcome.ACTIVE
+    def _place_cells(self, agents: np.ndarray, target: np.ndarray, mines: np.ndarray) -> None:
+        """Start an episode with agents (R, n), target (R,) and mines (R, m) given as cells y * size + x."""
+        tab, size = self._tab, self.config.size
+        m = self.config.n_mines
+        self.target[:, 0], self.target[:, 1] = target % size, target // size
+        self.mines[..., 0], self.mines[..., 1] = mines % size, mines // size
         self.t[:] = 0
-        self.bearing[:] = first_bearing(target[:, None, 0] - self.x, target[:, None, 1] - self.y)
-        self._mine_sonar[:] = self._sonar_grid(mines)
-        self._turn_stuck()
+        self._status.fill(Outcome.ACTIVE)
+        w = tab.code_w
+        self._target_code[:] = self.target[:, 0] * w + self.target[:, 1]
+        cells = agents.T  # (n, R)
+        codes = cells % size * w + cells // size
+        first = tab.first[self._target_code - codes + tab.maxcode]
+        self._s = tab.unstuck[cells * N_DIRECTIONS + first]
+        self._codes[:m] = (self.mines[..., 0] * w + self.mines[..., 1]).T + tab.part_mine
+        self._codes[m] = self._target_code + tab.part_target
+        self._kind.fill(0)
+        self._kind[self._field_base + target] = Outcome.TARGET
+        if m:
+            self._kind[(self._field_base[:, None] + mines).reshape(-1)] = Outcome.MINE
+        self._publish()
 
-    def _sonar_grid(self, mines: np.ndarray) -> np.ndarray:
-        """Mine sonar ``1/r`` of every cell in every absolute direction, fixed by the layout.
-
-        Returns (8, S, S, R) float32 indexed [direction, y, x, field]. ``r`` obeys
-        ``r(c) = 1`` if the neighbour of ``c`` is a mine or off the field, else
-        ``1 + r(neighbour)``: one sweep per direction, rows (or columns) in the
-        order that visits a neighbour before the cell itself.
-        """
-        size, rf = self.config.size, self.n_fields
-        # Padded grids with the field axis last, so that every row slice is contiguous.
-        blocked = np.ones((size + 2, size + 2, rf), dtype=bool)  # [y, x, field]; the border is off-field
-        blocked[1:-1, 1:-1] = False
-        if mines.shape[1]:
-            blocked[mines[..., 1] + 1, mines[..., 0] + 1, self._fields] = True
-        dist = np.zeros((N_DIRECTIONS, size + 2, size + 2, rf), dtype=np.int16)
-        inner = slice(1, size + 1)
-        for d, (dx, dy) in enumerate(DIRECTIONS.tolist()):
-            # Walk rows (or columns, transposed) so that a neighbour comes before the cell.
-            walk, blk, step, shift = (dist[d], blocked, dy, dx) if dy != 0 else (
-                dist[d].transpose(1, 0, 2), blocked.transpose(1, 0, 2), dx, 0)
-            nx = slice(1 + shift, size + 1 + shift)
-            for line in range(size, 0, -1) if step > 0 else range(1, size + 1):
-                walk[line, inner] = np.where(blk[line + step, nx], 1, 1 + walk[line + step, nx])
-        return np.float32(1.0) / dist[:, 1:-1, 1:-1].astype(np.float32)
+    def _publish(self) -> None:
+        """Refresh the public field-major state from the agent-major one."""
+        self.status[...] = self._status.T
+        self._xyb = None
 
     # ------------------------------------------------------------- sensing
-    def _turn_stuck(self) -> None:
-        """Turn 180 degrees every active agent that has no feasible action."""
-        stuck = self.active & self._geometry.stuck[self.x, self.y, self.bearing]
-        self.bearing = np.where(stuck, (self.bearing + 4) % N_DIRECTIONS, self.bearing)
+    def feasible_mask(self) -> np.ndarray:
+        """(R, n, 5) bool: the actions that stay on the field from each agent's cell and bearing, whatever its status.
+
+        This is the next-state mask a learner bootstraps over after a time-out;
+        ``action_mask()`` is this mask for active agents and all False for the others.
+        """
+        return self._tab.feasible.take(self._s.T, axis=0)
 
     def action_mask(self) -> np.ndarray:
         """(R, n, 5) bool of feasible actions; all False for agents that are done."""
-        return self._geometry.feasible[self.x, self.y, self.bearing] & self.active[..., None]
+        tab = self._tab
+        return tab.feasible.take(np.where(self._status == Outcome.ACTIVE, self._s, tab.done_state).T, axis=0)
 
     def observe(self) -> np.ndarray:
         """(R, n, obs_dim) float32: mine sonar, 1 - it, [agent sonar, 1 - it], relative target bearing one-hot.
 
         Sonar readings are left, front-left, front, front-right, right of the bearing.
         """
-        size, rf = self.config.size, self.n_fields
-        rel_dirs = (self.bearing[..., None] + 6 + np.arange(5)) % N_DIRECTIONS
-        cell = ((self.y * size + self.x) * rf + self._fields)[..., None]
-        mine = self._mine_sonar.reshape(-1).take(rel_dirs * (size * size * rf) + cell)
-        parts = [mine, 1.0 - mine]
-        if self.config.agent_sonar:
-            agent = self._agent_sonar(rel_dirs)
-            parts += [agent, 1.0 - agent]
-        tb = target_bearing(self.target[:, None, 0] - self.x, self.target[:, None, 1] - self.y)
-        parts.append(self._onehot[(N_DIRECTIONS + tb - self.bearing) % N_DIRECTIONS])
-        return np.concatenate(parts, axis=-1, dtype=np.float32)
-
-    def _agent_sonar(self, rel_dirs: np.ndarray) -> np.ndarray:
-        """(R, n, 5) 1/r with the other standing agents (active or collided) and the edge as obstacles."""
-        standing = (self.status == Outcome.ACTIVE) | (self.status == Outcome.COLLISION)
-        dx = self.x[:, None, :] - self.x[:, :, None]  # (R, i, j): j seen from i
-        dy = self.y[:, None, :] - self.y[:, :, None]
-        adx, ady = np.abs(dx), np.abs(dy)
-        k = np.maximum(adx, ady)
-        seen = standing[:, None, :] & (k >= 1) & ((adx == 0) | (ady == 0) | (adx == ady))
-        # Slot 0..4 (left .. right) in which agent i sees j; slots >= 5 are behind it.
-        slot = (target_bearing(dx, dy) - self.bearing[..., None] + 2) % N_DIRECTIONS
-        big = 2 * self.config.size
-        hits = np.where(seen[..., None] & (slot[..., None] == np.arange(5)), k[..., None], big)
-        agent_r = hits.min(axis=2)
-        cell = (self.x * self.config.size + self.y)[..., None] * N_DIRECTIONS
-        wall = self._geometry.wall.reshape(-1).take(cell + rel_dirs)
-        return np.float32(1.0) / np.minimum(agent_r, wall).astype(np.float32)
+        tab, cfg = self._tab, self.config
+        s, codes, rows, lanes = self._s, self._codes, self._rows, self._lanes
+        if cfg.agent_sonar:
+            # Agents standing in the field (active or collided) are obstacles; others are not.
+            standing = (self._status == Outcome.ACTIVE) | (self._status == Outcome.COLLISION)
+            np.add(np.where(standing, tab.code.take(s), tab.sentinel), tab.part_agent, out=codes[cfg.n_mines + 1 :])
+        rows_t = rows.transpose(0, 2, 1)  # written agent-major, gathered field-major
+        np.add(codes[:, None, :], tab.base.take(s), out=rows_t[:-1])
+        np.add(s, tab.part_edge, out=rows_t[-1])
+        out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
+        chunk = self._chunk  # fields at a time, so that the gathered lanes stay in the CPU cache
+        for lo in range(0, self.n_fields, chunk):
+            hi = min(self.n_fields, lo + chunk)
+            c = hi - lo
+            part = lanes[:, :c]
+            # Indices are in range by construction; "clip" lets numpy gather straight into ``part``.
+            tab.rows.take(rows[:, lo:hi], axis=0, out=part, mode="clip")
+            least = np.minimum.reduce(part, axis=0, out=self._least[:c])  # (c, n, lanes)
+            view = out[lo:hi]
+            np.copyto(view, least[..., : tab.obs_dim])
+            np.divide(self._numerator[:c], view, out=view)
+            np.add(view, self._offset[:c], out=view)
+        return out
 
     # ------------------------------------------------------------------ step
     @property
@@ -293,60 +494,74 @@ class MNTBatch:
     @property
     def field_done(self) -> np.ndarray:
         """(R,) bool: no agent of the field is active."""
-        return ~self.active.any(-1)
+        return ~(self._status == Outcome.ACTIVE).any(axis=0)
 
     def step(self, actions) -> np.ndarray:
         """Move every active agent by its action in 0..4; return (R, n) float32 rewards.
 
         Agents that are done ignore their entry. An infeasible action turns the agent
-        and leaves it in its cell. Outcomes are in ``status`` afterwards.
+        and leaves it in its cell. Outcomes are in ``status`` afterwards. An agent left
+        with no feasible action (a corner, facing outward diagonally) is turned 180
+        degrees, if it is still active or has just timed out.
         """
-        cfg = self.config
+        cfg, tab = self.config, self._tab
         act = np.asarray(actions)
         if act.shape != self.status.shape:
             raise ValueError(f"actions must have shape {self.status.shape}, got {act.shape}")
         if not np.issubdtype(act.dtype, np.integer):
             raise TypeError(f"actions must be integers, got dtype {act.dtype}")
-        active = self.active
-        out_of_range = active & ((act < 0) | (act >= N_ACTIONS))
-        if out_of_range.any():
-            raise ValueError(f"action {int(act[out_of_range][0])} is outside 0..{N_ACTIONS - 1}")
-        act = np.where(active, act, 2)
-        moves = active & self._geometry.feasible[self.x, self.y, self.bearing, act]
-        self.bearing = np.where(active, (self.bearing + act - 2) % N_DIRECTIONS, self.bearing)
-        self.x = np.where(moves, self.x + DIRECTIONS[self.bearing, 0], self.x)
-        self.y = np.where(moves, self.y + DIRECTIONS[self.bearing, 1], self.y)
-        self.t += active.any(-1)
+        status = self._status
+        active = status == Outcome.ACTIVE
+        act = act.T
+        if act.size and (act.min() < 0 or act.max() >= N_ACTIONS):
+            out_of_range = active & ((act < 0) | (act >= N_ACTIONS))
+            if out_of_range.any():
+                raise ValueError(f"action {int(act[out_of_range][0])} is outside 0..{N_ACTIONS - 1}")
+            act = np.where(active, act, 2)  # done agents' entries are ignored, whatever they are
+        s = self._s
+        index = s * N_ACTIONS
+        np.add(index, act, out=index, casting="unsafe")  # entries are in 0..4 here
+        moved = np.where(active, tab.next.take(index), s)
+        cell = moved >> 3
+        self.t += active.any(axis=0)
 
-        tx, ty = self.target[:, None, 0], self.target[:, None, 1]
-        on_target = active & (self.x == tx) & (self.y == ty)
-        mx, my = self.mines[:, None, :, 0], self.mines[:, None, :, 1]
-        on_mine = active & ((self.x[..., None] == mx) & (self.y[..., None] == my)).any(-1)
-        still = active & ~on_target & ~on_mine
-        standing = still | (self.status == Outcome.COLLISION)
-        same_cell = (self.x[:, :, None] == self.x[:, None, :]) & (self.y[:, :, None] == self.y[:, None, :])
-        collide = still & (same_cell & self._not_self & standing[:, None, :]).any(-1)
+        kind = self._kind.take(cell + self._field_base)  # 1 target, 2 mine, 0 neither
+        still = active & (kind == Outcome.ACTIVE)
+        # Collisions: an active agent on a cell with another agent still standing in the field.
+        standing = still | (status == Outcome.COLLISION)
+        where = np.where(standing, cell, self._off_field)
+        same = where[:, None, :] == where[None, :, :]  # (n, n, R)
+        same &= self._not_self
+        collide = same.any(axis=1)
+        collide &= still
+        outcome = kind + collide.view(np.int8) * np.int8(Outcome.COLLISION)  # for active agents
 
-        if cfg.reward_mode == "immediate":
-            chebyshev = np.maximum(np.abs(tx - self.x), np.abs(ty - self.y))
-            shaped = np.float32(1.0) / (np.float32(1.0) + chebyshev.astype(np.float32))
-        else:
-            shaped = np.zeros(self.status.shape, dtype=np.float32)
-        reward = np.where(on_target, np.float32(1.0), np.where(on_mine | collide | ~active, np.float32(0.0), shaped))
+        reward = self._reward.take(tab.base0.take(moved) + self._target_code)
+        reward *= active & (outcome <= Outcome.TARGET)  # paid when still moving or on the target
 
-        self.status[on_target] = Outcome.TARGET
-        self.status[on_mine] = Outcome.MINE
-        self.status[collide] = Outcome.COLLISION
-        self.status[self.active & (self.t >= cfg.max_steps)[:, None]] = Outcome.TIMEOUT
-        self._turn_stuck()
-        return reward.astype(np.float32, copy=False)
+        np.copyto(status, outcome, where=active)
+        # An agent with no feasible action turns 180 degrees before it is observed: an active one,
+        # and one that times out now (its next observation is what a learner bootstraps from).
+        turn = status == Outcome.ACTIVE
+        if self.t.max() >= cfg.max_steps:
+            timeout = turn & (self.t >= cfg.max_steps)
+            status[timeout] = Outcome.TIMEOUT
+            turn = active & ((status == Outcome.ACTIVE) | (status == Outcome.TIMEOUT))
+        self._s = np.where(turn, tab.unstuck.take(moved), moved)
+        self._publish()
+        return np.ascontiguousarray(reward.T)
 
 
 def _cells(value, n_fields: int, what: str) -> np.ndarray:
     """A layout entry as an int (R, k, 2) array, with a clear error for a wrong shape."""
-    arr = np.asarray(value if np.size(value) else np.zeros((n_fields, 0, 2)), dtype=np.float64)
-    if arr.ndim == 2 and n_fields == 1 and what != "target":
+    try:
+        arr = np.asarray(value if np.size(value) else np.zeros((n_fields, 0, 2)), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"layout {what} must be integer [x, y] cells, got {value!r}") from None
+    if arr.ndim == 1 and what == "target":
         arr = arr[None]
-    if arr.shape[-1:] != (2,) or (arr != np.round(arr)).any():
+    if arr.ndim == 2 and n_fields == 1:
+        arr = arr[None]
+    if arr.shape[-1:] != (2,) or arr.size % (2 * n_fields) or not np.isfinite(arr).all() or (arr != np.round(arr)).any():
         raise ValueError(f"layout {what} must be integer [x, y] cells, got {np.asarray(value).tolist()}")
     return arr.astype(np.int64).reshape(n_fields, -1, 2)
