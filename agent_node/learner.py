@@ -91,9 +91,10 @@ class VisitCounts:
         """One key per row of ``obs`` (B, D)."""
         return [row.tobytes() for row in np.ascontiguousarray(obs, dtype=np.float32)]
 
-    def get(self, keys: Sequence[bytes]) -> np.ndarray:
-        """n(s) of row b for state ``keys[b]``."""
-        return np.array([c.get(k, 0) for c, k in zip(self._counts, keys)], dtype=np.int64)
+    def get(self, keys: Sequence[bytes], rows: np.ndarray | None = None) -> np.ndarray:
+        """n(s) of row b (or of row ``rows[k]``) for state ``keys[b]`` (``keys[k]``)."""
+        counts = self._counts if rows is None else [self._counts[r] for r in rows]
+        return np.array([c.get(k, 0) for c, k in zip(counts, keys)], dtype=np.int64)
 
     def add(self, rows: np.ndarray, keys: Sequence[bytes]) -> None:
         """Count one visit of ``keys[b]`` for every row b in ``rows``."""
@@ -130,8 +131,10 @@ class BatchedLearner:
         seeds: np.ndarray,
         agents: np.ndarray,
         n_agents: int,
+        steps_per_episode: int = 30,
     ) -> None:
         self.cfg, self.transfer_cfg = cfg, transfer_cfg
+        self.steps_per_episode = steps_per_episode
         self.seeds = np.asarray(seeds, dtype=np.int64)
         self.agents = np.asarray(agents, dtype=np.int64)
         self.n_agents = n_agents
@@ -150,6 +153,7 @@ class BatchedLearner:
         self._pending_max_q = self.max_q.copy()
         self._pending_given = np.zeros(b, dtype=np.int64)
         self._keys: list[bytes] | None = None
+        self._draws: dict[int, object] = {}  # purpose -> (B, T, count) draws of episode self._draws[-1]
 
     # ------------------------------------------------------------- checkpoints
     _ARRAYS = ("tau", "successes", "max_q", "q_slots", "ask_budget", "give_budget")
@@ -182,22 +186,43 @@ class BatchedLearner:
                                 state["visit_counts"].numpy())
 
     # ------------------------------------------------------------------ acting
-    def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q(o, .) of row b's online network for ``obs[b]`` (B, D) -> (B, 5) float32 (one row per network)."""
+    def q_values(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """Q(o, .) for ``obs[k]`` (K, D) by the online network of row k (or of row ``rows[k]``) -> (K, 5) float32.
+
+        Every network sees one observation per call (the per-slice shape both runtimes use).
+        """
+        net = self.online if rows is None else self.online.select(torch.from_numpy(np.asarray(rows, np.int64)))
         with torch.no_grad():
             x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).unsqueeze(1)
-            return forward(self.online, x).squeeze(1).numpy()
+            return forward(net, x).squeeze(1).numpy()
 
     def start_episode(self) -> None:
         """Forget which states were advised this episode (AdHoc: at most once per state per episode)."""
         for s in self._advised:
             s.clear()
+        self._draws.clear()
+
+    def _draw(self, purpose: Purpose, episode: int, step: int, count: int) -> np.ndarray:
+        """(B, count) keyed uniforms at (seed, agent, episode, step, purpose).
+
+        The whole episode's draws of a purpose are made at its first use (the same numbers, one call).
+        """
+        if step >= self.steps_per_episode:
+            return uniforms(self.seeds, self.agents, episode, step, purpose, count)
+        table = self._draws.get(purpose)
+        if table is None or table.shape[-1] != count or self._draws.get(-1) != episode:
+            if self._draws.get(-1) != episode:
+                self._draws = {-1: episode}
+            steps = np.arange(self.steps_per_episode)[None, :]
+            table = uniforms(self.seeds[:, None], self.agents[:, None], episode, steps, purpose, count)
+            self._draws[purpose] = table
+        return table[:, step]
 
     def decide(self, obs: np.ndarray, mask: np.ndarray, active: np.ndarray, episode: int, step: int,
                eps: float) -> Decision:
         """Own epsilon-greedy choice; stages ``M = max(M, Q(o, a_own))`` and ``h = Q(o, a_own) / M``."""
         q = self.q_values(obs)
-        u = uniforms(self.seeds, self.agents, episode, step, Purpose.EXPLORE, 2)
+        u = self._draw(Purpose.EXPLORE, episode, step, 2)
         action = epsilon_greedy(q, mask, eps, u)
         q_own = q[np.arange(len(action)), action].astype(np.float64)
         max_q = np.where(active, np.maximum(self.max_q, q_own), self.max_q)
@@ -217,25 +242,26 @@ class BatchedLearner:
         keys = self._state_keys(obs)
         fresh = np.array([k not in adv for k, adv in zip(keys, self._advised)], dtype=bool)
         p = transfer.adhoc_ask_probability(self.visits.get(keys), self.transfer_cfg.adhoc_v_ask)
-        u = uniforms(self.seeds, self.agents, episode, step, Purpose.ASK, 1)[:, 0]
+        u = self._draw(Purpose.ASK, episode, step, 1)[:, 0]
         return active & fresh & (self.ask_budget > 0) & (u < p)
 
     def answer(self, kind: str, obs: np.ndarray, mask: np.ndarray, successes: np.ndarray,
                significance: np.ndarray, advisee: np.ndarray, valid: np.ndarray,
-               episode: int, step: int) -> Answers:
-        """Row b answers a query of agent ``advisee[b]`` about ``obs[b]`` where ``valid[b]``.
+               episode: int, step: int, rows: np.ndarray | None = None) -> Answers:
+        """Row b (or row ``rows[k]``) answers a query of agent ``advisee[k]`` about ``obs[k]`` where ``valid[k]``.
 
         KT rules (Eq. 14, checked at the advisor): answer when ``l_i < l_j`` and ``h_i < h_j``.
         AdHoc rules: answer with probability P_give while the give budget lasts.
         """
-        q = self.q_values(obs)
+        r = np.arange(len(self.tau)) if rows is None else np.asarray(rows, dtype=np.int64)
+        q = self.q_values(obs, rows)
         action = greedy(q, mask)
         if kind == "kt":
             q_a = q[np.arange(len(action)), action].astype(np.float64)
-            h_j = transfer.advisor_significance(q_a, self.max_q)
-            gives = valid & transfer.advice_qualifies(successes, significance, self.successes, h_j)
-            return Answers(gives, action, self.successes.copy(), h_j)
-        visits = self.visits.get(VisitCounts.keys(obs))
+            h_j = transfer.advisor_significance(q_a, self.max_q[r])
+            gives = valid & transfer.advice_qualifies(successes, significance, self.successes[r], h_j)
+            return Answers(gives, action, self.successes[r], h_j)
+        visits = self.visits.get(VisitCounts.keys(obs), r)
         tc = self.transfer_cfg
         if kind == "adhoc-visit":
             p = transfer.adhoc_visit_give_probability(visits, tc.adhoc_v_give_visit)
@@ -243,10 +269,9 @@ class BatchedLearner:
             p = transfer.adhoc_td_give_probability(visits, q, mask, tc.adhoc_v_give_td)
         else:
             raise ValueError(f"unknown advice kind {kind!r}")
-        u = uniforms(self.seeds, self.agents, episode, step, Purpose.GIVE, self.n_agents)
-        u = np.take_along_axis(u, np.asarray(advisee, dtype=np.int64)[:, None], axis=1)[:, 0]
-        gives = valid & (self.give_budget > 0) & (u < p)
-        self._pending_given += gives
+        u = self._draw(Purpose.GIVE, episode, step, self.n_agents)[r, np.asarray(advisee, dtype=np.int64)]
+        gives = valid & (self.give_budget[r] > 0) & (u < p)
+        np.add.at(self._pending_given, r, gives)
         zeros = np.zeros(len(action))
         return Answers(gives, action, zeros.astype(np.int64), zeros)
 
@@ -267,7 +292,7 @@ class BatchedLearner:
         advised = np.take_along_axis(answers.action, np.maximum(best, 0)[:, None], axis=1)[:, 0]
         executed = np.where(adopted, advised, decision.action)
         if mutate:
-            u = uniforms(self.seeds, self.agents, episode, step, Purpose.MUTATION, 2)
+            u = self._draw(Purpose.MUTATION, episode, step, 2)
             executed = transfer.mutate_advice(executed, adopted, mask, u, self.transfer_cfg.etl_mutation)
         return executed
 
@@ -309,8 +334,7 @@ class BatchedLearner:
         compact = 2 * rows.size <= len(learning)
         batch_rows = rows if compact else np.arange(len(learning))
         if replay:
-            u = uniforms(self.seeds[batch_rows], self.agents[batch_rows], episode, step, Purpose.REPLAY,
-                         cfg.batch_size)
+            u = self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)[batch_rows]
             batch = self.buffer.sample(batch_rows, u)
         else:
             packed = torch.from_numpy(own.take(batch_rows).pack()).unsqueeze(1)

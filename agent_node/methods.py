@@ -77,7 +77,7 @@ def make_method(name: str, n_episodes: int, switch_episode: int | None = None) -
     if name not in _PHASES:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}")
     if _PHASES[name][1] is None:
-        return Method(name)
+        return Method(name, switch_episode)  # rejects a switch episode for a method without a switch
     e = default_switch_episode(n_episodes) if switch_episode is None else switch_episode
     if e > n_episodes:
         raise ValueError(f"switch episode {e} is beyond the {n_episodes} episodes of the run")

@@ -68,11 +68,27 @@ def init_qnet(seeds: np.ndarray, agents: np.ndarray, obs_dim: int, hidden: int) 
     return QNet(*tensors)
 
 
+def _sigmoid_(z: torch.Tensor) -> torch.Tensor:
+    """``1 / (1 + exp(-z))`` in place on a fresh contiguous float32 tensor.
+
+    Computed with numpy: its float32 ``exp`` treats the tail of an array with the same SIMD
+    kernel (masked loads) as the body, so an element's value does not depend on where it sits
+    in the tensor. ``torch.sigmoid`` does not have that property (vector body, scalar tail,
+    last-bit differences), which would make a learner's numbers depend on the batch it is in.
+    """
+    a = z.numpy()
+    np.negative(a, out=a)
+    np.exp(a, out=a)
+    a += np.float32(1.0)
+    np.divide(np.float32(1.0), a, out=a)
+    return z
+
+
 def forward(net: QNet, x: torch.Tensor) -> torch.Tensor:
     """Q-values (B, K, A) of observations ``x`` (B, K, D)."""
-    h1 = torch.sigmoid(torch.baddbmm(net.b1, x, net.w1))
-    h2 = torch.sigmoid(torch.baddbmm(net.b2, h1, net.w2))
-    return torch.sigmoid(torch.baddbmm(net.b3, h2, net.w3))
+    h1 = _sigmoid_(torch.baddbmm(net.b1, x, net.w1))
+    h2 = _sigmoid_(torch.baddbmm(net.b2, h1, net.w2))
+    return _sigmoid_(torch.baddbmm(net.b3, h2, net.w3))
 
 
 def sgd_step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor, lr: float,
@@ -84,9 +100,9 @@ def sgd_step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor,
     and ``lr * 1.0 == lr`` keeps the changed ones bitwise equal to an unmasked step). Returns the loss (B,).
     """
     k = x.shape[1]
-    h1 = torch.sigmoid(torch.baddbmm(net.b1, x, net.w1))
-    h2 = torch.sigmoid(torch.baddbmm(net.b2, h1, net.w2))
-    q = torch.sigmoid(torch.baddbmm(net.b3, h2, net.w3))
+    h1 = _sigmoid_(torch.baddbmm(net.b1, x, net.w1))
+    h2 = _sigmoid_(torch.baddbmm(net.b2, h1, net.w2))
+    q = _sigmoid_(torch.baddbmm(net.b3, h2, net.w3))
     q_a = q.gather(2, actions.unsqueeze(2)).squeeze(2)  # (B, K)
     err = y - q_a
     # dL/dq_a = -2 (y - q_a) / K; through the output sigmoid q (1 - q); zero for actions not taken.

@@ -46,7 +46,7 @@ class SweepEngine:
         self.env = MNTBatch(env_cfg, s)
         self.learner = BatchedLearner(
             self.learner_cfg, transfer_cfg or TransferConfig(), env_cfg.obs_dim,
-            np.repeat(self.seeds, n), np.tile(np.arange(n), s), n,
+            np.repeat(self.seeds, n), np.tile(np.arange(n), s), n, env_cfg.max_steps,
         )
         rows = np.arange(s * n)
         #: _peer[j][b]: the row of agent j in row b's seed.
@@ -98,17 +98,26 @@ class SweepEngine:
 
     def _answers(self, kind: str, obs: np.ndarray, mask: np.ndarray, asking: np.ndarray,
                  significance: np.ndarray, episode: int, step: int) -> Answers:
-        """Every advisor's answer to every asking agent of its seed, as (B, n): row advisee, column advisor."""
+        """Every advisor's answer to every asking agent of its seed, as (B, n): row advisee, column advisor.
+
+        All (advisor, advisee) pairs are answered in one call, each advisor network seeing one query
+        observation per pair, as an agent node answers each query on its own.
+        """
         learner, n = self.learner, self.env_cfg.n_agents
         b = len(asking)
         out = Answers(np.zeros((b, n), bool), np.zeros((b, n), np.int64),
                       np.zeros((b, n), np.int64), np.zeros((b, n), np.float64))
-        for i, src in enumerate(self._peer):  # advisee i; src[b] is its row in advisor row b's seed
-            valid = asking[src] & (learner.agents != i)
-            if not valid.any():
-                continue
-            ans = learner.answer(kind, obs[src], mask[src], learner.successes[src], significance[src],
-                                 np.full(b, i), valid, episode, step)
-            for field in ("gives", "action", "successes", "significance"):
-                getattr(out, field)[src, learner.agents] = getattr(ans, field)
+        advisee = np.flatnonzero(asking)  # rows that ask
+        if advisee.size == 0:
+            return out
+        seed_base = (advisee // n) * n
+        pairs_advisee = np.repeat(advisee, n)
+        pairs_advisor = (seed_base[:, None] + np.arange(n)).reshape(-1)
+        keep = pairs_advisor != pairs_advisee
+        pi, pj = pairs_advisee[keep], pairs_advisor[keep]
+        ans = learner.answer(kind, obs[pi], mask[pi], learner.successes[pi], significance[pi],
+                             learner.agents[pi], np.ones(pi.size, bool), episode, step, rows=pj)
+        col = learner.agents[pj]
+        for field in ("gives", "action", "successes", "significance"):
+            getattr(out, field)[pi, col] = getattr(ans, field)
         return out

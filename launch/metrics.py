@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.ipc
 import pyarrow.parquet as pq
 
@@ -104,7 +105,7 @@ def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1) -> 
     methods = list(dict.fromkeys(table.column("method").to_pylist()))
     final_start = n_episodes - max(1, int(round(n_episodes * final_fraction)))
     for method in methods:
-        t = table.filter(pa.compute.equal(table["method"], method))
+        t = table.filter(pc.equal(table["method"], method))
         seed = np.asarray(t["seed"])
         episodes = np.asarray(t["episodes"], dtype=np.float64)
         start = np.asarray(t["episode_start"])
