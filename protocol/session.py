@@ -1,0 +1,159 @@
+"""Zenoh sessions of a run: one config helper for every node (facts in ``../shared/DESIGN.md``).
+
+* One process listens (the ``kth run`` launcher, or an env server started by hand with
+  ``--listen``): a ``peer`` on ``tcp/127.0.0.1:<port>`` by default. Every other node is a
+  ``client`` connecting to it. Other endpoints (another host) only when the user passes them.
+* Multicast and gossip scouting are off: a node talks to the endpoints it is given, nothing else.
+* Everything that is counted is sent with ``CongestionControl.BLOCK`` (the default DROP lost
+  messages of a burst) and with ``session.put``/``session.get``, not declared publishers or
+  queriers: in Zenoh 1.x a client sends undeclared puts and gets to its router, which routes them
+  by the subscriptions it knows, so a node's messages cannot be filtered out on the sending side
+  before the sender has heard of a new subscriber (the ready barrier relies on it).
+* Always ``with zenoh.open(cfg) as s:``: a process with callback subscribers that exits without
+  closing its session hangs. Start processes with ``spawn`` or ``subprocess``, never ``fork``.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import re
+import socket
+from typing import Iterable
+
+import zenoh
+
+CONGESTION = zenoh.CongestionControl.BLOCK
+DEFAULT_HOST = "127.0.0.1"
+MODES = ("peer", "client")
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):([0-9]{1,5})$")
+_logging_ready = False
+
+
+class SessionError(RuntimeError):
+    """A session that cannot be opened as configured (bad endpoint, port in use, nothing to connect to)."""
+
+
+def check_endpoint(endpoint: str) -> str:
+    """``endpoint`` if it reads ``<proto>/<host>:<port>`` with proto tcp, udp, tls, quic or ws."""
+    m = _ENDPOINT.match(endpoint) if isinstance(endpoint, str) else None
+    if not m:
+        raise SessionError(f"bad endpoint {endpoint!r}: expected <proto>/<host>:<port>, e.g. tcp/127.0.0.1:7447")
+    port = int(m.group(3))
+    if not 0 < port < 65536:
+        raise SessionError(f"bad endpoint {endpoint!r}: port {port} is outside 1..65535")
+    return endpoint
+
+
+def free_port(host: str = DEFAULT_HOST) -> int:
+    """A TCP port on ``host`` that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def default_listen() -> str:
+    """``tcp/127.0.0.1:<a free port>``."""
+    return f"tcp/{DEFAULT_HOST}:{free_port()}"
+
+
+def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Config:
+    """A Zenoh config: ``mode`` peer or client, these endpoints, multicast and gossip scouting off."""
+    if mode not in MODES:
+        raise SessionError(f"mode must be one of {MODES}, got {mode!r}")
+    listen, connect = [check_endpoint(e) for e in listen], [check_endpoint(e) for e in connect]
+    if mode == "client" and not connect:
+        raise SessionError("a client needs at least one --connect endpoint")
+    if mode == "client" and listen:
+        raise SessionError("a client does not listen; use --mode peer with --listen")
+    cfg: dict = {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": listen},
+        "connect": {"endpoints": connect},
+    }
+    return zenoh.Config.from_json5(json.dumps(cfg))
+
+
+def init_logging() -> None:
+    """Zenoh's own log at ``error`` unless ``RUST_LOG`` says otherwise (timeouts are counted, not logged twice)."""
+    global _logging_ready
+    if not _logging_ready:
+        zenoh.init_log_from_env_or("error")
+        _logging_ready = True
+
+
+def open_session(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Session:
+    """Open a session (use it as a context manager); a clear :class:`SessionError` if it cannot open."""
+    init_logging()
+    listen, connect = list(listen), list(connect)
+    cfg = make_config(mode, listen, connect)
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as exc:
+        text = str(exc).split(" at /", 1)[0]
+        where = ", ".join([f"listen {e}" for e in listen] + [f"connect {e}" for e in connect])
+        if "Address already in use" in text:
+            text = "address already in use"
+        raise SessionError(f"cannot open a Zenoh {mode} session ({where}): {text}") from None
+
+
+def node_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None) -> zenoh.Session:
+    """A node's session: ``peer`` when it listens, ``client`` when it only connects (``mode`` overrides)."""
+    listen, connect = list(listen), list(connect)
+    if not listen and not connect:
+        raise SessionError("give --listen ENDPOINT (this node is the run's router) or --connect ENDPOINT")
+    return open_session(mode or ("peer" if listen else "client"), listen, connect)
+
+
+class Inbox:
+    """One FIFO of everything a node's callbacks receive, drained by its main thread.
+
+    Callbacks run on Zenoh's threads and only enqueue ``(tag, key, payload, query)``; all decoding,
+    counting and answering happens in the main thread, which is where the node waits anyway.
+    """
+
+    def __init__(self) -> None:
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+
+    def subscribe(self, session: zenoh.Session, key: str, tag: str):
+        """Subscribe ``key``; every sample becomes ``(tag, key, payload bytes, None)``."""
+        put = self.q.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((tag, str(sample.key_expr), sample.payload.to_bytes(), None))
+
+        return session.declare_subscriber(key, on_sample)
+
+    def queryable(self, session: zenoh.Session, key: str, tag: str):
+        """Declare a queryable on ``key``; every query becomes ``(tag, key, payload bytes, query)``.
+
+        The main thread must reply to (or not) and then ``drop()`` every query, or the asker
+        waits for its timeout.
+        """
+        put = self.q.put
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload
+            put((tag, str(query.key_expr), payload.to_bytes() if payload is not None else b"", query))
+
+        return session.declare_queryable(key, on_query)
+
+    def liveliness(self, session: zenoh.Session, key: str, tag: str):
+        """Follow liveliness tokens on ``key`` (history included): ``(tag, key, b"+" or b"-", None)``."""
+        put = self.q.put
+
+        def on_token(sample: zenoh.Sample) -> None:
+            put((tag, str(sample.key_expr), b"+" if sample.kind == zenoh.SampleKind.PUT else b"-", None))
+
+        return session.liveliness().declare_subscriber(key, on_token, history=True)
+
+    def put(self, item) -> None:
+        self.q.put(item)
+
+    def get(self, timeout: float):
+        """The next item, or None after ``timeout`` seconds."""
+        try:
+            return self.q.get(timeout=timeout)
+        except queue.Empty:
+            return None
