@@ -644,10 +644,9 @@ def test_learner_replay_rows_equal_alone(one_thread):
         assert torch.equal(p[2:4], q)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="BUG: agent_node/qnet.py applies torch.sigmoid to (B, 1, H) tensors in "
-                   "forward()/sgd_step(); its vectorised and scalar-tail paths differ in the last bit, so "
-                   "q_values() and online (batch-1) updates of a row depend on the batch it sits in")
 def test_learner_q_values_and_online_rows_equal_alone(one_thread):
+    # hidden 36, one observation per network: the K = 1 shapes of decide() and of online learning
+    # (regression: torch.sigmoid's scalar tail made these depend on the batch a row sits in)
     big, small, obs = _learner_pair(obs_dim=28, hidden=36, batch_size=32)
     q_big = drive(big, [2, 3], 40, ONLINE, obs)
     q_small = drive(small, [0, 1], 40, ONLINE, obs)

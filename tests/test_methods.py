@@ -78,10 +78,8 @@ def test_bad_methods_and_switches_rejected():
             Method(name, 10)
 
 
-@pytest.mark.xfail(strict=True, raises=pytest.fail.Exception, reason="BUG: agent_node/methods.py make_method() returns Method(name) for a method "
-                   "without a switch and silently drops a given switch_episode (e.g. `kth run --method idqn "
-                   "--switch-episode 5` via launch/cmd_run.py); it should raise like Method(name, E) does")
 @pytest.mark.parametrize("name", ["idqn", "metl-es", "etl", "adhoc-td", "adhoc-visit"])
 def test_make_method_rejects_a_switch_for_methods_without_one(name):
+    # regression: make_method() used to drop the switch silently (`kth run --method idqn --switch-episode 5`)
     with pytest.raises(ValueError, match="no phase switch"):
         make_method(name, 100, 10)

@@ -190,18 +190,11 @@ def test_batch_independence_replay_minibatch(b):
     _check_batch_independence(b, 32)
 
 
-SIGMOID_TAIL_BUG = (
-    "BUG: agent_node/qnet.py forward()/sgd_step() apply torch.sigmoid to (B, K, H) tensors; torch's "
-    "vectorised sigmoid (2 x 16 floats per iteration on AVX-512) and its scalar tail loop differ in the "
-    "last bit, so when K*H or K*5 is not a multiple of the unroll width (K = 1: 36 and 5) a row's values "
-    "depend on where it sits in the batch. Decisions (q_values, K = 1) and online updates (Eq. 21, K = 1) "
-    "then differ between the sweep engine (B = seeds x agents) and an agent node (B = 1)."
-)
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=SIGMOID_TAIL_BUG)
 def test_batch_independence_single_sample():
     # K = 1: the shapes of decide()/answer() (one observation) and of KT-Hybrid's online update.
+    # Regression: with torch.sigmoid on (B, 1, 36) / (B, 1, 5) tensors this failed, because torch's
+    # vectorised sigmoid body (2 x 16 floats per iteration on AVX-512) and its scalar tail loop differ
+    # in the last bit, so a row's values depended on where it sat in the batch.
     _check_batch_independence(90, 1)
 
 
