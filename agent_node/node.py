@@ -1,0 +1,627 @@
+"""The agent node: one learner (a :class:`BatchedLearner` of one row) in its own process, over Zenoh.
+
+It makes exactly the learner calls that :meth:`launch.engine.SweepEngine.run_episode` makes
+for its row, in the same order and with one-row arrays, so that both runtimes give the same
+episodes. Step t of episode e, for this agent i (SPEC section 4):
+
+1. ``Observation(e, t)`` arrives. If t > 0 it ends step t - 1 first: it builds its own
+   transition from the observation (reward, outcome, next observation and mask), publishes its
+   experience if it decided to share it, waits until every other agent has announced its step
+   t - 1 broadcast count and those experiences are in, then calls ``end_step`` with its own
+   transition and the received ones by sender id. Only then may it answer queries for step t.
+2. If the observation is final the episode is over. Otherwise it calls ``decide``; with an
+   advice rule ``ask``, and when asking one Zenoh ``get`` on ``advice/*`` whose replies
+   (one per qualifying advisor, on the advisor's own key) come back through a callback; the
+   main thread keeps answering other agents' queries while it waits. Then ``adopt``, ``share``
+   (the broadcast count of step t is known now: it depends only on the end-of-(t-1) state), the
+   step announcement to the other agents, and the action to the env server (active agents only).
+
+Queries for a step this node has not reached (it has not ended the previous step yet) are kept
+and answered as soon as it has: every answer of step t uses the state as it stood at the end
+of step t - 1. All Zenoh callbacks only enqueue; the main thread does all the work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import sys
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from agent_node.accounting import TRANSFER_KINDS
+from env_server.mnt_core import Outcome, scenario_config
+from protocol import messages as m
+from protocol.counters import Traffic, node_logger, peak_rss_kib
+from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
+from protocol.session import CONGESTION, Inbox, SessionError, node_session
+
+EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
+_TERMINAL = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
+_KIND = {k: i for i, k in enumerate(TRANSFER_KINDS)}
+
+
+class NodeFailure(RuntimeError):
+    """The node cannot go on; the message says what it waited for."""
+
+
+@dataclass
+class AgentNodeConfig:
+    agent: int
+    scenario: str
+    method: str
+    episodes: int
+    seed: int
+    run_id: str
+    switch_episode: int | None = None
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    mode: str | None = None
+    out: Path | None = None
+    query_timeout: float = 10.0  # an advice get; an advisor that does not answer in time is skipped and counted
+    step_timeout: float = 120.0  # for the next observation, or for the other agents' step announcements
+    start_timeout: float = 300.0  # for the env server to start the run
+    stop_timeout: float = 60.0  # after the final report, for the env server's stop
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        for name in ("query_timeout", "step_timeout", "start_timeout", "stop_timeout"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0")
+
+
+@dataclass
+class _Own:
+    """This node's step in progress: decided, not yet ended."""
+
+    episode: int
+    step: int
+    phase: object
+    obs: np.ndarray  # (1, D)
+    mask: np.ndarray  # (1, 5)
+    active: np.ndarray  # (1,)
+    decision: object = None
+    executed: np.ndarray | None = None
+    q_exec: np.ndarray | None = None  # (1,) float64, when the phase shares
+    shared: int = 0
+
+
+@dataclass
+class _Get:
+    """An advice query in flight."""
+
+    qid: int
+    replies: dict[int, m.AdviceReply] = field(default_factory=dict)
+    done: bool = False
+    timed_out: bool = False
+    sent_at: float = 0.0
+
+
+class AgentNode:
+    """One learner of a run."""
+
+    def __init__(self, cfg: AgentNodeConfig) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        from agent_node.learner import BatchedLearner, LearnerConfig
+        from agent_node.methods import make_method
+        from agent_node.transfer import TransferConfig
+
+        self.cfg = cfg
+        self.mnt = scenario_config(cfg.scenario)
+        self.n = self.mnt.n_agents
+        if not 0 <= cfg.agent < self.n:
+            raise ValueError(f"--agent {cfg.agent} is not an agent of {self.mnt.name} (0..{self.n - 1})")
+        self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode)
+        self.i = cfg.agent
+        self.name = agent_name(cfg.agent)
+        self.ctx = m.Context.of(self.mnt)
+        self.keys = Keys(cfg.run_id)
+        self.learner_cfg = LearnerConfig()
+        self.learner = BatchedLearner(self.learner_cfg, TransferConfig(), self.mnt.obs_dim,
+                                      np.array([cfg.seed], dtype=np.int64), np.array([cfg.agent], dtype=np.int64), self.n,
+                                      self.mnt.max_steps)
+        self.log = node_logger(self.name)
+        self.traffic = Traffic(self.log)
+        self.inbox = Inbox()
+        self.sent = np.zeros((cfg.episodes, len(TRANSFER_KINDS)), dtype=np.int64)
+        self.received = np.zeros(len(TRANSFER_KINDS), dtype=np.int64)
+        self.advice_timeouts = 0
+        self.late_replies = 0
+        self.agent_steps = 0
+        # --- protocol state
+        self.cursor = (0, 0)  # the (episode, step) whose decisions and answers the learner state is ready for
+        self.started = False
+        self.finished = False  # final report sent
+        self.stop: m.Stop | None = None
+        self.observations: deque[m.Observation] = deque()
+        self.own: _Own | None = None  # decided, waiting for the next observation
+        self.ending: tuple[_Own, m.Observation] | None = None  # next observation in, waiting for announcements
+        self.get: _Get | None = None
+        self.queries: list[tuple[m.AdviceQuery, object]] = []  # deferred (message, zenoh query)
+        self.announced: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
+        self.experiences: dict[tuple[int, int], dict[int, list[m.Experience]]] = defaultdict(lambda: defaultdict(list))
+        self._qid = 0
+        self._env_gone_at: float | None = None
+        self._waiting_since = time.monotonic()
+        self.t_start = time.perf_counter()
+        self._session = None
+        self._advice_key = self.keys.advice(self.i)
+        self.learner_s = 0.0  # time inside learner calls
+
+    def _call(self, method: str, *args):
+        """``self.learner.<method>(*args)``, timed (the learner's own compute, reported apart)."""
+        t = time.perf_counter()
+        out = getattr(self.learner, method)(*args)
+        self.learner_s += time.perf_counter() - t
+        return out
+
+    # ================================================================ wiring
+    def _put(self, key, msg: m.Message) -> None:
+        self._session.put(key, m.encode(msg), congestion_control=CONGESTION)
+        self.traffic.tx[msg.TYPE] += 1
+
+    def _decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
+        try:
+            msg = m.decode(payload, self.ctx, kind)
+        except m.MessageError as exc:
+            self.traffic.reject(kind.TYPE, f"{exc} on {key}")
+            return None
+        self.traffic.rx[kind.TYPE] += 1
+        return msg
+
+    def _sender_ok(self, kind: str, key: str, who: int) -> bool:
+        """The key's last chunk names ``who``, which is another agent."""
+        named = parse_agent(self.keys.last_chunk(key))
+        if named != who or who == self.i:
+            self.traffic.reject(kind, f"key {key} does not name the sender agent_{who}, or names this agent")
+            return False
+        return True
+
+    def run(self) -> int:
+        cfg = self.cfg
+        self.log.info("%s of run %s: %s, %s, %d episodes, seed %d", self.name, cfg.run_id, self.mnt.name,
+                      self.method.name + (f" (switch at episode {self.method.switch_episode})"
+                                          if self.method.switch_episode is not None else ""), cfg.episodes, cfg.seed)
+        with node_session(cfg.listen, cfg.connect, cfg.mode) as session:
+            self._session = session
+            import zenoh
+
+            self._act_key = session.declare_keyexpr(self.keys.act(self.i))
+            self._step_key = session.declare_keyexpr(self.keys.step(self.i))
+            self._exp_key = session.declare_keyexpr(self.keys.exp(self.i))
+
+            remote = zenoh.Locality.REMOTE
+            ib, keys = self.inbox, self.keys
+            subs = [
+                ib.subscribe(session, keys.obs(self.i), "obs"),
+                session.declare_subscriber(keys.exp(), self._enqueue("exp"), allowed_origin=remote),
+                session.declare_subscriber(keys.step(), self._enqueue("step"), allowed_origin=remote),
+                ib.subscribe(session, keys.stop, "stop"),
+                ib.liveliness(session, keys.alive(ENV_NODE), "alive"),
+                ib.queryable(session, self._advice_key, "query"),
+            ]
+            token = session.liveliness().declare_token(keys.alive(self.name))
+            try:
+                code = self._loop()
+            finally:
+                for s in subs:
+                    s.undeclare()
+                token.undeclare()
+        return code
+
+    def _enqueue(self, tag: str):
+        put = self.inbox.put
+
+        def on_sample(sample) -> None:
+            put((tag, str(sample.key_expr), sample.payload.to_bytes(), None))
+
+        return on_sample
+
+    # ============================================================= main loop
+    def _loop(self) -> int:
+        last_ready = 0.0
+        while True:
+            self._advance()
+            if self.stop is not None and (self.finished or not self.stop.ok):
+                if self.stop.ok:
+                    self.log.info("run finished; %.1f s", time.perf_counter() - self.t_start)
+                    return EXIT_OK
+                self.log.error("the env server stopped the run: %s", self.stop.reason)
+                return EXIT_STOPPED
+            now = time.monotonic()
+            if not self.started and now - last_ready >= 0.5:
+                self._put(self.keys.ready(self.i), m.Ready(
+                    self.i, self.mnt.name, self.method.name, self.method.switch_episode, self.cfg.episodes,
+                    self.cfg.seed, os.getpid(), socket.gethostname()))
+                last_ready = now
+            self._check_timeout(now)
+            item = self.inbox.get(0.25 if not self.started else 0.5)
+            if item is not None:
+                self._dispatch(item)
+
+    def _check_timeout(self, now: float) -> None:
+        waited = now - self._waiting_since
+        cfg = self.cfg
+        if self.get is not None:
+            if waited > cfg.query_timeout + 10.0:
+                raise NodeFailure(f"the advice query of episode {self.own.episode} step {self.own.step} never "
+                                  f"finished ({waited:.0f} s)")
+        elif self.ending is not None:
+            if waited > cfg.step_timeout:
+                own, _ = self.ending
+                raise NodeFailure(f"waited {waited:.0f} s for {self._missing(own.episode, own.step)} of episode "
+                                  f"{own.episode} step {own.step}")
+        elif not self.started:
+            if waited > cfg.start_timeout:
+                raise NodeFailure(f"the env server did not start the run within {cfg.start_timeout:g} s")
+        elif self.finished:
+            if self._env_gone_at is not None and now - self._env_gone_at > 2.0:
+                raise NodeFailure("the env server left the run without a stop message")
+            if waited > cfg.stop_timeout:
+                raise NodeFailure(f"no stop from the env server within {cfg.stop_timeout:g} s of the final report")
+        elif waited > cfg.step_timeout:
+            raise NodeFailure(f"no observation for episode {self.cursor[0]} step {self.cursor[1]} within "
+                              f"{cfg.step_timeout:g} s")
+
+    def _missing(self, episode: int, step: int) -> str:
+        ann = self.announced.get((episode, step), {})
+        exps = self.experiences.get((episode, step), {})
+        missing = [agent_name(j) + " announcement" for j in range(self.n) if j != self.i and j not in ann]
+        missing += [f"{agent_name(j)} experience(s)" for j, c in ann.items() if len(exps.get(j, ())) < c]
+        return ", ".join(missing) or "nothing"
+
+    def _progress(self) -> None:
+        self._waiting_since = time.monotonic()
+
+    def _dispatch(self, item) -> None:
+        tag, key, payload, extra = item
+        if tag == "query":
+            self._on_query(key, payload, extra)
+        elif tag == "reply":
+            self._on_reply(key, payload, extra)
+        elif tag == "reply_err":
+            if self.get is not None and self.get.qid == extra and not self.get.timed_out:
+                self.get.timed_out = True
+                self.advice_timeouts += 1
+                self.log.warning("advice query of episode %d step %d: %s", self.own.episode, self.own.step,
+                                 payload.decode(errors="replace"))
+        elif tag == "get_done":
+            if self.get is not None and self.get.qid == extra:
+                self.get.done = True
+        elif tag == "obs":
+            msg = self._decode(m.Observation, key, payload)
+            if msg is not None:
+                if msg.agent != self.i:
+                    self.traffic.reject("obs", f"observation of agent_{msg.agent} on {key}")
+                else:
+                    self.observations.append(msg)
+        elif tag == "step":
+            msg = self._decode(m.StepAnnounce, key, payload)
+            if msg is not None and self._sender_ok("step", key, msg.agent):
+                k = (msg.episode, msg.step)
+                if k < self.cursor:
+                    self.traffic.reject("step", f"announcement of agent_{msg.agent} for a step already ended {k}")
+                elif msg.agent in self.announced[k]:
+                    self.traffic.reject("step", f"second announcement of agent_{msg.agent} for {k}")
+                else:
+                    self.announced[k][msg.agent] = msg.count
+        elif tag == "exp":
+            msg = self._decode(m.Experience, key, payload)
+            if msg is not None and self._sender_ok("exp", key, msg.sender):
+                k = (msg.episode, msg.step)
+                if k < self.cursor:
+                    self.traffic.reject("exp", f"experience of agent_{msg.sender} for a step already ended {k}")
+                else:
+                    self.experiences[k][msg.sender].append(msg)
+        elif tag == "stop":
+            msg = self._decode(m.Stop, key, payload)
+            if msg is not None:
+                self.stop = msg
+        elif tag == "alive":
+            if payload == b"-" and self.stop is None:
+                if not self.finished:
+                    raise NodeFailure("the env server left the run (its session closed or its process died)")
+                self._env_gone_at = time.monotonic()  # the stop may still be on its way
+
+    # ============================================================== stepping
+    def _advance(self) -> None:
+        """Do every piece of work whose inputs are in."""
+        while True:
+            self._answer_queries()
+            if self.get is not None:
+                if not self.get.done:
+                    return
+                self._finish_decision()
+                continue
+            if self.ending is not None:
+                if not self._inputs_complete(*self.ending):
+                    return
+                self._end_step()
+                continue
+            if not self.observations:
+                return
+            self._on_observation(self.observations.popleft())
+
+    def _on_observation(self, obs: m.Observation) -> None:
+        own = self.own
+        expected = (own.episode, own.step + 1) if own is not None else self.cursor
+        if (obs.episode, obs.step) != expected:
+            self.traffic.reject("obs", f"observation for episode {obs.episode} step {obs.step}, expected {expected}")
+            return
+        self.started = True
+        self._progress()
+        if own is not None:
+            self.own = None
+            if own.shared:
+                exp = m.Experience(own.episode, own.step, self.i, own.obs[0], int(own.executed[0]), obs.reward,
+                                   obs.obs, obs.feasible, obs.outcome in _TERMINAL, float(own.q_exec[0]))
+                self._put(self._exp_key, exp)
+                self.sent[own.episode, _KIND["experience"]] += 1
+            self.ending = (own, obs)
+            return  # _advance ends the step once the other agents' announcements are in
+        self._begin_step(obs)
+
+    def _inputs_complete(self, own: _Own, obs: m.Observation) -> bool:
+        k = (own.episode, own.step)
+        ann = self.announced.get(k, {})
+        if len(ann) < self.n - 1:
+            return False
+        exps = self.experiences.get(k, {})
+        return all(len(exps.get(j, ())) >= c for j, c in ann.items())
+
+    def _end_step(self) -> None:
+        from agent_node.learner import Incoming
+        from agent_node.replay import Transitions
+
+        own, obs = self.ending
+        self.ending = None
+        self._progress()
+        k = (own.episode, own.step)
+        ann = self.announced.pop(k, {})
+        exps = self.experiences.pop(k, {})
+        reward = np.array([obs.reward], dtype=np.float32)
+        mine = Transitions(own.obs, own.executed, reward, obs.obs[None], obs.feasible[None],
+                           np.array([obs.outcome in _TERMINAL]))
+        incoming = []
+        for j in range(self.n):  # by sender id, as the engine
+            got = exps.get(j, [])
+            count = ann.get(j, 0)
+            if len(got) > count:
+                self.traffic.reject("exp", f"{len(got) - count} more experience(s) from agent_{j} than announced")
+            for e in got[:count]:
+                tr = Transitions(e.obs[None], np.array([e.action], dtype=np.int64), np.array([e.reward], np.float32),
+                                 e.next_obs[None], e.next_mask[None], np.array([e.terminal]))
+                incoming.append(Incoming(np.array([j], dtype=np.int64), np.array([True]), tr,
+                                         np.array([e.q], dtype=np.float64)))
+                self.received[_KIND["experience"]] += 1
+        reached = own.active & (obs.outcome == int(Outcome.TARGET))
+        self._call("end_step", own.phase, mine, own.active, incoming, reached, own.obs, own.episode, own.step)
+        if obs.final:
+            self.cursor = (own.episode + 1, 0)
+            if own.episode + 1 == self.cfg.episodes:
+                self._finish()
+        else:
+            self.cursor = (own.episode, own.step + 1)
+            self._begin_step(obs)
+
+    def _begin_step(self, obs: m.Observation) -> None:
+        from agent_node.learner import Answers
+        from agent_node.policy import epsilon
+
+        e, t = obs.episode, obs.step
+        if t == 0:
+            self._call("start_episode")
+        phase = self.method.phase(e)
+        lc = self.learner_cfg
+        eps = epsilon(e, self.cfg.episodes, lc.eps_start, lc.eps_end)
+        own = _Own(e, t, phase, obs.obs[None], obs.mask[None], np.array([obs.active]))
+        own.decision = self._call("decide", own.obs, own.mask, own.active, e, t, eps)
+        self.agent_steps += int(obs.active)
+        self.own = own
+        if phase.advice is not None:
+            asking = self._call("ask", phase.advice, own.obs, own.active, e, t)
+            if asking[0]:
+                self._send_query(own, phase.advice)
+                return  # _advance finishes the decision when the get is done
+        self._finish_decision(empty=Answers(*(np.zeros((1, self.n), dt) for dt in (bool, np.int64, np.int64, np.float64))))
+
+    def _send_query(self, own: _Own, kind: str) -> None:
+        import zenoh
+
+        self._qid += 1
+        qid = self._qid
+        put = self.inbox.put
+
+        def on_reply(reply) -> None:
+            ok = reply.ok
+            if ok is not None:
+                put(("reply", str(ok.key_expr), ok.payload.to_bytes(), qid))
+            else:
+                put(("reply_err", "", reply.err.payload.to_bytes(), qid))
+
+        def on_done() -> None:
+            put(("get_done", "", b"", qid))
+
+        d = own.decision
+        query = m.AdviceQuery(own.episode, own.step, self.i, kind, own.obs[0], own.mask[0],
+                              int(self.learner.successes[0]), float(d.significance[0]))
+        self.get = _Get(qid, sent_at=time.perf_counter())
+        self._progress()
+        self._session.get(self.keys.advice(), zenoh.handlers.Callback(on_reply, on_done), payload=m.encode(query),
+                          target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                          timeout=self.cfg.query_timeout, congestion_control=CONGESTION,
+                          allowed_destination=zenoh.Locality.REMOTE)
+        self.traffic.tx["query"] += 1
+        self.sent[own.episode, _KIND["advice_query"]] += 1
+
+    def _on_reply(self, key: str, payload: bytes, qid: int) -> None:
+        g = self.get
+        if g is None or g.qid != qid or g.done:
+            self.late_replies += 1
+            return
+        msg = self._decode(m.AdviceReply, key, payload)
+        if msg is None or not self._sender_ok("reply", key, msg.advisor):
+            return
+        own = self.own
+        if (msg.episode, msg.step, msg.advisee) != (own.episode, own.step, self.i):
+            self.traffic.reject("reply", f"reply for agent_{msg.advisee} episode {msg.episode} step {msg.step}")
+        elif msg.advisor in g.replies:
+            self.traffic.reject("reply", f"second reply from agent_{msg.advisor}")
+        else:
+            g.replies[msg.advisor] = msg
+            self.received[_KIND["advice_reply"]] += 1
+
+    def _finish_decision(self, empty=None) -> None:
+        from agent_node.learner import Answers
+
+        own = self.own
+        phase = own.phase
+        executed = own.decision.action
+        if phase.advice is not None:
+            answers = empty
+            if answers is None:  # gather the replies into (1, n), column = advisor id, as the engine
+                answers = Answers(np.zeros((1, self.n), bool), np.zeros((1, self.n), np.int64),
+                                  np.zeros((1, self.n), np.int64), np.zeros((1, self.n), np.float64))
+                for j, r in self.get.replies.items():
+                    answers.gives[0, j] = True
+                    answers.action[0, j] = r.action
+                    answers.successes[0, j] = r.successes
+                    answers.significance[0, j] = r.significance
+                self.get = None
+                self._progress()
+            executed = self._call("adopt", phase.advice, own.decision, own.obs, own.mask, answers, phase.mutate,
+                                          own.episode, own.step)
+        own.executed = executed
+        if phase.share:
+            own.q_exec = own.decision.q[np.arange(1), executed].astype(np.float64)
+            own.shared = int(self._call("share", own.q_exec, own.active)[0])
+        self._put(self._step_key, m.StepAnnounce(own.episode, own.step, self.i, own.shared, bool(own.active[0])))
+        if own.active[0]:
+            self._put(self._act_key, m.Action(own.episode, own.step, self.i, int(executed[0])))
+
+    # =============================================================== advice
+    def _on_query(self, key: str, payload: bytes, query) -> None:
+        try:
+            msg = m.decode(payload, self.ctx, m.AdviceQuery)
+        except m.MessageError as exc:
+            self.traffic.reject("query", str(exc))
+            query.drop()
+            return
+        if msg.advisee == self.i:  # our own get (never sent here: it targets remote queryables only)
+            query.drop()
+            return
+        self.traffic.rx["query"] += 1
+        self.received[_KIND["advice_query"]] += 1
+        self.queries.append((msg, query))
+
+    def _answer_queries(self) -> None:
+        """Answer every deferred query of the step the learner is ready for; drop stale ones."""
+        if not self.queries:
+            return
+        keep = []
+        for msg, query in self.queries:
+            k = (msg.episode, msg.step)
+            if k > self.cursor:
+                keep.append((msg, query))
+                continue
+            if k < self.cursor:
+                self.traffic.reject("query", f"query of agent_{msg.advisee} for {k}, a step this node has ended")
+            else:
+                self._answer(msg, query)
+            query.drop()
+        self.queries = keep
+
+    def _answer(self, q: m.AdviceQuery, query) -> None:
+        kind = self.method.phase(q.episode).advice
+        if kind != q.kind:
+            self.traffic.reject("query", f"advice kind {q.kind!r}; this node's rule in episode {q.episode} is {kind!r}")
+            return
+        ans = self._call("answer", kind, q.obs[None], q.mask[None], np.array([q.successes], dtype=np.int64),
+                                  np.array([q.significance], dtype=np.float64), np.array([q.advisee], dtype=np.int64),
+                                  np.array([True]), q.episode, q.step)
+        if ans.gives[0]:
+            reply = m.AdviceReply(q.episode, q.step, self.i, q.advisee, int(ans.action[0]), int(ans.successes[0]),
+                                  float(ans.significance[0]))
+            query.reply(self._advice_key, m.encode(reply))
+            self.traffic.tx["reply"] += 1
+            self.sent[q.episode, _KIND["advice_reply"]] += 1
+
+    # ================================================================= end
+    def report(self) -> m.Report:
+        return m.Report(self.i, self.cfg.episodes, self.sent.sum(0), self.sent, self.received,
+                        dict(self.traffic.rejected), self.advice_timeouts, self.late_replies, self.traffic.counts(),
+                        peak_rss_kib(), time.perf_counter() - self.t_start, self.agent_steps, self.learner_s)
+
+    def _finish(self) -> None:
+        self.finished = True
+        self._progress()
+        rep = self.report()
+        self._put(self.keys.report(self.i), rep)
+        if self.cfg.out is not None:
+            from env_server.node import report_dict, write_json
+
+            out = Path(self.cfg.out)
+            out.mkdir(parents=True, exist_ok=True)
+            write_json(out / f"{self.name}.json", report_dict(rep) | {"agent": self.name, "pid": os.getpid()})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from agent_node.methods import METHOD_NAMES
+    from env_server.node import add_session_args
+
+    p = argparse.ArgumentParser(prog="python -m agent_node", description="One learner node of a kth run.")
+    p.add_argument("--agent", type=int, required=True, help="agent id, 0-based")
+    p.add_argument("--scenario", default="3a5m")
+    p.add_argument("--method", required=True, choices=METHOD_NAMES)
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--switch-episode", type=int, default=None, help="KT-Hybrid's E (default: 10%% of the episodes)")
+    p.add_argument("--run-id", required=True)
+    add_session_args(p)
+    p.add_argument("--out", type=Path, default=None, help="write agent_<i>.json (this node's report) here")
+    p.add_argument("--query-timeout", type=float, default=10.0)
+    p.add_argument("--step-timeout", type=float, default=120.0)
+    p.add_argument("--start-timeout", type=float, default=300.0)
+    return p
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    log = node_logger(f"agent_{args.agent}")
+    signal.signal(signal.SIGTERM, _terminate)
+    try:
+        cfg = AgentNodeConfig(args.agent, args.scenario, args.method, args.episodes, args.seed, args.run_id,
+                              args.switch_episode, args.listen, args.connect, args.mode, args.out,
+                              args.query_timeout, args.step_timeout, args.start_timeout)
+        node = AgentNode(cfg)
+    except ValueError as exc:
+        log.error("configuration error: %s", exc)
+        return EXIT_CONFIG
+    try:
+        return node.run()
+    except SessionError as exc:
+        log.error("%s", exc)
+        return EXIT_CONFIG
+    except NodeFailure as exc:
+        log.error("%s", exc)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        log.error("interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,382 @@
+"""The env-server node: one MNT field stepped in lockstep with the agent nodes over Zenoh.
+
+Per step t of episode e it publishes every agent's :class:`~protocol.messages.Observation`
+(also to agents that are done: they still end the step and answer queries), waits for the
+action of every active agent, steps the field and publishes the next observations and the
+:class:`~protocol.messages.EnvState`. Layouts come from ``MNTBatch.reset([seed], e)``, the
+same keyed draw as the sweep engine's. After the last episode it gathers every agent's
+:class:`~protocol.messages.Report`, publishes :class:`~protocol.messages.Stop` and writes its
+results (``env_results.json`` and ``episodes.npz``) for the launcher.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from env_server.mnt_core import MNTBatch, scenario_config
+from protocol import messages as m
+from protocol.counters import Traffic, node_logger, peak_rss_kib
+from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
+from protocol.session import CONGESTION, Inbox, SessionError, node_session
+
+EXIT_OK, EXIT_ABORTED = 0, 3
+
+
+class RunAborted(RuntimeError):
+    """The run cannot go on (an agent left, did not answer in time, or has another configuration)."""
+
+
+@dataclass
+class EnvServerConfig:
+    scenario: str
+    episodes: int
+    seed: int
+    run_id: str
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    mode: str | None = None
+    out: Path | None = None
+    ready_timeout: float = 120.0  # for every agent to be ready
+    action_timeout: float = 60.0  # for the actions of one step
+    report_timeout: float = 60.0  # for the agents' final reports
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        for name in ("ready_timeout", "action_timeout", "report_timeout"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0")
+
+
+class EnvServer:
+    """Drives the episodes of one run."""
+
+    def __init__(self, cfg: EnvServerConfig) -> None:
+        self.cfg = cfg
+        self.mnt = scenario_config(cfg.scenario)
+        self.n = self.mnt.n_agents
+        self.ctx = m.Context.of(self.mnt)
+        self.keys = Keys(cfg.run_id)
+        self.env = MNTBatch(self.mnt, 1)
+        self.log = node_logger(ENV_NODE)
+        self.traffic = Traffic(self.log)
+        self.inbox = Inbox()
+        n, e = self.n, cfg.episodes
+        self.outcomes = np.zeros((e, n), dtype=np.int8)
+        self.steps = np.zeros(e, dtype=np.int64)
+        self.agent_steps = np.zeros(e, dtype=np.int64)
+        self.ready: dict[int, m.Ready] = {}
+        self.reports: dict[int, m.Report] = {}
+        self.alive: set[str] = set()
+        self.episodes_done = 0
+        self.t_start = time.perf_counter()
+        self.loop_s = 0.0
+        self.startup_s = 0.0
+        self._session = None
+        self._obs_keys = [self.keys.obs(i) for i in range(n)]
+        if cfg.out is not None:
+            try:
+                Path(cfg.out).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"--out {cfg.out}: {exc.strerror}") from None
+
+    # ---------------------------------------------------------------- wiring
+    def _put(self, key, msg: m.Message) -> None:
+        self._session.put(key, m.encode(msg), congestion_control=CONGESTION)
+        self.traffic.tx[msg.TYPE] += 1
+
+    def _decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
+        try:
+            msg = m.decode(payload, self.ctx, kind)
+        except m.MessageError as exc:
+            self.traffic.reject(kind.TYPE, f"{exc} on {key}")
+            return None
+        who = parse_agent(self.keys.last_chunk(key))
+        if who is None or who != getattr(msg, "agent"):
+            self.traffic.reject(kind.TYPE, f"key {key} does not name the message's agent {getattr(msg, 'agent')}")
+            return None
+        self.traffic.rx[kind.TYPE] += 1
+        return msg
+
+    def _handle(self, item, expect_actions: dict[int, int] | None = None, step_key: tuple[int, int] | None = None,
+                active: np.ndarray | None = None) -> None:
+        """Process one inbox item; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
+        tag, key, payload, _ = item
+        if tag == "alive":
+            node = self.keys.last_chunk(key)
+            if payload == b"+":
+                self.alive.add(node)
+            else:
+                self.alive.discard(node)
+                if parse_agent(node) is not None and node_index(node) < self.n and self.episodes_done < self.cfg.episodes:
+                    raise RunAborted(f"{node} left the run (its session closed or its process died)")
+        elif tag == "act":
+            msg = self._decode(m.Action, key, payload)
+            if msg is None:
+                return
+            if expect_actions is None or (msg.episode, msg.step) != step_key:
+                self.traffic.reject("act", f"action of {agent_name(msg.agent)} for episode {msg.episode} step "
+                                           f"{msg.step} when none is expected from it")
+            elif not active[msg.agent]:
+                self.traffic.reject("act", f"{agent_name(msg.agent)} is done and sent an action")
+            elif msg.agent in expect_actions:
+                self.traffic.reject("act", f"second action of {agent_name(msg.agent)} for step {msg.step}")
+            else:
+                expect_actions[msg.agent] = msg.action
+        elif tag == "ready":
+            msg = self._decode(m.Ready, key, payload)
+            if msg is not None and msg.agent not in self.ready:
+                self.ready[msg.agent] = msg
+        elif tag == "report":
+            msg = self._decode(m.Report, key, payload)
+            if msg is not None:
+                self.reports[msg.agent] = msg
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        cfg = self.cfg
+        self.log.info("run %s: %s, %d episodes, seed %d; %s", cfg.run_id, self.mnt.name, cfg.episodes, cfg.seed,
+                      ", ".join([f"listening on {e}" for e in cfg.listen] + [f"connecting to {e}" for e in cfg.connect]))
+        code = EXIT_ABORTED
+        with node_session(cfg.listen, cfg.connect, cfg.mode) as session:
+            self._session = session
+            self._obs_keys = [session.declare_keyexpr(k) for k in self._obs_keys]
+            self._state_key = session.declare_keyexpr(self.keys.state)
+            subs = [self.inbox.subscribe(session, self.keys.act(), "act"),
+                    self.inbox.subscribe(session, self.keys.ready(), "ready"),
+                    self.inbox.subscribe(session, self.keys.report(), "report"),
+                    self.inbox.liveliness(session, self.keys.alive(), "alive")]
+            token = session.liveliness().declare_token(self.keys.alive(ENV_NODE))
+            t_loop = None
+            try:
+                self._wait_ready()
+                self.startup_s = time.perf_counter() - self.t_start
+                t_loop = time.perf_counter()
+                for episode in range(cfg.episodes):
+                    self._play(episode)
+                self.loop_s = time.perf_counter() - t_loop
+                self._gather_reports()
+                self._put(self.keys.stop, m.Stop(True, "finished"))
+                code = EXIT_OK
+            except RunAborted as exc:
+                self.log.error("run aborted: %s", exc)
+                self._put(self.keys.stop, m.Stop(False, str(exc)))
+            except KeyboardInterrupt:
+                self._put(self.keys.stop, m.Stop(False, "env server interrupted"))
+                raise
+            finally:
+                if t_loop is not None and not self.loop_s:
+                    self.loop_s = time.perf_counter() - t_loop
+                self._write_results(code)
+                time.sleep(0.05)  # let the stop message leave before the session closes
+                token.undeclare()
+                for s in subs:
+                    s.undeclare()
+        return code
+
+    def _wait_ready(self) -> None:
+        """Wait until every agent is ready and has this run's configuration."""
+        deadline = time.monotonic() + self.cfg.ready_timeout
+        while len(self.ready) < self.n:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = [agent_name(i) for i in range(self.n) if i not in self.ready]
+                raise RunAborted(f"{', '.join(missing)} not ready within {self.cfg.ready_timeout:g} s")
+            item = self.inbox.get(min(left, 0.5))
+            if item is not None:
+                self._handle(item)
+        self._check_configs()
+        self.log.info("all %d agents ready after %.2f s; method %s", self.n, time.perf_counter() - self.t_start,
+                      self.ready[0].method)
+
+    def _check_configs(self) -> None:
+        cfg, first = self.cfg, self.ready[0]
+        for i, r in sorted(self.ready.items()):
+            if (r.scenario, r.episodes, r.seed) != (self.mnt.name, cfg.episodes, cfg.seed):
+                raise RunAborted(
+                    f"{agent_name(i)} runs scenario {r.scenario}, {r.episodes} episodes, seed {r.seed}; the env server "
+                    f"runs {self.mnt.name}, {cfg.episodes} episodes, seed {cfg.seed}")
+            if (r.method, r.switch_episode) != (first.method, first.switch_episode):
+                raise RunAborted(f"{agent_name(i)} runs method {r.method} (switch {r.switch_episode}), agent_0 runs "
+                                 f"{first.method} (switch {first.switch_episode})")
+
+    def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool) -> None:
+        env = self.env
+        obs, mask, feasible = env.observe()[0], env.action_mask()[0], env.feasible_mask()[0]
+        status = env.status[0]
+        for i in range(self.n):
+            self._put(self._obs_keys[i], m.Observation(episode, step, i, obs[i], mask[i], feasible[i],
+                                                       bool(status[i] == 0), final, reward[i], int(status[i])))
+        self._put(self._state_key, m.EnvState(episode, step, env.pos[0], env.bearing[0], status, reward,
+                                              env.target[0], env.mines[0], final))
+
+    def _play(self, episode: int) -> None:
+        env, n = self.env, self.n
+        env.reset([self.cfg.seed], episode)
+        step = 0
+        self._publish(episode, step, np.zeros(n, np.float32), False)
+        while not env.field_done[0]:
+            active = env.active[0].copy()
+            actions = self._wait_actions(episode, step, active)
+            act = np.full((1, n), 2, dtype=np.int64)
+            for i, a in actions.items():
+                act[0, i] = a
+            self.agent_steps[episode] += int(active.sum())
+            reward = env.step(act)[0]
+            step += 1
+            self._publish(episode, step, reward, bool(env.field_done[0]))
+        self.outcomes[episode] = env.status[0]
+        self.steps[episode] = step
+        self.episodes_done = episode + 1
+        self._put(self.keys.progress, m.Progress(episode, step, env.status[0], int(self.steps[: episode + 1].sum()),
+                                                 time.perf_counter() - self.t_start))
+
+    def _wait_actions(self, episode: int, step: int, active: np.ndarray) -> dict[int, int]:
+        actions: dict[int, int] = {}
+        want = int(active.sum())
+        deadline = time.monotonic() + self.cfg.action_timeout
+        while len(actions) < want:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = [agent_name(i) for i in np.flatnonzero(active) if i not in actions]
+                raise RunAborted(f"no action from {', '.join(missing)} for episode {episode} step {step} "
+                                 f"within {self.cfg.action_timeout:g} s")
+            item = self.inbox.get(left)
+            if item is not None:
+                self._handle(item, actions, (episode, step), active)
+        return actions
+
+    def _gather_reports(self) -> None:
+        deadline = time.monotonic() + self.cfg.report_timeout
+        while len(self.reports) < self.n:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = [agent_name(i) for i in range(self.n) if i not in self.reports]
+                raise RunAborted(f"no final report from {', '.join(missing)} within {self.cfg.report_timeout:g} s")
+            item = self.inbox.get(min(left, 0.5))
+            if item is not None:
+                self._handle(item)
+
+    # -------------------------------------------------------------- results
+    def results(self, code: int) -> dict:
+        """What the launcher reads: outcomes, throughput, counters, and every agent's report."""
+        done = self.episodes_done
+        first = self.ready.get(0)
+        env_steps = int(self.steps[:done].sum())
+        return {
+            "ok": code == EXIT_OK,
+            "run_id": self.cfg.run_id,
+            "scenario": self.mnt.name,
+            "n_agents": self.n,
+            "episodes": self.cfg.episodes,
+            "episodes_done": done,
+            "seed": self.cfg.seed,
+            "method": first.method if first else None,
+            "switch_episode": first.switch_episode if first else None,
+            "env_steps": env_steps,
+            "agent_steps": int(self.agent_steps[:done].sum()),
+            "startup_s": self.startup_s,
+            "loop_s": self.loop_s,
+            "env_steps_per_s": env_steps / self.loop_s if self.loop_s > 0 else 0.0,
+            "env_messages": self.traffic.counts(),
+            "rejected_messages": dict(self.traffic.rejected),
+            "peak_rss_kib": peak_rss_kib(),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.cfg).items()},
+            "agents": {agent_name(i): report_dict(r) for i, r in sorted(self.reports.items())},
+        }
+
+    def _write_results(self, code: int) -> None:
+        if self.cfg.out is None:
+            return
+        out = Path(self.cfg.out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "env_results.json", self.results(code))
+        per_agent = np.zeros((self.n, self.cfg.episodes, len(m.TRANSFER_KINDS)), dtype=np.int64)
+        for i, r in self.reports.items():
+            per_agent[i, : r.episodes] = r.sent_per_episode
+        np.savez(out / "episodes.npz", outcomes=self.outcomes[: self.episodes_done],
+                 steps=self.steps[: self.episodes_done], agent_steps=self.agent_steps[: self.episodes_done],
+                 messages=per_agent.sum(0)[: self.episodes_done], messages_per_agent=per_agent[:, : self.episodes_done],
+                 reports_complete=np.array(len(self.reports) == self.n))
+
+
+def write_json(path: Path, obj) -> None:
+    """Write ``obj`` as JSON via a temporary file and a rename, so a reader never sees half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def node_index(name: str) -> int:
+    return parse_agent(name) if parse_agent(name) is not None else -1
+
+
+def report_dict(r: m.Report) -> dict:
+    """A report as JSON (without the per-episode array, which goes to ``episodes.npz``)."""
+    return {
+        "sent": dict(zip(m.TRANSFER_KINDS, map(int, r.sent))),
+        "received": dict(zip(m.TRANSFER_KINDS, map(int, r.received))),
+        "rejected": dict(r.rejected),
+        "advice_timeouts": r.advice_timeouts,
+        "late_replies": r.late_replies,
+        "env_messages": dict(r.env_messages),
+        "peak_rss_kib": r.peak_rss_kib,
+        "wall_s": r.wall_s,
+        "agent_steps": r.agent_steps,
+        "learner_s": r.learner_s,
+        "episodes": r.episodes,
+    }
+
+
+def add_session_args(p: argparse.ArgumentParser) -> None:
+    """``--listen``, ``--connect``, ``--mode``: the same for every node."""
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="listen on this endpoint as the run's router (peer mode), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="connect to the run's router at this endpoint (client mode)")
+    p.add_argument("--mode", choices=("peer", "client"), default=None,
+                   help="Zenoh mode (default: peer when --listen is given, else client)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m env_server", description="The MNT env-server node of a kth run.")
+    p.add_argument("--scenario", default="3a5m")
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--run-id", required=True)
+    add_session_args(p)
+    p.add_argument("--out", type=Path, default=None, help="write env_results.json and episodes.npz here")
+    p.add_argument("--ready-timeout", type=float, default=120.0)
+    p.add_argument("--action-timeout", type=float, default=60.0)
+    p.add_argument("--report-timeout", type=float, default=60.0)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    log = node_logger(ENV_NODE)
+    try:
+        cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.listen, args.connect,
+                              args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout)
+        server = EnvServer(cfg)
+    except ValueError as exc:
+        log.error("configuration error: %s", exc)
+        return 2
+    try:
+        return server.run()
+    except SessionError as exc:
+        log.error("%s", exc)
+        return 2
+    except KeyboardInterrupt:
+        log.error("interrupted")
+        return 130

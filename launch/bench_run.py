@@ -1,0 +1,178 @@
+"""``kth bench run``: lockstep env-steps/s of ``kth run`` per n and method, beside a Zenoh floor.
+
+In the same invocation it measures the Zenoh floor between two processes connected the way the
+nodes are (both clients of a router in a third session): the median round trip of one
+``get``/reply, and of one pub/sub ping-pong (its half is the two-hop one-way floor, one message
+client -> router -> client). Then it runs real ``kth run``s for n = 3, 5, 10, 15 (scenarios
+3a5m, 5a10m, 10a5m, 15a3m) and each method, and reports env-steps/s, the per-step time, the
+learners' own compute per step (the slowest agent's time inside learner calls), the rest
+(communication and scheduling) in units of the two-hop floor, advice timeouts and the peak RSS
+of the agent processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from agent_node.methods import METHOD_NAMES
+from protocol.session import CONGESTION, default_listen, open_session
+
+SCENARIO_OF_N = {3: "3a5m", 5: "5a10m", 10: "10a5m", 15: "15a3m"}
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _echo(endpoint: str, prefix: str) -> None:
+    """The far end of the floor measurement: a queryable and a pub/sub echo (a client of ``endpoint``)."""
+    import zenoh
+
+    with open_session("client", connect=[endpoint]) as s:
+        pong = s.declare_keyexpr(f"{prefix}/pong")
+        s.declare_subscriber(f"{prefix}/ping", lambda smp: s.put(pong, smp.payload, congestion_control=CONGESTION))
+
+        def on_query(q):
+            with q:
+                q.reply(f"{prefix}/q/echo", q.payload)
+
+        s.declare_queryable(f"{prefix}/q/echo", on_query)
+        token = s.liveliness().declare_token(f"{prefix}/alive")
+        sys.stdin.read()  # until the parent closes our stdin
+        token.undeclare()
+
+
+def zenoh_floor(rounds: int = 2000, payload: int = 200) -> dict:
+    """Median round trips (us) of get/reply and pub/sub ping-pong between this process and an echo process."""
+    import zenoh
+
+    listen = default_listen()
+    prefix = f"kthbench/{int(time.time() * 1e6)}"
+    with open_session("peer", listen=[listen]) as router, open_session("client", connect=[listen]) as s:
+        seen = threading.Event()
+        live = s.liveliness().declare_subscriber(f"{prefix}/alive", lambda smp: seen.set(), history=True)
+        echo = subprocess.Popen([sys.executable, "-m", "launch.bench_run", "--echo", listen, prefix],
+                                stdin=subprocess.PIPE, cwd=str(_ROOT))
+        try:
+            if not seen.wait(60):
+                raise RuntimeError("the echo process did not come up within 60 s")
+            time.sleep(0.2)
+            got = threading.Semaphore(0)
+            sub = s.declare_subscriber(f"{prefix}/pong", lambda smp: got.release())
+            ping = s.declare_keyexpr(f"{prefix}/ping")
+            data = b"x" * payload
+            pubsub = []
+            for i in range(rounds + 100):
+                t0 = time.perf_counter()
+                s.put(ping, data, congestion_control=CONGESTION)
+                if not got.acquire(timeout=5):
+                    raise RuntimeError("pub/sub echo lost a message")
+                pubsub.append(time.perf_counter() - t0)
+            getrt = []
+            for i in range(rounds + 100):
+                done = threading.Event()
+                t0 = time.perf_counter()
+                s.get(f"{prefix}/q/echo", zenoh.handlers.Callback(lambda r: None, done.set), payload=data,
+                      target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=5,
+                      congestion_control=CONGESTION)
+                if not done.wait(6):
+                    raise RuntimeError("get/reply did not finish")
+                getrt.append(time.perf_counter() - t0)
+            sub.undeclare()
+        finally:
+            echo.stdin.close()
+            echo.wait(10)
+            live.undeclare()
+    ps, gr = statistics.median(pubsub[100:]) * 1e6, statistics.median(getrt[100:]) * 1e6
+    return {"get_reply_roundtrip_us": gr, "pubsub_roundtrip_us": ps, "two_hop_one_way_us": ps / 2,
+            "rounds": rounds, "payload_bytes": payload}
+
+
+def bench_one(n: int, method: str, episodes: int, seed: int, work: Path) -> dict:
+    """One real ``kth run``; its throughput, the learners' compute and memory."""
+    scenario = SCENARIO_OF_N[n]
+    out = work / f"{scenario}-{method}"
+    cmd = [sys.executable, "-m", "launch.cmd_run", "--scenario", scenario, "--method", method, "--episodes",
+           str(episodes), "--seed", str(seed), "--out", str(out), "--force", "--no-progress"]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=str(_ROOT), capture_output=True, text=True)
+    if proc.returncode != 0:
+        return {"n": n, "scenario": scenario, "method": method, "ok": False, "error": proc.stderr[-2000:]}
+    s = json.loads((out / "summary.json").read_text())
+    res = json.loads((out / "env_results.json").read_text())
+    steps = max(s["env_steps"], 1)
+    step_ms = 1000.0 / s["env_steps_per_s"]
+    learner_ms = max(a["learner_s"] for a in res["agents"].values()) * 1000.0 / steps
+    agent_rss = [v for k, v in s["peak_rss_mib"].items() if k.startswith("agent_")]
+    return {
+        "n": n, "scenario": scenario, "method": method, "ok": True, "episodes": episodes,
+        "env_steps": s["env_steps"], "env_steps_per_s": s["env_steps_per_s"], "step_ms": step_ms,
+        "learner_ms_per_step": learner_ms, "other_ms_per_step": step_ms - learner_ms,
+        "transfer_messages": s["transfer_messages"], "advice_timeouts": s["advice_timeouts"],
+        "max_agent_rss_mib": max(agent_rss), "env_server_rss_mib": s["peak_rss_mib"]["env_server"],
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    ns = [int(x) for x in args.n.split(",")]
+    methods = [x for x in args.methods.split(",") if x]
+    for n in ns:
+        if n not in SCENARIO_OF_N:
+            print(f"kth bench run: n must be one of {sorted(SCENARIO_OF_N)}, got {n}", file=sys.stderr)
+            return 2
+    for meth in methods:
+        if meth not in METHOD_NAMES:
+            print(f"kth bench run: unknown method {meth!r}", file=sys.stderr)
+            return 2
+    print("Zenoh floor (two processes, both clients of a router) ...", flush=True)
+    floor = zenoh_floor(args.rounds)
+    print(f"  get/reply round trip {floor['get_reply_roundtrip_us']:.0f} us, pub/sub round trip "
+          f"{floor['pubsub_roundtrip_us']:.0f} us (two-hop one-way {floor['two_hop_one_way_us']:.0f} us)", flush=True)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="kth-bench-run-") as tmp:
+        for n in ns:
+            for meth in methods:
+                r = bench_one(n, meth, args.episodes, args.seed, Path(tmp))
+                if r["ok"]:
+                    r["other_per_two_hop_floor"] = r["other_ms_per_step"] * 1000.0 / floor["two_hop_one_way_us"]
+                    print(f"  n={n:2d} {meth:11s} {r['env_steps_per_s']:7.1f} env-steps/s  step {r['step_ms']:6.2f} ms"
+                          f" = learners {r['learner_ms_per_step']:5.2f} + other {r['other_ms_per_step']:6.2f} ms"
+                          f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); timeouts {r['advice_timeouts']};"
+                          f" agent RSS {r['max_agent_rss_mib']:.0f} MiB", flush=True)
+                else:
+                    print(f"  n={n:2d} {meth:11s} FAILED: {r['error'].strip().splitlines()[-1:]}", flush=True)
+                rows.append(r)
+    result = {"bench": "run", "zenoh_floor": floor, "runs": rows, "episodes": args.episodes, "seed": args.seed,
+              "command": "kth bench run " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["bench", "run"] else [])}
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        print(f"written {args.json}")
+    return 0 if all(r["ok"] for r in rows) else 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``kth bench run``."""
+    p = subparsers.add_parser("run", help="lockstep env-steps/s of kth run per n and method, beside a Zenoh floor",
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--n", default="3,5,10,15", help="agent counts (scenarios 3a5m, 5a10m, 10a5m, 15a3m)")
+    p.add_argument("--methods", default=",".join(METHOD_NAMES))
+    p.add_argument("--episodes", type=int, default=20, help="episodes per run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rounds", type=int, default=2000, help="round trips of the Zenoh floor")
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.set_defaults(func=run)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 4 and sys.argv[1] == "--echo":
+        _echo(sys.argv[2], sys.argv[3])
+    else:
+        parser = argparse.ArgumentParser(prog="kth bench")
+        register(parser.add_subparsers(dest="bench", required=True))
+        sys.exit(run(parser.parse_args(["run"] + sys.argv[1:])))

@@ -1,0 +1,471 @@
+"""``kth run``: the distributed runtime, one OS process per learner plus the env server, over Zenoh.
+
+The launcher validates the configuration, opens the run's Zenoh router itself (a peer
+listening on ``--listen``, a free loopback port by default) so that a port in use fails before
+any child starts, then starts ``python -m env_server`` and one ``python -m agent_node`` per
+agent as clients of that router (subprocesses, never ``fork`` of a process with an open
+session). It shows progress from the env server's per-episode messages, stops every child as
+soon as one dies (or on Ctrl-C) and exits non-zero naming it. On success it writes
+``summary.json``, ``episodes.npz`` (per-episode outcomes and transfer messages, comparable with
+``SweepEngine``) and ``metrics.parquet`` (the per-block metrics of ``kth sweep``).
+
+Run directory::
+
+    summary.json        success rates, transfer messages by kind, deliveries, rejected messages,
+                        advice timeouts, env-steps/s, wall time, peak RSS per process, config, versions
+    episodes.npz        outcomes (E, n), steps, agent_steps, messages (E, 3), messages_per_agent (n, E, 3)
+    metrics.parquet     per-block rows (launch/metrics.py SCHEMA), as kth sweep writes
+    env_results.json    the env server's results, with every agent's report
+    agent_<i>.json      each agent's own report
+    processes.json      name, pid and command of every child
+    logs/<name>.log     each child's log
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from agent_node.accounting import TRANSFER_KINDS, receivers
+from agent_node.methods import METHOD_NAMES, make_method
+from env_server.mnt_core import SCENARIOS, Outcome, scenario_config
+from protocol import messages as m
+from protocol.counters import peak_rss_kib
+from protocol.keys import Keys, agent_name, check_run_id
+from protocol.session import Inbox, SessionError, check_endpoint, default_listen, open_session
+
+_ROOT = Path(__file__).resolve().parent.parent
+EXIT_FAILED, EXIT_CONFIG, EXIT_INTERRUPTED = 1, 2, 130
+_PACKAGES = ("numpy", "torch", "eclipse-zenoh", "msgpack", "mcap", "pyarrow")
+
+
+class ConfigError(ValueError):
+    """A configuration that must fail before any child starts."""
+
+
+@dataclass
+class RunConfig:
+    scenario: str
+    method: str
+    episodes: int
+    seed: int
+    out: Path
+    switch_episode: int | None = None
+    run_id: str | None = None
+    listen: str | None = None
+    force: bool = False
+    query_timeout: float = 10.0
+    step_timeout: float = 120.0
+    block: int = 100
+    progress: bool = True
+    #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
+    extra_args: dict[str, list[str]] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` for anything that would make a child fail at start."""
+        try:
+            mnt = scenario_config(self.scenario)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        if self.episodes < 1:
+            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
+        try:
+            method = make_method(self.method, self.episodes, self.switch_episode)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        self.switch_episode = method.switch_episode
+        if self.run_id is None:
+            self.run_id = f"{mnt.name}-{self.method}-s{self.seed}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+        try:
+            check_run_id(self.run_id)
+            if self.listen is None:
+                self.listen = default_listen()
+            check_endpoint(self.listen)
+        except (ValueError, SessionError) as exc:
+            raise ConfigError(str(exc)) from None
+        if self.block < 1:
+            raise ConfigError(f"--block must be >= 1, got {self.block}")
+        for name in ("query_timeout", "step_timeout"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be > 0")
+        out = Path(self.out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out} exists and is not a directory")
+        if not self.force and any((out / f).exists() for f in ("summary.json", "env_results.json", "processes.json")):
+            raise ConfigError(f"--out {out} holds a previous run; use --force to overwrite it")
+
+    @property
+    def connect(self) -> str:
+        """The endpoint children connect to (a wildcard listen address is reached on loopback)."""
+        proto, rest = self.listen.split("/", 1)
+        host, port = rest.rsplit(":", 1)
+        if host in ("0.0.0.0", "[::]"):
+            host = "127.0.0.1"
+        return f"{proto}/{host}:{port}"
+
+    @property
+    def n_agents(self) -> int:
+        return scenario_config(self.scenario).n_agents
+
+
+@dataclass
+class Child:
+    name: str
+    cmd: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+
+    @property
+    def code(self) -> int | None:
+        return self.proc.poll() if self.proc is not None else None
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+def _tail(path: Path, lines: int = 8) -> str:
+    try:
+        text = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    return "\n".join("    " + line for line in text[-lines:])
+
+
+class Launcher:
+    """Starts, watches and stops the processes of one run."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.children: list[Child] = []
+        self.progress: list[m.Progress] = []
+        self.t0 = time.perf_counter()
+
+    def _commands(self) -> list[Child]:
+        cfg = self.cfg
+        py = [sys.executable, "-m"]
+        common = ["--scenario", cfg.scenario, "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
+                  "--run-id", cfg.run_id, "--connect", cfg.connect, "--out", str(self.out)]
+        logs = self.out / "logs"
+        children = [Child("env_server", py + ["env_server"] + common + cfg.extra_args.get("env_server", []),
+                          logs / "env_server.log")]
+        for i in range(cfg.n_agents):
+            name = agent_name(i)
+            cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method] + common
+            if cfg.switch_episode is not None:
+                cmd += ["--switch-episode", str(cfg.switch_episode)]
+            cmd += ["--query-timeout", str(cfg.query_timeout), "--step-timeout", str(cfg.step_timeout)]
+            children.append(Child(name, cmd + cfg.extra_args.get(name, []), logs / f"{name}.log"))
+        return children
+
+    def _child_env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        env.setdefault("OMP_NUM_THREADS", "1")
+        env.setdefault("MKL_NUM_THREADS", "1")
+        env["PYTHONUNBUFFERED"] = "1"
+        return env
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        cfg = self.cfg
+        mnt = scenario_config(cfg.scenario)
+        try:
+            router = open_session("peer", listen=[cfg.listen])
+        except SessionError as exc:
+            print(f"kth run: error: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
+        self.out.mkdir(parents=True, exist_ok=True)
+        for stale in ("summary.json", "env_results.json", "episodes.npz", "metrics.parquet"):
+            (self.out / stale).unlink(missing_ok=True)
+        (self.out / "logs").mkdir(exist_ok=True)
+        with router:
+            inbox = Inbox()
+            sub = inbox.subscribe(router, Keys(cfg.run_id).progress, "progress")
+            self.children = self._commands()
+            env = self._child_env()
+            try:
+                for c in self.children:
+                    log = open(c.log_path, "wb")
+                    c.proc = subprocess.Popen(c.cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                              env=env, cwd=os.getcwd(), start_new_session=True)
+                    log.close()
+                (self.out / "processes.json").write_text(json.dumps(
+                    [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
+                     for c in self.children], indent=2) + "\n")
+                print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}; "
+                      f"router {cfg.listen}; {len(self.children)} processes; logs in {self.out / 'logs'}",
+                      file=sys.stderr)
+                failure = self._watch(inbox, ctx=m.Context.of(mnt))
+            except KeyboardInterrupt:
+                self._stop_all()
+                print("kth run: interrupted; stopped " + ", ".join(c.name for c in self.children), file=sys.stderr)
+                return EXIT_INTERRUPTED
+            finally:
+                sub.undeclare()
+            if failure is not None:
+                self._stop_all()
+                print(f"kth run: {failure}", file=sys.stderr)
+                return EXIT_FAILED
+        wall = time.perf_counter() - self.t0
+        try:
+            summary = self._summarize(wall)
+        except (OSError, KeyError, ValueError) as exc:
+            print(f"kth run: the run finished but its results are incomplete: {exc}", file=sys.stderr)
+            return EXIT_FAILED
+        s = summary
+        print(f"kth run: done in {wall:.1f} s: success {s['success_rate']:.3f}, "
+              f"{s['env_steps_per_s']:.0f} env-steps/s, transfer messages "
+              + ", ".join(f"{k} {v}" for k, v in s["transfer_messages"].items())
+              + f"; advice timeouts {s['advice_timeouts']}; {self.out / 'summary.json'}", file=sys.stderr)
+        return 0
+
+    def _watch(self, inbox: Inbox, ctx: m.Context) -> str | None:
+        """Wait for the env server to finish; the failure message if any child dies first."""
+        cfg = self.cfg
+        bar = _Progress(cfg.episodes, cfg.progress)
+        env_child = self.children[0]
+        try:
+            while True:
+                item = inbox.get(0.1)
+                while item is not None:
+                    try:
+                        msg = m.decode(item[2], ctx, m.Progress)
+                        self.progress.append(msg)
+                        bar.update(msg)
+                    except m.MessageError:
+                        pass
+                    item = inbox.get(0) if not inbox.q.empty() else None
+                for c in self.children:
+                    code = c.code
+                    if code is None:
+                        continue
+                    if c is env_child and code == 0:
+                        return self._wait_agents()
+                    if code != 0 or c is env_child:
+                        return f"{c.name} (pid {c.proc.pid}) {_describe_exit(code)}; log {c.log_path}:\n{_tail(c.log_path)}"
+        finally:
+            bar.close()
+
+    def _wait_agents(self) -> str | None:
+        deadline = time.monotonic() + 30.0
+        for c in self.children[1:]:
+            try:
+                code = c.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                return f"{c.name} (pid {c.proc.pid}) did not exit after the run finished; log {c.log_path}"
+            if code != 0:
+                return f"{c.name} (pid {c.proc.pid}) {_describe_exit(code)}; log {c.log_path}:\n{_tail(c.log_path)}"
+        return None
+
+    def _stop_all(self) -> None:
+        """SIGTERM every child still running (its own process group), then SIGKILL after a grace period."""
+        alive = [c for c in self.children if c.proc is not None and c.proc.poll() is None]
+        for c in alive:
+            try:
+                os.killpg(c.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + 5.0
+        for c in alive:
+            try:
+                c.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                c.proc.wait()
+
+    # -------------------------------------------------------------- results
+    def _summarize(self, wall: float) -> dict:
+        cfg, out = self.cfg, self.out
+        res = json.loads((out / "env_results.json").read_text())
+        ep = np.load(out / "episodes.npz")
+        outcomes, messages = ep["outcomes"], ep["messages"]
+        n, n_ep = cfg.n_agents, len(outcomes)
+        if n_ep != cfg.episodes or len(res["agents"]) != n:
+            raise ValueError(f"{n_ep} of {cfg.episodes} episodes, {len(res['agents'])} of {n} agent reports")
+        agents = res["agents"]
+        sent = {k: int(messages[:, i].sum()) for i, k in enumerate(TRANSFER_KINDS)}
+        final = max(1, int(round(n_ep * 0.1)))
+        rejected: dict[str, int] = dict(res["rejected_messages"])
+        for rep in agents.values():
+            for k, v in rep["rejected"].items():
+                rejected[k] = rejected.get(k, 0) + v
+        rate = lambda o, rows=slice(None): float((outcomes[rows] == o).mean())  # noqa: E731
+        summary = {
+            "ok": True,
+            "runtime": "kth run",
+            "run_id": cfg.run_id,
+            "scenario": res["scenario"],
+            "method": cfg.method,
+            "switch_episode": cfg.switch_episode,
+            "n_agents": n,
+            "episodes": n_ep,
+            "seed": cfg.seed,
+            "success_rate": rate(Outcome.TARGET),
+            "final_success_rate": rate(Outcome.TARGET, slice(n_ep - final, None)),
+            "mine_rate": rate(Outcome.MINE),
+            "collision_rate": rate(Outcome.COLLISION),
+            "timeout_rate": rate(Outcome.TIMEOUT),
+            "transfer_messages": sent,
+            "transfer_messages_total": sum(sent.values()),
+            "transfer_messages_per_episode": {k: v / n_ep for k, v in sent.items()},
+            "deliveries": int(sum(v * receivers(k, n) for k, v in sent.items())),
+            "deliveries_by_kind": {k: v * receivers(k, n) for k, v in sent.items()},
+            "received_messages": {k: sum(a["received"][k] for a in agents.values()) for k in TRANSFER_KINDS},
+            "rejected_messages": rejected,
+            "rejected_messages_by_node": {"env_server": res["rejected_messages"]}
+            | {name: a["rejected"] for name, a in agents.items()},
+            "advice_timeouts": sum(a["advice_timeouts"] for a in agents.values()),
+            "late_replies": sum(a["late_replies"] for a in agents.values()),
+            "environment_messages": {"env_server": res["env_messages"]}
+            | {name: a["env_messages"] for name, a in agents.items()},
+            "env_steps": res["env_steps"],
+            "agent_steps": res["agent_steps"],
+            "env_steps_per_s": res["env_steps_per_s"],
+            "loop_s": res["loop_s"],
+            "startup_s": res["startup_s"],
+            "wall_s": wall,
+            "learner_s": {name: a["learner_s"] for name, a in agents.items()},
+            "peak_rss_mib": {"launcher": peak_rss_kib() / 1024, "env_server": res["peak_rss_kib"] / 1024}
+            | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
+            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
+            "processes": [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd)} for c in self.children],
+            "versions": versions(),
+        }
+        _write_json(out / "summary.json", summary)
+        self._write_metrics(outcomes, messages, ep["agent_steps"])
+        return summary
+
+    def _write_metrics(self, outcomes: np.ndarray, messages: np.ndarray, agent_steps: np.ndarray) -> None:
+        """``metrics.parquet`` with the columns of ``kth sweep`` (one seed)."""
+        try:
+            from launch import metrics
+        except ImportError:  # the sweep's metrics module is not there: episodes.npz still holds everything
+            return
+        cfg, n = self.cfg, self.cfg.n_agents
+        tables = []
+        for block, e0 in enumerate(range(0, len(outcomes), cfg.block)):
+            e1 = min(e0 + cfg.block, len(outcomes))
+            msg = messages[e0:e1][None]
+            deliveries = (msg * np.array([receivers(k, n) for k in TRANSFER_KINDS])).sum(-1)
+            tables.append(metrics.block_table(cfg.method, np.array([cfg.seed]), block, e0, outcomes[e0:e1][None],
+                                              msg, deliveries, agent_steps[e0:e1][None]))
+        metrics.write_parquet(tables, self.out / "metrics.parquet")
+
+
+class _Progress:
+    """A tqdm bar on a terminal, a line per 10 % of the episodes otherwise."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled = total, enabled
+        self.bar = None
+        self.done = 0
+        self.success: list[float] = []
+        self._next_line = 0.1
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="ep", desc="kth run", dynamic_ncols=True)
+
+    def update(self, p: m.Progress) -> None:
+        self.done = p.episode + 1
+        self.success.append(float((p.outcomes == Outcome.TARGET).mean()))
+        recent = float(np.mean(self.success[-100:]))
+        if self.bar is not None:
+            self.bar.update(self.done - self.bar.n)
+            self.bar.set_postfix(success=f"{recent:.2f}", steps_s=f"{p.env_steps / max(p.elapsed_s, 1e-9):.0f}")
+        elif self.enabled and self.done >= self._next_line * self.total:
+            print(f"kth run: episode {self.done}/{self.total}, success (last 100) {recent:.2f}", file=sys.stderr)
+            while self._next_line * self.total <= self.done:
+                self._next_line += 0.1
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``kth run``."""
+    p = subparsers.add_parser(
+        "run", help="one process per learner + the env server, over Zenoh (the distributed runtime)",
+        description="Start the env server and one agent process per learner on this machine, connected through a "
+                    "Zenoh router that this command opens on --listen. Writes summary.json, episodes.npz and "
+                    "metrics.parquet to --out. Stops everything and exits non-zero when any process dies.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--scenario", default="3a5m", help=f"one of {', '.join(SCENARIOS)}")
+    p.add_argument("--method", default="kt-hybrid", help=f"one of {', '.join(METHOD_NAMES)}")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--switch-episode", type=int, default=None,
+                   help="KT-Hybrid's E, the first Boosting episode (default: 10%% of --episodes)")
+    p.add_argument("--run-id", default=None, help="key namespace kth/<run-id>/ (default: from the config and time)")
+    p.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="the router's endpoint (default: tcp/127.0.0.1:<a free port>)")
+    p.add_argument("--out", type=Path, required=True, help="run directory")
+    p.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
+    p.add_argument("--query-timeout", type=float, default=10.0, help="seconds an advisee waits for advice")
+    p.add_argument("--step-timeout", type=float, default=120.0,
+                   help="seconds a node waits for an observation or the other agents' step announcements")
+    p.add_argument("--block", type=int, default=100, help="episodes per metrics block")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = RunConfig(args.scenario, args.method, args.episodes, args.seed, args.out, args.switch_episode, args.run_id,
+                    args.listen, args.force, args.query_timeout, args.step_timeout, args.block, not args.no_progress)
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        print(f"kth run: error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    return Launcher(cfg).run()
+
+
+def standalone(argv: list[str] | None = None) -> int:
+    """``python -m launch.cmd_run ...`` is ``kth run ...`` (without the other subcommands)."""
+    parser = argparse.ArgumentParser(prog="kth")
+    register(parser.add_subparsers(dest="command", required=True))
+    return main(parser.parse_args(["run"] + (sys.argv[1:] if argv is None else list(argv))))
+
+
+if __name__ == "__main__":
+    sys.exit(standalone())
