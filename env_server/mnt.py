@@ -70,7 +70,7 @@ class MNTParallelEnv(ParallelEnv):
         self.agents: list[str] = []
         self.episode_seed: int | None = None
         self.episode = -1
-        self._actions = np.full((1, n), 2, dtype=np.int64)
+        self._actions = np.full((n, 1), 2, dtype=np.int64)  # agent-major, as MNTBatch keeps agents
         self._live = [False] * n
 
     # ------------------------------------------------------------- spaces
@@ -131,31 +131,31 @@ class MNTParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over (no agent is active): call reset() first")
         if not isinstance(actions, Mapping):
             raise TypeError(f"actions must be a dict of agent name -> action, got {type(actions).__name__}")
-        live, index, buf = self._live, self.agent_name_mapping, self._actions[0]
-        n_given = 0
+        live, index, buf = self._live, self.agent_name_mapping, self._actions
         for name, action in actions.items():
             i = index.get(name)
             if i is None or not live[i]:
                 self._bad_names(actions)
-            if not _is_action(action):
+            if type(action) is not int and not _is_action(action):
                 raise TypeError(
                     f"action for {name} must be an integer in 0..{N_ACTIONS - 1}, got {type(action).__name__} {action!r}"
                 )
             if not 0 <= action < N_ACTIONS:
                 raise ValueError(f"action for {name} is {action}, outside 0..{N_ACTIONS - 1}")
-            buf[i] = action
-            n_given += 1
-        if n_given != len(self.agents):
-            missing = [name for name in self.agents if name not in actions]
+            buf[i, 0] = action
+        agents = self.agents
+        if len(actions) != len(agents):
+            missing = [name for name in agents if name not in actions]
             raise ValueError(f"no action for active agent(s) {', '.join(missing)}")
 
         batch = self._batch
-        rewards = batch.step(self._actions)[0].tolist()
+        rewards = batch._advance(buf)[0].tolist()  # the actions are checked above
         obs = batch.observe()[0]
         mask = batch.action_mask()[0].view(np.int8)
         status = batch.status[0].tolist()
         observations, rew, terminated, truncated, infos = {}, {}, {}, {}, {}
-        for name in self.agents:
+        still = []
+        for name in agents:
             i = index[name]
             st = status[i]
             observations[name] = obs[i]
@@ -163,9 +163,11 @@ class MNTParallelEnv(ParallelEnv):
             terminated[name] = _ENDS[st]
             truncated[name] = _CUTS[st]
             infos[name] = {"action_mask": mask[i], "outcome": OUTCOME_NAMES[st]}
-            if st != Outcome.ACTIVE:
+            if st:
                 live[i] = False
-        self.agents = [name for name in self.agents if live[index[name]]]
+            else:
+                still.append(name)
+        self.agents = still
         if self.render_mode == "human":
             print(self.render_text())
         return observations, rew, terminated, truncated, infos

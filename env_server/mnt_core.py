@@ -115,6 +115,10 @@ SCENARIOS: dict[str, MNTConfig] = {
     "15a3m": MNTConfig(15, 3, name="15a3m"),
 }
 
+#: Largest field size of the table-driven core (distances are bytes; tables grow as size**2:
+#: about 1 MB at 16, 22 MB at 64, 55 MB at 100).
+MAX_SIZE = 253
+
 OVERRIDABLE = ("size", "n_mines", "max_steps", "agent_sonar", "reward_mode")
 
 
@@ -166,6 +170,11 @@ class _Geometry:
         #: (S, S, 8): cells to the first off-field cell in each absolute direction.
         self.wall = np.minimum(to_x, to_y)
 
+
+#: Agents standing in the field, by status: active or collided.
+_STANDING = np.array([o in (Outcome.ACTIVE, Outcome.COLLISION) for o in Outcome])
+#: Outcomes as numpy scalars: comparing an array with an IntEnum member is several times slower.
+_ACTIVE, _TARGET, _MINE, _COLLISION, _TIMEOUT = (np.int8(o) for o in Outcome)
 
 #: Sonar slot k (left .. right) of bearing b looks along absolute direction (b + 6 + k) % 8.
 _SLOT_DIRS = (np.arange(N_DIRECTIONS)[:, None] + 6 + np.arange(5)) % N_DIRECTIONS
@@ -227,6 +236,8 @@ class _Tables:
         self.base0 = maxcode - self.code
         #: (states,): the same per bearing: index into tables of shape (8 * span, ...).
         self.base = bearing * span + self.base0
+        #: (S * S,): ``base0`` of each cell (the same for its 8 states).
+        self.cell_base0 = self.base0[:: N_DIRECTIONS].copy()
         #: (span,): first bearing towards a target at that offset (snapped to N or S).
         self.first = _SNAP[absolute]
         one = np.float32(1.0)
@@ -240,7 +251,7 @@ class _Tables:
         n_sonar = 2 if agent_sonar else 1
         self.obs_dim = 10 * n_sonar + N_DIRECTIONS
         width = 32  # lanes per row, padded: numpy gathers 32-byte rows fastest
-        self.lane_dtype = np.uint8 if size < 254 else np.uint16
+        self.lane_dtype = np.uint8  # distances up to size <= MAX_SIZE; 255 is neutral
         neutral = np.iinfo(self.lane_dtype).max
         slot = (absolute[None, :] - np.arange(N_DIRECTIONS)[:, None] + 2) % N_DIRECTIONS  # (8, span)
         ray = np.full((N_DIRECTIONS, span, 5), neutral, dtype=self.lane_dtype)
@@ -261,7 +272,10 @@ class _Tables:
         edge = geo.wall[x[:, None], y[:, None], _SLOT_DIRS[bearing]]  # (states, 5)
         for q in range(n_sonar):
             rows[3 * n_rows :, 10 * q : 10 * q + 5] = rows[3 * n_rows :, 10 * q + 5 : 10 * q + 10] = edge
-        self.rows = rows if self.lane_dtype == np.uint8 else rows[:, : self.obs_dim].copy()
+        self.rows = rows
+        #: (states,): an agent's code as an object of ``rows`` (agent part); the sentinel for one off the field.
+        self.agent_code = self.code + self.part_agent
+        self.agent_sentinel = self.sentinel + self.part_agent
         numerator = np.array(([1.0] * 5 + [-1.0] * 5) * n_sonar + [2.0] * N_DIRECTIONS, dtype=np.float32)
         offset = np.array(([0.0] * 5 + [1.0] * 5) * n_sonar + [-1.0] * N_DIRECTIONS, dtype=np.float32)
         self.numerator, self.offset = numerator, offset
@@ -322,6 +336,8 @@ class MNTBatch:
     def __init__(self, config: MNTConfig, n_fields: int) -> None:
         if not _is_int(n_fields) or n_fields < 1:
             raise ValueError(f"n_fields must be an integer >= 1, got {n_fields!r}")
+        if config.size > MAX_SIZE:
+            raise ValueError(f"field size {config.size} is above {MAX_SIZE}, the largest MNTBatch supports")
         self.config = config
         self.n_fields = n_fields = int(n_fields)
         r, n, m = n_fields, config.n_agents, config.n_mines
@@ -337,6 +353,10 @@ class MNTBatch:
         self._field_base = np.arange(r) * ss
         #: (R * S * S,) int8: 0 empty, 1 target, 2 mine (the outcome of stepping on the cell).
         self._kind = np.zeros(r * ss, dtype=np.int8)
+        #: (R * S * S,) float32: the reward of a cell unless the agent collides there (0 on a mine).
+        self._pay = np.zeros(r * ss, dtype=np.float32)
+        self._any_active = np.zeros(r, dtype=bool)  # some agent of the field is active
+        self._steps = 0  # steps since the reset: a bound on t.max()
         self._target_code = np.zeros(r, dtype=np.int64)
         #: Object codes (plus their part of ``rows``): mines, the target, then the agents.
         n_objects = m + 1 + (n if config.agent_sonar else 0)
@@ -349,6 +369,8 @@ class MNTBatch:
         self._numerator = np.ascontiguousarray(np.broadcast_to(tab.numerator, (chunk, n, tab.obs_dim)))
         self._offset = np.ascontiguousarray(np.broadcast_to(tab.offset, (chunk, n, tab.obs_dim)))
         self._off_field = (-1 - np.arange(n))[:, None]  # distinct non-cells for agents not standing
+        #: (n, R): the cell of an agent stopped by a collision, else its non-cell.
+        self._stopped = np.repeat(self._off_field, r, axis=1)
         self._not_self = ~np.eye(n, dtype=bool)[:, :, None]
 
     def _xyb_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -382,7 +404,10 @@ class MNTBatch:
         """Draw each field's layout from the keyed generator at (seed, episode)."""
         cfg = self.config
         n, size = cfg.n_agents, cfg.size
-        seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (self.n_fields,))
+        seeds = np.asarray(seeds, dtype=np.int64)
+        if seeds.size not in (1, self.n_fields) or seeds.ndim > 1:
+            raise ValueError(f"seeds must be one integer or one per field ({self.n_fields}), got shape {seeds.shape}")
+        seeds = np.broadcast_to(seeds.reshape(-1), (self.n_fields,))
         cells = _layout_cells(seeds, episode, size, n + 1 + cfg.n_mines)
         self._place_cells(cells[:, :n], cells[:, n], cells[:, n + 1 :])
 
@@ -433,8 +458,15 @@ class MNTBatch:
         self._codes[m] = self._target_code + tab.part_target
         self._kind.fill(0)
         self._kind[self._field_base + target] = Outcome.TARGET
+        pay = self._pay.reshape(self.n_fields, -1)
+        self._reward.take(tab.cell_base0 + self._target_code[:, None], out=pay)
         if m:
-            self._kind[(self._field_base[:, None] + mines).reshape(-1)] = Outcome.MINE
+            on_mine = (self._field_base[:, None] + mines).reshape(-1)
+            self._kind[on_mine] = Outcome.MINE
+            self._pay[on_mine] = 0.0
+        self._any_active.fill(True)
+        self._steps = 0
+        self._stopped[...] = self._off_field
         self._publish()
 
     def _publish(self) -> None:
@@ -454,7 +486,7 @@ class MNTBatch:
     def action_mask(self) -> np.ndarray:
         """(R, n, 5) bool of feasible actions; all False for agents that are done."""
         tab = self._tab
-        return tab.feasible.take(np.where(self._status == Outcome.ACTIVE, self._s, tab.done_state).T, axis=0)
+        return tab.feasible.take(np.where(self._status == _ACTIVE, self._s, tab.done_state).T, axis=0)
 
     def observe(self) -> np.ndarray:
         """(R, n, obs_dim) float32: mine sonar, 1 - it, [agent sonar, 1 - it], relative target bearing one-hot.
@@ -465,13 +497,20 @@ class MNTBatch:
         s, codes, rows, lanes = self._s, self._codes, self._rows, self._lanes
         if cfg.agent_sonar:
             # Agents standing in the field (active or collided) are obstacles; others are not.
-            standing = (self._status == Outcome.ACTIVE) | (self._status == Outcome.COLLISION)
-            np.add(np.where(standing, tab.code.take(s), tab.sentinel), tab.part_agent, out=codes[cfg.n_mines + 1 :])
+            standing = _STANDING.take(self._status)
+            codes[cfg.n_mines + 1 :] = np.where(standing, tab.agent_code.take(s), tab.agent_sentinel)
         rows_t = rows.transpose(0, 2, 1)  # written agent-major, gathered field-major
         np.add(codes[:, None, :], tab.base.take(s), out=rows_t[:-1])
         np.add(s, tab.part_edge, out=rows_t[-1])
         out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
         chunk = self._chunk  # fields at a time, so that the gathered lanes stay in the CPU cache
+        if chunk == self.n_fields:
+            tab.rows.take(rows, axis=0, out=lanes, mode="clip")  # indices are in range by construction
+            least = np.minimum.reduce(lanes, axis=0, out=self._least)
+            np.copyto(out, least[..., : tab.obs_dim])
+            np.divide(self._numerator, out, out=out)
+            np.add(out, self._offset, out=out)
+            return out
         for lo in range(0, self.n_fields, chunk):
             hi = min(self.n_fields, lo + chunk)
             c = hi - lo
@@ -489,12 +528,12 @@ class MNTBatch:
     @property
     def active(self) -> np.ndarray:
         """(R, n) bool: agents still acting this episode."""
-        return self.status == Outcome.ACTIVE
+        return self.status == _ACTIVE
 
     @property
     def field_done(self) -> np.ndarray:
         """(R,) bool: no agent of the field is active."""
-        return ~(self._status == Outcome.ACTIVE).any(axis=0)
+        return ~self._any_active
 
     def step(self, actions) -> np.ndarray:
         """Move every active agent by its action in 0..4; return (R, n) float32 rewards.
@@ -504,49 +543,57 @@ class MNTBatch:
         with no feasible action (a corner, facing outward diagonally) is turned 180
         degrees, if it is still active or has just timed out.
         """
-        cfg, tab = self.config, self._tab
         act = np.asarray(actions)
         if act.shape != self.status.shape:
             raise ValueError(f"actions must have shape {self.status.shape}, got {act.shape}")
-        if not np.issubdtype(act.dtype, np.integer):
+        if act.dtype.kind not in "iu":
             raise TypeError(f"actions must be integers, got dtype {act.dtype}")
-        status = self._status
-        active = status == Outcome.ACTIVE
         act = act.T
-        if act.size and (act.min() < 0 or act.max() >= N_ACTIONS):
+        # One test for both ends: as unsigned, negative actions are huge.
+        if act.size and act.view(f"u{act.dtype.itemsize}").max() >= N_ACTIONS:
+            active = self._status == _ACTIVE
             out_of_range = active & ((act < 0) | (act >= N_ACTIONS))
             if out_of_range.any():
                 raise ValueError(f"action {int(act[out_of_range][0])} is outside 0..{N_ACTIONS - 1}")
             act = np.where(active, act, 2)  # done agents' entries are ignored, whatever they are
+        return self._advance(act)
+
+    def _advance(self, act: np.ndarray) -> np.ndarray:
+        """``step`` on checked actions, agent-major (n, R), every entry in 0..4."""
+        cfg, tab = self.config, self._tab
+        status = self._status
+        active = status == _ACTIVE
         s = self._s
         index = s * N_ACTIONS
-        np.add(index, act, out=index, casting="unsafe")  # entries are in 0..4 here
+        np.add(index, act, out=index, casting="unsafe")
         moved = np.where(active, tab.next.take(index), s)
         cell = moved >> 3
-        self.t += active.any(axis=0)
+        self.t += self._any_active
+        self._steps += 1
 
-        kind = self._kind.take(cell + self._field_base)  # 1 target, 2 mine, 0 neither
-        still = active & (kind == Outcome.ACTIVE)
-        # Collisions: an active agent on a cell with another agent still standing in the field.
-        standing = still | (status == Outcome.COLLISION)
-        where = np.where(standing, cell, self._off_field)
+        at = cell if self.n_fields == 1 else cell + self._field_base
+        kind = self._kind.take(at)  # 1 target, 2 mine, 0 neither
+        reward = self._pay.take(at)
+        still = np.less(kind, active)  # active and kind 0
+        # Collisions: an active agent on a cell with another agent still standing in the field
+        # (agents on the target or a mine are not standing: they get cells of their own).
+        where = np.where(still, cell, self._stopped)  # collided agents keep their cell there
         same = where[:, None, :] == where[None, :, :]  # (n, n, R)
         same &= self._not_self
         collide = same.any(axis=1)
-        collide &= still
-        outcome = kind + collide.view(np.int8) * np.int8(Outcome.COLLISION)  # for active agents
+        np.copyto(status, np.where(collide, _COLLISION, kind), where=active)
+        np.copyto(self._stopped, where, where=collide)
+        reward *= np.greater(active, collide)  # paid: active and not colliding (0 on a mine already)
 
-        reward = self._reward.take(tab.base0.take(moved) + self._target_code)
-        reward *= active & (outcome <= Outcome.TARGET)  # paid when still moving or on the target
-
-        np.copyto(status, outcome, where=active)
         # An agent with no feasible action turns 180 degrees before it is observed: an active one,
         # and one that times out now (its next observation is what a learner bootstraps from).
-        turn = status == Outcome.ACTIVE
-        if self.t.max() >= cfg.max_steps:
+        turn = status == _ACTIVE
+        self._any_active = turn.any(axis=0)
+        if self._steps >= cfg.max_steps:
             timeout = turn & (self.t >= cfg.max_steps)
-            status[timeout] = Outcome.TIMEOUT
-            turn = active & ((status == Outcome.ACTIVE) | (status == Outcome.TIMEOUT))
+            if timeout.any():
+                status[timeout] = _TIMEOUT
+                self._any_active = (status == _ACTIVE).any(axis=0)
         self._s = np.where(turn, tab.unstuck.take(moved), moved)
         self._publish()
         return np.ascontiguousarray(reward.T)

@@ -140,11 +140,11 @@ def _image(batch: MNTBatch, field: int, title: str | None, cell: int):
             draw.ellipse(box(x, y, cell // 6), outline=color, width=3)
         else:
             d = directions[b] / np.hypot(*directions[b])
-            tip = (cx + d[0] * cell * 0.45, cy + d[1] * cell * 0.45)
-            side = np.array([-d[1], d[0]]) * cell * 0.18
-            back = (cx + d[0] * cell * 0.12, cy + d[1] * cell * 0.12)
+            tip = (cx + d[0] * cell * 0.5, cy + d[1] * cell * 0.5)
+            side = np.array([-d[1], d[0]]) * cell * 0.24
+            back = (cx + d[0] * cell * 0.1, cy + d[1] * cell * 0.1)
             draw.polygon([tip, (back[0] + side[0], back[1] + side[1]), (back[0] - side[0], back[1] - side[1])], fill=color)
-            draw.ellipse((cx - cell * 0.27, cy - cell * 0.27, cx + cell * 0.27, cy + cell * 0.27), fill=color)
+            draw.ellipse((cx - cell * 0.3, cy - cell * 0.3, cx + cell * 0.3, cy + cell * 0.3), fill=color)
         draw.text((cx, cy), agent_label(i), fill=(255, 255, 255) if st != Outcome.MINE else color, font=small, anchor="mm")
         if st == Outcome.COLLISION:
             draw.line((x0 + 3, y0 + 3, x1 - 3, y1 - 3), fill=(220, 20, 20), width=3)

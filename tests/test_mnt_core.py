@@ -661,6 +661,8 @@ def test_bad_configs():
         scenario_config("15a3m", size=4)
     with pytest.raises(ValueError, match="n_fields"):
         MNTBatch(scenario_config("3a5m"), 0)
+    with pytest.raises(ValueError, match="field size 254 is above 253"):
+        MNTBatch(scenario_config("3a5m", size=254), 1)
 
 
 def test_scenarios_and_overrides():
