@@ -175,6 +175,7 @@ class _Geometry:
 _STANDING = np.array([o in (Outcome.ACTIVE, Outcome.COLLISION) for o in Outcome])
 #: Outcomes as numpy scalars: comparing an array with an IntEnum member is several times slower.
 _ACTIVE, _TARGET, _MINE, _COLLISION, _TIMEOUT = (np.int8(o) for o in Outcome)
+_THREE, _FIVE = np.int64(3), np.int64(N_ACTIONS)
 
 #: Sonar slot k (left .. right) of bearing b looks along absolute direction (b + 6 + k) % 8.
 _SLOT_DIRS = (np.arange(N_DIRECTIONS)[:, None] + 6 + np.arange(5)) % N_DIRECTIONS
@@ -261,8 +262,10 @@ class _Tables:
         ray = ray.reshape(N_DIRECTIONS * span, 5)
         n_rows = 8 * span
         #: Row offsets of the four parts of ``rows``: mines, agents, target (by offset), edge (by state).
+        #: Every part is indexed by ``base[s] + code``: the edge part is an object of code ``part_edge``
+        #: present in every field, which works because ``base`` differs for every state.
         self.part_mine, self.part_agent, self.part_target, self.part_edge = 0, n_rows, 2 * n_rows, 3 * n_rows
-        rows = np.full((3 * n_rows + ss * N_DIRECTIONS, width), neutral, dtype=self.lane_dtype)
+        rows = np.full((4 * n_rows, width), neutral, dtype=self.lane_dtype)
         rows[0:n_rows, 0:5] = rows[0:n_rows, 5:10] = ray
         if agent_sonar:
             rows[n_rows : 2 * n_rows, 10:15] = rows[n_rows : 2 * n_rows, 15:20] = ray
@@ -270,8 +273,9 @@ class _Tables:
         hot = rel.reshape(-1, 1) == np.arange(N_DIRECTIONS)
         rows[2 * n_rows : 3 * n_rows, 10 * n_sonar : self.obs_dim] = np.where(hot, 1, 2)
         edge = geo.wall[x[:, None], y[:, None], _SLOT_DIRS[bearing]]  # (states, 5)
+        at = 3 * n_rows + self.base
         for q in range(n_sonar):
-            rows[3 * n_rows :, 10 * q : 10 * q + 5] = rows[3 * n_rows :, 10 * q + 5 : 10 * q + 10] = edge
+            rows[at, 10 * q : 10 * q + 5] = rows[at, 10 * q + 5 : 10 * q + 10] = edge
         self.rows = rows
         #: (states,): an agent's code as an object of ``rows`` (agent part); the sentinel for one off the field.
         self.agent_code = self.code + self.part_agent
@@ -288,6 +292,9 @@ class _Tables:
 def _tables(size: int, agent_sonar: bool) -> _Tables:
     return _Tables(size, agent_sonar)
 
+
+#: Up to this many fields, ``observe`` converts lanes to floats in two numpy calls instead of four.
+_SMALL = 16
 
 #: Bytes of gathered observation lanes per chunk of fields in ``observe``.
 _OBSERVE_LANES = 1 << 20
@@ -358,12 +365,13 @@ class MNTBatch:
         self._any_active = np.zeros(r, dtype=bool)  # some agent of the field is active
         self._steps = 0  # steps since the reset: a bound on t.max()
         self._target_code = np.zeros(r, dtype=np.int64)
-        #: Object codes (plus their part of ``rows``): mines, the target, then the agents.
-        n_objects = m + 1 + (n if config.agent_sonar else 0)
+        #: Object codes (plus their part of ``rows``): mines, the target, the agents, the edge.
+        n_objects = m + 1 + (n if config.agent_sonar else 0) + 1
         self._codes = np.zeros((n_objects, r), dtype=np.int64)
-        self._rows = np.zeros((n_objects + 1, r, n), dtype=np.int64)  # the last row: the edge
-        self._chunk = chunk = max(1, min(r, _OBSERVE_LANES // ((n_objects + 1) * n * tab.rows.shape[1])))
-        self._lanes = np.zeros((n_objects + 1, chunk, n, tab.rows.shape[1]), dtype=tab.lane_dtype)
+        self._codes[-1] = tab.part_edge
+        self._rows = np.zeros((n_objects, r, n), dtype=np.int64)
+        self._chunk = chunk = max(1, min(r, _OBSERVE_LANES // (n_objects * n * tab.rows.shape[1])))
+        self._lanes = np.zeros((n_objects, chunk, n, tab.rows.shape[1]), dtype=tab.lane_dtype)
         self._least = np.zeros((chunk, n, tab.rows.shape[1]), dtype=tab.lane_dtype)
         self._xyb = None  # (x, y, bearing) of the current state, made when first read
         self._numerator = np.ascontiguousarray(np.broadcast_to(tab.numerator, (chunk, n, tab.obs_dim)))
@@ -376,7 +384,7 @@ class MNTBatch:
     def _xyb_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._xyb is None:
             tab, s = self._tab, self._s.T
-            self._xyb = (tab.x_of.take(s), tab.y_of.take(s), tab.bearing_of.take(s))
+            self._xyb = (tab.x_of[s], tab.y_of[s], tab.bearing_of[s])
         return self._xyb
 
     @property
@@ -481,12 +489,12 @@ class MNTBatch:
         This is the next-state mask a learner bootstraps over after a time-out;
         ``action_mask()`` is this mask for active agents and all False for the others.
         """
-        return self._tab.feasible.take(self._s.T, axis=0)
+        return self._tab.feasible[self._s.T]
 
     def action_mask(self) -> np.ndarray:
         """(R, n, 5) bool of feasible actions; all False for agents that are done."""
         tab = self._tab
-        return tab.feasible.take(np.where(self._status == _ACTIVE, self._s, tab.done_state).T, axis=0)
+        return tab.feasible[np.where(self._status == _ACTIVE, self._s, tab.done_state).T]
 
     def observe(self) -> np.ndarray:
         """(R, n, obs_dim) float32: mine sonar, 1 - it, [agent sonar, 1 - it], relative target bearing one-hot.
@@ -497,20 +505,24 @@ class MNTBatch:
         s, codes, rows, lanes = self._s, self._codes, self._rows, self._lanes
         if cfg.agent_sonar:
             # Agents standing in the field (active or collided) are obstacles; others are not.
-            standing = _STANDING.take(self._status)
-            codes[cfg.n_mines + 1 :] = np.where(standing, tab.agent_code.take(s), tab.agent_sentinel)
-        rows_t = rows.transpose(0, 2, 1)  # written agent-major, gathered field-major
-        np.add(codes[:, None, :], tab.base.take(s), out=rows_t[:-1])
-        np.add(s, tab.part_edge, out=rows_t[-1])
-        out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
+            standing = _STANDING[self._status]
+            codes[cfg.n_mines + 1 : -1] = np.where(standing, tab.agent_code[s], tab.agent_sentinel)
+        # Written agent-major, gathered field-major.
+        np.add(codes[:, None, :], tab.base[s], out=rows.transpose(0, 2, 1))
         chunk = self._chunk  # fields at a time, so that the gathered lanes stay in the CPU cache
         if chunk == self.n_fields:
             tab.rows.take(rows, axis=0, out=lanes, mode="clip")  # indices are in range by construction
-            least = np.minimum.reduce(lanes, axis=0, out=self._least)
-            np.copyto(out, least[..., : tab.obs_dim])
+            least = np.minimum.reduce(lanes, axis=0, out=self._least)[..., : tab.obs_dim]
+            if self.n_fields <= _SMALL:  # fewer calls; the same float operations
+                out = np.divide(self._numerator, least)
+                out += self._offset
+                return out
+            out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
+            np.copyto(out, least)
             np.divide(self._numerator, out, out=out)
             np.add(out, self._offset, out=out)
             return out
+        out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
         for lo in range(0, self.n_fields, chunk):
             hi = min(self.n_fields, lo + chunk)
             c = hi - lo
@@ -556,6 +568,8 @@ class MNTBatch:
             if out_of_range.any():
                 raise ValueError(f"action {int(act[out_of_range][0])} is outside 0..{N_ACTIONS - 1}")
             act = np.where(active, act, 2)  # done agents' entries are ignored, whatever they are
+        if act.dtype != np.int64:
+            act = act.astype(np.int64)  # e.g. uint64 + int64 would give float indices
         return self._advance(act)
 
     def _advance(self, act: np.ndarray) -> np.ndarray:
@@ -564,37 +578,34 @@ class MNTBatch:
         status = self._status
         active = status == _ACTIVE
         s = self._s
-        index = s * N_ACTIONS
-        np.add(index, act, out=index, casting="unsafe")
-        moved = np.where(active, tab.next.take(index), s)
-        cell = moved >> 3
+        moved = np.where(active, tab.next[s * _FIVE + act], s)
+        cell = moved >> _THREE
         self.t += self._any_active
-        self._steps += 1
 
         at = cell if self.n_fields == 1 else cell + self._field_base
-        kind = self._kind.take(at)  # 1 target, 2 mine, 0 neither
-        reward = self._pay.take(at)
-        still = np.less(kind, active)  # active and kind 0
+        kind = self._kind[at]  # 1 target, 2 mine, 0 neither
+        reward = self._pay[at]
+        still = (kind == _ACTIVE) & active
         # Collisions: an active agent on a cell with another agent still standing in the field
         # (agents on the target or a mine are not standing: they get cells of their own).
         where = np.where(still, cell, self._stopped)  # collided agents keep their cell there
         same = where[:, None, :] == where[None, :, :]  # (n, n, R)
-        same &= self._not_self
-        collide = same.any(axis=1)
+        collide = np.logical_or.reduce(same & self._not_self, 1)
         np.copyto(status, np.where(collide, _COLLISION, kind), where=active)
         np.copyto(self._stopped, where, where=collide)
-        reward *= np.greater(active, collide)  # paid: active and not colliding (0 on a mine already)
+        reward *= active > collide  # paid: active and not colliding (0 on a mine already)
 
         # An agent with no feasible action turns 180 degrees before it is observed: an active one,
         # and one that times out now (its next observation is what a learner bootstraps from).
         turn = status == _ACTIVE
-        self._any_active = turn.any(axis=0)
+        self._any_active = np.logical_or.reduce(turn, 0)
+        self._steps += 1
         if self._steps >= cfg.max_steps:
             timeout = turn & (self.t >= cfg.max_steps)
             if timeout.any():
                 status[timeout] = _TIMEOUT
-                self._any_active = (status == _ACTIVE).any(axis=0)
-        self._s = np.where(turn, tab.unstuck.take(moved), moved)
+                self._any_active = np.logical_or.reduce(status == _ACTIVE, 0)
+        self._s = np.where(turn, tab.unstuck[moved], moved)
         self._publish()
         return np.ascontiguousarray(reward.T)
 

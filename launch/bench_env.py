@@ -52,6 +52,7 @@ class UniformFeasible:
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
+        self._pool: list[int] = []
         table = np.full((32, self._DRAWS), 2, dtype=np.int64)
         self.choices: dict[bytes, tuple[int, ...]] = {}
         for code in range(32):
@@ -70,12 +71,13 @@ class UniformFeasible:
         return self.table.take(code)
 
     def one(self, masks: list[np.ndarray]) -> list[int]:
-        """Actions for a list of int8 masks (one agent each)."""
-        draws = self.rng.integers(0, self._DRAWS, size=len(masks)).tolist()
+        """Actions for a list of int8 masks (one agent each); draws come from a pool refilled 4096 at a time."""
         out = []
-        for mask, draw in zip(masks, draws):
+        for mask in masks:
+            if not self._pool:
+                self._pool = self.rng.integers(0, self._DRAWS, size=4096).tolist()
             feasible = self.choices[mask.tobytes()]
-            out.append(feasible[draw % len(feasible)])
+            out.append(feasible[self._pool.pop() % len(feasible)])
         return out
 
 
