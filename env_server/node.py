@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import socket
 import time
 from dataclasses import asdict, dataclass, field
@@ -362,9 +363,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = node_logger(ENV_NODE)
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.listen, args.connect,
                               args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout)

@@ -254,16 +254,33 @@ class Launcher:
                     except m.MessageError:
                         pass
                     item = inbox.get(0) if not inbox.q.empty() else None
-                for c in self.children:
-                    code = c.code
-                    if code is None:
-                        continue
-                    if c is env_child and code == 0:
-                        return self._wait_agents()
-                    if code != 0 or c is env_child:
-                        return f"{c.name} (pid {c.proc.pid}) {_describe_exit(code)}; log {c.log_path}:\n{_tail(c.log_path)}"
+                dead = [c for c in self.children if c.code is not None and (c.code != 0 or c is env_child)]
+                if not dead:
+                    continue
+                if dead == [env_child] and env_child.code == 0:
+                    return self._wait_agents()
+                return self._failure(dead)
         finally:
             bar.close()
+
+    def _failure(self, dead: list[Child]) -> str:
+        """Name the child that failed first: one killed by a signal or failing on its own comes before the env
+        server aborting because of it (exit 3) and agents stopped by the env server (exit 4)."""
+        env_child = self.children[0]
+
+        def rank(c: Child) -> int:
+            if c.code < 0:
+                return 0
+            if c is env_child:
+                return 2 if c.code == 3 else 1
+            return 3 if c.code == 4 else 1
+
+        first = min(dead, key=rank)
+        others = [c for c in dead if c is not first]
+        text = f"{first.name} (pid {first.proc.pid}) {_describe_exit(first.code)}; log {first.log_path}:\n{_tail(first.log_path)}"
+        if others:
+            text += "\n  also " + ", ".join(f"{c.name} {_describe_exit(c.code)}" for c in others)
+        return text
 
     def _wait_agents(self) -> str | None:
         deadline = time.monotonic() + 30.0

@@ -19,6 +19,7 @@ import json
 import queue
 import re
 import socket
+import time
 from typing import Iterable
 
 import zenoh
@@ -98,12 +99,25 @@ def open_session(mode: str, listen: Iterable[str] = (), connect: Iterable[str] =
         raise SessionError(f"cannot open a Zenoh {mode} session ({where}): {text}") from None
 
 
-def node_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None) -> zenoh.Session:
-    """A node's session: ``peer`` when it listens, ``client`` when it only connects (``mode`` overrides)."""
+def node_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None,
+                 connect_timeout: float = 30.0) -> zenoh.Session:
+    """A node's session: ``peer`` when it listens, ``client`` when it only connects (``mode`` overrides).
+
+    A node that only connects retries for ``connect_timeout`` seconds while nothing listens yet, so
+    that the processes of a run can start in any order (on several hosts).
+    """
     listen, connect = list(listen), list(connect)
     if not listen and not connect:
         raise SessionError("give --listen ENDPOINT (this node is the run's router) or --connect ENDPOINT")
-    return open_session(mode or ("peer" if listen else "client"), listen, connect)
+    mode = mode or ("peer" if listen else "client")
+    deadline = time.monotonic() + connect_timeout
+    while True:
+        try:
+            return open_session(mode, listen, connect)
+        except SessionError as exc:
+            if listen or "Unable to connect" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.25)
 
 
 class Inbox:

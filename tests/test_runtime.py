@@ -1,0 +1,280 @@
+"""The distributed runtime with real processes and real Zenoh sessions (no mocks).
+
+``kth run`` and ``SweepEngine`` must give the same episodes (each agent's outcome in each
+episode) and the same transfer-message counts for the same config and seed, for every method;
+a child that dies makes ``kth run`` fail naming it; configuration errors fail before any child
+starts; malformed messages are dropped, counted, and the run goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent_node.accounting import TRANSFER_KINDS, receivers
+from agent_node.methods import make_method
+from env_server.mnt_core import Outcome, scenario_config
+from launch.engine import SweepEngine
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def kth_run(out: Path, method: str, episodes: int, seed: int, *extra: str, timeout: float = 300):
+    cmd = [sys.executable, "-m", "launch", "run", "--scenario", "3a5m", "--method", method, "--episodes",
+           str(episodes), "--seed", str(seed), "--out", str(out), "--no-progress", *extra]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def engine(method: str, episodes: int, seed: int, switch: int | None = None):
+    """Per-episode outcomes (E, n) and transfer messages (E, 3) of the in-process engine, one seed."""
+    eng = SweepEngine(scenario_config("3a5m"), make_method(method, episodes, switch), episodes, seeds=[seed])
+    outcomes, messages = [], []
+    for e in range(episodes):
+        r = eng.run_episode(e)
+        outcomes.append(r.outcomes[0])
+        messages.append(r.messages[0])
+    return np.array(outcomes), np.array(messages)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+CASES = [("idqn", 20, None), ("metl-es", 20, None), ("etl", 20, None), ("kt-hybrid", 30, 10),
+         ("adhoc-td", 20, None), ("adhoc-visit", 20, None)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method,episodes,switch", CASES, ids=[c[0] for c in CASES])
+def test_run_matches_engine(tmp_path, method, episodes, switch):
+    seed = 11
+    extra = ("--switch-episode", str(switch)) if switch is not None else ()
+    proc = kth_run(tmp_path, method, episodes, seed, *extra)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    ep = np.load(tmp_path / "episodes.npz")
+    outcomes, messages = engine(method, episodes, seed, switch)
+
+    assert np.array_equal(ep["outcomes"], outcomes), "episodes differ from the engine's"
+    assert np.array_equal(ep["messages"], messages), "per-episode transfer messages differ from the engine's"
+    assert summary["transfer_messages"] == {k: int(messages[:, i].sum()) for i, k in enumerate(TRANSFER_KINDS)}
+    assert summary["deliveries"] == sum(int(messages[:, i].sum()) * receivers(k, 3) for i, k in enumerate(TRANSFER_KINDS))
+    assert summary["advice_timeouts"] == 0
+    assert summary["rejected_messages"] == {}
+    # every message a node counted as sent was received by the others it was meant for
+    rec = summary["received_messages"]
+    assert rec["experience"] == 2 * summary["transfer_messages"]["experience"]
+    assert rec["advice_query"] == 2 * summary["transfer_messages"]["advice_query"]
+    assert rec["advice_reply"] == summary["transfer_messages"]["advice_reply"]
+    assert summary["success_rate"] == pytest.approx(float((outcomes == Outcome.TARGET).mean()))
+    assert set(summary["peak_rss_mib"]) == {"launcher", "env_server", "agent_0", "agent_1", "agent_2"}
+    assert summary["env_steps_per_s"] > 0 and summary["wall_s"] > 0
+    if method == "kt-hybrid":  # Igniting (sharing) before the switch, Boosting (advice) from it on
+        assert messages[:switch, 0].sum() > 0 and messages[:switch, 1:].sum() == 0
+        assert messages[switch:, 0].sum() == 0 and messages[switch:, 1].sum() > 0
+    if method in ("etl", "adhoc-td", "adhoc-visit"):
+        assert messages[:, 1].sum() > 0
+    if (tmp_path / "metrics.parquet").exists():
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(tmp_path / "metrics.parquet")
+        assert int(np.asarray(table["experience"]).sum()) == int(messages[:, 0].sum())
+
+
+@pytest.mark.slow
+def test_malformed_messages_are_dropped_counted_and_the_run_goes_on(tmp_path):
+    """Garbage on every kind of key during a metl-es run: rejected, counted, and the episodes still match."""
+    import zenoh
+
+    from protocol import messages as m
+    from protocol.keys import Keys
+    from protocol.session import open_session
+
+    port, run_id, episodes, seed = free_port(), "garbage-test", 15, 5
+    keys = Keys(run_id)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launch", "run", "--scenario", "3a5m", "--method", "metl-es", "--episodes",
+         str(episodes), "--seed", str(seed), "--out", str(tmp_path), "--no-progress", "--run-id", run_id,
+         "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+                break
+            except Exception:
+                time.sleep(0.2)
+        else:
+            pytest.fail("the launcher's router never came up")
+        with session:
+            started = threading.Event()
+            sub = session.declare_subscriber(keys.progress, lambda s: started.set())
+            assert started.wait(120), "the run did not start"
+            bad_version = msgpack.packb({"v": 99, "t": "step", "episode": 0, "step": 0, "agent": 2, "count": 0,
+                                         "active": True})
+            stale_action = m.encode(m.Action(0, 0, 1, 2))  # episode 0 is over
+            foreign = m.encode(m.Stop(True, "not an observation"))
+            put = lambda k, p: session.put(k, p, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
+            put(keys.exp(0), b"\xc1 not msgpack")
+            put(keys.exp(9), b"\x93\x01\x02\x03")
+            put(keys.step(2), bad_version)
+            put(keys.act(1), stale_action)
+            put(keys.obs(0), foreign)
+            done = threading.Event()
+            session.get(keys.advice(), zenoh.handlers.Callback(lambda r: None, done.set), payload=b"\xff\xfe",
+                        target=zenoh.QueryTarget.ALL, timeout=5.0)
+            assert done.wait(10)
+            sub.undeclare()
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    rej = summary["rejected_messages"]
+    # each garbage exp and step reaches all 3 agents (the injector is remote to every one), the query all 3 queryables
+    assert rej == {"exp": 6, "step": 3, "act": 1, "obs": 1, "query": 3}, rej
+    outcomes, messages = engine("metl-es", episodes, seed)
+    ep = np.load(tmp_path / "episodes.npz")
+    assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
+    logs = (tmp_path / "logs" / "agent_1.log").read_text()
+    assert logs.count("rejected a 'exp' message") == 1  # logged once per kind
+
+
+def _wait_for(path: Path, text: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        time.sleep(0.1)
+    pytest.fail(f"{text!r} never appeared in {path}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.slow
+def test_a_child_that_dies_fails_the_run_naming_it(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launch", "run", "--method", "metl-es", "--episodes", "100000", "--seed", "1",
+         "--out", str(tmp_path), "--no-progress"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(tmp_path / "logs" / "env_server.log", "agents ready", 120)
+        procs = {p["name"]: p["pid"] for p in json.loads((tmp_path / "processes.json").read_text())}
+        time.sleep(0.5)
+        os.kill(procs["agent_1"], signal.SIGKILL)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert "agent_1" in err and "SIGKILL" in err, err
+    assert elapsed < 15
+    assert not any(_alive(pid) for pid in procs.values())
+    assert not (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_child(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launch", "run", "--method", "idqn", "--episodes", "100000", "--out", str(tmp_path),
+         "--no-progress"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(tmp_path / "logs" / "env_server.log", "agents ready", 120)
+        procs = [p["pid"] for p in json.loads((tmp_path / "processes.json").read_text())]
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert not any(_alive(pid) for pid in procs)
+
+
+@pytest.mark.slow
+def test_nodes_started_by_hand(tmp_path):
+    """The env server as the router (--listen), the agents as its clients (--connect): the run a host list would start."""
+    port, run_id = free_port(), "by-hand"
+    common = ["--scenario", "3a5m", "--episodes", "6", "--seed", "2", "--run-id", run_id]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    agents = [subprocess.Popen([sys.executable, "-m", "agent_node", "--agent", str(i), "--method", "etl", *common,
+                                "--connect", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path)],
+                               cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True) for i in range(3)]
+    time.sleep(1.0)  # agents first: they retry until the env server listens
+    server = subprocess.Popen([sys.executable, "-m", "env_server", *common, "--listen", f"tcp/127.0.0.1:{port}",
+                               "--out", str(tmp_path)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        assert server.wait(180) == 0, server.stderr.read()
+        for a in agents:
+            assert a.wait(60) == 0, a.stderr.read()
+    finally:
+        for p in [server, *agents]:
+            if p.poll() is None:
+                p.kill()
+    res = json.loads((tmp_path / "env_results.json").read_text())
+    assert res["ok"] and res["episodes_done"] == 6 and res["method"] == "etl" and len(res["agents"]) == 3
+    outcomes, messages = engine("etl", 6, 2)
+    ep = np.load(tmp_path / "episodes.npz")
+    assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
+
+
+# ------------------------------------------------------------------ configuration errors
+def _run_cli(tmp_path, capsys, *argv):
+    from launch.cmd_run import standalone
+
+    code = standalone(["--out", str(tmp_path), "--no-progress", *argv])
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (("--method", "qmix"), "unknown method"),
+    (("--scenario", "4a4m"), "unknown scenario"),
+    (("--listen", "bogus"), "bad endpoint"),
+    (("--listen", "tcp/127.0.0.1:70000"), "outside 1..65535"),
+    (("--method", "kt-hybrid", "--episodes", "10", "--switch-episode", "20"), "beyond"),
+    (("--method", "idqn", "--switch-episode", "5"), "switch"),
+    (("--episodes", "0"), "episodes"),
+    (("--run-id", "a/b"), "run id"),
+])
+def test_config_errors_fail_before_any_child_starts(tmp_path, capsys, argv, needle):
+    code, err = _run_cli(tmp_path, capsys, *argv)
+    assert code == 2
+    assert needle in err
+    assert not (tmp_path / "processes.json").exists() and not (tmp_path / "logs").exists()
+
+
+def test_port_in_use_fails_before_any_child_starts(tmp_path, capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        code, err = _run_cli(tmp_path, capsys, "--method", "idqn", "--listen", f"tcp/127.0.0.1:{s.getsockname()[1]}")
+    assert code == 2
+    assert "address already in use" in err
+    assert not (tmp_path / "processes.json").exists()
+
+
+def test_previous_run_needs_force(tmp_path, capsys):
+    (tmp_path / "summary.json").write_text("{}")
+    code, err = _run_cli(tmp_path, capsys, "--method", "idqn")
+    assert code == 2 and "--force" in err
