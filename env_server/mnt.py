@@ -102,18 +102,21 @@ class MNTParallelEnv(ParallelEnv):
         if seed is not None:
             if not _is_action(seed) or not -(2**63) <= seed < 2**63:
                 raise ValueError(f"seed must be a 64-bit integer, got {seed!r}")
-            self.episode_seed, self.episode = int(seed), -1
+            new_seed, last = int(seed), -1
         elif self.episode_seed is None:
-            self.episode_seed, self.episode = int(np.random.SeedSequence().entropy % 2**63), -1
-        self.episode = int(episode) if episode is not None else self.episode + 1
+            new_seed, last = int(np.random.SeedSequence().entropy % 2**63), -1
+        else:
+            new_seed, last = self.episode_seed, self.episode
+        new_episode = int(episode) if episode is not None else last + 1
         layout = options.get("layout")
-        if layout is not None:
+        if layout is not None:  # checked in full before anything changes
             if not isinstance(layout, Mapping) or set(layout) != {"agents", "target", "mines"}:
                 got = sorted(layout) if isinstance(layout, Mapping) else type(layout).__name__
                 raise ValueError(f"options['layout'] must have exactly the keys agents, target, mines; got {got}")
             self._batch.reset_layout(layout["agents"], layout["target"], layout["mines"])
         else:
-            self._batch.reset(self.episode_seed, self.episode)
+            self._batch.reset(new_seed, new_episode)
+        self.episode_seed, self.episode = new_seed, new_episode
         self.agents = self.possible_agents[:]
         self._live = [True] * self.config.n_agents
         obs = self._batch.observe()[0]

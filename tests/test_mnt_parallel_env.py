@@ -307,3 +307,16 @@ def test_kth_show_and_bench(tmp_path, capsys):
     figures = json.loads(report.read_text())
     assert figures["vector_agent_steps_per_s"] > 0 and figures["parallel_env_steps_per_s"] > 0
     assert figures["config"]["scenario"] == "3a5m" and figures["config"]["fields"] == 50
+
+
+def test_a_refused_reset_changes_nothing():
+    env = parallel_env("3a5m")
+    env.reset(seed=5)
+    env.reset()
+    before = (env.episode_seed, env.episode, env.batch.pos.tolist(), list(env.agents))
+    with pytest.raises(ValueError, match="outside"):
+        env.reset(seed=9, options={"layout": {"agents": [[0, 0], [1, 1], [99, 9]], "target": [5, 5],
+                                              "mines": [[2, 2], [3, 3], [4, 4], [6, 6], [7, 7]]}})
+    assert (env.episode_seed, env.episode, env.batch.pos.tolist(), list(env.agents)) == before
+    env.reset()
+    assert (env.episode_seed, env.episode) == (5, 2)
