@@ -38,9 +38,9 @@ import numpy as np
 from agent_node.accounting import TRANSFER_KINDS
 from env_server.mnt_core import Outcome, scenario_config
 from protocol import messages as m
-from protocol.counters import Traffic, node_logger, peak_rss_kib
+from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.session import CONGESTION, Inbox, SessionError, node_session
+from protocol.session import CONGESTION, Inbox, SessionError, callback, node_session
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
 _TERMINAL = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
@@ -151,6 +151,7 @@ class AgentNode:
         self.experiences: dict[tuple[int, int], dict[int, list[m.Experience]]] = defaultdict(lambda: defaultdict(list))
         self._qid = 0
         self._env_gone_at: float | None = None
+        self._cpu0 = 0.0
         self._waiting_since = time.monotonic()
         self.t_start = time.perf_counter()
         self._session = None
@@ -199,12 +200,11 @@ class AgentNode:
             self._step_key = session.declare_keyexpr(self.keys.step(self.i))
             self._exp_key = session.declare_keyexpr(self.keys.exp(self.i))
 
-            remote = zenoh.Locality.REMOTE
             ib, keys = self.inbox, self.keys
             subs = [
                 ib.subscribe(session, keys.obs(self.i), "obs"),
-                session.declare_subscriber(keys.exp(), self._enqueue("exp"), allowed_origin=remote),
-                session.declare_subscriber(keys.step(), self._enqueue("step"), allowed_origin=remote),
+                ib.subscribe(session, keys.exp(), "exp", remote_only=True),
+                ib.subscribe(session, keys.step(), "step", remote_only=True),
                 ib.subscribe(session, keys.stop, "stop"),
                 ib.liveliness(session, keys.alive(ENV_NODE), "alive"),
                 ib.queryable(session, self._advice_key, "query"),
@@ -217,14 +217,6 @@ class AgentNode:
                     s.undeclare()
                 token.undeclare()
         return code
-
-    def _enqueue(self, tag: str):
-        put = self.inbox.put
-
-        def on_sample(sample) -> None:
-            put((tag, str(sample.key_expr), sample.payload.to_bytes(), None))
-
-        return on_sample
 
     # ============================================================= main loop
     def _loop(self) -> int:
@@ -357,6 +349,8 @@ class AgentNode:
         if (obs.episode, obs.step) != expected:
             self.traffic.reject("obs", f"observation for episode {obs.episode} step {obs.step}, expected {expected}")
             return
+        if not self.started:
+            self._cpu0 = cpu_s()
         self.started = True
         self._progress()
         if own is not None:
@@ -371,6 +365,8 @@ class AgentNode:
         self._begin_step(obs)
 
     def _inputs_complete(self, own: _Own, obs: m.Observation) -> bool:
+        if not own.phase.share:
+            return True  # no agent broadcasts in this phase: nothing is announced, nothing to wait for
         k = (own.episode, own.step)
         ann = self.announced.get(k, {})
         if len(ann) < self.n - 1:
@@ -456,7 +452,7 @@ class AgentNode:
                               int(self.learner.successes[0]), float(d.significance[0]))
         self.get = _Get(qid, sent_at=time.perf_counter())
         self._progress()
-        self._session.get(self.keys.advice(), zenoh.handlers.Callback(on_reply, on_done), payload=m.encode(query),
+        self._session.get(self.keys.advice(), callback(on_reply, on_done), payload=m.encode(query),
                           target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                           timeout=self.cfg.query_timeout, congestion_control=CONGESTION,
                           allowed_destination=zenoh.Locality.REMOTE)
@@ -504,7 +500,8 @@ class AgentNode:
         if phase.share:
             own.q_exec = own.decision.q[np.arange(1), executed].astype(np.float64)
             own.shared = int(self._call("share", own.q_exec, own.active)[0])
-        self._put(self._step_key, m.StepAnnounce(own.episode, own.step, self.i, own.shared, bool(own.active[0])))
+        if phase.share:  # the count is 0 by the method in a phase that does not share: not announced
+            self._put(self._step_key, m.StepAnnounce(own.episode, own.step, self.i, own.shared, bool(own.active[0])))
         if own.active[0]:
             self._put(self._act_key, m.Action(own.episode, own.step, self.i, int(executed[0])))
 
@@ -559,7 +556,8 @@ class AgentNode:
     def report(self) -> m.Report:
         return m.Report(self.i, self.cfg.episodes, self.sent.sum(0), self.sent, self.received,
                         dict(self.traffic.rejected), self.advice_timeouts, self.late_replies, self.traffic.counts(),
-                        peak_rss_kib(), time.perf_counter() - self.t_start, self.agent_steps, self.learner_s)
+                        peak_rss_kib(), time.perf_counter() - self.t_start, self.agent_steps, self.learner_s,
+                        cpu_s() - self._cpu0)
 
     def _finish(self) -> None:
         self.finished = True

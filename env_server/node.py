@@ -24,7 +24,7 @@ import numpy as np
 
 from env_server.mnt_core import MNTBatch, scenario_config
 from protocol import messages as m
-from protocol.counters import Traffic, node_logger, peak_rss_kib
+from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
 from protocol.session import CONGESTION, Inbox, SessionError, node_session
 
@@ -80,6 +80,7 @@ class EnvServer:
         self.episodes_done = 0
         self.t_start = time.perf_counter()
         self.loop_s = 0.0
+        self.loop_cpu_s = 0.0
         self.startup_s = 0.0
         self._session = None
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
@@ -160,10 +161,11 @@ class EnvServer:
             try:
                 self._wait_ready()
                 self.startup_s = time.perf_counter() - self.t_start
-                t_loop = time.perf_counter()
+                t_loop, cpu0 = time.perf_counter(), cpu_s()
                 for episode in range(cfg.episodes):
                     self._play(episode)
                 self.loop_s = time.perf_counter() - t_loop
+                self.loop_cpu_s = cpu_s() - cpu0
                 self._gather_reports()
                 self._put(self.keys.stop, m.Stop(True, "finished"))
                 code = EXIT_OK
@@ -290,6 +292,7 @@ class EnvServer:
             "env_messages": self.traffic.counts(),
             "rejected_messages": dict(self.traffic.rejected),
             "peak_rss_kib": peak_rss_kib(),
+            "cpu_s": self.loop_cpu_s,
             "host": socket.gethostname(),
             "pid": os.getpid(),
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.cfg).items()},
@@ -335,6 +338,7 @@ def report_dict(r: m.Report) -> dict:
         "wall_s": r.wall_s,
         "agent_steps": r.agent_steps,
         "learner_s": r.learner_s,
+        "cpu_s": r.cpu_s,
         "episodes": r.episodes,
     }
 

@@ -114,6 +114,7 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path) -> dict
         "env_steps": s["env_steps"], "env_steps_per_s": s["env_steps_per_s"], "step_ms": step_ms,
         "learner_ms_per_step": learner_ms, "other_ms_per_step": step_ms - learner_ms,
         "transfer_messages": s["transfer_messages"], "advice_timeouts": s["advice_timeouts"],
+        "cpu_ms_per_env_step": s["cpu_ms_per_env_step"],
         "max_agent_rss_mib": max(agent_rss), "env_server_rss_mib": s["peak_rss_mib"]["env_server"],
         "wall_s": time.perf_counter() - t0,
     }
@@ -143,7 +144,8 @@ def run(args: argparse.Namespace) -> int:
                     r["other_per_two_hop_floor"] = r["other_ms_per_step"] * 1000.0 / floor["two_hop_one_way_us"]
                     print(f"  n={n:2d} {meth:11s} {r['env_steps_per_s']:7.1f} env-steps/s  step {r['step_ms']:6.2f} ms"
                           f" = learners {r['learner_ms_per_step']:5.2f} + other {r['other_ms_per_step']:6.2f} ms"
-                          f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); timeouts {r['advice_timeouts']};"
+                          f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); CPU {r['cpu_ms_per_env_step']['total']:.2f} ms/step;"
+                          f" timeouts {r['advice_timeouts']};"
                           f" agent RSS {r['max_agent_rss_mib']:.0f} MiB", flush=True)
                 else:
                     print(f"  n={n:2d} {meth:11s} FAILED: {r['error'].strip().splitlines()[-1:]}", flush=True)

@@ -42,7 +42,7 @@ from agent_node.accounting import TRANSFER_KINDS, receivers
 from agent_node.methods import METHOD_NAMES, make_method
 from env_server.mnt_core import SCENARIOS, Outcome, scenario_config
 from protocol import messages as m
-from protocol.counters import peak_rss_kib
+from protocol.counters import cpu_s, peak_rss_kib
 from protocol.keys import Keys, agent_name, check_run_id
 from protocol.session import Inbox, SessionError, check_endpoint, default_listen, open_session
 
@@ -157,6 +157,8 @@ class Launcher:
         self.out = Path(cfg.out)
         self.children: list[Child] = []
         self.progress: list[m.Progress] = []
+        self._progress_cpu: list[float] = []
+        self._router_cpu: float | None = None
         self.t0 = time.perf_counter()
 
     def _commands(self) -> list[Child]:
@@ -250,9 +252,13 @@ class Launcher:
                     try:
                         msg = m.decode(item[2], ctx, m.Progress)
                         self.progress.append(msg)
+                        self._progress_cpu.append(cpu_s())
                         bar.update(msg)
                     except m.MessageError:
                         pass
+                    if len(self.progress) >= 2 and self.progress[-1].env_steps > self.progress[0].env_steps:
+                        self._router_cpu = 1000.0 * (self._progress_cpu[-1] - self._progress_cpu[0]) / (
+                            self.progress[-1].env_steps - self.progress[0].env_steps)
                     item = inbox.get(0) if not inbox.q.empty() else None
                 dead = [c for c in self.children if c.code is not None and (c.code != 0 or c is env_child)]
                 if not dead:
@@ -364,6 +370,8 @@ class Launcher:
             "startup_s": res["startup_s"],
             "wall_s": wall,
             "learner_s": {name: a["learner_s"] for name, a in agents.items()},
+            "loop_cpu_s": {"env_server": res["cpu_s"]} | {name: a["cpu_s"] for name, a in agents.items()},
+            "cpu_ms_per_env_step": self._cpu_per_step(res, agents),
             "peak_rss_mib": {"launcher": peak_rss_kib() / 1024, "env_server": res["peak_rss_kib"] / 1024}
             | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
@@ -373,6 +381,17 @@ class Launcher:
         _write_json(out / "summary.json", summary)
         self._write_metrics(outcomes, messages, ep["agent_steps"])
         return summary
+
+    def _cpu_per_step(self, res: dict, agents: dict) -> dict:
+        """CPU milliseconds per env step during the episodes: every node's, and the router's (this process,
+        measured between the first and the last progress message)."""
+        steps = max(res["env_steps"], 1)
+        out = {"env_server": 1000.0 * res["cpu_s"] / steps}
+        out |= {name: 1000.0 * a["cpu_s"] / steps for name, a in agents.items()}
+        if self._router_cpu is not None:
+            out["router"] = self._router_cpu
+        out["total"] = sum(out.values())
+        return out
 
     def _write_metrics(self, outcomes: np.ndarray, messages: np.ndarray, agent_steps: np.ndarray) -> None:
         """``metrics.parquet`` with the columns of ``kth sweep`` (one seed)."""

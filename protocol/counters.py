@@ -35,6 +35,12 @@ def peak_rss_kib() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
+def cpu_s() -> float:
+    """User + system CPU seconds of this process so far."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def node_logger(name: str) -> logging.Logger:
     """A logger writing ``time name level message`` lines to stderr (the launcher keeps them in the run dir)."""
     log = logging.getLogger(f"kth.{name}")

@@ -141,11 +141,15 @@ def _f32bytes(a: np.ndarray) -> bytes:
 
 
 def _bools(a) -> list[bool]:
-    return [bool(x) for x in np.asarray(a).reshape(-1)]
+    return np.asarray(a, dtype=bool).reshape(-1).tolist()
 
 
 def _ints(a) -> list[int]:
-    return [int(x) for x in np.asarray(a).reshape(-1)]
+    return np.asarray(a, dtype=np.int64).reshape(-1).tolist()
+
+
+def _pairs(a) -> list[list[int]]:
+    return np.asarray(a, dtype=np.int64).reshape(-1, 2).tolist()
 
 
 # ----------------------------------------------------------------------------- messages
@@ -251,10 +255,10 @@ class EnvState(Message):
 
     def wire(self):
         return {"episode": int(self.episode), "step": int(self.step),
-                "positions": [_ints(p) for p in np.asarray(self.positions).reshape(-1, 2)],
+                "positions": _pairs(self.positions),
                 "bearings": _ints(self.bearings), "status": _ints(self.status),
                 "rewards": _f32bytes(self.rewards), "target": _ints(self.target),
-                "mines": [_ints(p) for p in np.asarray(self.mines).reshape(-1, 2)], "final": bool(self.final)}
+                "mines": _pairs(self.mines), "final": bool(self.final)}
 
     @classmethod
     def parse(cls, d, ctx):
@@ -446,6 +450,7 @@ class Report(Message):
     wall_s: float
     agent_steps: int
     learner_s: float  # time spent inside the learner's calls (its own compute)
+    cpu_s: float  # user + system CPU time of the process from its first observation to the report
 
     def wire(self):
         return {"agent": int(self.agent), "episodes": int(self.episodes), "sent": _ints(self.sent),
@@ -454,7 +459,8 @@ class Report(Message):
                 "advice_timeouts": int(self.advice_timeouts), "late_replies": int(self.late_replies),
                 "env_messages": {str(k): int(v) for k, v in self.env_messages.items()},
                 "peak_rss_kib": int(self.peak_rss_kib), "wall_s": float(self.wall_s),
-                "agent_steps": int(self.agent_steps), "learner_s": float(self.learner_s)}
+                "agent_steps": int(self.agent_steps), "learner_s": float(self.learner_s),
+                "cpu_s": float(self.cpu_s)}
 
     @classmethod
     def parse(cls, d, ctx):
@@ -470,7 +476,8 @@ class Report(Message):
                    _intvec(d["received"], "received", k, 0, _MAX_INT), _counter_map(d["rejected"], "rejected"),
                    _int(d["advice_timeouts"], "advice_timeouts"), _int(d["late_replies"], "late_replies"),
                    _counter_map(d["env_messages"], "env_messages"), _int(d["peak_rss_kib"], "peak_rss_kib"),
-                   _f64(d["wall_s"], "wall_s"), _int(d["agent_steps"], "agent_steps"), _f64(d["learner_s"], "learner_s"))
+                   _f64(d["wall_s"], "wall_s"), _int(d["agent_steps"], "agent_steps"), _f64(d["learner_s"], "learner_s"),
+                   _f64(d["cpu_s"], "cpu_s"))
 
 
 @dataclass(eq=False)

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import json
+import os
 import queue
 import re
 import socket
@@ -120,6 +121,15 @@ def node_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
             time.sleep(0.25)
 
 
+#: Run Python callbacks on Zenoh's receiving thread (False) or hand them to a Python thread (True, Zenoh's default).
+CALLBACK_INDIRECT = os.environ.get("KTH_ZENOH_INDIRECT", "1") != "0"
+
+
+def callback(fn, drop=None) -> zenoh.handlers.Callback:
+    """A Zenoh callback handler for ``fn`` (and ``drop``, called when the subscriber, queryable or get ends)."""
+    return zenoh.handlers.Callback(fn, drop, indirect=CALLBACK_INDIRECT)
+
+
 class Inbox:
     """One FIFO of everything a node's callbacks receive, drained by its main thread.
 
@@ -130,14 +140,18 @@ class Inbox:
     def __init__(self) -> None:
         self.q: queue.SimpleQueue = queue.SimpleQueue()
 
-    def subscribe(self, session: zenoh.Session, key: str, tag: str):
-        """Subscribe ``key``; every sample becomes ``(tag, key, payload bytes, None)``."""
+    def subscribe(self, session: zenoh.Session, key: str, tag: str, remote_only: bool = False):
+        """Subscribe ``key``; every sample becomes ``(tag, key, payload bytes, None)``.
+
+        ``remote_only``: ignore this session's own publications on ``key``.
+        """
         put = self.q.put
 
         def on_sample(sample: zenoh.Sample) -> None:
             put((tag, str(sample.key_expr), sample.payload.to_bytes(), None))
 
-        return session.declare_subscriber(key, on_sample)
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        return session.declare_subscriber(key, callback(on_sample), allowed_origin=origin)
 
     def queryable(self, session: zenoh.Session, key: str, tag: str):
         """Declare a queryable on ``key``; every query becomes ``(tag, key, payload bytes, query)``.
@@ -151,7 +165,7 @@ class Inbox:
             payload = query.payload
             put((tag, str(query.key_expr), payload.to_bytes() if payload is not None else b"", query))
 
-        return session.declare_queryable(key, on_query)
+        return session.declare_queryable(key, callback(on_query))
 
     def liveliness(self, session: zenoh.Session, key: str, tag: str):
         """Follow liveliness tokens on ``key`` (history included): ``(tag, key, b"+" or b"-", None)``."""

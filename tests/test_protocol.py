@@ -40,7 +40,7 @@ def samples() -> list[m.Message]:
         m.Ready(2, "3a5m", "idqn", None, 100, 0, 1, "h"),
         m.Progress(9, 30, np.array([1, 2, 4]), 300, 1.5),
         m.Report(1, 2, np.array([3, 2, 1]), np.array([[1, 1, 0], [2, 1, 1]]), np.array([4, 0, 5]),
-                 {"exp": 2}, 0, 1, {"obs_rx": 10, "act_tx": 9}, 250_000, 3.25, 40, 1.5),
+                 {"exp": 2}, 0, 1, {"obs_rx": 10, "act_tx": 9}, 250_000, 3.25, 40, 1.5, 2.75),
         m.Stop(False, "agent_1 left the run"),
     ]
 
