@@ -690,3 +690,22 @@ def test_layout_draw_falls_back_to_64_bit_keys_on_ties(monkeypatch):
     monkeypatch.setattr(core, "random_bits", tied_bits)
     cells = core._layout_cells(np.arange(3), 0, 16, 9)
     assert cells.tolist() == [list(range(255, 246, -1))] * 3
+
+
+def test_big_batches_observe_like_single_fields():
+    # 15a3m at R = 250 observes in chunks of fields; every field must read as if alone.
+    cfg = scenario_config("15a3m")
+    big = MNTBatch(cfg, 250)
+    assert big._chunk < 250  # the chunked path
+    seeds = np.arange(250) * 3 + 1
+    big.reset(seeds, 2)
+    actions = np.random.default_rng(5).integers(0, 5, size=(250, 15))
+    big.step(actions)
+    obs, mask, status = big.observe(), big.action_mask(), big.status
+    for f in (0, 101, 249):
+        alone = MNTBatch(cfg, 1)
+        alone.reset([seeds[f]], 2)
+        alone.step(actions[f : f + 1])
+        np.testing.assert_array_equal(alone.observe()[0], obs[f])
+        np.testing.assert_array_equal(alone.action_mask()[0], mask[f])
+        assert alone.status[0].tolist() == status[f].tolist()
