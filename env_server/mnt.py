@@ -19,6 +19,14 @@ Seeds and episodes. The layout of an episode is the one
   Gymnasium does; read it back from ``env.episode_seed``.
 
 Other option keys are ignored (PettingZoo's API test passes one).
+
+Per step: observations are float32 views into one array made for that step;
+``infos[agent]`` holds ``action_mask`` (int8, 5) and ``outcome`` (``active``,
+``target``, ``mine``, ``collision``, ``timeout``). Target, mine and collision
+are terminations, a time-out a truncation; an agent that ended leaves
+``env.agents`` after the step that reports it. Actions must be Python or numpy
+integers in 0..4, one for every agent in ``env.agents`` and no other; an
+infeasible action (masked out) is legal and turns the agent in place.
 """
 
 from __future__ import annotations
@@ -30,7 +38,7 @@ import numpy as np
 from gymnasium import logger, spaces
 from pettingzoo import ParallelEnv
 
-from env_server.mnt_core import N_ACTIONS, OUTCOME_NAMES, MNTBatch, MNTConfig, Outcome, scenario_config
+from env_server.mnt_core import N_ACTIONS, OUTCOME_NAMES, MNTBatch, MNTConfig, scenario_config
 
 __all__ = ["MNTParallelEnv", "parallel_env"]
 
