@@ -11,7 +11,9 @@ Two figures, both wall-clock over whole episodes, the policy included:
 
 The random policy is uniform over each agent's feasible actions, drawn with
 numpy. Targets (issue 2): >= 1,000,000 agent-steps/s and >= 10,000 env-steps/s
-on the 2-core development machine.
+on the 2-core development machine. Figures per CPU-second of this process are
+reported too: on a machine shared with other jobs they vary far less than the
+wall-clock ones.
 """
 
 from __future__ import annotations
@@ -248,12 +250,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"MNT {config.name}, random policy over feasible actions, {args.seconds:g} s each (wall clock)")
     print(
         f"  vectorised core, R={args.fields}: {vector['agent_steps_per_s']:,.0f} agent-steps/s "
-        f"(target {TARGETS['vector_agent_steps_per_s']:,}); {vector['episodes']} episodes"
+        f"(target {TARGETS['vector_agent_steps_per_s']:,}); {vector['episodes']} episodes; "
+        f"{vector['agent_steps_per_cpu_s'] or 0:,.0f} per CPU-second"
     )
     print("    us per call: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items()))
     print(
         f"  PettingZoo ParallelEnv: {parallel['env_steps_per_s']:,.0f} env-steps/s "
-        f"(target {TARGETS['parallel_env_steps_per_s']:,}); {parallel['agent_steps_per_s']:,.0f} agent-steps/s"
+        f"(target {TARGETS['parallel_env_steps_per_s']:,}); {parallel['agent_steps_per_s']:,.0f} agent-steps/s; "
+        f"{parallel['env_steps_per_cpu_s'] or 0:,.0f} env-steps per CPU-second"
     )
     if load is not None and os.cpu_count() and load > 0.5:
         print(f"  note: 1-minute load average was {load:.2f} at start; figures on a busy machine are lower")
