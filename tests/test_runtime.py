@@ -30,14 +30,20 @@ from launch.engine import SweepEngine
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def kth_run(out: Path, method: str, episodes: int, seed: int, *extra: str, timeout: float = 300):
-    cmd = [sys.executable, "-m", "launch", "run", "--scenario", "3a5m", "--method", method, "--episodes",
+def kth_run(out: Path, method: str, episodes: int, seed: int, *extra: str, cli: bool = True, timeout: float = 300):
+    """``kth run`` (``python -m launch run``); ``cli=False``: ``python -m launch.cmd_run``, the same command
+    without importing every other subcommand (seconds faster on a busy machine)."""
+    entry = ["launch", "run"] if cli else ["launch.cmd_run"]
+    cmd = [sys.executable, "-m", *entry, "--scenario", "3a5m", "--method", method, "--episodes",
            str(episodes), "--seed", str(seed), "--out", str(out), "--no-progress", *extra]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
 def engine(method: str, episodes: int, seed: int, switch: int | None = None):
     """Per-episode outcomes (E, n) and transfer messages (E, 3) of the in-process engine, one seed."""
+    import torch
+
+    torch.set_num_threads(1)  # as the agent nodes; also far faster for one seed on a busy machine
     eng = SweepEngine(scenario_config("3a5m"), make_method(method, episodes, switch), episodes, seeds=[seed])
     outcomes, messages = [], []
     for e in range(episodes):
@@ -62,7 +68,7 @@ CASES = [("idqn", 20, None), ("metl-es", 20, None), ("etl", 20, None), ("kt-hybr
 def test_run_matches_engine(tmp_path, method, episodes, switch):
     seed = 11
     extra = ("--switch-episode", str(switch)) if switch is not None else ()
-    proc = kth_run(tmp_path, method, episodes, seed, *extra)
+    proc = kth_run(tmp_path, method, episodes, seed, *extra, cli=method == "idqn")
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     ep = np.load(tmp_path / "episodes.npz")
