@@ -152,6 +152,8 @@ class AgentNode:
         self._qid = 0
         self._env_gone_at: float | None = None
         self._cpu0 = 0.0
+        self.get_rtt: list[float] = []  # advice get: sent -> every queryable done (s)
+        self.answer_wait: list[float] = []  # a query's arrival -> its answer (s), deferral included
         self._waiting_since = time.monotonic()
         self.t_start = time.perf_counter()
         self._session = None
@@ -289,6 +291,7 @@ class AgentNode:
         elif tag == "get_done":
             if self.get is not None and self.get.qid == extra:
                 self.get.done = True
+                self.get_rtt.append(time.perf_counter() - self.get.sent_at)
         elif tag == "obs":
             msg = self._decode(m.Observation, key, payload)
             if msg is not None:
@@ -506,7 +509,8 @@ class AgentNode:
             self._put(self._act_key, m.Action(own.episode, own.step, self.i, int(executed[0])))
 
     # =============================================================== advice
-    def _on_query(self, key: str, payload: bytes, query) -> None:
+    def _on_query(self, key: str, payload: bytes, extra) -> None:
+        query, arrived = extra
         try:
             msg = m.decode(payload, self.ctx, m.AdviceQuery)
         except m.MessageError as exc:
@@ -518,22 +522,24 @@ class AgentNode:
             return
         self.traffic.rx["query"] += 1
         self.received[_KIND["advice_query"]] += 1
-        self.queries.append((msg, query))
+        self.queries.append((msg, query, arrived))
 
     def _answer_queries(self) -> None:
         """Answer every deferred query of the step the learner is ready for; drop stale ones."""
         if not self.queries:
             return
         keep = []
-        for msg, query in self.queries:
+        for item in self.queries:
+            msg, query, arrived = item
             k = (msg.episode, msg.step)
             if k > self.cursor:
-                keep.append((msg, query))
+                keep.append(item)
                 continue
             if k < self.cursor:
                 self.traffic.reject("query", f"query of agent_{msg.advisee} for {k}, a step this node has ended")
             else:
                 self._answer(msg, query)
+                self.answer_wait.append(time.perf_counter() - arrived)
             query.drop()
         self.queries = keep
 
@@ -557,7 +563,16 @@ class AgentNode:
         return m.Report(self.i, self.cfg.episodes, self.sent.sum(0), self.sent, self.received,
                         dict(self.traffic.rejected), self.advice_timeouts, self.late_replies, self.traffic.counts(),
                         peak_rss_kib(), time.perf_counter() - self.t_start, self.agent_steps, self.learner_s,
-                        cpu_s() - self._cpu0)
+                        cpu_s() - self._cpu0, self._timings())
+
+    def _timings(self) -> dict[str, float]:
+        out = {}
+        for name, values in (("get_rtt_ms", self.get_rtt), ("answer_ms", self.answer_wait)):
+            if values:
+                v = np.asarray(values) * 1000.0
+                out |= {f"{name}_p50": float(np.percentile(v, 50)), f"{name}_p90": float(np.percentile(v, 90)),
+                        f"{name}_max": float(v.max())}
+        return out
 
     def _finish(self) -> None:
         self.finished = True

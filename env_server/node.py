@@ -339,6 +339,7 @@ def report_dict(r: m.Report) -> dict:
         "agent_steps": r.agent_steps,
         "learner_s": r.learner_s,
         "cpu_s": r.cpu_s,
+        "timings": dict(r.timings),
         "episodes": r.episodes,
     }
 

@@ -70,6 +70,7 @@ class RunConfig:
     step_timeout: float = 120.0
     block: int = 100
     progress: bool = True
+    progress_timeout: float = 600.0  # seconds without a finished episode before the run is declared stalled
     #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
     extra_args: dict[str, list[str]] = field(default_factory=dict)
 
@@ -97,7 +98,7 @@ class RunConfig:
             raise ConfigError(str(exc)) from None
         if self.block < 1:
             raise ConfigError(f"--block must be >= 1, got {self.block}")
-        for name in ("query_timeout", "step_timeout"):
+        for name in ("query_timeout", "step_timeout", "progress_timeout"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0")
         out = Path(self.out)
@@ -245,9 +246,15 @@ class Launcher:
         cfg = self.cfg
         bar = _Progress(cfg.episodes, cfg.progress)
         env_child = self.children[0]
+        last_progress = time.monotonic()
         try:
             while True:
                 item = inbox.get(0.1)
+                if item is not None:
+                    last_progress = time.monotonic()
+                elif time.monotonic() - last_progress > cfg.progress_timeout:
+                    return (f"no episode finished within {cfg.progress_timeout:g} s; the env server "
+                            f"(pid {env_child.proc.pid}) seems stalled; log {env_child.log_path}:\n{_tail(env_child.log_path)}")
                 while item is not None:
                     try:
                         msg = m.decode(item[2], ctx, m.Progress)
@@ -372,6 +379,7 @@ class Launcher:
             "learner_s": {name: a["learner_s"] for name, a in agents.items()},
             "loop_cpu_s": {"env_server": res["cpu_s"]} | {name: a["cpu_s"] for name, a in agents.items()},
             "cpu_ms_per_env_step": self._cpu_per_step(res, agents),
+            "advice_timings_ms": {name: a["timings"] for name, a in agents.items() if a["timings"]},
             "peak_rss_mib": {"launcher": peak_rss_kib() / 1024, "env_server": res["peak_rss_kib"] / 1024}
             | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
@@ -480,6 +488,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--query-timeout", type=float, default=10.0, help="seconds an advisee waits for advice")
     p.add_argument("--step-timeout", type=float, default=120.0,
                    help="seconds a node waits for an observation or the other agents' step announcements")
+    p.add_argument("--progress-timeout", type=float, default=600.0,
+                   help="fail when no episode finishes for this many seconds")
     p.add_argument("--block", type=int, default=100, help="episodes per metrics block")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=main)
@@ -487,7 +497,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cfg = RunConfig(args.scenario, args.method, args.episodes, args.seed, args.out, args.switch_episode, args.run_id,
-                    args.listen, args.force, args.query_timeout, args.step_timeout, args.block, not args.no_progress)
+                    args.listen, args.force, args.query_timeout, args.step_timeout, args.block, not args.no_progress,
+                    args.progress_timeout)
     try:
         cfg.validate()
     except ConfigError as exc:

@@ -136,6 +136,12 @@ def _counter_map(v: Any, name: str) -> dict[str, int]:
     return {_str(k, name + " key"): _int(x, f"{name}[{k}]") for k, x in v.items()}
 
 
+def _float_map(v: Any, name: str) -> dict[str, float]:
+    if type(v) is not dict or len(v) > 64:
+        raise MessageError(f"{name} must be a map of at most 64 string -> float entries")
+    return {_str(k, name + " key"): _f64(x, f"{name}[{k}]") for k, x in v.items()}
+
+
 def _f32bytes(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a, dtype="<f4").tobytes()
 
@@ -451,6 +457,7 @@ class Report(Message):
     agent_steps: int
     learner_s: float  # time spent inside the learner's calls (its own compute)
     cpu_s: float  # user + system CPU time of the process from its first observation to the report
+    timings: dict[str, float]  # latency percentiles in ms (advice get round trip, query arrival to answer)
 
     def wire(self):
         return {"agent": int(self.agent), "episodes": int(self.episodes), "sent": _ints(self.sent),
@@ -460,7 +467,7 @@ class Report(Message):
                 "env_messages": {str(k): int(v) for k, v in self.env_messages.items()},
                 "peak_rss_kib": int(self.peak_rss_kib), "wall_s": float(self.wall_s),
                 "agent_steps": int(self.agent_steps), "learner_s": float(self.learner_s),
-                "cpu_s": float(self.cpu_s)}
+                "cpu_s": float(self.cpu_s), "timings": {str(k): float(v) for k, v in self.timings.items()}}
 
     @classmethod
     def parse(cls, d, ctx):
@@ -477,7 +484,7 @@ class Report(Message):
                    _int(d["advice_timeouts"], "advice_timeouts"), _int(d["late_replies"], "late_replies"),
                    _counter_map(d["env_messages"], "env_messages"), _int(d["peak_rss_kib"], "peak_rss_kib"),
                    _f64(d["wall_s"], "wall_s"), _int(d["agent_steps"], "agent_steps"), _f64(d["learner_s"], "learner_s"),
-                   _f64(d["cpu_s"], "cpu_s"))
+                   _f64(d["cpu_s"], "cpu_s"), _float_map(d["timings"], "timings"))
 
 
 @dataclass(eq=False)

@@ -154,7 +154,7 @@ class Inbox:
         return session.declare_subscriber(key, callback(on_sample), allowed_origin=origin)
 
     def queryable(self, session: zenoh.Session, key: str, tag: str):
-        """Declare a queryable on ``key``; every query becomes ``(tag, key, payload bytes, query)``.
+        """Declare a queryable on ``key``; every query becomes ``(tag, key, payload bytes, (query, arrival time))``.
 
         The main thread must reply to (or not) and then ``drop()`` every query, or the asker
         waits for its timeout.
@@ -163,7 +163,8 @@ class Inbox:
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload
-            put((tag, str(query.key_expr), payload.to_bytes() if payload is not None else b"", query))
+            put((tag, str(query.key_expr), payload.to_bytes() if payload is not None else b"",
+                 (query, time.perf_counter())))
 
         return session.declare_queryable(key, callback(on_query))
 

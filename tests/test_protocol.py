@@ -40,7 +40,8 @@ def samples() -> list[m.Message]:
         m.Ready(2, "3a5m", "idqn", None, 100, 0, 1, "h"),
         m.Progress(9, 30, np.array([1, 2, 4]), 300, 1.5),
         m.Report(1, 2, np.array([3, 2, 1]), np.array([[1, 1, 0], [2, 1, 1]]), np.array([4, 0, 5]),
-                 {"exp": 2}, 0, 1, {"obs_rx": 10, "act_tx": 9}, 250_000, 3.25, 40, 1.5, 2.75),
+                 {"exp": 2}, 0, 1, {"obs_rx": 10, "act_tx": 9}, 250_000, 3.25, 40, 1.5, 2.75,
+                 {"get_rtt_ms_p50": 0.4}),
         m.Stop(False, "agent_1 left the run"),
     ]
 
@@ -182,6 +183,8 @@ def test_report_counters_are_checked():
         m.decode(mutated(rep, rejected={"exp": -1}), CTX)
     with pytest.raises(m.MessageError):
         m.decode(mutated(rep, rejected={3: 1}), CTX)
+    with pytest.raises(m.MessageError):
+        m.decode(mutated(rep, timings={"x": float("nan")}), CTX)
 
 
 def test_error_messages_name_the_problem():
