@@ -7,9 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-import pyarrow.parquet as pq
-
-from launch import metrics, plots
 
 #: The paper's Table 1 (average success rate over training, 30 runs), for reference columns.
 PAPER_TABLE_1 = {
@@ -90,6 +87,10 @@ def main(args: argparse.Namespace) -> int:
         if len(table) != 1:
             print("kth report: error: --plots needs dirs of one scenario", file=sys.stderr)
             return 2
+        import pyarrow.parquet as pq
+
+        from launch import metrics, plots
+
         args.plots.mkdir(parents=True, exist_ok=True)
         merged = metrics.write_parquet([pq.read_table(Path(d) / "metrics.parquet") for d in args.dirs],
                                        args.plots / "metrics.parquet")

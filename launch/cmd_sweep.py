@@ -7,11 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-import torch
-
 from agent_node.methods import METHOD_NAMES
 from env_server.mnt_core import SCENARIOS
-from launch.sweep import SweepConfig, SweepDirError, load_config, prepare_dir, run_sweep
 
 
 def add_learner_options(parser: argparse.ArgumentParser) -> None:
@@ -76,6 +73,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``kth sweep``."""
+    import torch  # heavy imports here, so that `kth --help` and other commands start fast
+
+    from launch.sweep import SweepConfig, SweepDirError, load_config, prepare_dir, run_sweep
+
     try:
         if args.resume is not None:
             out = args.resume

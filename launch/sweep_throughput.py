@@ -1,0 +1,122 @@
+"""Throughput of the sweep engine and of a plain per-agent torch loop (for ``kth bench sweep``).
+
+The plain loop is what a user would write first: one torch network and SGD optimizer per
+agent, autograd, a per-agent replay list and one minibatch update per step, over the
+PettingZoo env. Both do the same work per agent-step (act, store, one update of batch 32),
+so their throughput ratio is the engine's speed-up. Peak memory of a 15a3m, 30-seed engine
+is measured in a child process.
+"""
+
+from __future__ import annotations
+
+import copy
+import multiprocessing as mp
+import random
+import resource
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agent_node.methods import make_method
+from env_server.mnt_core import scenario_config
+from launch.engine import SweepEngine
+
+
+def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3) -> dict:
+    """Agent-steps per second of the engine over ``episodes`` after ``warmup`` episodes."""
+    n_total = warmup + episodes
+    engine = SweepEngine(scenario_config(scenario), make_method(method, n_total), n_total, np.arange(seeds))
+    for e in range(warmup):
+        engine.run_episode(e)
+    steps, t0, c0 = 0, time.perf_counter(), time.process_time()
+    for e in range(warmup, n_total):
+        steps += int(engine.run_episode(e).agent_steps.sum())
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall}
+
+
+def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -> dict:
+    """The same work written per agent with torch.nn, autograd and torch.optim (no batching)."""
+    from env_server.mnt import parallel_env
+
+    cfg = scenario_config(scenario)
+    gamma, batch = 0.5, 32
+    envs, agents = [], []
+    for s in range(seeds):
+        env = parallel_env(scenario)
+        envs.append(env)
+        for _ in range(cfg.n_agents):
+            net = torch.nn.Sequential(torch.nn.Linear(cfg.obs_dim, 36), torch.nn.Sigmoid(), torch.nn.Linear(36, 36),
+                                      torch.nn.Sigmoid(), torch.nn.Linear(36, 5), torch.nn.Sigmoid())
+            target = copy.deepcopy(net)
+            agents.append({"net": net, "target": target, "opt": torch.optim.SGD(net.parameters(), lr=0.5),
+                           "buffer": deque(maxlen=10_000), "updates": 0})
+    rng = random.Random(0)
+    steps = 0
+    t0 = c0 = 0.0
+    for episode in range(warmup + episodes):
+        if episode == warmup:
+            steps, t0, c0 = 0, time.perf_counter(), time.process_time()
+        for s, env in enumerate(envs):
+            obs, infos = env.reset(seed=1000 * s + episode)
+            while env.agents:
+                actions = {}
+                for name in env.agents:
+                    ag = agents[s * cfg.n_agents + int(name.split("_")[1])]
+                    mask = infos[name]["action_mask"].astype(bool)
+                    with torch.no_grad():
+                        q = ag["net"](torch.as_tensor(obs[name])).numpy()
+                    feasible = np.flatnonzero(mask)
+                    if rng.random() < 0.2:
+                        actions[name] = int(rng.choice(feasible))
+                    else:
+                        actions[name] = int(feasible[np.argmax(q[feasible])])
+                next_obs, rewards, terms, truncs, next_infos = env.step(actions)
+                for name, a in actions.items():
+                    ag = agents[s * cfg.n_agents + int(name.split("_")[1])]
+                    nmask = next_infos[name]["action_mask"].astype(bool) if name in next_infos else np.zeros(5, bool)
+                    ag["buffer"].append((obs[name], a, rewards[name], next_obs[name], nmask, terms[name]))
+                    steps += 1
+                    if len(ag["buffer"]) >= batch:
+                        sample = [ag["buffer"][rng.randrange(len(ag["buffer"]))] for _ in range(batch)]
+                        o, act, r, o2, m2, done = zip(*sample)
+                        o, o2 = torch.as_tensor(np.stack(o)), torch.as_tensor(np.stack(o2))
+                        with torch.no_grad():
+                            qn = ag["target"](o2).masked_fill(~torch.as_tensor(np.stack(m2)), -torch.inf).amax(1)
+                            qn = torch.where(torch.isfinite(qn), qn, torch.zeros_like(qn))
+                            y = torch.as_tensor(r, dtype=torch.float32) + gamma * qn * (~torch.as_tensor(done))
+                        q_a = ag["net"](o).gather(1, torch.as_tensor(act).unsqueeze(1)).squeeze(1)
+                        loss = ((y - q_a) ** 2).mean()
+                        ag["opt"].zero_grad()
+                        loss.backward()
+                        ag["opt"].step()
+                        ag["updates"] += 1
+                        if ag["updates"] % 100 == 0:
+                            ag["target"].load_state_dict(ag["net"].state_dict())
+                obs, infos = next_obs, next_infos
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall}
+
+
+def _peak_rss_child(scenario: str, seeds: int, episodes: int, queue) -> None:
+    torch.set_num_threads(1)
+    engine = SweepEngine(scenario_config(scenario), make_method("kt-hybrid", 10, 1), 10, np.arange(seeds))
+    # Fill every replay buffer completely so that the figure is the steady-state footprint.
+    engine.learner.buffer.data.fill_(0.5)
+    for e in range(episodes):
+        engine.run_episode(e)
+    queue.put(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+
+
+def peak_rss(scenario: str, seeds: int, episodes: int = 2) -> int:
+    """Peak RSS in bytes of a child running the engine (KT-Hybrid across its switch)."""
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_peak_rss_child, args=(scenario, seeds, episodes, queue))
+    child.start()
+    value = queue.get(timeout=600)
+    child.join(timeout=60)
+    return int(value)
