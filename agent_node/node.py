@@ -283,11 +283,17 @@ class AgentNode:
         elif tag == "reply":
             self._on_reply(key, payload, extra)
         elif tag == "reply_err":
-            if self.get is not None and self.get.qid == extra and not self.get.timed_out:
+            text = payload.decode(errors="replace")
+            if self.get is None or self.get.qid != extra:
+                self.late_replies += 1
+            elif "timeout" not in text.lower():
+                self.traffic.reject("reply", f"error reply {text[:80]!r}")
+            elif not self.get.timed_out:  # Zenoh reports the timeout as an error reply
                 self.get.timed_out = True
                 self.advice_timeouts += 1
-                self.log.warning("advice query of episode %d step %d: %s", self.own.episode, self.own.step,
-                                 payload.decode(errors="replace"))
+                self.log.warning("advice query of episode %d step %d timed out after %g s; the advisors that did not "
+                                 "answer are skipped for this step", self.own.episode, self.own.step,
+                                 self.cfg.query_timeout)
         elif tag == "get_done":
             if self.get is not None and self.get.qid == extra:
                 self.get.done = True

@@ -160,6 +160,53 @@ def test_malformed_messages_are_dropped_counted_and_the_run_goes_on(tmp_path):
     assert logs.count("rejected a 'exp' message") == 1  # logged once per kind
 
 
+@pytest.mark.slow
+def test_an_advisor_that_does_not_answer_is_skipped_and_counted(tmp_path):
+    """A queryable on advice/* that holds its first queries: those gets time out, are counted, the run goes on."""
+    import zenoh
+
+    from protocol.keys import Keys
+    from protocol.session import open_session
+
+    port, run_id = free_port(), "silent-advisor"
+    keys = Keys(run_id)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", "etl", "--episodes", "4",
+         "--seed", "3", "--out", str(tmp_path), "--no-progress", "--run-id", run_id, "--query-timeout", "0.5",
+         "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    held = []
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    pytest.fail("the launcher's router never came up")
+                time.sleep(0.2)
+        with session:
+            def on_query(q):
+                if len(held) < 3:
+                    held.append(q)  # never answered, never dropped: the asker waits for its timeout
+                else:
+                    q.drop()
+
+            silent = session.declare_queryable(keys.advice(9), on_query)
+            _, err = proc.communicate(timeout=300)
+            for q in held:
+                q.drop()
+            silent.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert len(held) == 3
+    assert summary["advice_timeouts"] == 3
+    assert sum("timed out" in (tmp_path / "logs" / f"agent_{i}.log").read_text() for i in range(3)) >= 1
+
+
 def _wait_for(path: Path, text: str, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
