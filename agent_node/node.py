@@ -40,11 +40,13 @@ from env_server.mnt_core import Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
+from protocol.recording import LATE, OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.session import CONGESTION, Inbox, SessionError, callback, node_session
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
 _TERMINAL = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
 _KIND = {k: i for i, k in enumerate(TRANSFER_KINDS)}
+_RECORDED_RX = frozenset({"obs", "exp", "step", "stop", "query", "reply"})  # inbox tags that carry a message
 
 
 class NodeFailure(RuntimeError):
@@ -68,6 +70,7 @@ class AgentNodeConfig:
     step_timeout: float = 120.0  # for the next observation, or for the other agents' step announcements
     start_timeout: float = 300.0  # for the env server to start the run
     stop_timeout: float = 60.0  # after the final report, for the env server's stop
+    record: Path | None = None  # MCAP file of every message this node sends and receives (protocol/recording.py)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -159,6 +162,7 @@ class AgentNode:
         self._session = None
         self._advice_key = self.keys.advice(self.i)
         self.learner_s = 0.0  # time inside learner calls
+        self.rec = NullRecorder()
 
     def _call(self, method: str, *args):
         """``self.learner.<method>(*args)``, timed (the learner's own compute, reported apart)."""
@@ -169,8 +173,10 @@ class AgentNode:
 
     # ================================================================ wiring
     def _put(self, key, msg: m.Message) -> None:
-        self._session.put(key, m.encode(msg), congestion_control=CONGESTION)
+        payload = m.encode(msg)
+        self._session.put(key, payload, congestion_control=CONGESTION)
         self.traffic.tx[msg.TYPE] += 1
+        self.rec.tx(key, msg.TYPE, payload)
 
     def _decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
         try:
@@ -213,11 +219,13 @@ class AgentNode:
             ]
             token = session.liveliness().declare_token(keys.alive(self.name))
             try:
+                self.rec = open_recorder(cfg.record, self.name, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
                 code = self._loop()
             finally:
                 for s in subs:
                     s.undeclare()
                 token.undeclare()
+                self.rec.close()
         return code
 
     # ============================================================= main loop
@@ -240,7 +248,7 @@ class AgentNode:
             self._check_timeout(now)
             item = self.inbox.get(0.25 if not self.started else 0.5)
             if item is not None:
-                self._dispatch(item)
+                self._receive(item)
 
     def _check_timeout(self, now: float) -> None:
         waited = now - self._waiting_since
@@ -275,6 +283,18 @@ class AgentNode:
 
     def _progress(self) -> None:
         self._waiting_since = time.monotonic()
+
+    def _receive(self, item) -> None:
+        """Dispatch an inbox item and record it (rx) if it carries a message, marked as dropped or not."""
+        if item[0] not in _RECORDED_RX:
+            self._dispatch(item)
+            return
+        rejected, late = self.traffic.rejected.total(), self.late_replies
+        try:
+            self._dispatch(item)
+        finally:
+            status = REJECTED if self.traffic.rejected.total() > rejected else LATE if self.late_replies > late else OK
+            self.rec.rx(item[1], item[0], item[2], status)
 
     def _dispatch(self, item) -> None:
         tag, key, payload, extra = item
@@ -461,12 +481,14 @@ class AgentNode:
                               int(self.learner.successes[0]), float(d.significance[0]))
         self.get = _Get(qid, sent_at=time.perf_counter())
         self._progress()
-        self._session.get(self.keys.advice(), callback(on_reply, on_done), payload=m.encode(query),
+        payload = m.encode(query)
+        self._session.get(self.keys.advice(), callback(on_reply, on_done), payload=payload,
                           target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                           timeout=self.cfg.query_timeout, congestion_control=CONGESTION,
                           allowed_destination=zenoh.Locality.REMOTE)
         self.traffic.tx["query"] += 1
         self.sent[own.episode, _KIND["advice_query"]] += 1
+        self.rec.tx(self.keys.advice(), "query", payload)
 
     def _on_reply(self, key: str, payload: bytes, qid: int) -> None:
         g = self.get
@@ -560,9 +582,11 @@ class AgentNode:
         if ans.gives[0]:
             reply = m.AdviceReply(q.episode, q.step, self.i, q.advisee, int(ans.action[0]), int(ans.successes[0]),
                                   float(ans.significance[0]))
-            query.reply(self._advice_key, m.encode(reply))
+            payload = m.encode(reply)
+            query.reply(self._advice_key, payload)
             self.traffic.tx["reply"] += 1
             self.sent[q.episode, _KIND["advice_reply"]] += 1
+            self.rec.tx(self._advice_key, "reply", payload)
 
     # ================================================================= end
     def report(self) -> m.Report:
@@ -610,6 +634,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--query-timeout", type=float, default=10.0)
     p.add_argument("--step-timeout", type=float, default=120.0)
     p.add_argument("--start-timeout", type=float, default=300.0)
+    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
+                   help="record every message this node sends and receives to this MCAP file")
     return p
 
 
@@ -624,7 +650,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = AgentNodeConfig(args.agent, args.scenario, args.method, args.episodes, args.seed, args.run_id,
                               args.switch_episode, args.listen, args.connect, args.mode, args.out,
-                              args.query_timeout, args.step_timeout, args.start_timeout)
+                              args.query_timeout, args.step_timeout, args.start_timeout, record=args.record)
         node = AgentNode(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)
