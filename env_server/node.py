@@ -45,7 +45,7 @@ class EnvServerConfig:
     connect: list[str] = field(default_factory=list)
     mode: str | None = None
     out: Path | None = None
-    ready_timeout: float = 120.0  # for every agent to be ready
+    ready_timeout: float = 300.0  # for every agent to be ready (15 agents importing torch on 2 cores take a while)
     action_timeout: float = 60.0  # for the actions of one step
     report_timeout: float = 60.0  # for the agents' final reports
 
@@ -362,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", required=True)
     add_session_args(p)
     p.add_argument("--out", type=Path, default=None, help="write env_results.json and episodes.npz here")
-    p.add_argument("--ready-timeout", type=float, default=120.0)
+    p.add_argument("--ready-timeout", type=float, default=300.0)
     p.add_argument("--action-timeout", type=float, default=60.0)
     p.add_argument("--report-timeout", type=float, default=60.0)
     return p

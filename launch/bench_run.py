@@ -5,15 +5,17 @@ nodes are (both clients of a router in a third session): the median round trip o
 ``get``/reply, and of one pub/sub ping-pong (its half is the two-hop one-way floor, one message
 client -> router -> client). Then it runs real ``kth run``s for n = 3, 5, 10, 15 (scenarios
 3a5m, 5a10m, 10a5m, 15a3m) and each method, and reports env-steps/s, the per-step time, the
-learners' own compute per step (the slowest agent's time inside learner calls), the rest
-(communication and scheduling) in units of the two-hop floor, advice timeouts and the peak RSS
-of the agent processes.
+learners' own compute per step (time inside learner calls: the larger of the slowest agent's
+and all agents' shared over the cores), the rest (communication, the nodes' own Python and
+scheduling) in units of the two-hop floor, the CPU time of all processes per step, advice
+timeouts and the peak RSS of the agent processes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -107,12 +109,17 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path) -> dict
     res = json.loads((out / "env_results.json").read_text())
     steps = max(s["env_steps"], 1)
     step_ms = 1000.0 / s["env_steps_per_s"]
-    learner_ms = max(a["learner_s"] for a in res["agents"].values()) * 1000.0 / steps
+    learner = [a["learner_s"] * 1000.0 / steps for a in res["agents"].values()]
+    cores = os.cpu_count() or 1
+    # The learners' own compute bounds a step from below by the slowest learner and by all of them
+    # sharing the cores; what is left is communication, the nodes' own Python and scheduling.
+    compute_ms = max(max(learner), sum(learner) / cores)
     agent_rss = [v for k, v in s["peak_rss_mib"].items() if k.startswith("agent_")]
     return {
         "n": n, "scenario": scenario, "method": method, "ok": True, "episodes": episodes,
         "env_steps": s["env_steps"], "env_steps_per_s": s["env_steps_per_s"], "step_ms": step_ms,
-        "learner_ms_per_step": learner_ms, "other_ms_per_step": step_ms - learner_ms,
+        "learner_ms_per_step_max": max(learner), "learner_ms_per_step_sum": sum(learner), "cores": cores,
+        "learner_ms_per_step": compute_ms, "other_ms_per_step": step_ms - compute_ms,
         "transfer_messages": s["transfer_messages"], "advice_timeouts": s["advice_timeouts"],
         "cpu_ms_per_env_step": s["cpu_ms_per_env_step"],
         "max_agent_rss_mib": max(agent_rss), "env_server_rss_mib": s["peak_rss_mib"]["env_server"],

@@ -82,7 +82,7 @@ def _f64(v: Any, name: str) -> float:
 def _f32(v: Any, name: str) -> np.float32:
     x = _f64(v, name)
     f = np.float32(x)
-    if float(f) != x:
+    if float(f) != x:  # (comparing f with x directly would round x to float32 first)
         raise MessageError(f"{name} = {x!r} is not a float32 value")
     return f
 
@@ -97,22 +97,24 @@ def _str(v: Any, name: str, choices: tuple[str, ...] | None = None) -> str:
     return v
 
 
+_F32 = np.dtype("<f4")
+_EXP_MASK = np.uint32(0x7F800000)
+
+
 def _f32vec(v: Any, name: str, n: int) -> np.ndarray:
     if type(v) is not bytes:
         raise MessageError(f"{name} must be bin (little-endian float32), got {type(v).__name__}")
     if len(v) != 4 * n:
         raise MessageError(f"{name} must hold {n} float32 ({4 * n} bytes), got {len(v)} bytes")
-    a = np.frombuffer(v, dtype="<f4").astype(np.float32)
-    if not np.isfinite(a).all():
+    bits = np.frombuffer(v, dtype="<u4")
+    if ((bits & _EXP_MASK) == _EXP_MASK).any():  # all exponent bits set: inf or NaN
         raise MessageError(f"{name} holds a non-finite value")
-    return a
+    return bits.view(_F32).astype(np.float32)
 
 
 def _boolvec(v: Any, name: str, n: int) -> np.ndarray:
-    if type(v) is not list or len(v) != n:
+    if type(v) is not list or len(v) != n or not all(type(x) is bool for x in v):
         raise MessageError(f"{name} must be an array of {n} booleans")
-    for x in v:
-        _bool(x, name + "[]")
     return np.array(v, dtype=bool)
 
 
@@ -175,9 +177,11 @@ class Message:
 
 
 def _agent(v: Any, name: str, ctx: Context) -> int:
-    if type(v) is int and not 0 <= v < ctx.n_agents:
+    if type(v) is not int:
+        raise MessageError(f"{name} must be an integer, got {type(v).__name__}")
+    if not 0 <= v < ctx.n_agents:
         raise MessageError(f"{name} = {v} is not an agent of this run (0..{ctx.n_agents - 1})")
-    return _int(v, name, 0, ctx.n_agents - 1)
+    return v
 
 
 @dataclass(eq=False)
@@ -215,7 +219,7 @@ class Observation(Message):
                 _boolvec(d["mask"], "mask", N_ACTIONS), _boolvec(d["feasible"], "feasible", N_ACTIONS),
                 _bool(d["active"], "active"), _bool(d["final"], "final"), _f32(d["reward"], "reward"),
                 _int(d["outcome"], "outcome", 0, N_OUTCOMES - 1))
-        if not np.array_equal(m.mask, m.feasible & m.active):
+        if d["mask"] != [f and m.active for f in d["feasible"]]:
             raise MessageError("mask must equal feasible AND active")
         if m.active and m.outcome != 0:
             raise MessageError("an active agent has outcome 0 (active)")
