@@ -26,9 +26,12 @@ from env_server.mnt_core import MNTBatch, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
+from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.session import CONGESTION, Inbox, SessionError, node_session
 
 EXIT_OK, EXIT_ABORTED = 0, 3
+RECORD_NODE = "env_server"  # the process name (processes.json), the node of its record file
+_RECORDED_RX = frozenset({"act", "ready", "report"})  # inbox tags that carry a message
 
 
 class RunAborted(RuntimeError):
@@ -48,6 +51,7 @@ class EnvServerConfig:
     ready_timeout: float = 300.0  # for every agent to be ready (15 agents importing torch on 2 cores take a while)
     action_timeout: float = 60.0  # for the actions of one step
     report_timeout: float = 60.0  # for the agents' final reports
+    record: Path | None = None  # MCAP file of every message this node sends and receives (protocol/recording.py)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -83,6 +87,7 @@ class EnvServer:
         self.loop_cpu_s = 0.0
         self.startup_s = 0.0
         self._session = None
+        self.rec = NullRecorder()
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
         if cfg.out is not None:
             try:
@@ -92,8 +97,10 @@ class EnvServer:
 
     # ---------------------------------------------------------------- wiring
     def _put(self, key, msg: m.Message) -> None:
-        self._session.put(key, m.encode(msg), congestion_control=CONGESTION)
+        payload = m.encode(msg)
+        self._session.put(key, payload, congestion_control=CONGESTION)
         self.traffic.tx[msg.TYPE] += 1
+        self.rec.tx(key, msg.TYPE, payload)
 
     def _decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
         try:
@@ -110,6 +117,18 @@ class EnvServer:
 
     def _handle(self, item, expect_actions: dict[int, int] | None = None, step_key: tuple[int, int] | None = None,
                 active: np.ndarray | None = None) -> None:
+        """Process one inbox item and record it (rx) if it carries a message, marked as dropped or not."""
+        if item[0] not in _RECORDED_RX:
+            self._dispatch(item, expect_actions, step_key, active)
+            return
+        rejected = self.traffic.rejected.total()
+        try:
+            self._dispatch(item, expect_actions, step_key, active)
+        finally:
+            self.rec.rx(item[1], item[0], item[2], REJECTED if self.traffic.rejected.total() > rejected else OK)
+
+    def _dispatch(self, item, expect_actions: dict[int, int] | None = None, step_key: tuple[int, int] | None = None,
+                  active: np.ndarray | None = None) -> None:
         """Process one inbox item; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
         tag, key, payload, _ = item
         if tag == "alive":
@@ -150,6 +169,7 @@ class EnvServer:
         code = EXIT_ABORTED
         with node_session(cfg.listen, cfg.connect, cfg.mode) as session:
             self._session = session
+            self.rec = open_recorder(cfg.record, RECORD_NODE, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
             self._obs_keys = [session.declare_keyexpr(k) for k in self._obs_keys]
             self._state_key = session.declare_keyexpr(self.keys.state)
             subs = [self.inbox.subscribe(session, self.keys.act(), "act"),
@@ -183,6 +203,7 @@ class EnvServer:
                 token.undeclare()
                 for s in subs:
                     s.undeclare()
+                self.rec.close()
         return code
 
     def _wait_ready(self) -> None:
@@ -365,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-timeout", type=float, default=300.0)
     p.add_argument("--action-timeout", type=float, default=60.0)
     p.add_argument("--report-timeout", type=float, default=60.0)
+    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
+                   help="record every message this node sends and receives to this MCAP file")
     return p
 
 
@@ -378,7 +401,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _terminate)
     try:
         cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.listen, args.connect,
-                              args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout)
+                              args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout,
+                              record=args.record)
         server = EnvServer(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)

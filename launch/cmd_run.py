@@ -19,6 +19,7 @@ Run directory::
     agent_<i>.json      each agent's own report
     processes.json      name, pid and command of every child
     logs/<name>.log     each child's log
+    record/<name>.mcap  every message each child sent and received (protocol/recording.py; off with --no-record)
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ class RunConfig:
     block: int = 100
     progress: bool = True
     progress_timeout: float = 600.0  # seconds without a finished episode before the run is declared stalled
+    record: bool = True  # every child records its messages to record/<name>.mcap
     #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
     extra_args: dict[str, list[str]] = field(default_factory=dict)
 
@@ -168,14 +170,15 @@ class Launcher:
         common = ["--scenario", cfg.scenario, "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
                   "--run-id", cfg.run_id, "--connect", cfg.connect, "--out", str(self.out)]
         logs = self.out / "logs"
-        children = [Child("env_server", py + ["env_server"] + common + cfg.extra_args.get("env_server", []),
-                          logs / "env_server.log")]
+        rec = (lambda name: ["--record", str(self.out / "record" / f"{name}.mcap")]) if cfg.record else (lambda name: [])
+        children = [Child("env_server", py + ["env_server"] + common + rec("env_server")
+                          + cfg.extra_args.get("env_server", []), logs / "env_server.log")]
         for i in range(cfg.n_agents):
             name = agent_name(i)
             cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method] + common
             if cfg.switch_episode is not None:
                 cmd += ["--switch-episode", str(cfg.switch_episode)]
-            cmd += ["--query-timeout", str(cfg.query_timeout), "--step-timeout", str(cfg.step_timeout)]
+            cmd += ["--query-timeout", str(cfg.query_timeout), "--step-timeout", str(cfg.step_timeout)] + rec(name)
             children.append(Child(name, cmd + cfg.extra_args.get(name, []), logs / f"{name}.log"))
         return children
 
@@ -200,6 +203,10 @@ class Launcher:
         for stale in ("summary.json", "env_results.json", "episodes.npz", "metrics.parquet"):
             (self.out / stale).unlink(missing_ok=True)
         (self.out / "logs").mkdir(exist_ok=True)
+        for stale in (self.out / "record").glob("*.mcap"):
+            stale.unlink()
+        if cfg.record:
+            (self.out / "record").mkdir(exist_ok=True)
         with router:
             inbox = Inbox()
             sub = inbox.subscribe(router, Keys(cfg.run_id).progress, "progress")
@@ -384,6 +391,7 @@ class Launcher:
             | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
             "processes": [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd)} for c in self.children],
+            "record": str(out / "record") if cfg.record else None,
             "versions": versions(),
         }
         _write_json(out / "summary.json", summary)
@@ -492,13 +500,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="fail when no episode finishes for this many seconds")
     p.add_argument("--block", type=int, default=100, help="episodes per metrics block")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-record", action="store_true",
+                   help="do not record the messages to record/<name>.mcap (read a record with kth replay)")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = RunConfig(args.scenario, args.method, args.episodes, args.seed, args.out, args.switch_episode, args.run_id,
                     args.listen, args.force, args.query_timeout, args.step_timeout, args.block, not args.no_progress,
-                    args.progress_timeout)
+                    args.progress_timeout, record=not args.no_record)
     try:
         cfg.validate()
     except ConfigError as exc:
