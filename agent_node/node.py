@@ -553,40 +553,51 @@ class AgentNode:
         self.queries.append((msg, query, arrived))
 
     def _answer_queries(self) -> None:
-        """Answer every deferred query of the step the learner is ready for; drop stale ones."""
+        """Answer every deferred query of the step the learner is ready for (in one learner call); drop stale ones."""
         if not self.queries:
             return
-        keep = []
+        keep, ready = [], []
         for item in self.queries:
             msg, query, arrived = item
             k = (msg.episode, msg.step)
             if k > self.cursor:
                 keep.append(item)
-                continue
-            if k < self.cursor:
+            elif k < self.cursor:
                 self.traffic.reject("query", f"query of agent_{msg.advisee} for {k}, a step this node has ended")
+                query.drop()
+            elif msg.kind != self.method.phase(msg.episode).advice:
+                self.traffic.reject("query", f"advice kind {msg.kind!r}; this node's rule in episode {msg.episode} "
+                                             f"is {self.method.phase(msg.episode).advice!r}")
+                query.drop()
             else:
-                self._answer(msg, query)
-                self.answer_wait.append(time.perf_counter() - arrived)
-            query.drop()
+                ready.append(item)
         self.queries = keep
+        if ready:
+            self._answer(ready)
 
-    def _answer(self, q: m.AdviceQuery, query) -> None:
-        kind = self.method.phase(q.episode).advice
-        if kind != q.kind:
-            self.traffic.reject("query", f"advice kind {q.kind!r}; this node's rule in episode {q.episode} is {kind!r}")
-            return
-        ans = self._call("answer", kind, q.obs[None], q.mask[None], np.array([q.successes], dtype=np.int64),
-                                  np.array([q.significance], dtype=np.float64), np.array([q.advisee], dtype=np.int64),
-                                  np.array([True]), q.episode, q.step)
-        if ans.gives[0]:
-            reply = m.AdviceReply(q.episode, q.step, self.i, q.advisee, int(ans.action[0]), int(ans.successes[0]),
-                                  float(ans.significance[0]))
-            payload = m.encode(reply)
-            query.reply(self._advice_key, payload)
-            self.traffic.tx["reply"] += 1
-            self.sent[q.episode, _KIND["advice_reply"]] += 1
-            self.rec.tx(self._advice_key, "reply", payload)
+    def _answer(self, items: list) -> None:
+        """Answer queries of one step: one ``answer`` call, one query observation per network slice (as the
+        engine, which answers every (advisee, advisor) pair of a step in one call)."""
+        qs = [q for q, _, _ in items]
+        e, t, kind = qs[0].episode, qs[0].step, qs[0].kind
+        k = len(qs)
+        ans = self._call("answer", kind, np.stack([q.obs for q in qs]), np.stack([q.mask for q in qs]),
+                         np.array([q.successes for q in qs], dtype=np.int64),
+                         np.array([q.significance for q in qs], dtype=np.float64),
+                         np.array([q.advisee for q in qs], dtype=np.int64), np.ones(k, dtype=bool), e, t,
+                         np.zeros(k, dtype=np.int64))
+        now = time.perf_counter()
+        for j, (q, query, arrived) in enumerate(items):
+            if ans.gives[j]:
+                reply = m.AdviceReply(e, t, self.i, q.advisee, int(ans.action[j]), int(ans.successes[j]),
+                                      float(ans.significance[j]))
+                payload = m.encode(reply)
+                query.reply(self._advice_key, payload)
+                self.traffic.tx["reply"] += 1
+                self.sent[e, _KIND["advice_reply"]] += 1
+                self.rec.tx(self._advice_key, "reply", payload)
+            query.drop()
+            self.answer_wait.append(now - arrived)
 
     # ================================================================= end
     def report(self) -> m.Report:
