@@ -26,8 +26,8 @@ def _fmt(d: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in d.items()) or "none"
 
 
-def _print_text(res: dict, out=sys.stdout) -> None:
-    p = lambda *a: print(*a, file=out)  # noqa: E731
+def _print_text(res: dict, out=None) -> None:
+    p = lambda *a: print(*a, file=out or sys.stdout)  # noqa: E731
     state = "complete" if res["complete"] else "PARTIAL"
     p(f"record {res['record']} (run {res['run_id']}): {len(res['files'])} file(s), {state}")
     for f in res["files"]:

@@ -344,7 +344,6 @@ def read_file(path: str | os.PathLike, scan: bool = False) -> FileRecord:
     """One process's file: counts per channel from its summary, or from a stream scan when it has none
     (``scan=True`` always scans, which also counts bytes). Raises :class:`RecordError` when nothing in
     it can be read."""
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     path = Path(path)
@@ -365,7 +364,7 @@ def read_file(path: str | os.PathLike, scan: bool = False) -> FileRecord:
                     return FileRecord(path, rec.get("node", path.stem), rec.get("run_id"), meta, chans, "summary", True)
         except RecordError:
             raise
-        except (McapError, OSError, ValueError, KeyError, EOFError, AttributeError, TypeError) as exc:
+        except Exception as exc:  # McapError, struct.error on a cut record, a bad offset, ...: scan instead
             reason = f"its summary cannot be read ({type(exc).__name__})"
         else:
             reason = "it has no summary"
