@@ -8,7 +8,7 @@ import sys
 
 #: Subcommand modules; each has ``register(subparsers)`` that adds its parser and sets ``func``.
 COMMANDS = ("launch.cmd_show", "launch.cmd_bench", "launch.cmd_sweep", "launch.cmd_report", "launch.cmd_run",
-            "launch.cmd_replay")
+            "launch.cmd_replay", "launch.cmd_scale")
 
 
 def build_parser() -> argparse.ArgumentParser:
