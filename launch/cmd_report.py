@@ -32,6 +32,47 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
     return table
 
 
+def load_partial(dirs: list[Path]):
+    """Summaries of sweeps still running or stopped, over the episodes every method has finished.
+
+    Returns (scenario -> method -> summary entry, the truncated per-block table, episodes covered).
+    """
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from launch import metrics
+
+    parts = []
+    for d in dirs:
+        cfg_file = Path(d) / "config.json"
+        if not cfg_file.exists():
+            raise FileNotFoundError(f"{d}: no config.json (not a sweep dir)")
+        cfg = json.loads(cfg_file.read_text())["config"]
+        for method in cfg["methods"]:
+            t = metrics.read_stream(Path(d) / "metrics" / f"{method}.arrows")
+            blocks = np.asarray(t["block"])
+            full = [b for b in np.unique(blocks) if (blocks == b).sum() == cfg["seeds"]]
+            done = 0
+            while done in full:
+                done += 1
+            parts.append((cfg, t, done))
+    if not parts:
+        raise ValueError("no methods found")
+    blocks_done = min(done for _, _, done in parts)
+    block = {cfg["block"] for cfg, _, _ in parts}
+    if len(block) != 1 or blocks_done == 0:
+        raise ValueError("the sweeps differ in --block, or some method has no finished block yet")
+    episodes = blocks_done * block.pop()
+    table: dict[str, dict[str, dict]] = {}
+    kept = []
+    for cfg, t, _ in parts:
+        t = t.filter(pc.less(t["block"], blocks_done))
+        kept.append(t)
+        table.setdefault(cfg["scenario"], {}).update(metrics.summarize(t, episodes))
+    return table, pa.concat_tables(kept), episodes
+
+
 def markdown_table(table: dict[str, dict[str, dict]], with_paper: bool = True) -> str:
     """Methods as rows, scenarios as columns: ``mean % +- std`` (final-window rate beside it)."""
     scenarios = list(table)
@@ -69,17 +110,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plots", type=Path, metavar="DIR",
                    help="write success and message plots of all methods of one scenario together into DIR")
     p.add_argument("--no-paper", action="store_true", help="leave out the paper's numbers")
+    p.add_argument("--partial", action="store_true",
+                   help="sweeps still running or stopped: summarise the episodes every method has finished")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     """Run ``kth report``."""
+    partial = None
     try:
-        table = load_summaries(args.dirs)
+        if args.partial:
+            table, partial, episodes = load_partial(args.dirs)
+        else:
+            table = load_summaries(args.dirs)
     except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"kth report: error: {err}", file=sys.stderr)
         return 2
     text = markdown_table(table, with_paper=not args.no_paper)
+    if partial is not None:
+        text = (f"**Partial**: the first {episodes} episodes of each run (the sweeps had not finished).\n\n"
+                + text)
     print(text)
     if args.out:
         args.out.write_text(text + "\n")
@@ -92,8 +142,9 @@ def main(args: argparse.Namespace) -> int:
         from launch import metrics, plots
 
         args.plots.mkdir(parents=True, exist_ok=True)
-        merged = metrics.write_parquet([pq.read_table(Path(d) / "metrics.parquet") for d in args.dirs],
-                                       args.plots / "metrics.parquet")
+        merged = metrics.write_parquet(
+            [partial] if partial is not None else [pq.read_table(Path(d) / "metrics.parquet") for d in args.dirs],
+            args.plots / "metrics.parquet")
         scenario = next(iter(table))
         seeds = sorted({e["seeds"] for e in table[scenario].values()})
         plots.plot_sweep(merged, args.plots, title=f"{scenario}, {'/'.join(map(str, seeds))} seeds")

@@ -13,6 +13,10 @@ import pyarrow as pa  # noqa: E402
 import pyarrow.compute as pc  # noqa: E402
 
 from agent_node.accounting import TRANSFER_KINDS  # noqa: E402
+from agent_node.methods import METHOD_NAMES  # noqa: E402
+
+#: One colour per method, the same in every figure.
+COLORS = dict(zip(METHOD_NAMES, plt.get_cmap("tab10").colors))
 
 
 def _curves(table: pa.Table, method: str, values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -30,15 +34,18 @@ def _curves(table: pa.Table, method: str, values) -> tuple[np.ndarray, np.ndarra
 
 def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: bool = False) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
-    for method in dict.fromkeys(table.column("method").to_pylist()):
-        x, mean, std = _curves(table, method, values)
-        line, = ax.plot(x, mean, label=method, lw=1.4)
-        ax.fill_between(x, np.maximum(mean - std, 1e-9 if log else -np.inf), mean + std,
-                        color=line.get_color(), alpha=0.2, lw=0)
+    curves = {m: _curves(table, m, values) for m in dict.fromkeys(table.column("method").to_pylist())}
+    positive = [c[1][c[1] > 0].min() for c in curves.values() if (c[1] > 0).any()]
+    floor = min(positive) / 3 if log and positive else -np.inf  # a log axis cannot show a band down to 0
+    for method, (x, mean, std) in curves.items():
+        color = COLORS.get(method)
+        ax.plot(x, mean, label=method, lw=1.4, color=color)
+        ax.fill_between(x, np.maximum(mean - std, floor), mean + std, color=color, alpha=0.2, lw=0)
     ax.set_xlabel("episode")
     ax.set_ylabel(ylabel)
     if log:
         ax.set_yscale("log")
+        ax.set_ylim(bottom=floor)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(frameon=False, fontsize=8)
@@ -62,4 +69,4 @@ def plot_sweep(table: pa.Table, out: Path, title: str) -> None:
     if methods:  # methods that never send a message have no curve on a log axis
         talkers = table.filter(pc.is_in(table["method"], pa.array(sorted(methods))))
         _plot(talkers, out / "messages.png", per_episode, "transfer messages per episode",
-              f"Communication ({' + '.join(TRANSFER_KINDS)}), {title}", log=True)
+              f"Transfer messages (all kinds), {title}", log=True)

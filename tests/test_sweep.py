@@ -72,6 +72,11 @@ def test_sweep_writes_every_output(tmp_path):
     assert kth(["report", str(out), "--out", str(report)]) == 0
     text = report.read_text()
     assert "| idqn |" in text and "3a5m" in text and "57.39 %" in text
+    # --partial reads the block streams of an unfinished sweep; on a finished one it agrees with the summary.
+    assert kth(["report", "--partial", str(out), "--out", str(report), "--plots", str(tmp_path / "plots")]) == 0
+    assert "first 12 episodes" in report.read_text()
+    assert f"{100 * kt['success_mean']:.2f} %" in report.read_text()
+    assert (tmp_path / "plots" / "success.png").exists()
 
 
 def test_bad_input_fails_before_work(tmp_path, capsys):
