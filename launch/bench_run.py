@@ -9,6 +9,10 @@ learners' own compute per step (time inside learner calls: the larger of the slo
 and all agents' shared over the cores), the rest (communication, the nodes' own Python and
 scheduling) in units of the two-hop floor, the CPU time of all processes per step, advice
 timeouts and the peak RSS of the agent processes.
+
+With ``--record both`` (the default) every (n, method) runs with and without MCAP recording
+(``--repeats`` pairs, the order alternating), and the recording's cost is the ratio of the
+medians, within the same invocation on the same machine.
 """
 
 from __future__ import annotations
@@ -95,16 +99,19 @@ def zenoh_floor(rounds: int = 2000, payload: int = 200) -> dict:
             "rounds": rounds, "payload_bytes": payload}
 
 
-def bench_one(n: int, method: str, episodes: int, seed: int, work: Path) -> dict:
-    """One real ``kth run``; its throughput, the learners' compute and memory."""
+def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record: bool = True) -> dict:
+    """One real ``kth run`` (recording its messages or not); its throughput, the learners' compute and memory."""
     scenario = SCENARIO_OF_N[n]
-    out = work / f"{scenario}-{method}"
+    out = work / f"{scenario}-{method}-{'rec' if record else 'norec'}"
     cmd = [sys.executable, "-m", "launch.cmd_run", "--scenario", scenario, "--method", method, "--episodes",
            str(episodes), "--seed", str(seed), "--out", str(out), "--force", "--no-progress"]
+    if not record:
+        cmd.append("--no-record")
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=str(_ROOT), capture_output=True, text=True)
     if proc.returncode != 0:
-        return {"n": n, "scenario": scenario, "method": method, "ok": False, "error": proc.stderr[-2000:]}
+        return {"n": n, "scenario": scenario, "method": method, "record": record, "ok": False,
+                "error": proc.stderr[-2000:]}
     s = json.loads((out / "summary.json").read_text())
     res = json.loads((out / "env_results.json").read_text())
     steps = max(s["env_steps"], 1)
@@ -116,7 +123,7 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path) -> dict
     compute_ms = max(max(learner), sum(learner) / cores)
     agent_rss = [v for k, v in s["peak_rss_mib"].items() if k.startswith("agent_")]
     return {
-        "n": n, "scenario": scenario, "method": method, "ok": True, "episodes": episodes,
+        "n": n, "scenario": scenario, "method": method, "record": record, "ok": True, "episodes": episodes,
         "env_steps": s["env_steps"], "env_steps_per_s": s["env_steps_per_s"], "step_ms": step_ms,
         "learner_ms_per_step_max": max(learner), "learner_ms_per_step_sum": sum(learner), "cores": cores,
         "learner_ms_per_step": compute_ms, "other_ms_per_step": step_ms - compute_ms,
@@ -125,6 +132,27 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path) -> dict
         "max_agent_rss_mib": max(agent_rss), "env_server_rss_mib": s["peak_rss_mib"]["env_server"],
         "wall_s": time.perf_counter() - t0,
     }
+
+
+def recording_cost(rows: list[dict]) -> list[dict]:
+    """Per (n, method): median throughput and CPU per env step with recording over without."""
+    out = []
+    keys = dict.fromkeys((r["n"], r["method"]) for r in rows if r["ok"])
+    for n, meth in keys:
+        on = [r for r in rows if r["ok"] and (r["n"], r["method"]) == (n, meth) and r["record"]]
+        off = [r for r in rows if r["ok"] and (r["n"], r["method"]) == (n, meth) and not r["record"]]
+        if not on or not off:
+            continue
+        med = lambda rs, f: statistics.median(f(r) for r in rs)  # noqa: E731
+        tput_on, tput_off = med(on, lambda r: r["env_steps_per_s"]), med(off, lambda r: r["env_steps_per_s"])
+        cpu_on = med(on, lambda r: r["cpu_ms_per_env_step"]["total"])
+        cpu_off = med(off, lambda r: r["cpu_ms_per_env_step"]["total"])
+        out.append({"n": n, "method": meth, "pairs": min(len(on), len(off)),
+                    "env_steps_per_s_record": tput_on, "env_steps_per_s_no_record": tput_off,
+                    "throughput_ratio": tput_on / tput_off, "cost": 1.0 - tput_on / tput_off,
+                    "cpu_ms_per_env_step_record": cpu_on, "cpu_ms_per_env_step_no_record": cpu_off,
+                    "cpu_ratio": cpu_on / cpu_off})
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -143,21 +171,33 @@ def run(args: argparse.Namespace) -> int:
     print(f"  get/reply round trip {floor['get_reply_roundtrip_us']:.0f} us, pub/sub round trip "
           f"{floor['pubsub_roundtrip_us']:.0f} us (two-hop one-way {floor['two_hop_one_way_us']:.0f} us)", flush=True)
     rows = []
+    modes = {"both": (False, True), "on": (True,), "off": (False,)}[args.record]
+    jobs = [(n, meth, record) for n in ns for meth in methods
+            for rep in range(args.repeats if len(modes) > 1 else 1)
+            for record in (modes if rep % 2 == 0 else modes[::-1])]  # alternate the order against drift
     with tempfile.TemporaryDirectory(prefix="kth-bench-run-") as tmp:
-        for n in ns:
-            for meth in methods:
-                r = bench_one(n, meth, args.episodes, args.seed, Path(tmp))
-                if r["ok"]:
-                    r["other_per_two_hop_floor"] = r["other_ms_per_step"] * 1000.0 / floor["two_hop_one_way_us"]
-                    print(f"  n={n:2d} {meth:11s} {r['env_steps_per_s']:7.1f} env-steps/s  step {r['step_ms']:6.2f} ms"
-                          f" = learners {r['learner_ms_per_step']:5.2f} + other {r['other_ms_per_step']:6.2f} ms"
-                          f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); CPU {r['cpu_ms_per_env_step']['total']:.2f} ms/step;"
-                          f" timeouts {r['advice_timeouts']};"
-                          f" agent RSS {r['max_agent_rss_mib']:.0f} MiB", flush=True)
-                else:
-                    print(f"  n={n:2d} {meth:11s} FAILED: {r['error'].strip().splitlines()[-1:]}", flush=True)
-                rows.append(r)
-    result = {"bench": "run", "zenoh_floor": floor, "runs": rows, "episodes": args.episodes, "seed": args.seed,
+        for n, meth, record in jobs:
+            r = bench_one(n, meth, args.episodes, args.seed, Path(tmp), record)
+            tag = "rec  " if record else "norec"
+            if r["ok"]:
+                r["other_per_two_hop_floor"] = r["other_ms_per_step"] * 1000.0 / floor["two_hop_one_way_us"]
+                print(f"  n={n:2d} {meth:11s} {tag} {r['env_steps_per_s']:7.1f} env-steps/s  step {r['step_ms']:6.2f} ms"
+                      f" = learners {r['learner_ms_per_step']:5.2f} + other {r['other_ms_per_step']:6.2f} ms"
+                      f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); CPU {r['cpu_ms_per_env_step']['total']:.2f} ms/step;"
+                      f" timeouts {r['advice_timeouts']};"
+                      f" agent RSS {r['max_agent_rss_mib']:.0f} MiB", flush=True)
+            else:
+                print(f"  n={n:2d} {meth:11s} {tag} FAILED: {r['error'].strip().splitlines()[-1:]}", flush=True)
+            rows.append(r)
+    recording = recording_cost(rows) if len(modes) > 1 else []
+    if recording:
+        print("Recording cost (median with / median without, same invocation):", flush=True)
+        for c in recording:
+            print(f"  n={c['n']:2d} {c['method']:11s} throughput ratio {c['throughput_ratio']:.3f} "
+                  f"({c['env_steps_per_s_record']:.1f} / {c['env_steps_per_s_no_record']:.1f} env-steps/s, "
+                  f"{c['pairs']} pair(s)); CPU per env step ratio {c['cpu_ratio']:.3f}", flush=True)
+    result = {"bench": "run", "zenoh_floor": floor, "runs": rows, "recording": recording,
+              "episodes": args.episodes, "seed": args.seed,
               "command": "kth bench run " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["bench", "run"] else [])}
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
@@ -174,6 +214,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=20, help="episodes per run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rounds", type=int, default=2000, help="round trips of the Zenoh floor")
+    p.add_argument("--record", choices=("both", "on", "off"), default="both",
+                   help="MCAP recording: both = each run with and without, reported as a ratio")
+    p.add_argument("--repeats", type=int, default=1, help="with --record both: pairs of runs per n and method")
     p.add_argument("--json", default=None, metavar="FILE")
     p.set_defaults(func=run)
 

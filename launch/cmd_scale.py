@@ -44,10 +44,15 @@ def run_dir(out: Path, n: int, method: str) -> Path:
     return out / "runs" / f"{SCENARIO_OF_N[n]}-{method}"
 
 
-def _recorded(d: Path) -> bool:
+def _recorded(d: Path, want: dict) -> bool:
+    """``d`` holds a finished run of this configuration with a complete record."""
     from protocol.recording import RecordError, open_record
 
-    if not (d / "summary.json").is_file():
+    try:
+        cfg = json.loads((d / "summary.json").read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        return False
+    if any(cfg.get(k) != v for k, v in want.items()):
         return False
     try:
         return open_record(d).complete
@@ -58,7 +63,10 @@ def _recorded(d: Path) -> bool:
 def make_run(out: Path, n: int, method: str, episodes: int, seed: int, switch: int | None, reuse: bool) -> dict:
     """One real ``kth run`` (or the one already in its directory, with ``reuse``)."""
     d = run_dir(out, n, method)
-    if reuse and _recorded(d):
+    want = {"scenario": SCENARIO_OF_N[n], "method": method, "episodes": episodes, "seed": seed}
+    if switch is not None and method == "kt-hybrid":
+        want["switch_episode"] = switch
+    if reuse and _recorded(d, want):
         return {"ok": True, "reused": True}
     cmd = [sys.executable, "-m", "launch.cmd_run", "--scenario", SCENARIO_OF_N[n], "--method", method, "--episodes",
            str(episodes), "--seed", str(seed), "--out", str(d), "--force", "--no-progress"]
@@ -201,7 +209,11 @@ def plot(rows: list[dict], slopes: dict, path: Path) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xticks(sorted({r["n"] for r in rows}))
-        ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        plain = matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}")
+        ax.xaxis.set_major_formatter(plain)
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.yaxis.set_major_formatter(plain)
+        ax.yaxis.set_minor_formatter(plain)
         ax.set_xlabel("agents n")
         ax.set_title(title)
         ax.set_ylabel("transfer messages (all kinds; dotted: by kind)")
@@ -288,5 +300,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--switch-episode", type=int, default=None, help="KT-Hybrid's E (default 10%% of the episodes)")
     p.add_argument("--out", type=Path, required=True, help="directory: runs/<scenario>-<method>/, scale.{md,json,png}")
-    p.add_argument("--force", action="store_true", help="re-run runs whose directory already holds a complete record")
+    p.add_argument("--force", action="store_true",
+                   help="re-run runs whose directory already holds this configuration's run with a complete record")
     p.set_defaults(func=main)

@@ -40,8 +40,10 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import threading
 import time
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from importlib import metadata as _metadata
@@ -105,6 +107,178 @@ class NullRecorder:
         self.close()
 
 
+class ChunkWriter:
+    """An MCAP writer whose hot path packs message records straight into the chunk buffer.
+
+    ``mcap.writer.Writer`` spends 20-50 us of Python per message (a record object, a record builder,
+    a message index object); a node sends and receives about ten messages per step, so here a
+    message is one ``struct.pack`` and two ``bytearray`` appends (about 1-2 us), and every other
+    record (header, metadata, channels, chunks, indexes, statistics, summary offsets, footer) is
+    written by the mcap package's own record classes. Files read back with ``mcap.reader`` and
+    ``mcap.stream_reader`` (tests/test_recording.py). Not thread-safe: :class:`Recorder` locks.
+    """
+
+    _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+
+    def __init__(self, stream, chunk_size: int = 64 * 1024, compression: str = "zstd") -> None:
+        if compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor().compress
+        elif compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        elif compression == "none":
+            compression, self._compress = "", None
+        else:
+            raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}")
+        self.compression = compression
+        self.stream = stream
+        self.chunk_size = chunk_size
+        self.pos = 0
+        self.channels: dict[int, object] = {}
+        self.message_counts: dict[int, int] = {}
+        self.message_count = 0
+        self.start_time = self.end_time = 0
+        self._chunk = bytearray()
+        self._chunk_messages = 0
+        self._chunk_start = self._chunk_end = 0
+        self._index: dict[int, list[tuple[int, int]]] = {}
+        self._chunk_indexes: list = []
+        self._metadata_indexes: list = []
+
+    def _emit(self, record) -> int:
+        from mcap.data_stream import RecordBuilder
+
+        b = RecordBuilder()
+        record.write(b)
+        data = b.end()
+        self.stream.write(data)
+        self.pos += len(data)
+        return len(data)
+
+    def start(self, profile: str, library: str) -> None:
+        from mcap.records import Header
+
+        self.stream.write(MAGIC)
+        self.pos = len(MAGIC)
+        self._emit(Header(profile=profile, library=library))
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        from mcap.records import Metadata, MetadataIndex
+
+        self.flush_chunk()
+        offset = self.pos
+        length = self._emit(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
+        """A channel record in the chunk in progress (before its first message, in the same or an earlier chunk)."""
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Channel as ChannelRecord
+
+        cid = len(self.channels) + 1
+        ch = ChannelRecord(id=cid, topic=topic, message_encoding=message_encoding, schema_id=schema_id,
+                           metadata=dict(metadata))
+        self.channels[cid] = ch
+        self.message_counts[cid] = 0
+        b = RecordBuilder()
+        ch.write(b)
+        self._chunk += b.end()
+        return cid
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        chunk = self._chunk
+        if self._chunk_messages:
+            if log_time < self._chunk_start:
+                self._chunk_start = log_time
+            if log_time > self._chunk_end:
+                self._chunk_end = log_time
+        else:
+            self._chunk_start = self._chunk_end = log_time
+        idx = self._index.get(channel_id)
+        if idx is None:
+            idx = self._index[channel_id] = []
+        idx += (log_time, len(chunk))  # flat (time, offset) pairs of the message index
+        chunk += self._MESSAGE.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        chunk += data
+        self._chunk_messages += 1
+        self.message_counts[channel_id] += 1
+        if len(chunk) >= self.chunk_size:
+            self.flush_chunk()
+
+    def flush_chunk(self) -> None:
+        """Write the chunk in progress (if it holds a message) and its message indexes."""
+        from mcap.records import Chunk, ChunkIndex
+
+        if not self._chunk_messages:
+            return
+        data = bytes(self._chunk)
+        packed = self._compress(data) if self._compress is not None else data
+        start = self.pos
+        length = self._emit(Chunk(compression=self.compression, data=packed, message_start_time=self._chunk_start,
+                                  message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(data),
+                                  uncompressed_size=len(data)))
+        index_start, offsets = self.pos, {}
+        for cid, flat in self._index.items():  # message index records: channel id, then (time, offset) pairs
+            offsets[cid] = self.pos
+            k = len(flat)
+            rec = struct.pack(f"<BQHI{k}Q", 0x07, 6 + 8 * k, cid, 8 * k, *flat)
+            self.stream.write(rec)
+            self.pos += len(rec)
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._chunk_start, message_end_time=self._chunk_end, chunk_start_offset=start,
+            chunk_length=length, message_index_offsets=offsets, message_index_length=self.pos - index_start,
+            compression=self.compression, compressed_size=len(packed), uncompressed_size=len(data)))
+        if self.message_count:
+            self.start_time = min(self.start_time, self._chunk_start)
+        else:
+            self.start_time = self._chunk_start
+        self.end_time = max(self.end_time, self._chunk_end)
+        self.message_count += self._chunk_messages
+        self._chunk = bytearray()
+        self._chunk_messages = 0
+        self._index = {}
+
+    def flush(self) -> None:
+        """Write the chunk in progress and flush the stream (to the OS: a killed process loses nothing more)."""
+        self.flush_chunk()
+        self.stream.flush()
+
+    def finish(self) -> None:
+        """The last chunk, the data end, the summary (channels, statistics, metadata and chunk indexes), the footer."""
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        self.flush_chunk()
+        self._emit(DataEnd(data_section_crc=0))
+        summary_start = self.pos
+        offsets = []
+
+        def group(opcode, records) -> None:
+            start = self.pos
+            for r in records:
+                self._emit(r)
+            if self.pos > start:
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=start, group_length=self.pos - start))
+
+        group(Opcode.CHANNEL, self.channels.values())
+        group(Opcode.STATISTICS, [Statistics(
+            message_count=self.message_count, schema_count=0, channel_count=len(self.channels), attachment_count=0,
+            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=self.start_time, message_end_time=self.end_time,
+            channel_message_counts=dict(self.message_counts))])
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        summary_offset_start = self.pos
+        for o in offsets:
+            self._emit(o)
+        self._emit(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=0))
+        self.stream.write(MAGIC)
+        self.stream.flush()
+
+
 class Recorder(NullRecorder):
     """One process's MCAP file. Thread-safe: every call takes one lock (callbacks may call it too).
 
@@ -115,8 +289,6 @@ class Recorder(NullRecorder):
     def __init__(self, path: str | os.PathLike, node: str, run_id: str, config: dict[str, Any] | None = None,
                  field: dict[str, int] | None = None, *, chunk_size: int = 64 * 1024, flush_interval: float = 0.5,
                  compression: str = "zstd", log=None) -> None:
-        from mcap.writer import CompressionType, Writer
-
         from protocol.messages import SCHEMA_VERSION
 
         if not flush_interval > 0:
@@ -128,8 +300,7 @@ class Recorder(NullRecorder):
         self.flush_interval = flush_interval
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
+        self._writer = ChunkWriter(self._file, chunk_size, compression)
         self._lock = threading.Lock()
         self._channels: dict[tuple[str, str, str, str], list[int]] = {}  # -> [channel id, sequence]
         self._dirty = False
