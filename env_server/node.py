@@ -137,7 +137,8 @@ class EnvServer:
                 self.alive.add(node)
             else:
                 self.alive.discard(node)
-                if parse_agent(node) is not None and node_index(node) < self.n and self.episodes_done < self.cfg.episodes:
+                i = node_index(node)
+                if 0 <= i < self.n and (self.episodes_done < self.cfg.episodes or i not in self.reports):
                     raise RunAborted(f"{node} left the run (its session closed or its process died)")
         elif tag == "act":
             msg = self._decode(m.Action, key, payload)

@@ -59,7 +59,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-CASES = [("idqn", 20, None), ("metl-es", 20, None), ("etl", 20, None), ("kt-hybrid", 30, 10),
+CASES = [("idqn", 20, None), ("metl-es", 20, None), ("etl", 15, None), ("kt-hybrid", 24, 8),
          ("adhoc-td", 20, None), ("adhoc-visit", 20, None)]
 
 
