@@ -20,9 +20,10 @@ receives (``rx``) itself:
   configuration; MCAP asks for the log time then);
 * metadata records ``kth.record`` (record and wire schema versions, node, run id, the field's
   sizes), ``kth.config`` (the node's configuration, values as JSON) and ``kth.versions``;
-* chunks are written when they reach ``chunk_size`` and at least every ``flush_interval`` seconds
-  by a thread, so a killed writer loses at most the last ``flush_interval`` seconds (and the chunk
-  it was writing, if the kill comes in the middle of it).
+* the node's threads only queue a message (a time stamp and a deque append); a thread writes the
+  queue out as MCAP records, in chunks of at most ``chunk_size`` bytes, every ``flush_interval``
+  (0.5) seconds, so a killed writer loses at most the last ``flush_interval`` seconds (and the
+  chunk it was writing, if the kill comes in the middle of it).
 
 Liveliness tokens (``ctl/alive``), Zenoh's error replies (a get's timeout) and the end of a get are
 not messages of the wire contract and are not recorded; the launcher's own router session (it
@@ -44,7 +45,7 @@ import struct
 import threading
 import time
 import zlib
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from importlib import metadata as _metadata
 from pathlib import Path
@@ -280,11 +281,21 @@ class ChunkWriter:
 
 
 class Recorder(NullRecorder):
-    """One process's MCAP file. Thread-safe: every call takes one lock (callbacks may call it too).
+    """One process's MCAP file.
+
+    The hot path (:meth:`tx`, :meth:`rx`, from any thread) only stamps the time and appends to a
+    deque (atomic under the GIL: no lock); a thread turns the queued messages into MCAP records and
+    writes a chunk every ``flush_interval`` seconds (and when a chunk reaches ``chunk_size``), in
+    slices that give the GIL back between them, so that the node's own thread, which waits on
+    its peers in lockstep, is not held up by the recording. A killed process loses what is queued
+    or in the chunk in progress: at most the last ``flush_interval`` seconds.
 
     A write error (disk full) is logged once and ends the recording; the node goes on, and the file
-    is left without a summary, which the reader reports.
+    is left without a summary, which the reader reports. Messages recorded after :meth:`close` are
+    dropped.
     """
+
+    _SLICE = 64  # messages packed between two releases of the GIL
 
     def __init__(self, path: str | os.PathLike, node: str, run_id: str, config: dict[str, Any] | None = None,
                  field: dict[str, int] | None = None, *, chunk_size: int = 64 * 1024, flush_interval: float = 0.5,
@@ -301,9 +312,10 @@ class Recorder(NullRecorder):
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         self._writer = ChunkWriter(self._file, chunk_size, compression)
-        self._lock = threading.Lock()
-        self._channels: dict[tuple[str, str, str, str], list[int]] = {}  # -> [channel id, sequence]
-        self._dirty = False
+        self._lock = threading.Lock()  # the writer: the flushing thread, flush() and close()
+        self._queue: deque = deque()
+        self._channels: dict[tuple, list[int]] = {}  # (key object, direction, type, status) -> [channel id, sequence]
+        self._topics: dict[tuple[str, str, str, str], list[int]] = {}  # the same by topic string
         self.messages = 0
         import mcap
 
@@ -321,51 +333,64 @@ class Recorder(NullRecorder):
 
     # ------------------------------------------------------------------ hot path
     def tx(self, key, msg_type: str, payload: bytes) -> None:
-        """Record a message this node sent on ``key``."""
-        self._add(str(key), TX, msg_type, OK, payload)
+        """Record a message this node sent on ``key`` (a str or a declared Zenoh key expression)."""
+        self._queue.append((time.time_ns(), key, TX, msg_type, OK, payload))
 
     def rx(self, key, msg_type: str, payload: bytes, status: str = OK) -> None:
         """Record a message this node received on ``key`` (``status``: ``ok``, ``rejected``, ``late``)."""
-        self._add(str(key), RX, msg_type, status, payload)
+        self._queue.append((time.time_ns(), key, RX, msg_type, status, payload))
 
-    def _add(self, topic: str, direction: str, msg_type: str, status: str, payload: bytes) -> None:
-        t = time.time_ns()
-        ck = (topic, direction, msg_type, status)
-        with self._lock:
-            if self._writer is None:
-                return
-            try:
-                ch = self._channels.get(ck)
-                if ch is None:
-                    cid = self._writer.register_channel(topic, ENCODING, 0, {
-                        "direction": direction, "node": self.node, "type": msg_type, "status": status})
-                    ch = self._channels[ck] = [cid, 0]
-                ch[1] = (ch[1] + 1) & 0xFFFFFFFF
-                self._writer.add_message(ch[0], t, payload, t, ch[1])
-                self.messages += 1
-                self._dirty = True
-            except (OSError, ValueError) as exc:
-                self._fail(exc)
+    # ------------------------------------------------------------------ writing
+    def _drain(self) -> None:
+        """With the lock held: queued messages to MCAP records."""
+        q, w = self._queue, self._writer
+        pop, channels = q.popleft, self._channels
+        k = 0
+        while q:
+            t, key, direction, msg_type, status, payload = pop()
+            if w is None:
+                continue
+            ck = (key, direction, msg_type, status)
+            ch = channels.get(ck)
+            if ch is None:
+                ch = channels[ck] = self._channel(str(key), direction, msg_type, status)
+            ch[1] = (ch[1] + 1) & 0xFFFFFFFF
+            w.add_message(ch[0], t, payload, t, ch[1])
+            self.messages += 1
+            k += 1
+            if k % self._SLICE == 0:
+                time.sleep(0)  # let the node's threads have the GIL
 
-    # ------------------------------------------------------------------ flushing
+    def _channel(self, topic: str, direction: str, msg_type: str, status: str) -> list[int]:
+        tk = (topic, direction, msg_type, status)
+        ch = self._topics.get(tk)
+        if ch is None:
+            cid = self._writer.register_channel(topic, ENCODING, 0, {
+                "direction": direction, "node": self.node, "type": msg_type, "status": status})
+            ch = self._topics[tk] = [cid, 0]
+        return ch
+
     def _flush_loop(self) -> None:
         while not self._stop.wait(self.flush_interval):
             self.flush()
 
     def flush(self) -> None:
-        """Write the chunk in progress to the file now (the thread does it every ``flush_interval``)."""
+        """Write everything recorded so far to the file now (the thread does it every ``flush_interval``)."""
         with self._lock:
-            if self._writer is not None and self._dirty:
-                try:
-                    self._writer.flush()
-                    self._dirty = False
-                except (OSError, ValueError) as exc:
-                    self._fail(exc)
+            if self._writer is None:
+                self._queue.clear()
+                return
+            try:
+                self._drain()
+                self._writer.flush()
+            except (OSError, ValueError) as exc:
+                self._fail(exc)
 
     def _fail(self, exc: Exception) -> None:
         """Called with the lock held: stop recording, leave the file as it is (no summary)."""
         self.failed = f"{type(exc).__name__}: {exc}"
         self._writer = None
+        self._queue.clear()
         try:
             self._file.close()
         except OSError:
@@ -375,7 +400,7 @@ class Recorder(NullRecorder):
                            self.path, self.failed)
 
     def close(self) -> None:
-        """Write the last chunk, the summary (channels, statistics, indexes) and the footer."""
+        """Write what is queued, the last chunk, the summary (channels, statistics, indexes) and the footer."""
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join()
@@ -383,6 +408,7 @@ class Recorder(NullRecorder):
             if self._writer is None:
                 return
             try:
+                self._drain()
                 self._writer.finish()
                 self._file.close()
             except (OSError, ValueError) as exc:
