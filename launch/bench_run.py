@@ -114,6 +114,7 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record:
                 "error": proc.stderr[-2000:]}
     s = json.loads((out / "summary.json").read_text())
     res = json.loads((out / "env_results.json").read_text())
+    write_cpu = _record_cpu(out) if record else None
     steps = max(s["env_steps"], 1)
     step_ms = 1000.0 / s["env_steps_per_s"]
     learner = [a["learner_s"] * 1000.0 / steps for a in res["agents"].values()]
@@ -131,27 +132,53 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record:
         "cpu_ms_per_env_step": s["cpu_ms_per_env_step"],
         "max_agent_rss_mib": max(agent_rss), "env_server_rss_mib": s["peak_rss_mib"]["env_server"],
         "wall_s": time.perf_counter() - t0,
+        "record_write_cpu_s": write_cpu,
+        "loop_cpu_s_total": sum(s["loop_cpu_s"].values()),
     }
 
 
+def _record_cpu(run_dir: Path) -> float | None:
+    """CPU seconds the processes' recorders spent packing and writing (their ``kth.recorder`` metadata)."""
+    from protocol.recording import RecordError, open_record
+
+    try:
+        rec = open_record(run_dir)
+    except RecordError:
+        return None
+    vals = [f.metadata.get("kth.recorder", {}).get("write_cpu_s") for f in rec.files]
+    return sum(float(v) for v in vals) if vals and None not in vals else None
+
+
 def recording_cost(rows: list[dict]) -> list[dict]:
-    """Per (n, method): median throughput and CPU per env step with recording over without."""
+    """Per (n, method): throughput and CPU per env step with recording over without.
+
+    Runs come in adjacent (without, with) pairs in alternating order, so each pair's ratio cancels
+    the slow drift of a shared machine's load; the figure is the median of the pair ratios (beside
+    the ratio of the medians). The recorders' own CPU (their ``kth.recorder`` metadata: the thread
+    that packs and writes) over all processes' loop CPU is a direct, less noisy attribution.
+    """
     out = []
     keys = dict.fromkeys((r["n"], r["method"]) for r in rows if r["ok"])
     for n, meth in keys:
-        on = [r for r in rows if r["ok"] and (r["n"], r["method"]) == (n, meth) and r["record"]]
-        off = [r for r in rows if r["ok"] and (r["n"], r["method"]) == (n, meth) and not r["record"]]
-        if not on or not off:
+        runs = [r for r in rows if (r["n"], r["method"]) == (n, meth)]
+        pairs = [(a, b) if not a["record"] else (b, a) for a, b in zip(runs[::2], runs[1::2])
+                 if a["ok"] and b["ok"] and a["record"] != b["record"]]
+        if not pairs:
             continue
-        med = lambda rs, f: statistics.median(f(r) for r in rs)  # noqa: E731
-        tput_on, tput_off = med(on, lambda r: r["env_steps_per_s"]), med(off, lambda r: r["env_steps_per_s"])
-        cpu_on = med(on, lambda r: r["cpu_ms_per_env_step"]["total"])
-        cpu_off = med(off, lambda r: r["cpu_ms_per_env_step"]["total"])
-        out.append({"n": n, "method": meth, "pairs": min(len(on), len(off)),
-                    "env_steps_per_s_record": tput_on, "env_steps_per_s_no_record": tput_off,
-                    "throughput_ratio": tput_on / tput_off, "cost": 1.0 - tput_on / tput_off,
-                    "cpu_ms_per_env_step_record": cpu_on, "cpu_ms_per_env_step_no_record": cpu_off,
-                    "cpu_ratio": cpu_on / cpu_off})
+        med = statistics.median
+        on, off = [p[1] for p in pairs], [p[0] for p in pairs]
+        tput = [p[1]["env_steps_per_s"] / p[0]["env_steps_per_s"] for p in pairs]
+        cpu = [p[1]["cpu_ms_per_env_step"]["total"] / p[0]["cpu_ms_per_env_step"]["total"] for p in pairs]
+        share = [r["record_write_cpu_s"] / r["loop_cpu_s_total"] for r in on
+                 if r.get("record_write_cpu_s") is not None and r["loop_cpu_s_total"] > 0]
+        out.append({"n": n, "method": meth, "pairs": len(pairs),
+                    "throughput_ratio": med(tput), "throughput_ratios": tput, "cost": 1.0 - med(tput),
+                    "throughput_ratio_of_medians": med(r["env_steps_per_s"] for r in on)
+                    / med(r["env_steps_per_s"] for r in off),
+                    "env_steps_per_s_record": med(r["env_steps_per_s"] for r in on),
+                    "env_steps_per_s_no_record": med(r["env_steps_per_s"] for r in off),
+                    "cpu_ratio": med(cpu), "cpu_ratios": cpu,
+                    "recorder_cpu_share": med(share) if share else None})
     return out
 
 
@@ -191,11 +218,13 @@ def run(args: argparse.Namespace) -> int:
             rows.append(r)
     recording = recording_cost(rows) if len(modes) > 1 else []
     if recording:
-        print("Recording cost (median with / median without, same invocation):", flush=True)
+        print("Recording cost (with / without, adjacent pairs in one invocation):", flush=True)
         for c in recording:
-            print(f"  n={c['n']:2d} {c['method']:11s} throughput ratio {c['throughput_ratio']:.3f} "
-                  f"({c['env_steps_per_s_record']:.1f} / {c['env_steps_per_s_no_record']:.1f} env-steps/s, "
-                  f"{c['pairs']} pair(s)); CPU per env step ratio {c['cpu_ratio']:.3f}", flush=True)
+            share = c["recorder_cpu_share"]
+            print(f"  n={c['n']:2d} {c['method']:11s} throughput ratio {c['throughput_ratio']:.3f} (median of "
+                  f"{c['pairs']} pairs: {', '.join(f'{x:.2f}' for x in c['throughput_ratios'])}); CPU per env step "
+                  f"ratio {c['cpu_ratio']:.3f}; the recorders' own CPU "
+                  + ("-" if share is None else f"{100 * share:.1f} %") + " of the loop CPU", flush=True)
     result = {"bench": "run", "zenoh_floor": floor, "runs": rows, "recording": recording,
               "episodes": args.episodes, "seed": args.seed,
               "command": "kth bench run " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["bench", "run"] else [])}

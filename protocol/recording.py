@@ -19,7 +19,8 @@ receives (``rx``) itself:
   it from its inbox, ``publish_time`` the same (Zenoh samples carry no timestamp in this
   configuration; MCAP asks for the log time then);
 * metadata records ``kth.record`` (record and wire schema versions, node, run id, the field's
-  sizes), ``kth.config`` (the node's configuration, values as JSON) and ``kth.versions``;
+  sizes), ``kth.config`` (the node's configuration, values as JSON) and ``kth.versions`` at the
+  start, ``kth.recorder`` (messages, CPU seconds spent packing and writing) at the end;
 * the node's threads only queue a message (a time stamp and a deque append); a thread writes the
   queue out as MCAP records, in chunks of at most ``chunk_size`` bytes, every ``flush_interval``
   (0.5) seconds, so a killed writer loses at most the last ``flush_interval`` seconds (and the
@@ -317,6 +318,7 @@ class Recorder(NullRecorder):
         self._channels: dict[tuple, list[int]] = {}  # (key object, direction, type, status) -> [channel id, sequence]
         self._topics: dict[tuple[str, str, str, str], list[int]] = {}  # the same by topic string
         self.messages = 0
+        self.write_cpu_s = 0.0  # CPU time of the thread(s) packing and writing (thread_time), for kth.recorder
         import mcap
 
         self._writer.start(profile=PROFILE, library=f"kth recording {RECORD_VERSION}; mcap {mcap.__version__}")
@@ -380,11 +382,13 @@ class Recorder(NullRecorder):
             if self._writer is None:
                 self._queue.clear()
                 return
+            c0 = time.thread_time()
             try:
                 self._drain()
                 self._writer.flush()
             except (OSError, ValueError) as exc:
                 self._fail(exc)
+            self.write_cpu_s += time.thread_time() - c0
 
     def _fail(self, exc: Exception) -> None:
         """Called with the lock held: stop recording, leave the file as it is (no summary)."""
@@ -408,7 +412,12 @@ class Recorder(NullRecorder):
             if self._writer is None:
                 return
             try:
+                c0 = time.thread_time()
                 self._drain()
+                self.write_cpu_s += time.thread_time() - c0
+                self._writer.add_metadata("kth.recorder", {
+                    "messages": str(self.messages), "write_cpu_s": f"{self.write_cpu_s:.6f}",
+                    "closed_ns": str(time.time_ns())})
                 self._writer.finish()
                 self._file.close()
             except (OSError, ValueError) as exc:
