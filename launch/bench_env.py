@@ -27,6 +27,8 @@ import time
 
 import numpy as np
 
+from launch.run_info import versions
+
 TARGETS = {"vector_agent_steps_per_s": 1_000_000, "parallel_env_steps_per_s": 10_000}
 
 
@@ -191,25 +193,6 @@ def bench_parallel(config, seconds: float, seed: int) -> dict:
     }
 
 
-def _versions() -> dict:
-    import gymnasium
-    import pettingzoo
-
-    try:
-        from importlib.metadata import version
-
-        kth = version("kth")
-    except Exception:  # not installed: running from the tree
-        kth = None
-    return {
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "pettingzoo": pettingzoo.__version__,
-        "gymnasium": gymnasium.__version__,
-        "kth": kth,
-    }
-
-
 def run(args: argparse.Namespace) -> int:
     from env_server.mnt_core import scenario_config
 
@@ -243,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
         },
         "vector": vector,
         "parallel_env": parallel,
-        "versions": _versions(),
+        "versions": versions(),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_avg_1min_at_start": load},
     }
     per = vector["us_per_call"]

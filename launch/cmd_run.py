@@ -27,14 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import signal
 import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -45,11 +43,11 @@ from env_server.mnt_core import SCENARIOS, Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import cpu_s, peak_rss_kib
 from protocol.keys import Keys, agent_name, check_run_id
+from launch.run_info import versions, write_json
 from protocol.session import Inbox, SessionError, check_endpoint, default_listen, open_session
 
 _ROOT = Path(__file__).resolve().parent.parent
 EXIT_FAILED, EXIT_CONFIG, EXIT_INTERRUPTED = 1, 2, 130
-_PACKAGES = ("numpy", "torch", "eclipse-zenoh", "msgpack", "mcap", "pyarrow")
 
 
 class ConfigError(ValueError):
@@ -394,7 +392,7 @@ class Launcher:
             "record": str(out / "record") if cfg.record else None,
             "versions": versions(),
         }
-        _write_json(out / "summary.json", summary)
+        write_json(out / "summary.json", summary)
         self._write_metrics(outcomes, messages, ep["agent_steps"])
         return summary
 
@@ -456,21 +454,6 @@ class _Progress:
         if self.bar is not None:
             self.bar.close()
 
-
-def versions() -> dict[str, str]:
-    out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for name in _PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

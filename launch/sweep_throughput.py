@@ -15,7 +15,6 @@ import random
 import resource
 import time
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 import torch
