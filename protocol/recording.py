@@ -296,7 +296,10 @@ class Recorder(NullRecorder):
     dropped.
     """
 
-    _SLICE = 64  # messages packed between two releases of the GIL
+    #: Messages packed between two short sleeps of the writing thread: a sleep gives the GIL (and the core)
+    #: to the node's own threads at once, where a bare release would let this thread take it straight back.
+    _SLICE = 16
+    _PAUSE_S = 0.0002
 
     def __init__(self, path: str | os.PathLike, node: str, run_id: str, config: dict[str, Any] | None = None,
                  field: dict[str, int] | None = None, *, chunk_size: int = 64 * 1024, flush_interval: float = 0.5,
@@ -361,7 +364,7 @@ class Recorder(NullRecorder):
             self.messages += 1
             k += 1
             if k % self._SLICE == 0:
-                time.sleep(0)  # let the node's threads have the GIL
+                time.sleep(self._PAUSE_S)
 
     def _channel(self, topic: str, direction: str, msg_type: str, status: str) -> list[int]:
         tk = (topic, direction, msg_type, status)
