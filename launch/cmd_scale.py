@@ -192,13 +192,13 @@ def plot(rows: list[dict], slopes: dict, path: Path) -> None:
         for c, method in zip(colors, methods):
             rs = sorted((r for r in rows if r["method"] == method), key=lambda r: r["n"])
             ns = [r["n"] for r in rs]
-            ys = [r[unit][key] for r in rs]
+            ys = [r[unit][key] or math.nan for r in rs]  # a zero count has no place on a log axis
             s = slopes[method][unit][key]
             ax.plot(ns, ys, "o-", color=c, label=f"{method} (slope {_f(s)})")
             if key == "total":
                 for k, mk in zip(KINDS, ("^", "s", "v")):
-                    yk = [r[unit][k] for r in rs]
-                    if any(yk) and sum(1 for v in yk if v > 0) > 1 and yk != ys:
+                    yk = [r[unit][k] or math.nan for r in rs]
+                    if sum(1 for v in yk if v > 0) > 1 and yk != ys:
                         ax.plot(ns, yk, mk + ":", color=c, alpha=0.6, ms=4, label=f"  {method} {k}")
         ref = [y for r in rows for y in [r[unit][key]] if y > 0]
         if ref:
@@ -213,7 +213,7 @@ def plot(rows: list[dict], slopes: dict, path: Path) -> None:
         ax.xaxis.set_major_formatter(plain)
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.yaxis.set_major_formatter(plain)
-        ax.yaxis.set_minor_formatter(plain)
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("agents n")
         ax.set_title(title)
         ax.set_ylabel("transfer messages (all kinds; dotted: by kind)")

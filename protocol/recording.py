@@ -610,14 +610,14 @@ def _iter_stream(path: Path):
 
 def _scan_file(path: Path, reason: str) -> FileRecord:
     from mcap.records import Channel as ChannelRecord
-    from mcap.records import DataEnd, Footer, Header
+    from mcap.records import DataEnd, Header
     from mcap.records import Message as MessageRecord
     from mcap.records import Metadata
 
     meta: dict[str, dict[str, str]] = {}
     chans: dict[int, Channel] = {}
     profile, node = None, path.stem
-    data_end = footer = False
+    data_end = False
     cut = None
     last_offset = 0
     for rec, where in _iter_stream(path):
@@ -644,8 +644,6 @@ def _scan_file(path: Path, reason: str) -> FileRecord:
             profile = rec.profile
         elif isinstance(rec, DataEnd):
             data_end = True
-        elif isinstance(rec, Footer):
-            footer = True
     if "kth.record" not in meta:
         if profile is None:
             raise RecordError(f"{path}: an MCAP file cut before its header: nothing to read")
@@ -664,7 +662,6 @@ def _scan_file(path: Path, reason: str) -> FileRecord:
     else:
         note = f"stream scan ({reason}): the file ends without its data end; {n} messages read"
         complete = False
-    del footer
     return FileRecord(path, node, meta["kth.record"].get("run_id"), meta, chans, "scan", complete, note)
 
 
