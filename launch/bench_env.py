@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from launch.run_info import versions
+from protocol.versions import versions
 
 TARGETS = {"vector_agent_steps_per_s": 1_000_000, "parallel_env_steps_per_s": 10_000}
 

@@ -29,7 +29,8 @@ def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its figures."""
     import torch
 
-    from launch.run_info import versions, write_json
+    from launch.run_info import write_json
+    from protocol.versions import versions
     from launch.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
 
     torch.set_num_threads(args.threads)

@@ -43,7 +43,8 @@ from env_server.mnt_core import SCENARIOS, Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import cpu_s, peak_rss_kib
 from protocol.keys import Keys, agent_name, check_run_id
-from launch.run_info import versions, write_json
+from launch.run_info import write_json
+from protocol.versions import versions
 from protocol.session import Inbox, SessionError, check_endpoint, default_listen, open_session
 
 _ROOT = Path(__file__).resolve().parent.parent

@@ -29,7 +29,8 @@ from agent_node.transfer import TransferConfig
 from env_server.mnt_core import SCENARIOS, scenario_config
 from launch import metrics
 from launch.engine import SweepEngine
-from launch.run_info import versions, write_json
+from launch.run_info import write_json
+from protocol.versions import versions
 
 
 @dataclass

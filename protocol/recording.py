@@ -48,9 +48,10 @@ import time
 import zlib
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from importlib import metadata as _metadata
 from pathlib import Path
 from typing import Any, Iterable, Iterator
+
+from protocol.versions import versions
 
 #: Layout of a kth record (profile, channel metadata, metadata records). A reader refuses newer ones.
 RECORD_VERSION = 1
@@ -64,26 +65,11 @@ KIND_NAME = {"exp": "experience", "query": "advice_query", "reply": "advice_repl
 TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
 ENVIRONMENT_KINDS = ("obs", "act", "state")
 CONTROL_KINDS = ("step", "ready", "report", "progress", "stop")
-_PACKAGES = ("kth", "numpy", "torch", "eclipse-zenoh", "msgpack", "mcap")
 
 
 def kind_name(msg_type: str) -> str:
     """``experience``, ``advice_query``, ``advice_reply`` for transfer messages; the type tag otherwise."""
     return KIND_NAME.get(msg_type, msg_type)
-
-
-def versions() -> dict[str, str]:
-    """Python and the versions of the packages a run depends on (MCAP metadata values are strings)."""
-    import platform
-    import sys
-
-    out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for name in _PACKAGES:
-        try:
-            out[name] = _metadata.version(name)
-        except _metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 # =============================================================================== recording
