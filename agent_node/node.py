@@ -202,8 +202,6 @@ class AgentNode:
                                           if self.method.switch_episode is not None else ""), cfg.episodes, cfg.seed)
         with node_session(cfg.listen, cfg.connect, cfg.mode) as session:
             self._session = session
-            import zenoh
-
             self._act_key = session.declare_keyexpr(self.keys.act(self.i))
             self._step_key = session.declare_keyexpr(self.keys.step(self.i))
             self._exp_key = session.declare_keyexpr(self.keys.exp(self.i))

@@ -37,8 +37,6 @@ _ROOT = Path(__file__).resolve().parent.parent
 
 def _echo(endpoint: str, prefix: str) -> None:
     """The far end of the floor measurement: a queryable and a pub/sub echo (a client of ``endpoint``)."""
-    import zenoh
-
     with open_session("client", connect=[endpoint]) as s:
         pong = s.declare_keyexpr(f"{prefix}/pong")
         s.declare_subscriber(f"{prefix}/ping", lambda smp: s.put(pong, smp.payload, congestion_control=CONGESTION))

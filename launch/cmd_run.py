@@ -456,7 +456,6 @@ class _Progress:
             self.bar.close()
 
 
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth run``."""
     p = subparsers.add_parser(
