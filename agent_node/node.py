@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import socket
 import sys
 import time
@@ -40,7 +39,9 @@ from env_server.mnt_core import Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
+from protocol.node_cli import add_checkpoint_args, add_session_args, stop_on_sigterm
 from protocol.recording import LATE, OK, REJECTED, NullRecorder, field_of, open_recorder
+from protocol.run_files import check_checkpoint_config, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import CONGESTION, Inbox, SessionError, callback, node_session
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
@@ -71,6 +72,9 @@ class AgentNodeConfig:
     start_timeout: float = 300.0  # for the env server to start the run
     stop_timeout: float = 60.0  # after the final report, for the env server's stop
     record: Path | None = None  # MCAP file of every message this node sends and receives (protocol/recording.py)
+    checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
+    checkpoint_dir: Path | None = None
+    resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -78,6 +82,7 @@ class AgentNodeConfig:
         for name in ("query_timeout", "step_timeout", "start_timeout", "stop_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
+        check_checkpoint_config(self.checkpoint_every, self.checkpoint_dir, self.resume_episode, self.episodes)
 
 
 @dataclass
@@ -163,6 +168,8 @@ class AgentNode:
         self._advice_key = self.keys.advice(self.i)
         self.learner_s = 0.0  # time inside learner calls
         self.rec = NullRecorder()
+        if cfg.resume_episode:
+            self._load_checkpoint(cfg.resume_episode)
 
     def _call(self, method: str, *args):
         """``self.learner.<method>(*args)``, timed (the learner's own compute, reported apart)."""
@@ -241,7 +248,7 @@ class AgentNode:
             if not self.started and now - last_ready >= 0.5:
                 self._put(self.keys.ready(self.i), m.Ready(
                     self.i, self.mnt.name, self.method.name, self.method.switch_episode, self.cfg.episodes,
-                    self.cfg.seed, os.getpid(), socket.gethostname()))
+                    self.cfg.seed, os.getpid(), socket.gethostname(), self.cfg.resume_episode))
                 last_ready = now
             self._check_timeout(now)
             item = self.inbox.get(0.25 if not self.started else 0.5)
@@ -432,6 +439,8 @@ class AgentNode:
             self.cursor = (own.episode + 1, 0)
             if own.episode + 1 == self.cfg.episodes:
                 self._finish()
+            elif checkpoint_due(self.cfg.checkpoint_every, own.episode + 1, self.cfg.episodes):
+                self._save_checkpoint(own.episode + 1)
         else:
             self.cursor = (own.episode, own.step + 1)
             self._begin_step(obs)
@@ -597,6 +606,47 @@ class AgentNode:
             query.drop()
             self.answer_wait.append(now - arrived)
 
+    # =========================================================== checkpoints
+    _COUNTERS = ("advice_timeouts", "late_replies", "agent_steps")
+
+    def _save_checkpoint(self, episodes_done: int) -> None:
+        """The learner (networks, replay buffer, transfer state) and this node's counters, tensors and plain
+        values only. Plain SGD keeps no optimizer state, and every random draw is keyed by (seed, agent,
+        episode, step), so the episode count is the whole random state."""
+        import torch
+
+        state = {
+            "episodes_done": episodes_done, "agent": self.i, "method": self.method.name, "seed": self.cfg.seed,
+            "learner": self.learner.state_dict(), "sent": torch.from_numpy(self.sent[:episodes_done].copy()),
+            "received": torch.from_numpy(self.received.copy()),
+            "traffic": {"tx": dict(self.traffic.tx), "rx": dict(self.traffic.rx), "rejected": dict(self.traffic.rejected)},
+        } | {name: getattr(self, name) for name in self._COUNTERS}
+        path = node_file(self.cfg.checkpoint_dir, episodes_done, self.name, "pt")
+        write_atomic(path, lambda tmp: torch.save(state, tmp))
+        prune(self.cfg.checkpoint_dir, self.name, "pt")
+        self.log.info("checkpoint after episode %d: %s", episodes_done - 1, path)
+
+    def _load_checkpoint(self, episodes_done: int) -> None:
+        import torch
+
+        path = node_file(self.cfg.checkpoint_dir, episodes_done, self.name, "pt")
+        try:
+            state = torch.load(path, weights_only=True)
+            mine = (state["episodes_done"], state["agent"], state["method"], state["seed"])
+            if mine != (episodes_done, self.i, self.method.name, self.cfg.seed):
+                raise ValueError(f"it holds episodes {mine[0]}, agent {mine[1]}, method {mine[2]}, seed {mine[3]}")
+            self.learner.load_state_dict(state["learner"])
+        except (OSError, KeyError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"cannot resume from {path}: {exc}") from None
+        self.sent[:episodes_done] = state["sent"].numpy()
+        self.received[:] = state["received"].numpy()
+        for name, counter in state["traffic"].items():
+            getattr(self.traffic, name).update(counter)
+        for name in self._COUNTERS:
+            setattr(self, name, state[name])
+        self.cursor = (episodes_done, 0)
+        self.log.info("resuming at episode %d from %s", episodes_done, path)
+
     # ================================================================= end
     def report(self) -> m.Report:
         return m.Report(self.i, self.cfg.episodes, self.sent.sum(0), self.sent, self.received,
@@ -619,7 +669,7 @@ class AgentNode:
         rep = self.report()
         self._put(self.keys.report(self.i), rep)
         if self.cfg.out is not None:
-            from env_server.node import report_dict, write_json
+            from env_server.node import report_dict
 
             out = Path(self.cfg.out)
             out.mkdir(parents=True, exist_ok=True)
@@ -628,8 +678,6 @@ class AgentNode:
 
 def build_parser() -> argparse.ArgumentParser:
     from agent_node.methods import METHOD_NAMES
-    from env_server.node import add_session_args
-
     p = argparse.ArgumentParser(prog="python -m agent_node", description="One learner node of a kth run.")
     p.add_argument("--agent", type=int, required=True, help="agent id, 0-based")
     p.add_argument("--scenario", default="3a5m")
@@ -643,23 +691,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--query-timeout", type=float, default=10.0)
     p.add_argument("--step-timeout", type=float, default=120.0)
     p.add_argument("--start-timeout", type=float, default=300.0)
-    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
-                   help="record every message this node sends and receives to this MCAP file")
+    add_checkpoint_args(p)
     return p
-
-
-def _terminate(signum, frame):
-    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = node_logger(f"agent_{args.agent}")
-    signal.signal(signal.SIGTERM, _terminate)
+    stop_on_sigterm()
     try:
         cfg = AgentNodeConfig(args.agent, args.scenario, args.method, args.episodes, args.seed, args.run_id,
                               args.switch_episode, args.listen, args.connect, args.mode, args.out,
-                              args.query_timeout, args.step_timeout, args.start_timeout, record=args.record)
+                              args.query_timeout, args.step_timeout, args.start_timeout, record=args.record,
+                              checkpoint_every=args.checkpoint_every, checkpoint_dir=args.checkpoint_dir,
+                              resume_episode=args.resume_episode)
         node = AgentNode(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)

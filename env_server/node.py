@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import socket
 import time
 from dataclasses import asdict, dataclass, field
@@ -26,7 +25,9 @@ from env_server.mnt_core import MNTBatch, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
+from protocol.node_cli import add_checkpoint_args, add_session_args, stop_on_sigterm
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
+from protocol.run_files import check_checkpoint_config, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import CONGESTION, Inbox, SessionError, node_session
 
 EXIT_OK, EXIT_ABORTED = 0, 3
@@ -52,6 +53,9 @@ class EnvServerConfig:
     action_timeout: float = 60.0  # for the actions of one step
     report_timeout: float = 60.0  # for the agents' final reports
     record: Path | None = None  # MCAP file of every message this node sends and receives (protocol/recording.py)
+    checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
+    checkpoint_dir: Path | None = None
+    resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -59,6 +63,7 @@ class EnvServerConfig:
         for name in ("ready_timeout", "action_timeout", "report_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
+        check_checkpoint_config(self.checkpoint_every, self.checkpoint_dir, self.resume_episode, self.episodes)
 
 
 class EnvServer:
@@ -89,6 +94,8 @@ class EnvServer:
         self._session = None
         self.rec = NullRecorder()
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
+        if cfg.resume_episode:
+            self._load_checkpoint(cfg.resume_episode)
         if cfg.out is not None:
             try:
                 Path(cfg.out).mkdir(parents=True, exist_ok=True)
@@ -183,8 +190,10 @@ class EnvServer:
                 self._wait_ready()
                 self.startup_s = time.perf_counter() - self.t_start
                 t_loop, cpu0 = time.perf_counter(), cpu_s()
-                for episode in range(cfg.episodes):
+                for episode in range(cfg.resume_episode, cfg.episodes):
                     self._play(episode)
+                    if checkpoint_due(cfg.checkpoint_every, episode + 1, cfg.episodes):
+                        self._save_checkpoint(episode + 1)
                 self.loop_s = time.perf_counter() - t_loop
                 self.loop_cpu_s = cpu_s() - cpu0
                 self._gather_reports()
@@ -225,6 +234,9 @@ class EnvServer:
     def _check_configs(self) -> None:
         cfg, first = self.cfg, self.ready[0]
         for i, r in sorted(self.ready.items()):
+            if r.start_episode != cfg.resume_episode:
+                raise RunAborted(f"{agent_name(i)} starts at episode {r.start_episode}, the env server at episode "
+                                 f"{cfg.resume_episode} (resumed from different checkpoints)")
             if (r.scenario, r.episodes, r.seed) != (self.mnt.name, cfg.episodes, cfg.seed):
                 raise RunAborted(
                     f"{agent_name(i)} runs scenario {r.scenario}, {r.episodes} episodes, seed {r.seed}; the env server "
@@ -290,6 +302,41 @@ class EnvServer:
             if item is not None:
                 self._handle(item)
 
+    # ----------------------------------------------------------- checkpoints
+    def _save_checkpoint(self, episodes_done: int) -> None:
+        """Outcomes, step counts and message counters of the episodes so far, as plain arrays (one .npz)."""
+        cfg, e = self.cfg, episodes_done
+        counters = {"tx": dict(self.traffic.tx), "rx": dict(self.traffic.rx), "rejected": dict(self.traffic.rejected)}
+        arrays = {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
+                  "agent_steps": self.agent_steps[:e], "counters": np.array(json.dumps(counters))}
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
+                np.savez(f, **arrays)
+
+        path = node_file(cfg.checkpoint_dir, e, RECORD_NODE, "npz")
+        write_atomic(path, write)
+        prune(cfg.checkpoint_dir, RECORD_NODE, "npz")
+        self.log.info("checkpoint after episode %d: %s", e - 1, path)
+
+    def _load_checkpoint(self, episodes_done: int) -> None:
+        cfg, e = self.cfg, episodes_done
+        path = node_file(cfg.checkpoint_dir, e, RECORD_NODE, "npz")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if int(z["episodes_done"]) != e or z["outcomes"].shape != (e, self.n):
+                    raise ValueError(f"checkpoint {path} holds {int(z['episodes_done'])} episodes of "
+                                     f"{z['outcomes'].shape[1]} agents, expected {e} of {self.n}")
+                self.outcomes[:e], self.steps[:e], self.agent_steps[:e] = z["outcomes"], z["steps"], z["agent_steps"]
+                counters = json.loads(str(z["counters"]))
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"cannot resume from {path}: {exc}") from None
+        self.traffic.tx.update(counters["tx"])
+        self.traffic.rx.update(counters["rx"])
+        self.traffic.rejected.update(counters["rejected"])
+        self.episodes_done = e
+        self.log.info("resuming at episode %d from %s", e, path)
+
     # -------------------------------------------------------------- results
     def results(self, code: int) -> dict:
         """What the launcher reads: outcomes, throughput, counters, and every agent's report."""
@@ -310,7 +357,8 @@ class EnvServer:
             "agent_steps": int(self.agent_steps[:done].sum()),
             "startup_s": self.startup_s,
             "loop_s": self.loop_s,
-            "env_steps_per_s": env_steps / self.loop_s if self.loop_s > 0 else 0.0,
+            "resumed_at_episode": self.cfg.resume_episode,
+            "env_steps_per_s": int(self.steps[self.cfg.resume_episode:done].sum()) / self.loop_s if self.loop_s > 0 else 0.0,
             "env_messages": self.traffic.counts(),
             "rejected_messages": dict(self.traffic.rejected),
             "peak_rss_kib": peak_rss_kib(),
@@ -336,13 +384,6 @@ class EnvServer:
                  reports_complete=np.array(len(self.reports) == self.n))
 
 
-def write_json(path: Path, obj) -> None:
-    """Write ``obj`` as JSON via a temporary file and a rename, so a reader never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
 def node_index(name: str) -> int:
     return parse_agent(name) if parse_agent(name) is not None else -1
 
@@ -366,16 +407,6 @@ def report_dict(r: m.Report) -> dict:
     }
 
 
-def add_session_args(p: argparse.ArgumentParser) -> None:
-    """``--listen``, ``--connect``, ``--mode``: the same for every node."""
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="listen on this endpoint as the run's router (peer mode), e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="connect to the run's router at this endpoint (client mode)")
-    p.add_argument("--mode", choices=("peer", "client"), default=None,
-                   help="Zenoh mode (default: peer when --listen is given, else client)")
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m env_server", description="The MNT env-server node of a kth run.")
     p.add_argument("--scenario", default="3a5m")
@@ -387,23 +418,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-timeout", type=float, default=300.0)
     p.add_argument("--action-timeout", type=float, default=60.0)
     p.add_argument("--report-timeout", type=float, default=60.0)
-    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
-                   help="record every message this node sends and receives to this MCAP file")
+    add_checkpoint_args(p)
     return p
-
-
-def _terminate(signum, frame):
-    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = node_logger(ENV_NODE)
-    signal.signal(signal.SIGTERM, _terminate)
+    stop_on_sigterm()
     try:
         cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.listen, args.connect,
                               args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout,
-                              record=args.record)
+                              record=args.record, checkpoint_every=args.checkpoint_every,
+                              checkpoint_dir=args.checkpoint_dir, resume_episode=args.resume_episode)
         server = EnvServer(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)

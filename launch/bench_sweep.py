@@ -29,7 +29,7 @@ def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its figures."""
     import torch
 
-    from launch.run_info import write_json
+    from protocol.run_files import write_json
     from protocol.versions import versions
     from launch.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
 

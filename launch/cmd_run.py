@@ -43,12 +43,14 @@ from env_server.mnt_core import SCENARIOS, Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import cpu_s, peak_rss_kib
 from protocol.keys import Keys, agent_name, check_run_id
-from launch.run_info import write_json
+from protocol.run_files import latest_complete, write_json
 from protocol.versions import versions
 from protocol.session import Inbox, SessionError, check_endpoint, default_listen, open_session
 
 _ROOT = Path(__file__).resolve().parent.parent
 EXIT_FAILED, EXIT_CONFIG, EXIT_INTERRUPTED = 1, 2, 130
+RUN_CONFIG = "run_config.json"  # written before any child starts; what --resume reads
+ENV_NODE_FILE = "env_server"  # the env server's process and file name
 
 
 class ConfigError(ValueError):
@@ -72,6 +74,9 @@ class RunConfig:
     progress: bool = True
     progress_timeout: float = 600.0  # seconds without a finished episode before the run is declared stalled
     record: bool = True  # every child records its messages to record/<name>.mcap
+    checkpoint_every: int | None = None  # every node writes its state to checkpoints/ after every K-th episode
+    listen_auto: bool = False  # --listen was not given: a resumed run takes a new free port
+    resume_episode: int = 0  # this invocation starts at this episode, from checkpoints/ (kth run --resume)
     #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
     extra_args: dict[str, list[str]] = field(default_factory=dict)
 
@@ -93,20 +98,59 @@ class RunConfig:
         try:
             check_run_id(self.run_id)
             if self.listen is None:
-                self.listen = default_listen()
+                self.listen, self.listen_auto = default_listen(), True
             check_endpoint(self.listen)
         except (ValueError, SessionError) as exc:
             raise ConfigError(str(exc)) from None
         if self.block < 1:
             raise ConfigError(f"--block must be >= 1, got {self.block}")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise ConfigError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
         for name in ("query_timeout", "step_timeout", "progress_timeout"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0")
         out = Path(self.out)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} exists and is not a directory")
-        if not self.force and any((out / f).exists() for f in ("summary.json", "env_results.json", "processes.json")):
-            raise ConfigError(f"--out {out} holds a previous run; use --force to overwrite it")
+        if not (self.force or self.resume_episode) and any(
+                (out / f).exists() for f in ("summary.json", "env_results.json", "processes.json", RUN_CONFIG)):
+            raise ConfigError(f"--out {out} holds a previous run; use --force to overwrite it or --resume {out} "
+                              "to go on from its last checkpoint")
+
+    def to_json(self) -> dict:
+        """The configuration as JSON (what ``run_config.json`` holds and ``--resume`` reads)."""
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def resume(cls, out: Path) -> "RunConfig":
+        """The configuration of the run in ``out``, set to start at its last complete checkpoint."""
+        out = Path(out)
+        try:
+            saved = json.loads((out / RUN_CONFIG).read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"--resume {out}: no readable {RUN_CONFIG} ({exc})") from None
+        try:
+            done = json.loads((out / "summary.json").read_text()).get("ok")
+        except (OSError, ValueError):
+            done = False
+        if done:
+            raise ConfigError(f"--resume {out}: the run is complete (summary.json says ok)")
+        try:
+            cfg = cls(**{k: v for k, v in saved.items() if k in cls.__dataclass_fields__})
+        except TypeError as exc:
+            raise ConfigError(f"--resume {out}: {RUN_CONFIG} does not hold a run configuration ({exc})") from None
+        cfg.out = out
+        if cfg.checkpoint_every is None:
+            raise ConfigError(f"--resume {out}: the run was started without --checkpoint-every; nothing to resume")
+        names = [f"{ENV_NODE_FILE}.npz"] + [f"{agent_name(i)}.pt" for i in range(cfg.n_agents)]
+        episode = latest_complete(out / "checkpoints", names)
+        if episode is None:
+            raise ConfigError(f"--resume {out}: no complete checkpoint in {out / 'checkpoints'} (one is written after "
+                              f"every {cfg.checkpoint_every} episodes)")
+        cfg.resume_episode = episode
+        if cfg.listen_auto:
+            cfg.listen = None
+        return cfg
 
     @property
     def connect(self) -> str:
@@ -161,6 +205,7 @@ class Launcher:
         self.progress: list[m.Progress] = []
         self._progress_cpu: list[float] = []
         self._router_cpu: float | None = None
+        self._detected_at: float | None = None
         self.t0 = time.perf_counter()
 
     def _commands(self) -> list[Child]:
@@ -170,8 +215,11 @@ class Launcher:
                   "--run-id", cfg.run_id, "--connect", cfg.connect, "--out", str(self.out)]
         logs = self.out / "logs"
         rec = (lambda name: ["--record", str(self.out / "record" / f"{name}.mcap")]) if cfg.record else (lambda name: [])
-        children = [Child("env_server", py + ["env_server"] + common + rec("env_server")
-                          + cfg.extra_args.get("env_server", []), logs / "env_server.log")]
+        if cfg.checkpoint_every is not None:
+            common += ["--checkpoint-every", str(cfg.checkpoint_every), "--checkpoint-dir", str(self.out / "checkpoints"),
+                       "--resume-episode", str(cfg.resume_episode)]
+        children = [Child(ENV_NODE_FILE, py + ["env_server"] + common + rec(ENV_NODE_FILE)
+                          + cfg.extra_args.get(ENV_NODE_FILE, []), logs / f"{ENV_NODE_FILE}.log")]
         for i in range(cfg.n_agents):
             name = agent_name(i)
             cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method] + common
@@ -198,14 +246,7 @@ class Launcher:
         except SessionError as exc:
             print(f"kth run: error: {exc}", file=sys.stderr)
             return EXIT_CONFIG
-        self.out.mkdir(parents=True, exist_ok=True)
-        for stale in ("summary.json", "env_results.json", "episodes.npz", "metrics.parquet"):
-            (self.out / stale).unlink(missing_ok=True)
-        (self.out / "logs").mkdir(exist_ok=True)
-        for stale in (self.out / "record").glob("*.mcap"):
-            stale.unlink()
-        if cfg.record:
-            (self.out / "record").mkdir(exist_ok=True)
+        self._prepare_dir()
         with router:
             inbox = Inbox()
             sub = inbox.subscribe(router, Keys(cfg.run_id).progress, "progress")
@@ -213,26 +254,32 @@ class Launcher:
             env = self._child_env()
             try:
                 for c in self.children:
-                    log = open(c.log_path, "wb")
+                    log = open(c.log_path, "ab")  # a resumed run goes on in the same logs
                     c.proc = subprocess.Popen(c.cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                                               env=env, cwd=os.getcwd(), start_new_session=True)
                     log.close()
                 (self.out / "processes.json").write_text(json.dumps(
                     [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
                      for c in self.children], indent=2) + "\n")
-                print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}; "
+                start = f", resumed at episode {cfg.resume_episode}" if cfg.resume_episode else ""
+                print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}{start}; "
                       f"router {cfg.listen}; {len(self.children)} processes; logs in {self.out / 'logs'}",
                       file=sys.stderr)
                 failure = self._watch(inbox, ctx=m.Context.of(mnt))
             except KeyboardInterrupt:
+                self._detected_at = time.time()
                 self._stop_all()
                 print("kth run: interrupted; stopped " + ", ".join(c.name for c in self.children), file=sys.stderr)
+                self._write_failure("interrupted (Ctrl-C or SIGTERM)", None)
                 return EXIT_INTERRUPTED
             finally:
                 sub.undeclare()
             if failure is not None:
+                reason, culprit = failure
+                self._detected_at = time.time()
                 self._stop_all()
-                print(f"kth run: {failure}", file=sys.stderr)
+                print(f"kth run: {reason}", file=sys.stderr)
+                self._write_failure(reason, culprit)
                 return EXIT_FAILED
         wall = time.perf_counter() - self.t0
         try:
@@ -247,10 +294,63 @@ class Launcher:
               + f"; advice timeouts {s['advice_timeouts']}; {self.out / 'summary.json'}", file=sys.stderr)
         return 0
 
-    def _watch(self, inbox: Inbox, ctx: m.Context) -> str | None:
-        """Wait for the env server to finish; the failure message if any child dies first."""
+    def _prepare_dir(self) -> None:
+        """Clear the results of an earlier attempt; on resume keep its record as ``record.part<k>/`` (its
+        episodes after the checkpoint are played again) and go on in the same logs."""
+        cfg, out = self.cfg, self.out
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in ("summary.json", "env_results.json", "episodes.npz", "metrics.parquet"):
+            (out / stale).unlink(missing_ok=True)
+        (out / "logs").mkdir(exist_ok=True)
+        record = out / "record"
+        if cfg.resume_episode and record.is_dir() and any(record.iterdir()):
+            k = 1
+            while (out / f"record.part{k}").exists():
+                k += 1
+            record.rename(out / f"record.part{k}")
+        for stale in record.glob("*.mcap"):
+            stale.unlink()
+        if cfg.record:
+            record.mkdir(exist_ok=True)
+        if not cfg.resume_episode:
+            for stale in (out / "logs").glob("*.log"):
+                stale.unlink()
+        write_json(out / RUN_CONFIG, cfg.to_json() | {"versions": versions()})
+
+    def _write_failure(self, reason: str, culprit: str | None) -> None:
+        """``summary.json`` of a run that did not finish: what happened, how far it got, how to go on."""
         cfg = self.cfg
-        bar = _Progress(cfg.episodes, cfg.progress)
+        names = [f"{ENV_NODE_FILE}.npz"] + [f"{agent_name(i)}.pt" for i in range(cfg.n_agents)]
+        ckpt = latest_complete(self.out / "checkpoints", names) if cfg.checkpoint_every is not None else None
+        done = self.progress[-1].episode + 1 if self.progress else cfg.resume_episode
+        summary = {
+            "ok": False,
+            "runtime": "kth run",
+            "run_id": cfg.run_id,
+            "failure": reason,
+            "failed_process": culprit,
+            "detected_at": self._detected_at,  # Unix time the launcher saw the failure (before stopping the others)
+            "stopped_at": time.time(),
+            "exit_codes": {c.name: c.code for c in self.children},
+            "episodes": cfg.episodes,
+            "episodes_done": done,
+            "resumed_at_episode": cfg.resume_episode,
+            "checkpoint_episodes": ckpt,
+            "resume": f"kth run --resume {self.out}" if ckpt else None,
+            "wall_s": time.perf_counter() - self.t0,
+            "logs": str(self.out / "logs"),
+            "record": str(self.out / "record") if cfg.record else None,
+            "config": cfg.to_json(),
+            "versions": versions(),
+        }
+        write_json(self.out / "summary.json", summary)
+        hint = f"; go on with: kth run --resume {self.out}" if ckpt else ""
+        print(f"kth run: {done} of {cfg.episodes} episodes done; {self.out / 'summary.json'}{hint}", file=sys.stderr)
+
+    def _watch(self, inbox: Inbox, ctx: m.Context) -> tuple[str, str | None] | None:
+        """Wait for the env server to finish; if any child dies first, why and which one (None: a stall)."""
+        cfg = self.cfg
+        bar = _Progress(cfg.episodes, cfg.progress, cfg.resume_episode)
         env_child = self.children[0]
         last_progress = time.monotonic()
         try:
@@ -260,7 +360,8 @@ class Launcher:
                     last_progress = time.monotonic()
                 elif time.monotonic() - last_progress > cfg.progress_timeout:
                     return (f"no episode finished within {cfg.progress_timeout:g} s; the env server "
-                            f"(pid {env_child.proc.pid}) seems stalled; log {env_child.log_path}:\n{_tail(env_child.log_path)}")
+                            f"(pid {env_child.proc.pid}) seems stalled; log {env_child.log_path}:\n{_tail(env_child.log_path)}",
+                            None)
                 while item is not None:
                     try:
                         msg = m.decode(item[2], ctx, m.Progress)
@@ -278,12 +379,13 @@ class Launcher:
                     continue
                 if dead == [env_child] and env_child.code == 0:
                     return self._wait_agents()
-                return self._failure(dead)
+                first = self._first_failed(dead)
+                return self._failure_text(first, dead), first.name
         finally:
             bar.close()
 
-    def _failure(self, dead: list[Child]) -> str:
-        """Name the child that failed first: one killed by a signal or failing on its own comes before the env
+    def _first_failed(self, dead: list[Child]) -> Child:
+        """The child that failed first: one killed by a signal or failing on its own comes before the env
         server aborting because of it (exit 3) and agents stopped by the env server (exit 4)."""
         env_child = self.children[0]
 
@@ -294,22 +396,26 @@ class Launcher:
                 return 2 if c.code == 3 else 1
             return 3 if c.code == 4 else 1
 
-        first = min(dead, key=rank)
+        return min(dead, key=rank)
+
+    @staticmethod
+    def _failure_text(first: Child, dead: list[Child]) -> str:
         others = [c for c in dead if c is not first]
         text = f"{first.name} (pid {first.proc.pid}) {_describe_exit(first.code)}; log {first.log_path}:\n{_tail(first.log_path)}"
         if others:
             text += "\n  also " + ", ".join(f"{c.name} {_describe_exit(c.code)}" for c in others)
         return text
 
-    def _wait_agents(self) -> str | None:
+    def _wait_agents(self) -> tuple[str, str] | None:
         deadline = time.monotonic() + 30.0
         for c in self.children[1:]:
             try:
                 code = c.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                return f"{c.name} (pid {c.proc.pid}) did not exit after the run finished; log {c.log_path}"
+                return f"{c.name} (pid {c.proc.pid}) did not exit within 30 s of the run's end; log {c.log_path}", c.name
             if code != 0:
-                return f"{c.name} (pid {c.proc.pid}) {_describe_exit(code)}; log {c.log_path}:\n{_tail(c.log_path)}"
+                return (f"{c.name} (pid {c.proc.pid}) {_describe_exit(code)}; log {c.log_path}:\n{_tail(c.log_path)}",
+                        c.name)
         return None
 
     def _stop_all(self) -> None:
@@ -357,6 +463,7 @@ class Launcher:
             "switch_episode": cfg.switch_episode,
             "n_agents": n,
             "episodes": n_ep,
+            "resumed_at_episode": cfg.resume_episode,
             "seed": cfg.seed,
             "success_rate": rate(Outcome.TARGET),
             "final_success_rate": rate(Outcome.TARGET, slice(n_ep - final, None)),
@@ -428,16 +535,16 @@ class Launcher:
 class _Progress:
     """A tqdm bar on a terminal, a line per 10 % of the episodes otherwise."""
 
-    def __init__(self, total: int, enabled: bool) -> None:
+    def __init__(self, total: int, enabled: bool, initial: int = 0) -> None:
         self.total, self.enabled = total, enabled
         self.bar = None
-        self.done = 0
+        self.done = initial
         self.success: list[float] = []
-        self._next_line = 0.1
+        self._next_line = (initial * 10 // total + 1) / 10
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="ep", desc="kth run", dynamic_ncols=True)
+            self.bar = tqdm(total=total, initial=initial, unit="ep", desc="kth run", dynamic_ncols=True)
 
     def update(self, p: m.Progress) -> None:
         self.done = p.episode + 1
@@ -474,7 +581,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--run-id", default=None, help="key namespace kth/<run-id>/ (default: from the config and time)")
     p.add_argument("--listen", default=None, metavar="ENDPOINT",
                    help="the router's endpoint (default: tcp/127.0.0.1:<a free port>)")
-    p.add_argument("--out", type=Path, required=True, help="run directory")
+    p.add_argument("--out", type=Path, default=None, help="run directory (required unless --resume)")
     p.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
     p.add_argument("--query-timeout", type=float, default=10.0, help="seconds an advisee waits for advice")
     p.add_argument("--step-timeout", type=float, default=120.0,
@@ -485,14 +592,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-record", action="store_true",
                    help="do not record the messages to record/<name>.mcap (read a record with kth replay)")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
+                   help="every process writes its state (networks, replay buffer, counters) to checkpoints/ "
+                        "after every K-th episode, atomically; the last two are kept (default: no checkpoints)")
+    p.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                   help="go on with the run in DIR from its last complete checkpoint, with its own config "
+                        "(the other options but --no-progress are ignored)")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
-    cfg = RunConfig(args.scenario, args.method, args.episodes, args.seed, args.out, args.switch_episode, args.run_id,
-                    args.listen, args.force, args.query_timeout, args.step_timeout, args.block, not args.no_progress,
-                    args.progress_timeout, record=not args.no_record)
     try:
+        if args.resume is not None:
+            cfg = RunConfig.resume(args.resume)
+            cfg.progress = not args.no_progress
+        elif args.out is None:
+            raise ConfigError("--out DIR is required (or --resume DIR)")
+        else:
+            cfg = RunConfig(args.scenario, args.method, args.episodes, args.seed, args.out, args.switch_episode,
+                            args.run_id, args.listen, args.force, args.query_timeout, args.step_timeout, args.block,
+                            not args.no_progress, args.progress_timeout, record=not args.no_record,
+                            checkpoint_every=args.checkpoint_every)
         cfg.validate()
     except ConfigError as exc:
         print(f"kth run: error: {exc}", file=sys.stderr)

@@ -13,7 +13,6 @@ Layout of a sweep directory::
 from __future__ import annotations
 
 import json
-import os
 import signal
 import time
 from dataclasses import asdict, dataclass, field
@@ -29,7 +28,7 @@ from agent_node.transfer import TransferConfig
 from env_server.mnt_core import SCENARIOS, scenario_config
 from launch import metrics
 from launch.engine import SweepEngine
-from launch.run_info import write_json
+from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
 
 
@@ -235,9 +234,7 @@ def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
 
 
 def _save_checkpoint(path: Path, engine: SweepEngine) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(engine.learner.state_dict(), tmp)
-    os.replace(tmp, path)
+    write_atomic(path, lambda tmp: torch.save(engine.learner.state_dict(), tmp))
 
 
 def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict:

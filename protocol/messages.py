@@ -405,11 +405,13 @@ class Ready(Message):
     seed: int
     pid: int
     host: str
+    start_episode: int = 0  # > 0 when the node resumed from the checkpoint taken after episode start_episode - 1
 
     def wire(self):
         return {"agent": int(self.agent), "scenario": self.scenario, "method": self.method,
                 "switch_episode": None if self.switch_episode is None else int(self.switch_episode),
-                "episodes": int(self.episodes), "seed": int(self.seed), "pid": int(self.pid), "host": self.host}
+                "episodes": int(self.episodes), "seed": int(self.seed), "pid": int(self.pid), "host": self.host,
+                "start_episode": int(self.start_episode)}
 
     @classmethod
     def parse(cls, d, ctx):
@@ -417,7 +419,8 @@ class Ready(Message):
         return cls(_agent(d["agent"], "agent", ctx), _str(d["scenario"], "scenario"), _str(d["method"], "method"),
                    None if sw is None else _int(sw, "switch_episode", 0, _MAX_STEP),
                    _int(d["episodes"], "episodes", 1, _MAX_STEP), _int(d["seed"], "seed", -(2**63), _MAX_INT),
-                   _int(d["pid"], "pid"), _str(d["host"], "host"))
+                   _int(d["pid"], "pid"), _str(d["host"], "host"),
+                   _int(d["start_episode"], "start_episode", 0, _MAX_STEP))
 
 
 @dataclass(eq=False)

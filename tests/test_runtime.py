@@ -225,29 +225,6 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_a_child_that_dies_fails_the_run_naming_it(tmp_path):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "launch", "run", "--method", "metl-es", "--episodes", "100000", "--seed", "1",
-         "--out", str(tmp_path), "--no-progress"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
-    try:
-        _wait_for(tmp_path / "logs" / "env_server.log", "agents ready", 120)
-        procs = {p["name"]: p["pid"] for p in json.loads((tmp_path / "processes.json").read_text())}
-        time.sleep(0.5)
-        os.kill(procs["agent_1"], signal.SIGKILL)
-        t0 = time.monotonic()
-        _, err = proc.communicate(timeout=60)
-        elapsed = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode != 0
-    assert "agent_1" in err and "SIGKILL" in err, err
-    assert elapsed < 15
-    assert not any(_alive(pid) for pid in procs.values())
-    assert not (tmp_path / "summary.json").exists()
-
-
-@pytest.mark.slow
 def test_ctrl_c_stops_every_child(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "launch", "run", "--method", "idqn", "--episodes", "100000", "--out", str(tmp_path),

@@ -1,0 +1,37 @@
+"""Command-line options and signal handling that every node process shares."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+from pathlib import Path
+
+
+def add_session_args(p: argparse.ArgumentParser) -> None:
+    """``--listen``, ``--connect``, ``--mode`` and ``--record``: the same for every node."""
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="listen on this endpoint as the run's router (peer mode), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="connect to the run's router at this endpoint (client mode)")
+    p.add_argument("--mode", choices=("peer", "client"), default=None,
+                   help="Zenoh mode (default: peer when --listen is given, else client)")
+    p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
+                   help="record every message this node sends and receives to this MCAP file")
+
+
+def add_checkpoint_args(p: argparse.ArgumentParser) -> None:
+    """``--checkpoint-every``, ``--checkpoint-dir`` and ``--resume-episode``: the same for every node."""
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
+                   help="write this node's state to --checkpoint-dir after every K-th episode")
+    p.add_argument("--checkpoint-dir", type=Path, default=None, help="where checkpoints go (and are resumed from)")
+    p.add_argument("--resume-episode", type=int, default=0, metavar="E",
+                   help="start at episode E from the checkpoint written after episode E - 1 in --checkpoint-dir")
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def stop_on_sigterm() -> None:
+    """Turn SIGTERM (the launcher stopping a run) into KeyboardInterrupt, so that sessions and records close."""
+    signal.signal(signal.SIGTERM, _interrupt)
