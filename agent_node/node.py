@@ -39,7 +39,7 @@ from env_server.mnt_core import Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.node_cli import add_checkpoint_args, add_session_args, stop_on_sigterm
+from protocol.node_cli import add_checkpoint_args, add_override_args, add_session_args, stop_on_sigterm
 from protocol.recording import LATE, OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.run_files import check_checkpoint_config, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import CONGESTION, Inbox, SessionError, callback, node_session
@@ -75,6 +75,9 @@ class AgentNodeConfig:
     checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
     checkpoint_dir: Path | None = None
     resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
+    env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's
+    learner: dict = field(default_factory=dict)  # LearnerConfig fields
+    transfer: dict = field(default_factory=dict)  # TransferConfig fields
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -124,7 +127,7 @@ class AgentNode:
         from agent_node.transfer import TransferConfig
 
         self.cfg = cfg
-        self.mnt = scenario_config(cfg.scenario)
+        self.mnt = scenario_config(cfg.scenario, **cfg.env_overrides)
         self.n = self.mnt.n_agents
         if not 0 <= cfg.agent < self.n:
             raise ValueError(f"--agent {cfg.agent} is not an agent of {self.mnt.name} (0..{self.n - 1})")
@@ -133,8 +136,11 @@ class AgentNode:
         self.name = agent_name(cfg.agent)
         self.ctx = m.Context.of(self.mnt)
         self.keys = Keys(cfg.run_id)
-        self.learner_cfg = LearnerConfig()
-        self.learner = BatchedLearner(self.learner_cfg, TransferConfig(), self.mnt.obs_dim,
+        try:
+            self.learner_cfg, transfer_cfg = LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer)
+        except TypeError as exc:
+            raise ValueError(f"--learner / --transfer: {exc}") from None
+        self.learner = BatchedLearner(self.learner_cfg, transfer_cfg, self.mnt.obs_dim,
                                       np.array([cfg.seed], dtype=np.int64), np.array([cfg.agent], dtype=np.int64), self.n,
                                       self.mnt.max_steps)
         self.log = node_logger(self.name)
@@ -692,6 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-timeout", type=float, default=120.0)
     p.add_argument("--start-timeout", type=float, default=300.0)
     add_checkpoint_args(p)
+    add_override_args(p)
     return p
 
 
@@ -704,7 +711,8 @@ def main(argv: list[str] | None = None) -> int:
                               args.switch_episode, args.listen, args.connect, args.mode, args.out,
                               args.query_timeout, args.step_timeout, args.start_timeout, record=args.record,
                               checkpoint_every=args.checkpoint_every, checkpoint_dir=args.checkpoint_dir,
-                              resume_episode=args.resume_episode)
+                              resume_episode=args.resume_episode, env_overrides=args.env_overrides,
+                              learner=args.learner, transfer=args.transfer)
         node = AgentNode(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)

@@ -25,7 +25,7 @@ from env_server.mnt_core import MNTBatch, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.node_cli import add_checkpoint_args, add_session_args, stop_on_sigterm
+from protocol.node_cli import add_checkpoint_args, add_override_args, add_session_args, stop_on_sigterm
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.run_files import check_checkpoint_config, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import CONGESTION, Inbox, SessionError, node_session
@@ -56,6 +56,7 @@ class EnvServerConfig:
     checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
     checkpoint_dir: Path | None = None
     resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
+    env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -71,7 +72,7 @@ class EnvServer:
 
     def __init__(self, cfg: EnvServerConfig) -> None:
         self.cfg = cfg
-        self.mnt = scenario_config(cfg.scenario)
+        self.mnt = scenario_config(cfg.scenario, **cfg.env_overrides)
         self.n = self.mnt.n_agents
         self.ctx = m.Context.of(self.mnt)
         self.keys = Keys(cfg.run_id)
@@ -419,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-timeout", type=float, default=60.0)
     p.add_argument("--report-timeout", type=float, default=60.0)
     add_checkpoint_args(p)
+    add_override_args(p, learner=False)
     return p
 
 
@@ -430,7 +432,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.listen, args.connect,
                               args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout,
                               record=args.record, checkpoint_every=args.checkpoint_every,
-                              checkpoint_dir=args.checkpoint_dir, resume_episode=args.resume_episode)
+                              checkpoint_dir=args.checkpoint_dir, resume_episode=args.resume_episode,
+                              env_overrides=args.env_overrides)
         server = EnvServer(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)

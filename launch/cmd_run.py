@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.accounting import TRANSFER_KINDS, receivers
+from agent_node.transfer import TransferConfig
 from agent_node.methods import METHOD_NAMES, make_method
 from env_server.mnt_core import SCENARIOS, Outcome, scenario_config
 from protocol import messages as m
@@ -77,14 +78,22 @@ class RunConfig:
     checkpoint_every: int | None = None  # every node writes its state to checkpoints/ after every K-th episode
     listen_auto: bool = False  # --listen was not given: a resumed run takes a new free port
     resume_episode: int = 0  # this invocation starts at this episode, from checkpoints/ (kth run --resume)
+    env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's (as kth sweep)
+    learner: dict = field(default_factory=dict)  # LearnerConfig fields (as kth sweep)
+    transfer: dict = field(default_factory=dict)  # TransferConfig fields (as kth sweep)
     #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
     extra_args: dict[str, list[str]] = field(default_factory=dict)
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` for anything that would make a child fail at start."""
         try:
-            mnt = scenario_config(self.scenario)
-        except ValueError as exc:
+            mnt = scenario_config(self.scenario, **self.env_overrides)
+            TransferConfig(**self.transfer)
+            if self.learner:  # (importing the learner imports torch: only when there is something to check)
+                from agent_node.learner import LearnerConfig
+
+                LearnerConfig(**self.learner)
+        except (TypeError, ValueError) as exc:
             raise ConfigError(str(exc)) from None
         if self.episodes < 1:
             raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
@@ -94,7 +103,7 @@ class RunConfig:
             raise ConfigError(str(exc)) from None
         self.switch_episode = method.switch_episode
         if self.run_id is None:
-            self.run_id = f"{mnt.name}-{self.method}-s{self.seed}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+            self.run_id = f"{self.scenario}-{self.method}-s{self.seed}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
         try:
             check_run_id(self.run_id)
             if self.listen is None:
@@ -163,7 +172,7 @@ class RunConfig:
 
     @property
     def n_agents(self) -> int:
-        return scenario_config(self.scenario).n_agents
+        return scenario_config(self.scenario, **self.env_overrides).n_agents
 
 
 @dataclass
@@ -215,6 +224,8 @@ class Launcher:
                   "--run-id", cfg.run_id, "--connect", cfg.connect, "--out", str(self.out)]
         logs = self.out / "logs"
         rec = (lambda name: ["--record", str(self.out / "record" / f"{name}.mcap")]) if cfg.record else (lambda name: [])
+        if cfg.env_overrides:
+            common += ["--env-overrides", json.dumps(cfg.env_overrides)]
         if cfg.checkpoint_every is not None:
             common += ["--checkpoint-every", str(cfg.checkpoint_every), "--checkpoint-dir", str(self.out / "checkpoints"),
                        "--resume-episode", str(cfg.resume_episode)]
@@ -223,6 +234,7 @@ class Launcher:
         for i in range(cfg.n_agents):
             name = agent_name(i)
             cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method] + common
+            cmd += [a for k in ("learner", "transfer") if getattr(cfg, k) for a in (f"--{k}", json.dumps(getattr(cfg, k)))]
             if cfg.switch_episode is not None:
                 cmd += ["--switch-episode", str(cfg.switch_episode)]
             cmd += ["--query-timeout", str(cfg.query_timeout), "--step-timeout", str(cfg.step_timeout)] + rec(name)
@@ -240,7 +252,7 @@ class Launcher:
     # ------------------------------------------------------------------ run
     def run(self) -> int:
         cfg = self.cfg
-        mnt = scenario_config(cfg.scenario)
+        mnt = scenario_config(cfg.scenario, **cfg.env_overrides)
         try:
             router = open_session("peer", listen=[cfg.listen])
         except SessionError as exc:
@@ -565,6 +577,8 @@ class _Progress:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth run``."""
+    from launch.cmd_sweep import add_learner_options
+
     p = subparsers.add_parser(
         "run", help="one process per learner + the env server, over Zenoh (the distributed runtime)",
         description="Start the env server and one agent process per learner on this machine, connected through a "
@@ -595,6 +609,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
                    help="every process writes its state (networks, replay buffer, counters) to checkpoints/ "
                         "after every K-th episode, atomically; the last two are kept (default: no checkpoints)")
+    add_learner_options(p)
     p.add_argument("--resume", type=Path, default=None, metavar="DIR",
                    help="go on with the run in DIR from its last complete checkpoint, with its own config "
                         "(the other options but --no-progress are ignored)")
@@ -602,6 +617,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from launch.cmd_sweep import collect_overrides
+
     try:
         if args.resume is not None:
             cfg = RunConfig.resume(args.resume)
@@ -613,6 +630,7 @@ def main(args: argparse.Namespace) -> int:
                             args.run_id, args.listen, args.force, args.query_timeout, args.step_timeout, args.block,
                             not args.no_progress, args.progress_timeout, record=not args.no_record,
                             checkpoint_every=args.checkpoint_every)
+            cfg.env_overrides, cfg.learner, cfg.transfer = collect_overrides(args)
         cfg.validate()
     except ConfigError as exc:
         print(f"kth run: error: {exc}", file=sys.stderr)

@@ -12,35 +12,37 @@ from env_server.mnt_core import SCENARIOS
 
 
 def add_learner_options(parser: argparse.ArgumentParser) -> None:
-    """Options of the shared learner and transfer rules (SPEC [choice] values as defaults)."""
+    """Options of the shared learner, transfer rules and environment; the defaults are SPEC's and the scenario's.
+
+    Options not given are left out of the namespace (``argparse.SUPPRESS``), so that only what the
+    user set becomes an override.
+    """
+    opt = dict(default=argparse.SUPPRESS)
     g = parser.add_argument_group("shared learner (the same for every method)")
-    g.add_argument("--lr", type=float, help="SGD learning rate (default 0.5)")
-    g.add_argument("--gamma", type=float, help="discount (default 0.5)")
-    g.add_argument("--buffer-size", type=int, help="replay capacity per agent (default 10000)")
-    g.add_argument("--batch-size", type=int, help="replay minibatch (default 32)")
-    g.add_argument("--target-sync", type=int, help="learning steps between target copies (default 100)")
+    g.add_argument("--lr", type=float, help="SGD learning rate (default 0.5)", **opt)
+    g.add_argument("--gamma", type=float, help="discount (default 0.5)", **opt)
+    g.add_argument("--buffer-size", type=int, help="replay capacity per agent (default 10000)", **opt)
+    g.add_argument("--batch-size", type=int, help="replay minibatch (default 32)", **opt)
+    g.add_argument("--target-sync", type=int, help="learning steps between target copies (default 100)", **opt)
     g = parser.add_argument_group("transfer rules")
     g.add_argument("--scale-form", choices=("text", "printed"),
-                   help="Eq. 13: 'text' Q*(1+exp(a-b*tau)) (default) or 'printed' Q/(1+exp(a-b*tau))")
-    g.add_argument("--etl-mutation", type=float, help="eTL mutation probability (default 0.1)")
+                   help="Eq. 13: 'text' Q*(1+exp(a-b*tau)) (default) or 'printed' Q/(1+exp(a-b*tau))", **opt)
+    g.add_argument("--etl-mutation", type=float, help="eTL mutation probability (default 0.1)", **opt)
     g = parser.add_argument_group("environment overrides")
-    g.add_argument("--size", type=int, help="field size (default 16)")
-    g.add_argument("--n-mines", type=int, help="mines (default: the scenario's)")
-    g.add_argument("--max-steps", type=int, help="steps per episode (default 30)")
-    g.add_argument("--no-agent-sonar", action="store_true", help="18-float observations without agent sonar")
-    g.add_argument("--reward-mode", choices=("immediate", "sparse"), help="default immediate")
+    g.add_argument("--size", type=int, help="field size (default 16)", **opt)
+    g.add_argument("--n-mines", type=int, help="mines (default: the scenario's)", **opt)
+    g.add_argument("--max-steps", type=int, help="steps per episode (default 30)", **opt)
+    g.add_argument("--no-agent-sonar", action="store_const", const=False, dest="agent_sonar",
+                   help="18-float observations without agent sonar", **opt)
+    g.add_argument("--reward-mode", choices=("immediate", "sparse"), help="default immediate", **opt)
 
 
 def collect_overrides(args: argparse.Namespace) -> tuple[dict, dict, dict]:
     """(env overrides, learner fields, transfer fields) given on the command line."""
-    pick = lambda names: {k: getattr(args, a) for a, k in names if getattr(args, a) is not None}  # noqa: E731
-    env = pick([("size", "size"), ("n_mines", "n_mines"), ("max_steps", "max_steps"), ("reward_mode", "reward_mode")])
-    if args.no_agent_sonar:
-        env["agent_sonar"] = False
-    learner = pick([("lr", "lr"), ("gamma", "gamma"), ("buffer_size", "buffer_size"),
-                    ("batch_size", "batch_size"), ("target_sync", "target_sync")])
-    transfer = pick([("scale_form", "scale_form"), ("etl_mutation", "etl_mutation")])
-    return env, learner, transfer
+    pick = lambda names: {k: getattr(args, k) for k in names if hasattr(args, k)}  # noqa: E731
+    return (pick(("size", "n_mines", "max_steps", "agent_sonar", "reward_mode")),
+            pick(("lr", "gamma", "buffer_size", "batch_size", "target_sync")),
+            pick(("scale_form", "etl_mutation")))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 from pathlib import Path
 
@@ -35,3 +36,25 @@ def _interrupt(signum, frame) -> None:
 def stop_on_sigterm() -> None:
     """Turn SIGTERM (the launcher stopping a run) into KeyboardInterrupt, so that sessions and records close."""
     signal.signal(signal.SIGTERM, _interrupt)
+
+
+def add_override_args(p: argparse.ArgumentParser, learner: bool = True) -> None:
+    """``--env-overrides`` (and for agents ``--learner``, ``--transfer``): JSON objects of config fields."""
+    p.add_argument("--env-overrides", type=json_object, default={}, metavar="JSON",
+                   help='MNT overrides of the scenario, e.g. \'{"max_steps": 20}\' (as kth sweep --max-steps)')
+    if learner:
+        p.add_argument("--learner", type=json_object, default={}, metavar="JSON",
+                       help='LearnerConfig fields, e.g. \'{"lr": 0.1}\'')
+        p.add_argument("--transfer", type=json_object, default={}, metavar="JSON",
+                       help='TransferConfig fields, e.g. \'{"etl_mutation": 0.2}\'')
+
+
+def json_object(text: str) -> dict:
+    """A JSON object from the command line (argparse type)."""
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}")
+    return value

@@ -39,12 +39,18 @@ def kth_run(out: Path, method: str, episodes: int, seed: int, *extra: str, cli: 
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
-def engine(method: str, episodes: int, seed: int, switch: int | None = None):
+def engine(method: str, episodes: int, seed: int, switch: int | None = None, env: dict | None = None,
+           learner: dict | None = None, transfer: dict | None = None):
     """Per-episode outcomes (E, n) and transfer messages (E, 3) of the in-process engine, one seed."""
     import torch
 
+    from agent_node.learner import LearnerConfig
+    from agent_node.transfer import TransferConfig
+
     torch.set_num_threads(1)  # as the agent nodes; also far faster for one seed on a busy machine
-    eng = SweepEngine(scenario_config("3a5m"), make_method(method, episodes, switch), episodes, seeds=[seed])
+    eng = SweepEngine(scenario_config("3a5m", **(env or {})), make_method(method, episodes, switch), episodes,
+                      seeds=[seed], learner_cfg=LearnerConfig(**(learner or {})),
+                      transfer_cfg=TransferConfig(**(transfer or {})))
     outcomes, messages = [], []
     for e in range(episodes):
         r = eng.run_episode(e)
@@ -98,6 +104,24 @@ def test_run_matches_engine(tmp_path, method, episodes, switch):
 
         table = pq.read_table(tmp_path / "metrics.parquet")
         assert int(np.asarray(table["experience"]).sum()) == int(messages[:, 0].sum())
+
+
+@pytest.mark.slow
+def test_learner_transfer_and_environment_overrides_reach_every_node(tmp_path):
+    """The options kth sweep takes, given to kth run: the run equals the engine with the same overrides."""
+    env, learner, transfer = {"max_steps": 20, "n_mines": 3}, {"lr": 0.2, "batch_size": 8}, {"etl_mutation": 0.3}
+    r = kth_run(tmp_path, "etl", 6, 4, "--max-steps", "20", "--n-mines", "3", "--lr", "0.2", "--batch-size", "8",
+                "--etl-mutation", "0.3", cli=False)
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["scenario"] == "3a5m+max_steps=20,n_mines=3"
+    assert (s["config"]["env_overrides"], s["config"]["learner"], s["config"]["transfer"]) == (env, learner, transfer)
+    outcomes, messages = engine("etl", 6, 4, env=env, learner=learner, transfer=transfer)
+    ep = np.load(tmp_path / "episodes.npz")
+    assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
+    assert ep["steps"].max() <= 20
+    plain, _ = engine("etl", 6, 4)
+    assert not np.array_equal(plain, outcomes)  # the overrides change the episodes: the comparison can fail
 
 
 @pytest.mark.slow
@@ -286,6 +310,9 @@ def _run_cli(tmp_path, capsys, *argv):
     (("--method", "idqn", "--switch-episode", "5"), "switch"),
     (("--episodes", "0"), "episodes"),
     (("--run-id", "a/b"), "run id"),
+    (("--lr", "0"), "lr must be > 0"),
+    (("--max-steps", "0"), "max_steps"),
+    (("--checkpoint-every", "0"), "--checkpoint-every must be >= 1"),
 ])
 def test_config_errors_fail_before_any_child_starts(tmp_path, capsys, argv, needle):
     code, err = _run_cli(tmp_path, capsys, *argv)
