@@ -11,6 +11,10 @@
   before the sender has heard of a new subscriber (the ready barrier relies on it).
 * Always ``with zenoh.open(cfg) as s:``: a process with callback subscribers that exits without
   closing its session hangs. Start processes with ``spawn`` or ``subprocess``, never ``fork``.
+* An optional user Zenoh config file (JSON5, e.g. TLS certificates or user/password
+  authentication, ``docs/security.md``) is the base; the node's mode, endpoints and scouting are
+  then set from the command line. A file that sets any of those itself is refused
+  (:data:`OWNED_KEYS`), so that nothing in it is silently overridden.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import queue
 import re
 import socket
 import time
+from pathlib import Path
 from typing import Iterable
 
 import zenoh
@@ -30,6 +35,8 @@ DEFAULT_HOST = "127.0.0.1"
 MODES = ("peer", "client")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):([0-9]{1,5})$")
 _logging_ready = False
+#: Config keys the node sets from its command line; a user config file must leave them alone.
+OWNED_KEYS = ("mode", "listen/endpoints", "connect/endpoints", "scouting/multicast/enabled", "scouting/gossip/enabled")
 
 
 class SessionError(RuntimeError):
@@ -59,8 +66,31 @@ def default_listen() -> str:
     return f"tcp/{DEFAULT_HOST}:{free_port()}"
 
 
-def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Config:
-    """A Zenoh config: ``mode`` peer or client, these endpoints, multicast and gossip scouting off."""
+def load_config_file(path: str | Path) -> zenoh.Config:
+    """A user Zenoh config file (``.json5``, ``.json``, ``.yaml``), checked by Zenoh and against :data:`OWNED_KEYS`."""
+    path = Path(path)
+    if not path.is_file():
+        raise SessionError(f"Zenoh config file {path}: no such file")
+    try:
+        cfg = zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        text = " ".join(str(exc).split(" at /", 1)[0].split())
+        raise SessionError(f"Zenoh config file {path} is not valid: {text}") from None
+    default = zenoh.Config()
+    for key in OWNED_KEYS:
+        if cfg.get_json(key) != default.get_json(key):
+            raise SessionError(f"Zenoh config file {path} sets {key!r}: a node's mode, endpoints and scouting come "
+                               "from --mode, --listen and --connect, not from the file")
+    return cfg
+
+
+def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (),
+                config_file: str | Path | None = None) -> zenoh.Config:
+    """A Zenoh config: ``mode`` peer or client, these endpoints, multicast and gossip scouting off.
+
+    ``config_file``: a user Zenoh config (:func:`load_config_file`) to start from, e.g. for TLS or
+    user/password authentication; the settings above are added to it.
+    """
     if mode not in MODES:
         raise SessionError(f"mode must be one of {MODES}, got {mode!r}")
     listen, connect = [check_endpoint(e) for e in listen], [check_endpoint(e) for e in connect]
@@ -68,13 +98,12 @@ def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = 
         raise SessionError("a client needs at least one --connect endpoint")
     if mode == "client" and listen:
         raise SessionError("a client does not listen; use --mode peer with --listen")
-    cfg: dict = {
-        "mode": mode,
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "listen": {"endpoints": listen},
-        "connect": {"endpoints": connect},
-    }
-    return zenoh.Config.from_json5(json.dumps(cfg))
+    ours = {"mode": mode, "listen/endpoints": listen, "connect/endpoints": connect,
+            "scouting/multicast/enabled": False, "scouting/gossip/enabled": False}
+    cfg = load_config_file(config_file) if config_file is not None else zenoh.Config()
+    for key, value in ours.items():
+        cfg.insert_json5(key, json.dumps(value))
+    return cfg
 
 
 def init_logging() -> None:
@@ -85,11 +114,12 @@ def init_logging() -> None:
         _logging_ready = True
 
 
-def open_session(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Session:
+def open_session(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (),
+                 config_file: str | Path | None = None) -> zenoh.Session:
     """Open a session (use it as a context manager); a clear :class:`SessionError` if it cannot open."""
     init_logging()
     listen, connect = list(listen), list(connect)
-    cfg = make_config(mode, listen, connect)
+    cfg = make_config(mode, listen, connect, config_file)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
@@ -97,15 +127,18 @@ def open_session(mode: str, listen: Iterable[str] = (), connect: Iterable[str] =
         where = ", ".join([f"listen {e}" for e in listen] + [f"connect {e}" for e in connect])
         if "Address already in use" in text:
             text = "address already in use"
+        elif "Unable to connect" in text and config_file is not None:
+            text += f"(nothing listens there, or it refused the TLS or user/password settings of {config_file})"
         raise SessionError(f"cannot open a Zenoh {mode} session ({where}): {text}") from None
 
 
 def node_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str | None = None,
-                 connect_timeout: float = 30.0) -> zenoh.Session:
+                 connect_timeout: float = 30.0, config_file: str | Path | None = None) -> zenoh.Session:
     """A node's session: ``peer`` when it listens, ``client`` when it only connects (``mode`` overrides).
 
     A node that only connects retries for ``connect_timeout`` seconds while nothing listens yet, so
-    that the processes of a run can start in any order (on several hosts).
+    that the processes of a run can start in any order (on several hosts). ``config_file``: see
+    :func:`make_config`.
     """
     listen, connect = list(listen), list(connect)
     if not listen and not connect:
@@ -114,7 +147,7 @@ def node_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
     deadline = time.monotonic() + connect_timeout
     while True:
         try:
-            return open_session(mode, listen, connect)
+            return open_session(mode, listen, connect, config_file)
         except SessionError as exc:
             if listen or "Unable to connect" not in str(exc) or time.monotonic() > deadline:
                 raise
