@@ -75,6 +75,7 @@ class AgentNodeConfig:
     checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
     checkpoint_dir: Path | None = None
     resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
+    zenoh_config: Path | None = None  # a user Zenoh config file (TLS, authentication): protocol/session.py
     env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's
     learner: dict = field(default_factory=dict)  # LearnerConfig fields
     transfer: dict = field(default_factory=dict)  # TransferConfig fields
@@ -213,7 +214,7 @@ class AgentNode:
         self.log.info("%s of run %s: %s, %s, %d episodes, seed %d", self.name, cfg.run_id, self.mnt.name,
                       self.method.name + (f" (switch at episode {self.method.switch_episode})"
                                           if self.method.switch_episode is not None else ""), cfg.episodes, cfg.seed)
-        with node_session(cfg.listen, cfg.connect, cfg.mode) as session:
+        with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             self._session = session
             self._act_key = session.declare_keyexpr(self.keys.act(self.i))
             self._step_key = session.declare_keyexpr(self.keys.step(self.i))
@@ -292,6 +293,14 @@ class AgentNode:
         missing += [f"{agent_name(j)} experience(s)" for j, c in ann.items() if len(exps.get(j, ())) < c]
         return ", ".join(missing) or "nothing"
 
+    def _out_of_reach(self, kind: str, who: int, k: tuple[int, int]) -> bool:
+        """Reject (count) a message for a step past the run's end or past the next episode: no agent is ever more
+        than one episode ahead of another (every agent acts at step 0), and nothing is kept that never comes."""
+        if k[0] < self.cfg.episodes and k[0] <= self.cursor[0] + 1:
+            return False
+        self.traffic.reject(kind, f"{kind} of agent_{who} for {k}, out of reach from {self.cursor}")
+        return True
+
     def _progress(self) -> None:
         self._waiting_since = time.monotonic()
 
@@ -340,7 +349,9 @@ class AgentNode:
             msg = self._decode(m.StepAnnounce, key, payload)
             if msg is not None and self._sender_ok("step", key, msg.agent):
                 k = (msg.episode, msg.step)
-                if k < self.cursor:
+                if self._out_of_reach("step", msg.agent, k):
+                    pass
+                elif k < self.cursor:
                     self.traffic.reject("step", f"announcement of agent_{msg.agent} for a step already ended {k}")
                 elif msg.agent in self.announced[k]:
                     self.traffic.reject("step", f"second announcement of agent_{msg.agent} for {k}")
@@ -350,7 +361,9 @@ class AgentNode:
             msg = self._decode(m.Experience, key, payload)
             if msg is not None and self._sender_ok("exp", key, msg.sender):
                 k = (msg.episode, msg.step)
-                if k < self.cursor:
+                if self._out_of_reach("exp", msg.sender, k):
+                    pass
+                elif k < self.cursor:
                     self.traffic.reject("exp", f"experience of agent_{msg.sender} for a step already ended {k}")
                 else:
                     self.experiences[k][msg.sender].append(msg)
@@ -558,7 +571,9 @@ class AgentNode:
             self.traffic.reject("query", str(exc))
             query.drop()
             return
-        if msg.advisee == self.i:  # our own get (never sent here: it targets remote queryables only)
+        if msg.advisee == self.i or self._out_of_reach("query", msg.advisee, (msg.episode, msg.step)):
+            if msg.advisee == self.i:  # never our own get: it targets remote queryables only
+                self.traffic.reject("query", "a query in this agent's name")
             query.drop()
             return
         self.traffic.rx["query"] += 1
@@ -711,7 +726,7 @@ def main(argv: list[str] | None = None) -> int:
                               args.switch_episode, args.listen, args.connect, args.mode, args.out,
                               args.query_timeout, args.step_timeout, args.start_timeout, record=args.record,
                               checkpoint_every=args.checkpoint_every, checkpoint_dir=args.checkpoint_dir,
-                              resume_episode=args.resume_episode, env_overrides=args.env_overrides,
+                              resume_episode=args.resume_episode, zenoh_config=args.zenoh_config, env_overrides=args.env_overrides,
                               learner=args.learner, transfer=args.transfer)
         node = AgentNode(cfg)
     except ValueError as exc:

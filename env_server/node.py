@@ -56,6 +56,7 @@ class EnvServerConfig:
     checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
     checkpoint_dir: Path | None = None
     resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
+    zenoh_config: Path | None = None  # a user Zenoh config file (TLS, authentication): protocol/session.py
     env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's
 
     def __post_init__(self) -> None:
@@ -167,7 +168,13 @@ class EnvServer:
                 self.ready[msg.agent] = msg
         elif tag == "report":
             msg = self._decode(m.Report, key, payload)
-            if msg is not None:
+            if msg is None:
+                return
+            if self.episodes_done < self.cfg.episodes:
+                self.traffic.reject("report", f"report of {agent_name(msg.agent)} before the last episode is over")
+            elif msg.agent in self.reports:
+                self.traffic.reject("report", f"second report of {agent_name(msg.agent)}")
+            else:
                 self.reports[msg.agent] = msg
 
     # ------------------------------------------------------------------ run
@@ -176,7 +183,7 @@ class EnvServer:
         self.log.info("run %s: %s, %d episodes, seed %d; %s", cfg.run_id, self.mnt.name, cfg.episodes, cfg.seed,
                       ", ".join([f"listening on {e}" for e in cfg.listen] + [f"connecting to {e}" for e in cfg.connect]))
         code = EXIT_ABORTED
-        with node_session(cfg.listen, cfg.connect, cfg.mode) as session:
+        with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             self._session = session
             self.rec = open_recorder(cfg.record, RECORD_NODE, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
             self._obs_keys = [session.declare_keyexpr(k) for k in self._obs_keys]
@@ -432,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.listen, args.connect,
                               args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout,
                               record=args.record, checkpoint_every=args.checkpoint_every,
-                              checkpoint_dir=args.checkpoint_dir, resume_episode=args.resume_episode,
+                              checkpoint_dir=args.checkpoint_dir, resume_episode=args.resume_episode, zenoh_config=args.zenoh_config,
                               env_overrides=args.env_overrides)
         server = EnvServer(cfg)
     except ValueError as exc:

@@ -32,6 +32,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -46,7 +47,7 @@ from protocol.counters import cpu_s, peak_rss_kib
 from protocol.keys import Keys, agent_name, check_run_id
 from protocol.run_files import latest_complete, write_json
 from protocol.versions import versions
-from protocol.session import Inbox, SessionError, check_endpoint, default_listen, open_session
+from protocol.session import Inbox, SessionError, check_endpoint, default_listen, load_config_file, open_session
 
 _ROOT = Path(__file__).resolve().parent.parent
 EXIT_FAILED, EXIT_CONFIG, EXIT_INTERRUPTED = 1, 2, 130
@@ -81,6 +82,7 @@ class RunConfig:
     env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's (as kth sweep)
     learner: dict = field(default_factory=dict)  # LearnerConfig fields (as kth sweep)
     transfer: dict = field(default_factory=dict)  # TransferConfig fields (as kth sweep)
+    zenoh_config: str | None = None  # a user Zenoh config file for the router and every child (docs/security.md)
     #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
     extra_args: dict[str, list[str]] = field(default_factory=dict)
 
@@ -109,6 +111,8 @@ class RunConfig:
             if self.listen is None:
                 self.listen, self.listen_auto = default_listen(), True
             check_endpoint(self.listen)
+            if self.zenoh_config is not None:
+                load_config_file(self.zenoh_config)
         except (ValueError, SessionError) as exc:
             raise ConfigError(str(exc)) from None
         if self.block < 1:
@@ -214,6 +218,7 @@ class Launcher:
         self.progress: list[m.Progress] = []
         self._progress_cpu: list[float] = []
         self._router_cpu: float | None = None
+        self.rejected: Counter[str] = Counter()  # malformed ctl/progress messages
         self._detected_at: float | None = None
         self.t0 = time.perf_counter()
 
@@ -226,6 +231,8 @@ class Launcher:
         rec = (lambda name: ["--record", str(self.out / "record" / f"{name}.mcap")]) if cfg.record else (lambda name: [])
         if cfg.env_overrides:
             common += ["--env-overrides", json.dumps(cfg.env_overrides)]
+        if cfg.zenoh_config is not None:
+            common += ["--zenoh-config", cfg.zenoh_config]
         if cfg.checkpoint_every is not None:
             common += ["--checkpoint-every", str(cfg.checkpoint_every), "--checkpoint-dir", str(self.out / "checkpoints"),
                        "--resume-episode", str(cfg.resume_episode)]
@@ -254,7 +261,7 @@ class Launcher:
         cfg = self.cfg
         mnt = scenario_config(cfg.scenario, **cfg.env_overrides)
         try:
-            router = open_session("peer", listen=[cfg.listen])
+            router = open_session("peer", listen=[cfg.listen], config_file=cfg.zenoh_config)
         except SessionError as exc:
             print(f"kth run: error: {exc}", file=sys.stderr)
             return EXIT_CONFIG
@@ -368,20 +375,19 @@ class Launcher:
         try:
             while True:
                 item = inbox.get(0.1)
-                if item is not None:
-                    last_progress = time.monotonic()
-                elif time.monotonic() - last_progress > cfg.progress_timeout:
+                if time.monotonic() - last_progress > cfg.progress_timeout:
                     return (f"no episode finished within {cfg.progress_timeout:g} s; the env server "
                             f"(pid {env_child.proc.pid}) seems stalled; log {env_child.log_path}:\n{_tail(env_child.log_path)}",
                             None)
                 while item is not None:
                     try:
                         msg = m.decode(item[2], ctx, m.Progress)
+                        last_progress = time.monotonic()
                         self.progress.append(msg)
                         self._progress_cpu.append(cpu_s())
                         bar.update(msg)
                     except m.MessageError:
-                        pass
+                        self.rejected["progress"] += 1
                     if len(self.progress) >= 2 and self.progress[-1].env_steps > self.progress[0].env_steps:
                         self._router_cpu = 1000.0 * (self._progress_cpu[-1] - self._progress_cpu[0]) / (
                             self.progress[-1].env_steps - self.progress[0].env_steps)
@@ -462,7 +468,7 @@ class Launcher:
         sent = {k: int(messages[:, i].sum()) for i, k in enumerate(TRANSFER_KINDS)}
         final = max(1, int(round(n_ep * 0.1)))
         rejected: dict[str, int] = dict(res["rejected_messages"])
-        for rep in agents.values():
+        for rep in [*agents.values(), {"rejected": self.rejected}]:
             for k, v in rep["rejected"].items():
                 rejected[k] = rejected.get(k, 0) + v
         rate = lambda o, rows=slice(None): float((outcomes[rows] == o).mean())  # noqa: E731
@@ -489,7 +495,7 @@ class Launcher:
             "deliveries_by_kind": {k: v * receivers(k, n) for k, v in sent.items()},
             "received_messages": {k: sum(a["received"][k] for a in agents.values()) for k in TRANSFER_KINDS},
             "rejected_messages": rejected,
-            "rejected_messages_by_node": {"env_server": res["rejected_messages"]}
+            "rejected_messages_by_node": {"launcher": dict(self.rejected), "env_server": res["rejected_messages"]}
             | {name: a["rejected"] for name, a in agents.items()},
             "advice_timeouts": sum(a["advice_timeouts"] for a in agents.values()),
             "late_replies": sum(a["late_replies"] for a in agents.values()),
@@ -609,6 +615,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
                    help="every process writes its state (networks, replay buffer, counters) to checkpoints/ "
                         "after every K-th episode, atomically; the last two are kept (default: no checkpoints)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh config file (JSON5) for the router and every process, e.g. TLS and user/password "
+                        "authentication for multi-host runs (docs/security.md)")
     add_learner_options(p)
     p.add_argument("--resume", type=Path, default=None, metavar="DIR",
                    help="go on with the run in DIR from its last complete checkpoint, with its own config "
@@ -631,6 +640,7 @@ def main(args: argparse.Namespace) -> int:
                             not args.no_progress, args.progress_timeout, record=not args.no_record,
                             checkpoint_every=args.checkpoint_every)
             cfg.env_overrides, cfg.learner, cfg.transfer = collect_overrides(args)
+            cfg.zenoh_config = str(args.zenoh_config) if args.zenoh_config is not None else None
         cfg.validate()
     except ConfigError as exc:
         print(f"kth run: error: {exc}", file=sys.stderr)

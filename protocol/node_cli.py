@@ -9,13 +9,16 @@ from pathlib import Path
 
 
 def add_session_args(p: argparse.ArgumentParser) -> None:
-    """``--listen``, ``--connect``, ``--mode`` and ``--record``: the same for every node."""
+    """``--listen``, ``--connect``, ``--mode``, ``--zenoh-config`` and ``--record``: the same for every node."""
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="listen on this endpoint as the run's router (peer mode), e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="connect to the run's router at this endpoint (client mode)")
     p.add_argument("--mode", choices=("peer", "client"), default=None,
                    help="Zenoh mode (default: peer when --listen is given, else client)")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="a Zenoh config file (JSON5) to start from, e.g. for TLS and user/password "
+                        "authentication (docs/security.md); mode, endpoints and scouting stay the command line's")
     p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap",
                    help="record every message this node sends and receives to this MCAP file")
 

@@ -182,7 +182,9 @@ def receivers(key: str, root: str) -> list[tuple[str, str]]:
         return [("env_server", rest[1])]
     if rest == ["ctl", "stop"]:
         return [(a, "stop") for a in AGENTS]
-    return []  # env/state (viewers only), ctl/progress (the launcher: not counted), other runs, unknown keys
+    if rest == ["ctl", "progress"]:
+        return [("launcher", "progress")]
+    return []  # env/state (viewers only), other runs, unknown keys
 
 
 def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tuple[str, bytes, str]]:
@@ -208,6 +210,11 @@ def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tup
         puts.append((keys.act(i), m.encode(m.Action(far, 0, i, 1)), "act when none is expected"))
         puts.append((keys.exp(i), m.encode(s["exp"]), "exp of a step that has ended"))  # its own key names i
         puts.append((keys.step(i), m.encode(s["step"]), "step of a step that has ended"))
+        e = s["exp"]
+        puts.append((keys.exp(i), m.encode(m.Experience(far, 0, i, e.obs, 1, e.reward, e.next_obs, e.next_mask, False,
+                                                        0.5)), "exp of an episode that never comes"))
+        puts.append((keys.step(i), m.encode(m.StepAnnounce(episodes, 0, i, 1, True)), "step beyond the run"))
+        puts.append((keys.report(i), m.encode(s["report"]), "report before the last episode"))
     s0 = valid_samples(0, episodes, seed)
     others = [v for k, v in s0.items() if k not in ("stop", "progress")]
     for key, kind in ((keys.stop, "stop"), (keys.state, "state"), (keys.progress, "progress")):
@@ -240,6 +247,9 @@ def hostile_queries(keys, rng: random.Random, episodes: int, seed: int) -> list[
     out += [(keys.advice(), b"", AGENTS), (keys.advice(), rng.randbytes(4 * MB), AGENTS)]
     # a valid query of agent_0 for a step every node has ended (the advisee's own queryable would drop it uncounted)
     out += [(keys.advice(j), m.encode(q), [f"agent_{j}"]) for j in (1, 2)]
+    out += [(keys.advice(0), m.encode(q), ["agent_0"])]  # in the advisor's own name
+    far = m.AdviceQuery(10**6, 0, 1, "kt", q.obs, q.mask, 0, 0.0)
+    out += [(keys.advice(), m.encode(far), AGENTS)]  # never answered, never kept
     return out
 
 
@@ -265,6 +275,9 @@ class HostileAdvisor:
         except m.MessageError:  # the fuzzer's own hostile queries on advice/*
             query.drop()
             return
+        if msg.episode >= 10**6:  # the fuzzer's
+            query.drop()
+            return
         with self.lock:
             advisee = f"agent_{msg.advisee}"
             reply = m.AdviceReply(msg.episode, msg.step, (msg.advisee + 1) % N, msg.advisee, 0, 99, 1e9)
@@ -280,7 +293,7 @@ class HostileAdvisor:
 
 
 def expected_rejections(puts, queries, advisor: HostileAdvisor, root: str) -> dict[str, Counter]:
-    by_node: dict[str, Counter] = {name: Counter() for name in ["env_server", *AGENTS]}
+    by_node: dict[str, Counter] = {name: Counter() for name in ["launcher", "env_server", *AGENTS]}
     for key, _, _ in puts:
         for node, kind in receivers(key, root):
             by_node[node][kind] += 1

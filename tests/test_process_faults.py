@@ -155,3 +155,35 @@ def test_the_latest_complete_generation_and_pruning(tmp_path):
     prune(tmp_path, "agent_0", "pt", keep=1)
     assert not generation_dir(tmp_path, 2).exists()  # emptied, removed
     assert latest_complete(tmp_path, files) == 4
+
+
+@pytest.mark.slow
+def test_a_run_with_user_password_authentication(tmp_path):
+    """kth run --zenoh-config FILE: the router and every process use the file; the run equals the engine, and a
+    session without the credentials cannot join the router."""
+    from protocol.session import SessionError, open_session
+    from tests.test_runtime import free_port
+
+    users = tmp_path / "users.txt"
+    users.write_text("kth:s3cret\n")
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text(json.dumps({"transport": {"auth": {"usrpwd": {
+        "user": "kth", "password": "s3cret", "dictionary_file": str(users)}}}}))
+    port = free_port()
+    proc = _start(tmp_path / "run", "metl-es", 4, 2, "--zenoh-config", str(conf), "--listen", f"tcp/127.0.0.1:{port}")
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "run" / "processes.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        with pytest.raises(SessionError, match="cannot open a Zenoh client session"):
+            open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    outcomes, messages = engine("metl-es", 4, 2)
+    ep = np.load(tmp_path / "run" / "episodes.npz")
+    assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
+    cmds = [p["cmd"] for p in json.loads((tmp_path / "run" / "processes.json").read_text())]
+    assert len(cmds) == 4 and all(f"--zenoh-config {conf}" in c for c in cmds)
