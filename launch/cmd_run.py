@@ -453,7 +453,10 @@ class Launcher:
                     os.killpg(c.proc.pid, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
-                c.proc.wait()
+                try:
+                    c.proc.wait(10.0)
+                except subprocess.TimeoutExpired:  # stuck in the kernel (e.g. a hung disk): report, do not hang
+                    print(f"kth run: {c.name} (pid {c.proc.pid}) did not die within 10 s of SIGKILL", file=sys.stderr)
 
     # -------------------------------------------------------------- results
     def _summarize(self, wall: float) -> dict:

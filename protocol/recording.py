@@ -267,6 +267,9 @@ class ChunkWriter:
         self.stream.flush()
 
 
+CLOSE_TIMEOUT_S = 30.0  # how long close() waits for the writer thread's last disk write
+
+
 class Recorder(NullRecorder):
     """One process's MCAP file.
 
@@ -396,7 +399,12 @@ class Recorder(NullRecorder):
         """Write what is queued, the last chunk, the summary (channels, statistics, indexes) and the footer."""
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join()
+            self._thread.join(CLOSE_TIMEOUT_S)
+            if self._thread.is_alive():  # a hung disk: leave the file without its summary (the reader scans it)
+                if self.log is not None:
+                    self.log.error("recording to %s: the writer thread did not finish within %g s; closing without "
+                                   "the summary", self.path, CLOSE_TIMEOUT_S)
+                return
         with self._lock:
             if self._writer is None:
                 return
