@@ -142,6 +142,7 @@ class BatchedLearner:
         self.online: QNet = init_qnet(self.seeds, self.agents, obs_dim, cfg.hidden)
         self.target: QNet = self.online.clone()
         self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim)
+        self._all_rows = np.arange(b)
         self.tau = np.zeros(b, dtype=np.int64)  # learning steps (updates made)
         self.successes = np.zeros(b, dtype=np.int64)  # l: episodes that reached the target
         self.max_q = np.zeros(b, dtype=np.float64)  # M: largest own chosen Q so far
@@ -192,9 +193,8 @@ class BatchedLearner:
         Every network sees one observation per call (the per-slice shape both runtimes use).
         """
         net = self.online if rows is None else self.online.select(torch.from_numpy(np.asarray(rows, np.int64)))
-        with torch.no_grad():
-            x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).unsqueeze(1)
-            return forward(net, x).squeeze(1).numpy()
+        x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).unsqueeze(1)
+        return forward(net, x).numpy()[:, 0]
 
     def start_episode(self) -> None:
         """Forget which states were advised this episode (AdHoc: at most once per state per episode)."""
@@ -332,23 +332,23 @@ class BatchedLearner:
         if rows.size == 0:
             return
         compact = 2 * rows.size <= len(learning)
-        batch_rows = rows if compact else np.arange(len(learning))
+        batch_rows = rows if compact else self._all_rows
         if replay:
             u = self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)[batch_rows]
             batch = self.buffer.sample(batch_rows, u)
         else:
             packed = torch.from_numpy(own.take(batch_rows).pack()).unsqueeze(1)
             batch = Minibatch.unpack(packed, self.buffer.obs_dim)
-        index = torch.from_numpy(rows)
-        online = self.online.select(index) if compact else self.online
-        target = self.target.select(index) if compact else self.target
-        with torch.no_grad():
-            q_next = forward(target, batch.next_obs).masked_fill(~batch.next_mask, -torch.inf).amax(2)
-            q_next = torch.where(batch.next_mask.any(2) & ~batch.terminal, q_next, torch.zeros_like(q_next))
-            y = batch.reward + cfg.gamma * q_next
-            every = rows.size == len(learning)
-            sgd_step(online, batch.obs, batch.action, y, cfg.lr,
-                     None if compact or every else torch.from_numpy(learning))
+        if compact:
+            index = torch.from_numpy(rows)
+            online, target = self.online.select(index), self.target.select(index)
+        else:
+            online, target = self.online, self.target
+        q_next = np.where(batch.next_mask, forward(target, batch.next_obs).numpy(), -np.inf).max(2)
+        q_next = np.where(batch.next_mask.any(2) & ~batch.terminal, q_next, np.float32(0.0))
+        y = batch.reward + cfg.gamma * q_next
+        every = rows.size == len(learning)
+        sgd_step(online, batch.obs, batch.action, y, cfg.lr, None if compact or every else learning)
         if compact:
             self.online.put(index, online)
         self.tau[rows] += 1

@@ -27,5 +27,13 @@ def random_feasible(mask: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def epsilon_greedy(q: np.ndarray, mask: np.ndarray, eps: float, u: np.ndarray) -> np.ndarray:
-    """Explore when ``u[..., 0] < eps`` (a random feasible action chosen by ``u[..., 1]``), else greedy."""
-    return np.where(u[..., 0] < eps, random_feasible(mask, u[..., 1]), greedy(q, mask))
+    """Explore when ``u[..., 0] < eps`` (a random feasible action chosen by ``u[..., 1]``), else greedy.
+
+    Only the rule some row uses is computed (an agent node's one row needs just one).
+    """
+    explore = u[..., 0] < eps
+    if not explore.any():
+        return greedy(q, mask)
+    if explore.all():
+        return random_feasible(mask, u[..., 1])
+    return np.where(explore, random_feasible(mask, u[..., 1]), greedy(q, mask))

@@ -11,7 +11,7 @@ batch mean of ``(y - Q(o, a))**2``) is written out, which is both cheaper and ex
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -23,7 +23,11 @@ N_ACTIONS = 5
 
 @dataclass
 class QNet:
-    """Weights of B networks ``obs -> hidden -> hidden -> 5`` with sigmoid units and output."""
+    """Weights of B networks ``obs -> hidden -> hidden -> 5`` with sigmoid units and output.
+
+    The weights are only ever changed in place (never rebound), so the per-input-shape
+    :class:`_Workspace` kept here (views of them, buffers for the passes) stays valid.
+    """
 
     w1: torch.Tensor  # (B, D, H)
     b1: torch.Tensor  # (B, 1, H)
@@ -31,6 +35,7 @@ class QNet:
     b2: torch.Tensor  # (B, 1, H)
     w3: torch.Tensor  # (B, H, A)
     b3: torch.Tensor  # (B, 1, A)
+    _work: dict[tuple[int, ...], "_Workspace"] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def tensors(self) -> tuple[torch.Tensor, ...]:
         """The parameters in a fixed order."""
@@ -68,57 +73,123 @@ def init_qnet(seeds: np.ndarray, agents: np.ndarray, obs_dim: int, hidden: int) 
     return QNet(*tensors)
 
 
-def _sigmoid_(z: torch.Tensor) -> torch.Tensor:
-    """``1 / (1 + exp(-z))`` in place on a fresh contiguous float32 tensor.
+class _Workspace:
+    """Buffers of one network batch for inputs of one shape (B, K, D), with numpy views of them.
+
+    A torch call and a ``Tensor.numpy()`` call each cost microseconds, about as much as the work on
+    these small tensors; reusing buffers (``out=``) and views saves most of that. Every buffer is a
+    contiguous, torch-allocated tensor of the shape the fresh result had, so the kernels see the same
+    layout and compute the same bits. The buffers of the backward pass are made at the first SGD step.
+    """
+
+    def __init__(self, net: QNet, b: int, k: int) -> None:
+        self.b, self.k = b, k
+        hidden = net.w1.shape[2]
+        self.h1, self.h2 = torch.empty((b, k, hidden)), torch.empty((b, k, hidden))
+        self.np_h1, self.np_h2 = self.h1.numpy(), self.h2.numpy()
+        self.has_backward = False
+
+    def add_backward(self, net: QNet) -> None:
+        """Make the buffers and views :func:`sgd_step` uses besides those of the forward pass."""
+        hidden = net.w1.shape[2]
+        self.dz1, self.dz2 = torch.empty((self.b, self.k, hidden)), torch.empty((self.b, self.k, hidden))
+        self.dz3 = torch.empty((self.b, self.k, N_ACTIONS))
+        self.grads = tuple(torch.empty_like(t) for t in net.tensors())
+        self.w2_t, self.w3_t = net.w2.mT, net.w3.mT
+        self.np_dz1, self.np_dz2, self.np_dz3 = self.dz1.numpy(), self.dz2.numpy(), self.dz3.numpy()
+        self.np_params = tuple(t.numpy() for t in net.tensors())
+        self.np_grads = tuple(t.numpy() for t in self.grads)
+        self.row_starts = np.arange(self.b * self.k) * N_ACTIONS  # of each sample's Q row in the flat dz3
+        self.has_backward = True
+
+
+def _workspace(net: QNet, x: torch.Tensor) -> _Workspace:
+    """The workspace of ``net`` for inputs shaped like ``x``, made at first use."""
+    work = net._work.get(x.shape)
+    if work is None:
+        work = net._work[x.shape] = _Workspace(net, x.shape[0], x.shape[1])
+    return work
+
+
+def _sigmoid_(a: np.ndarray) -> None:
+    """``1 / (1 + exp(-z))`` in place on a float32 array.
 
     Computed with numpy: its float32 ``exp`` treats the tail of an array with the same SIMD
     kernel (masked loads) as the body, so an element's value does not depend on where it sits
     in the tensor. ``torch.sigmoid`` does not have that property (vector body, scalar tail,
     last-bit differences), which would make a learner's numbers depend on the batch it is in.
     """
-    a = z.numpy()
     np.negative(a, out=a)
     np.exp(a, out=a)
     a += np.float32(1.0)
     np.divide(np.float32(1.0), a, out=a)
-    return z
+
+
+def _hidden(net: QNet, work: _Workspace, x: torch.Tensor) -> None:
+    """The two hidden layers of ``x`` into ``work.h1`` and ``work.h2``."""
+    torch.baddbmm(net.b1, x, net.w1, out=work.h1)
+    _sigmoid_(work.np_h1)
+    torch.baddbmm(net.b2, work.h1, net.w2, out=work.h2)
+    _sigmoid_(work.np_h2)
 
 
 def forward(net: QNet, x: torch.Tensor) -> torch.Tensor:
-    """Q-values (B, K, A) of observations ``x`` (B, K, D)."""
-    h1 = _sigmoid_(torch.baddbmm(net.b1, x, net.w1))
-    h2 = _sigmoid_(torch.baddbmm(net.b2, h1, net.w2))
-    return _sigmoid_(torch.baddbmm(net.b3, h2, net.w3))
+    """Q-values (B, K, A) of observations ``x`` (B, K, D), as a new tensor."""
+    with torch.inference_mode():
+        work = _workspace(net, x)
+        _hidden(net, work, x)
+        q = torch.baddbmm(net.b3, work.h2, net.w3)
+    _sigmoid_(q.numpy())
+    return q
 
 
-def sgd_step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor, lr: float,
-             rows: torch.Tensor | None = None) -> torch.Tensor:
+def sgd_step(net: QNet, x: torch.Tensor, actions: np.ndarray, y: np.ndarray, lr: float,
+             rows: np.ndarray | None = None) -> np.ndarray:
     """One plain SGD step, in place, on ``mean_k (y - Q(x_k, a_k))**2`` for the networks of ``net``.
 
     ``x`` (B, K, D), ``actions`` (B, K) int64, ``y`` (B, K) float32. With ``rows`` (B,) bool only those
     networks change (the step of the others is scaled by 0, so their weights stay exactly as they were,
-    and ``lr * 1.0 == lr`` keeps the changed ones bitwise equal to an unmasked step). Returns the loss (B,).
+    and ``lr * 1.0 == lr`` keeps the changed ones bitwise equal to an unmasked step). Returns the errors
+    ``y - Q(x, a)`` (B, K) before the step (the loss is their mean square).
+
+    The matmuls and the bias sums are torch's (their kernels fix the rounding); the elementwise work is
+    numpy on views of the same memory (exact per element), in the original evaluation order of every
+    element: ``-2/K * err * q_a * (1 - q_a)`` and ``g * h * (1 - h)`` are left to right.
     """
     k = x.shape[1]
-    h1 = _sigmoid_(torch.baddbmm(net.b1, x, net.w1))
-    h2 = _sigmoid_(torch.baddbmm(net.b2, h1, net.w2))
-    q = _sigmoid_(torch.baddbmm(net.b3, h2, net.w3))
-    q_a = q.gather(2, actions.unsqueeze(2)).squeeze(2)  # (B, K)
-    err = y - q_a
-    # dL/dq_a = -2 (y - q_a) / K; through the output sigmoid q (1 - q); zero for actions not taken.
-    dz3 = torch.zeros_like(q)
-    dz3.scatter_(2, actions.unsqueeze(2), (-2.0 / k * err * q_a * (1.0 - q_a)).unsqueeze(2))
-    dz2 = torch.bmm(dz3, net.w3.transpose(1, 2)) * h2 * (1.0 - h2)
-    dz1 = torch.bmm(dz2, net.w2.transpose(1, 2)) * h1 * (1.0 - h1)
-    grads = (
-        torch.bmm(x.transpose(1, 2), dz1),
-        dz1.sum(1, keepdim=True),
-        torch.bmm(h1.transpose(1, 2), dz2),
-        dz2.sum(1, keepdim=True),
-        torch.bmm(h2.transpose(1, 2), dz3),
-        dz3.sum(1, keepdim=True),
-    )
-    scale = lr if rows is None else (rows.to(x.dtype) * lr).view(-1, 1, 1)
-    for param, grad in zip(net.tensors(), grads):
-        param.sub_(grad * scale)
-    return (err * err).mean(1)
+    with torch.inference_mode():
+        work = _workspace(net, x)
+        if not work.has_backward:
+            work.add_backward(net)
+        _hidden(net, work, x)
+        torch.baddbmm(net.b3, work.h2, net.w3, out=work.dz3)
+        q = work.np_dz3.reshape(-1)  # q, overwritten below by dL/dz3
+        _sigmoid_(q)
+        taken = work.row_starts + actions.reshape(-1)
+        q_a = q[taken].reshape(actions.shape)
+        err = y - q_a
+        # dL/dq_a = -2 (y - q_a) / K; through the output sigmoid q (1 - q); zero for actions not taken.
+        q.fill(0.0)
+        q[taken] = (-2.0 / k * err * q_a * (1.0 - q_a)).reshape(-1)
+        torch.bmm(work.dz3, work.w3_t, out=work.dz2)
+        _times_sigmoid_slope_(work.np_dz2, work.np_h2)
+        torch.bmm(work.dz2, work.w2_t, out=work.dz1)
+        _times_sigmoid_slope_(work.np_dz1, work.np_h1)
+        g = work.grads
+        torch.bmm(x.mT, work.dz1, out=g[0])
+        torch.sum(work.dz1, 1, keepdim=True, out=g[1])
+        torch.bmm(work.h1.mT, work.dz2, out=g[2])
+        torch.sum(work.dz2, 1, keepdim=True, out=g[3])
+        torch.bmm(work.h2.mT, work.dz3, out=g[4])
+        torch.sum(work.dz3, 1, keepdim=True, out=g[5])
+    scale = lr if rows is None else (rows.astype(np.float32) * lr).reshape(-1, 1, 1)
+    for param, grad in zip(work.np_params, work.np_grads):
+        grad *= scale
+        param -= grad
+    return err
+
+
+def _times_sigmoid_slope_(g: np.ndarray, h: np.ndarray) -> None:
+    """``g * h * (1 - h)`` (in that order) in place on ``g``: back through a sigmoid unit of output ``h``."""
+    g *= h
+    g *= np.float32(1.0) - h

@@ -32,33 +32,38 @@ class Transitions:
 
 @dataclass
 class Minibatch:
-    """Transitions as tensors with a sample axis: (k, K, ...)."""
+    """Transitions with a sample axis: (k, K, ...).
 
-    obs: torch.Tensor
-    action: torch.Tensor
-    reward: torch.Tensor
-    next_obs: torch.Tensor
-    next_mask: torch.Tensor
-    terminal: torch.Tensor
+    The observations are tensors (the networks' inputs, views of the packed rows as the matmuls
+    have always seen them); the rest are numpy arrays, used by cheap elementwise numpy code.
+    """
+
+    obs: torch.Tensor  # (k, K, D) float32
+    action: np.ndarray  # (k, K) int64
+    reward: np.ndarray  # (k, K) float32
+    next_obs: torch.Tensor  # (k, K, D) float32
+    next_mask: np.ndarray  # (k, K, 5) bool
+    terminal: np.ndarray  # (k, K) bool
 
     @staticmethod
     def unpack(packed: torch.Tensor, obs_dim: int) -> "Minibatch":
-        """Split rows laid out as by :meth:`Transitions.pack`."""
-        d = obs_dim
-        return Minibatch(packed[..., :d], packed[..., 2 * d].long(), packed[..., 2 * d + 1],
-                         packed[..., d : 2 * d], packed[..., 2 * d + 2 : 2 * d + 7] > 0.5,
-                         packed[..., 2 * d + 7] > 0.5)
+        """Split rows laid out as by :meth:`Transitions.pack` (the tensor ``packed`` is not copied)."""
+        d, p = obs_dim, packed.numpy()
+        return Minibatch(packed[..., :d], p[..., 2 * d].astype(np.int64), p[..., 2 * d + 1],
+                         packed[..., d : 2 * d], p[..., 2 * d + 2 : 2 * d + 7] > 0.5, p[..., 2 * d + 7] > 0.5)
 
 
 class ReplayBuffer:
     """B ring buffers of ``capacity`` transitions; the oldest is overwritten first.
 
-    Storage is one float32 tensor (B * capacity, 2D + 8) so that a minibatch is one gather.
+    Storage is one float32 tensor (B * capacity, 2D + 8) so that a minibatch is one gather; it is
+    read and written through a numpy view of the same memory (numpy indexing costs far less per call).
     """
 
     def __init__(self, batch: int, capacity: int, obs_dim: int) -> None:
         self.capacity, self.obs_dim = capacity, obs_dim
         self.data = torch.zeros((batch * capacity, 2 * obs_dim + 8), dtype=torch.float32)
+        self._rows = self.data.numpy()  # shares memory with self.data (updated in place only)
         self.size = np.zeros(batch, dtype=np.int64)
         self.ptr = np.zeros(batch, dtype=np.int64)
 
@@ -68,13 +73,18 @@ class ReplayBuffer:
         if idx.size == 0:
             return
         pos = self.ptr[idx]
-        self.data[torch.from_numpy(idx * self.capacity + pos)] = torch.from_numpy(tr.take(idx).pack())
+        self._rows[idx * self.capacity + pos] = (tr if idx.size == len(rows) else tr.take(idx)).pack()
         self.ptr[idx] = (pos + 1) % self.capacity
         self.size[idx] = np.minimum(self.size[idx] + 1, self.capacity)
 
     def sample(self, rows: np.ndarray, u: np.ndarray) -> Minibatch:
-        """Minibatches with replacement for buffers ``rows`` (k,): entry ``floor(u * size)``, u (k, K) in [0, 1)."""
+        """Minibatches with replacement for buffers ``rows`` (k,): entry ``floor(u * size)``, u (k, K) in [0, 1).
+
+        The rows are gathered into a fresh torch tensor, so the network inputs have the alignment
+        and strides of the former ``index_select`` result.
+        """
         pos = np.floor(u * self.size[rows, None]).astype(np.int64)
-        flat = torch.from_numpy((rows[:, None] * self.capacity + pos).reshape(-1))
-        packed = self.data.index_select(0, flat).view(len(rows), u.shape[1], -1)
+        flat = (rows[:, None] * self.capacity + pos).reshape(-1)
+        packed = torch.empty((len(rows), u.shape[1], self._rows.shape[1]), dtype=torch.float32)
+        np.take(self._rows, flat, axis=0, out=packed.numpy().reshape(flat.size, -1))
         return Minibatch.unpack(packed, self.obs_dim)

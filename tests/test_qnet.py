@@ -15,6 +15,14 @@ def t(values) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float32)
 
 
+def step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor, lr: float,
+         rows: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`sgd_step` on tensors; returns the loss ``mean_k err**2`` (B,) from the errors it returns."""
+    err = sgd_step(net, x, actions.numpy(), y.numpy(), lr, None if rows is None else rows.numpy())
+    assert err.shape == tuple(y.shape)
+    return torch.from_numpy((err * err).mean(1))
+
+
 def sig(z: float) -> float:
     return 1.0 / (1.0 + math.exp(-z))
 
@@ -42,7 +50,7 @@ def test_forward_tiny_network_by_hand():
 def test_sgd_step_tiny_network_hand_derived_gradient():
     net = tiny_net()
     x, a, y = t([[[1.0, 0.0]]]), torch.tensor([[2]]), t([[1.0]])
-    loss = sgd_step(net, x, a, y, lr=0.5)
+    loss = step(net, x, a, y, lr=0.5)
     # q_a = 0.5, loss = (1 - 0.5)**2 = 0.25 (no 1/2 factor; with it this would be 0.125)
     assert loss.tolist() == [0.25]
     # dL/dq = -2 (y - q) / K = -2 * 0.5 / 1 = -1
@@ -68,14 +76,14 @@ def test_sgd_step_tiny_network_hand_derived_gradient():
 def test_sgd_step_is_batch_mean_not_sum():
     # Two copies of the same sample: the mean gives exactly the K = 1 update (a sum would double it).
     one, two = tiny_net(), tiny_net()
-    sgd_step(one, t([[[1.0, 0.0]]]), torch.tensor([[2]]), t([[1.0]]), 0.5)
-    loss = sgd_step(two, t([[[1.0, 0.0], [1.0, 0.0]]]), torch.tensor([[2, 2]]), t([[1.0, 1.0]]), 0.5)
+    step(one, t([[[1.0, 0.0]]]), torch.tensor([[2]]), t([[1.0]]), 0.5)
+    loss = step(two, t([[[1.0, 0.0], [1.0, 0.0]]]), torch.tensor([[2, 2]]), t([[1.0, 1.0]]), 0.5)
     assert loss.tolist() == [0.25]  # mean of 0.25, 0.25
     for p, q in zip(one.tensors(), two.tensors()):
         assert torch.equal(p, q)
     # Opposite errors (y = 1 and y = 0 at q = 0.5): the gradients cancel, the loss is (.25 + .25) / 2.
     net = tiny_net()
-    loss = sgd_step(net, t([[[1.0, 0.0], [1.0, 0.0]]]), torch.tensor([[2, 2]]), t([[1.0, 0.0]]), 0.5)
+    loss = step(net, t([[[1.0, 0.0], [1.0, 0.0]]]), torch.tensor([[2, 2]]), t([[1.0, 0.0]]), 0.5)
     assert loss.tolist() == [0.25]
     for p, q in zip(net.tensors(), tiny_net().tensors()):
         assert torch.equal(p, q)
@@ -120,7 +128,7 @@ def test_sgd_step_hidden2_against_math_chain_rule():
         for c in range(5):
             g["b3"][c] += d3[c]
 
-    loss = sgd_step(net, t([xs]), torch.tensor([acts]), t([ys]), lr)
+    loss = step(net, t([xs]), torch.tensor([acts]), t([ys]), lr)
     assert loss.item() == pytest.approx(sum(losses) / K, abs=1e-7)
     want = {
         "w1": np.array(w1) - lr * np.array(g["w1"]),
@@ -158,7 +166,7 @@ def test_sgd_step_matches_torch_autograd_on_random_networks():
     per_net = ((y - q_a) ** 2).mean(1)  # Eq. 5, no 1/2 factor
     per_net.sum().backward()  # the networks are independent: the sum's gradient is each one's own
 
-    loss = sgd_step(net, x, actions, y, lr=0.5)
+    loss = step(net, x, actions, y, lr=0.5)
     torch.testing.assert_close(loss, per_net.detach(), rtol=0, atol=1e-6)
     for name, mine, ref in zip(("w1", "b1", "w2", "b2", "w3", "b3"), net.tensors(), params):
         torch.testing.assert_close(mine, (ref - 0.5 * ref.grad).detach(), rtol=0, atol=2e-6, msg=name)
@@ -173,11 +181,11 @@ def _check_batch_independence(b: int, k: int) -> None:
     y = torch.rand((b, k), generator=gen)
     singles = [net.select(torch.tensor([r])) for r in range(b)]
     q_all = forward(net, x)
-    loss_all = sgd_step(net, x, actions, y, 0.5)
+    loss_all = step(net, x, actions, y, 0.5)
     for r in range(b):
         one = singles[r]
         assert torch.equal(forward(one, x[r : r + 1]), q_all[r : r + 1]), f"forward row {r}"
-        loss = sgd_step(one, x[r : r + 1], actions[r : r + 1], y[r : r + 1], 0.5)
+        loss = step(one, x[r : r + 1], actions[r : r + 1], y[r : r + 1], 0.5)
         assert torch.equal(loss, loss_all[r : r + 1]), f"loss row {r}"
         for mine, whole in zip(one.tensors(), net.tensors()):
             assert torch.equal(mine, whole[r : r + 1]), f"weights row {r}"
@@ -207,8 +215,8 @@ def test_sgd_step_row_mask_moves_only_selected_networks():
     x = torch.rand((3, 32, 28), generator=gen)
     a = torch.randint(0, 5, (3, 32), generator=gen)
     y = torch.rand((3, 32), generator=gen)
-    sgd_step(plain, x, a, y, 0.5)
-    sgd_step(net, x, a, y, 0.5, torch.tensor([True, False, True]))
+    step(plain, x, a, y, 0.5)
+    step(net, x, a, y, 0.5, torch.tensor([True, False, True]))
     for p, q, r in zip(net.tensors(), plain.tensors(), before.tensors()):
         assert torch.equal(p[[0, 2]], q[[0, 2]])
         assert torch.equal(p[1], r[1])
@@ -220,7 +228,7 @@ def test_select_put_leaves_other_rows_bit_identical():
     rows = torch.tensor([1, 3])
     part = net.select(rows)
     gen = torch.Generator().manual_seed(3)
-    sgd_step(part, torch.rand((2, 4, 28), generator=gen), torch.randint(0, 5, (2, 4), generator=gen),
+    step(part, torch.rand((2, 4, 28), generator=gen), torch.randint(0, 5, (2, 4), generator=gen),
              torch.rand((2, 4), generator=gen), 0.5)
     # select copies: the batch is untouched until put
     for p, q in zip(net.tensors(), before.tensors()):
@@ -256,3 +264,33 @@ def test_init_qnet_shapes_bounds_and_keying():
         assert torch.equal(p[1:2], q)
         assert torch.equal(p, r)
         assert not torch.equal(p[0], p[2])  # same seed, other agent: other weights
+
+
+def test_results_handed_out_are_not_reused_buffers():
+    # forward() and sgd_step() keep per-input-shape buffers in the network; what they return must not be one
+    net = random_net(2)
+    gen = torch.Generator().manual_seed(5)
+    x = torch.rand((2, 32, 28), generator=gen)
+    a, y = torch.randint(0, 5, (2, 32), generator=gen), torch.rand((2, 32), generator=gen)
+    q = forward(net, x)
+    kept = q.clone()
+    err = sgd_step(net, x, a.numpy(), y.numpy(), 0.5)
+    kept_err = err.copy()
+    forward(net, x + 1.0)
+    sgd_step(net, x, a.numpy(), y.numpy(), 0.5)
+    assert torch.equal(q, kept)
+    assert np.array_equal(err, kept_err)
+
+
+def test_repeated_steps_match_a_network_without_buffers():
+    # the buffers are reused across steps; a fresh copy of the network (no buffers yet) takes the same step
+    net = random_net(3)
+    gen = torch.Generator().manual_seed(6)
+    for _ in range(3):
+        x = torch.rand((3, 32, 28), generator=gen)
+        a, y = torch.randint(0, 5, (3, 32), generator=gen), torch.rand((3, 32), generator=gen)
+        fresh = net.clone()
+        step(net, x, a, y, 0.5)
+        step(fresh, x, a, y, 0.5)
+        for p, r in zip(net.tensors(), fresh.tensors()):
+            assert torch.equal(p, r)
