@@ -328,17 +328,16 @@ class BatchedLearner:
         cfg = self.cfg
         replay = phase.learning == "replay"
         learning = acted & (self.buffer.size >= cfg.batch_size) if replay else acted
-        rows = np.flatnonzero(learning)
+        rows = learning.nonzero()[0]
         if rows.size == 0:
             return
         compact = 2 * rows.size <= len(learning)
         batch_rows = rows if compact else self._all_rows
         if replay:
-            u = self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)[batch_rows]
-            batch = self.buffer.sample(batch_rows, u)
+            u = self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)
+            batch = self.buffer.sample(batch_rows, u[rows] if compact else u)
         else:
-            packed = torch.from_numpy(own.take(batch_rows).pack()).unsqueeze(1)
-            batch = Minibatch.unpack(packed, self.buffer.obs_dim)
+            batch = Minibatch.unpack(own.take(batch_rows).pack()[:, None], self.buffer.obs_dim)
         if compact:
             index = torch.from_numpy(rows)
             online, target = self.online.select(index), self.target.select(index)

@@ -122,7 +122,7 @@ def _sigmoid_(a: np.ndarray) -> None:
     np.negative(a, out=a)
     np.exp(a, out=a)
     a += np.float32(1.0)
-    np.divide(np.float32(1.0), a, out=a)
+    np.reciprocal(a, out=a)  # a true division, as 1 / a (checked bit for bit over float32 patterns)
 
 
 def _hidden(net: QNet, work: _Workspace, x: torch.Tensor) -> None:

@@ -46,11 +46,12 @@ class Minibatch:
     terminal: np.ndarray  # (k, K) bool
 
     @staticmethod
-    def unpack(packed: torch.Tensor, obs_dim: int) -> "Minibatch":
-        """Split rows laid out as by :meth:`Transitions.pack` (the tensor ``packed`` is not copied)."""
-        d, p = obs_dim, packed.numpy()
-        return Minibatch(packed[..., :d], p[..., 2 * d].astype(np.int64), p[..., 2 * d + 1],
-                         packed[..., d : 2 * d], p[..., 2 * d + 2 : 2 * d + 7] > 0.5, p[..., 2 * d + 7] > 0.5)
+    def unpack(packed: np.ndarray, obs_dim: int) -> "Minibatch":
+        """Split rows laid out as by :meth:`Transitions.pack`; the observations are tensor views of ``packed``."""
+        d, p = obs_dim, packed
+        return Minibatch(torch.from_numpy(p[..., :d]), p[..., 2 * d].astype(np.int64), p[..., 2 * d + 1],
+                         torch.from_numpy(p[..., d : 2 * d]), p[..., 2 * d + 2 : 2 * d + 7] > 0.5,
+                         p[..., 2 * d + 7] > 0.5)
 
 
 class ReplayBuffer:
@@ -69,7 +70,7 @@ class ReplayBuffer:
 
     def add(self, rows: np.ndarray, tr: Transitions) -> None:
         """Append row b of ``tr`` to buffer b for every b with ``rows[b]``."""
-        idx = np.flatnonzero(rows)
+        idx = rows.nonzero()[0]
         if idx.size == 0:
             return
         pos = self.ptr[idx]
@@ -85,6 +86,6 @@ class ReplayBuffer:
         """
         pos = np.floor(u * self.size[rows, None]).astype(np.int64)
         flat = (rows[:, None] * self.capacity + pos).reshape(-1)
-        packed = torch.empty((len(rows), u.shape[1], self._rows.shape[1]), dtype=torch.float32)
-        np.take(self._rows, flat, axis=0, out=packed.numpy().reshape(flat.size, -1))
+        packed = torch.empty((len(rows), u.shape[1], self._rows.shape[1]), dtype=torch.float32).numpy()
+        np.take(self._rows, flat, axis=0, out=packed.reshape(flat.size, -1))
         return Minibatch.unpack(packed, self.obs_dim)
