@@ -128,8 +128,9 @@ def main(args: argparse.Namespace) -> int:
         return 2
     text = markdown_table(table, with_paper=not args.no_paper)
     if partial is not None:
-        text = (f"**Partial**: the first {episodes} episodes of each run (the sweeps had not finished).\n\n"
-                + text)
+        finished = all((Path(d) / "summary.json").exists() for d in args.dirs)
+        why = "every sweep has finished" if finished else "the sweeps had not finished"
+        text = f"**Partial**: the first {episodes} episodes of each run ({why}).\n\n" + text
     print(text)
     if args.out:
         args.out.write_text(text + "\n")

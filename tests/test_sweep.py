@@ -74,7 +74,7 @@ def test_sweep_writes_every_output(tmp_path):
     assert "| idqn |" in text and "3a5m" in text and "57.39 %" in text
     # --partial reads the block streams of an unfinished sweep; on a finished one it agrees with the summary.
     assert kth(["report", "--partial", str(out), "--out", str(report), "--plots", str(tmp_path / "plots")]) == 0
-    assert "first 12 episodes" in report.read_text()
+    assert "first 12 episodes of each run (every sweep has finished)" in report.read_text()
     assert f"{100 * kt['success_mean']:.2f} %" in report.read_text()
     assert (tmp_path / "plots" / "success.png").exists()
 
