@@ -75,7 +75,7 @@ def test_kill_9_fails_the_run_fast_with_a_summary_and_readable_records(tmp_path,
 
 @pytest.mark.slow
 def test_a_killed_run_resumes_and_ends_with_the_episodes_of_an_uninterrupted_one(tmp_path):
-    method, episodes, seed, switch = "kt-hybrid", 15, 7, 6
+    method, episodes, seed, switch = "kt-hybrid", 24, 7, 8
     proc = _start(tmp_path, method, episodes, seed, "--switch-episode", str(switch), "--checkpoint-every", "3")
     try:
         _wait_checkpoint(tmp_path, 3, proc)
