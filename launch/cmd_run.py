@@ -1,10 +1,10 @@
 """``kth run``: the distributed runtime, one OS process per learner plus the env server, over Zenoh.
 
-The launcher validates the configuration, opens the run's Zenoh router itself (a peer
-listening on ``--listen``, a free loopback port by default) so that a port in use fails before
-any child starts, then starts ``python -m env_server`` and one ``python -m agent_node`` per
-agent as clients of that router (subprocesses, never ``fork`` of a process with an open
-session). It shows progress from the env server's per-episode messages, stops every child as
+The launcher validates the configuration (a bind test of ``--listen``, a free loopback port by
+default, so that a port in use fails before any child starts), then starts ``python -m
+env_server --listen`` as the run's router (a Zenoh peer) and one ``python -m agent_node
+--connect`` per agent as its clients (subprocesses, never ``fork`` of a process with an open
+session), and follows the run as one more client. It shows progress from the env server's per-episode messages, stops every child as
 soon as one dies (or on Ctrl-C) and exits non-zero naming it. On success it writes
 ``summary.json``, ``episodes.npz`` (per-episode outcomes and transfer messages, comparable with
 ``SweepEngine``) and ``metrics.parquet`` (the per-block metrics of ``kth sweep``).
@@ -47,7 +47,8 @@ from protocol.counters import cpu_s, peak_rss_kib
 from protocol.keys import Keys, agent_name, check_run_id
 from protocol.run_files import latest_complete, write_json
 from protocol.versions import versions
-from protocol.session import Inbox, SessionError, check_endpoint, default_listen, load_config_file, open_session
+from protocol.session import (Inbox, SessionError, check_can_listen, check_endpoint, default_listen, load_config_file,
+                              open_session)
 
 _ROOT = Path(__file__).resolve().parent.parent
 EXIT_FAILED, EXIT_CONFIG, EXIT_INTERRUPTED = 1, 2, 130
@@ -111,6 +112,7 @@ class RunConfig:
             if self.listen is None:
                 self.listen, self.listen_auto = default_listen(), True
             check_endpoint(self.listen)
+            check_can_listen(self.listen)
             if self.zenoh_config is not None:
                 load_config_file(self.zenoh_config)
         except (ValueError, SessionError) as exc:
@@ -217,7 +219,7 @@ class Launcher:
         self.children: list[Child] = []
         self.progress: list[m.Progress] = []
         self._progress_cpu: list[float] = []
-        self._router_cpu: float | None = None
+        self._launcher_cpu: float | None = None
         self.rejected: Counter[str] = Counter()  # malformed ctl/progress messages
         self._detected_at: float | None = None
         self.t0 = time.perf_counter()
@@ -226,7 +228,7 @@ class Launcher:
         cfg = self.cfg
         py = [sys.executable, "-m"]
         common = ["--scenario", cfg.scenario, "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
-                  "--run-id", cfg.run_id, "--connect", cfg.connect, "--out", str(self.out)]
+                  "--run-id", cfg.run_id, "--out", str(self.out)]
         logs = self.out / "logs"
         rec = (lambda name: ["--record", str(self.out / "record" / f"{name}.mcap")]) if cfg.record else (lambda name: [])
         if cfg.env_overrides:
@@ -236,11 +238,11 @@ class Launcher:
         if cfg.checkpoint_every is not None:
             common += ["--checkpoint-every", str(cfg.checkpoint_every), "--checkpoint-dir", str(self.out / "checkpoints"),
                        "--resume-episode", str(cfg.resume_episode)]
-        children = [Child(ENV_NODE_FILE, py + ["env_server"] + common + rec(ENV_NODE_FILE)
+        children = [Child(ENV_NODE_FILE, py + ["env_server", "--listen", cfg.listen] + common + rec(ENV_NODE_FILE)
                           + cfg.extra_args.get(ENV_NODE_FILE, []), logs / f"{ENV_NODE_FILE}.log")]
         for i in range(cfg.n_agents):
             name = agent_name(i)
-            cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method] + common
+            cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method, "--connect", cfg.connect] + common
             cmd += [a for k in ("learner", "transfer") if getattr(cfg, k) for a in (f"--{k}", json.dumps(getattr(cfg, k)))]
             if cfg.switch_episode is not None:
                 cmd += ["--switch-episode", str(cfg.switch_episode)]
@@ -260,46 +262,45 @@ class Launcher:
     def run(self) -> int:
         cfg = self.cfg
         mnt = scenario_config(cfg.scenario, **cfg.env_overrides)
-        try:
-            router = open_session("peer", listen=[cfg.listen], config_file=cfg.zenoh_config)
-        except SessionError as exc:
-            print(f"kth run: error: {exc}", file=sys.stderr)
-            return EXIT_CONFIG
         self._prepare_dir()
-        with router:
-            inbox = Inbox()
-            sub = inbox.subscribe(router, Keys(cfg.run_id).progress, "progress")
-            self.children = self._commands()
-            env = self._child_env()
-            try:
-                for c in self.children:
-                    log = open(c.log_path, "ab")  # a resumed run goes on in the same logs
-                    c.proc = subprocess.Popen(c.cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                              env=env, cwd=os.getcwd(), start_new_session=True)
-                    log.close()
-                (self.out / "processes.json").write_text(json.dumps(
-                    [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
-                     for c in self.children], indent=2) + "\n")
-                start = f", resumed at episode {cfg.resume_episode}" if cfg.resume_episode else ""
-                print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}{start}; "
-                      f"router {cfg.listen}; {len(self.children)} processes; logs in {self.out / 'logs'}",
-                      file=sys.stderr)
-                failure = self._watch(inbox, ctx=m.Context.of(mnt))
-            except KeyboardInterrupt:
-                self._detected_at = time.time()
-                self._stop_all()
-                print("kth run: interrupted; stopped " + ", ".join(c.name for c in self.children), file=sys.stderr)
-                self._write_failure("interrupted (Ctrl-C or SIGTERM)", None)
-                return EXIT_INTERRUPTED
-            finally:
-                sub.undeclare()
-            if failure is not None:
-                reason, culprit = failure
-                self._detected_at = time.time()
-                self._stop_all()
-                print(f"kth run: {reason}", file=sys.stderr)
-                self._write_failure(reason, culprit)
-                return EXIT_FAILED
+        self.children = self._commands()
+        env = self._child_env()
+        inbox = Inbox()
+        session = sub = None
+        try:
+            for c in self.children:
+                log = open(c.log_path, "ab")  # a resumed run goes on in the same logs
+                c.proc = subprocess.Popen(c.cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                          env=env, cwd=os.getcwd(), start_new_session=True)
+                log.close()
+            (self.out / "processes.json").write_text(json.dumps(
+                [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
+                 for c in self.children], indent=2) + "\n")
+            start = f", resumed at episode {cfg.resume_episode}" if cfg.resume_episode else ""
+            print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}{start}; "
+                  f"the env server is the router on {cfg.listen}; {len(self.children)} processes; logs in "
+                  f"{self.out / 'logs'}", file=sys.stderr)
+            session, failure = self._connect()
+            if session is not None:
+                with session:
+                    sub = inbox.subscribe(session, Keys(cfg.run_id).progress, "progress")
+                    try:
+                        failure = self._watch(inbox, ctx=m.Context.of(mnt))
+                    finally:
+                        sub.undeclare()
+        except KeyboardInterrupt:
+            self._detected_at = time.time()
+            self._stop_all()
+            print("kth run: interrupted; stopped " + ", ".join(c.name for c in self.children), file=sys.stderr)
+            self._write_failure("interrupted (Ctrl-C or SIGTERM)", None)
+            return EXIT_INTERRUPTED
+        if failure is not None:
+            reason, culprit = failure
+            self._detected_at = time.time()
+            self._stop_all()
+            print(f"kth run: {reason}", file=sys.stderr)
+            self._write_failure(reason, culprit)
+            return EXIT_FAILED
         wall = time.perf_counter() - self.t0
         try:
             summary = self._summarize(wall)
@@ -312,6 +313,23 @@ class Launcher:
               + ", ".join(f"{k} {v}" for k, v in s["transfer_messages"].items())
               + f"; advice timeouts {s['advice_timeouts']}; {self.out / 'summary.json'}", file=sys.stderr)
         return 0
+
+    def _connect(self, timeout: float = 60.0):
+        """A client session to the env server's router, retried while it starts: (session, None), or (None, why)
+        when the env server dies first or does not listen within ``timeout`` seconds."""
+        env_child, cfg = self.children[0], self.cfg
+        deadline = time.monotonic() + timeout
+        while True:
+            if env_child.code is not None:
+                return None, (self._failure_text(env_child, [env_child]), env_child.name)
+            try:
+                return open_session("client", connect=[cfg.connect], config_file=cfg.zenoh_config), None
+            except SessionError as exc:
+                if time.monotonic() > deadline:
+                    return None, (f"the env server (pid {env_child.proc.pid}) did not listen on {cfg.listen} within "
+                                  f"{timeout:g} s: {exc}; log {env_child.log_path}:\n{_tail(env_child.log_path)}",
+                                  env_child.name)
+                time.sleep(0.1)
 
     def _prepare_dir(self) -> None:
         """Clear the results of an earlier attempt; on resume keep its record as ``record.part<k>/`` (its
@@ -389,7 +407,7 @@ class Launcher:
                     except m.MessageError:
                         self.rejected["progress"] += 1
                     if len(self.progress) >= 2 and self.progress[-1].env_steps > self.progress[0].env_steps:
-                        self._router_cpu = 1000.0 * (self._progress_cpu[-1] - self._progress_cpu[0]) / (
+                        self._launcher_cpu = 1000.0 * (self._progress_cpu[-1] - self._progress_cpu[0]) / (
                             self.progress[-1].env_steps - self.progress[0].env_steps)
                     item = inbox.get(0) if not inbox.q.empty() else None
                 dead = [c for c in self.children if c.code is not None and (c.code != 0 or c is env_child)]
@@ -526,13 +544,13 @@ class Launcher:
         return summary
 
     def _cpu_per_step(self, res: dict, agents: dict) -> dict:
-        """CPU milliseconds per env step during the episodes: every node's, and the router's (this process,
-        measured between the first and the last progress message)."""
+        """CPU milliseconds per env step during the episodes: every node's (the env server's includes the
+        router's work), and this launcher's, measured between the first and the last progress message."""
         steps = max(res["env_steps"], 1)
         out = {"env_server": 1000.0 * res["cpu_s"] / steps}
         out |= {name: 1000.0 * a["cpu_s"] / steps for name, a in agents.items()}
-        if self._router_cpu is not None:
-            out["router"] = self._router_cpu
+        if self._launcher_cpu is not None:
+            out["launcher"] = self._launcher_cpu
         out["total"] = sum(out.values())
         return out
 
@@ -590,8 +608,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "run", help="one process per learner + the env server, over Zenoh (the distributed runtime)",
-        description="Start the env server and one agent process per learner on this machine, connected through a "
-                    "Zenoh router that this command opens on --listen. Writes summary.json, episodes.npz and "
+        description="Start the env server and one agent process per learner on this machine; the env server is the "
+                    "run's Zenoh router on --listen, the agents its clients. Writes summary.json, episodes.npz and "
                     "metrics.parquet to --out. Stops everything and exits non-zero when any process dies.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -603,7 +621,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="KT-Hybrid's E, the first Boosting episode (default: 10%% of --episodes)")
     p.add_argument("--run-id", default=None, help="key namespace kth/<run-id>/ (default: from the config and time)")
     p.add_argument("--listen", default=None, metavar="ENDPOINT",
-                   help="the router's endpoint (default: tcp/127.0.0.1:<a free port>)")
+                   help="the env server's (the router's) endpoint (default: tcp/127.0.0.1:<a free port>)")
     p.add_argument("--out", type=Path, default=None, help="run directory (required unless --resume)")
     p.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
     p.add_argument("--query-timeout", type=float, default=10.0, help="seconds an advisee waits for advice")

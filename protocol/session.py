@@ -1,7 +1,7 @@
 """Zenoh sessions of a run: one config helper for every node (facts in ``../shared/DESIGN.md``).
 
-* One process listens (the ``kth run`` launcher, or an env server started by hand with
-  ``--listen``): a ``peer`` on ``tcp/127.0.0.1:<port>`` by default. Every other node is a
+* One process listens, the env server with ``--listen`` (``kth run`` starts it so, after a
+  bind test): a ``peer`` on ``tcp/127.0.0.1:<port>`` by default. Every other node is a
   ``client`` connecting to it. Other endpoints (another host) only when the user passes them.
 * Multicast and gossip scouting are off: a node talks to the endpoints it is given, nothing else.
 * Everything that is counted is sent with ``CongestionControl.BLOCK`` (the default DROP lost
@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import queue
@@ -52,6 +53,26 @@ def check_endpoint(endpoint: str) -> str:
     if not 0 < port < 65536:
         raise SessionError(f"bad endpoint {endpoint!r}: port {port} is outside 1..65535")
     return endpoint
+
+
+def check_can_listen(endpoint: str) -> None:
+    """Raise :class:`SessionError` when nothing could listen on ``endpoint`` now (its port is taken, say).
+
+    A bind test with the endpoint's transport (TCP for tcp, tls and ws; UDP for udp and quic), so that a
+    launcher can fail before it starts the process that will listen there.
+    """
+    proto, rest = check_endpoint(endpoint).split("/", 1)
+    host, port = rest.rsplit(":", 1)
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
+    try:
+        with socket.socket(family, kind) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a listener would: TIME_WAIT is no conflict
+            s.bind((host, int(port)))
+    except OSError as exc:
+        what = "address already in use" if exc.errno == errno.EADDRINUSE else exc.strerror or str(exc)
+        raise SessionError(f"cannot listen on {endpoint}: {what}") from None
 
 
 def free_port(host: str = DEFAULT_HOST) -> int:

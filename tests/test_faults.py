@@ -549,7 +549,7 @@ def test_the_socket_reader_sees_a_wildcard_listener():
 @pytest.mark.slow
 def test_a_default_run_listens_on_loopback_only(tmp_path):
     """Every process of a default ``kth run`` (launcher, env server, agents): each TCP listener and UDP socket is on
-    127.0.0.1 or ::1; the router listens on its port."""
+    127.0.0.1 or ::1; the env server (the router) listens on its port, the launcher (a client) on none."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "launch.cmd_run", "--method", "idqn", "--episodes", "100000", "--out", str(tmp_path),
          "--no-progress", "--no-record"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
@@ -566,8 +566,9 @@ def test_a_default_run_listens_on_loopback_only(tmp_path):
     assert set(sockets) == {"launcher", "env_server", *AGENTS}
     exposed = {name: [s for s in socks if not _loopback(s[1])] for name, socks in sockets.items()}
     assert not any(exposed.values()), exposed
-    router = [a for p, a in sockets["launcher"] if p == "tcp"]
-    assert len(router) == 1 and router[0].startswith("127.0.0.1:"), sockets["launcher"]
+    router = [a for p, a in sockets["env_server"] if p == "tcp"]  # the env server is the run's router
+    assert len(router) == 1 and router[0].startswith("127.0.0.1:"), sockets["env_server"]
+    assert not [a for p, a in sockets["launcher"] if p == "tcp"], sockets["launcher"]  # a client: listens on nothing
 
 
 def _write(path: Path, text: str) -> Path:
