@@ -23,7 +23,7 @@ import torch
 
 from protocol.recording import open_record
 from protocol.run_files import generation_dir, latest_complete, node_file, prune, write_atomic
-from tests.test_runtime import ROOT, _alive, engine, kth_run
+from tests.test_runtime import ROOT, _alive, _wait_for, engine, kth_run
 
 NODE_FILES = ["env_server.npz", "agent_0.pt", "agent_1.pt", "agent_2.pt"]
 
@@ -172,19 +172,20 @@ def test_a_run_with_user_password_authentication(tmp_path):
     conf.write_text(json.dumps({"transport": {"auth": {"usrpwd": {
         "user": "kth", "password": "s3cret", "dictionary_file": str(users)}}}}))
     port = free_port()
-    proc = _start(tmp_path / "run", "metl-es", 4, 2, "--zenoh-config", str(conf), "--listen", f"tcp/127.0.0.1:{port}")
+    episodes = 60
+    proc = _start(tmp_path / "run", "metl-es", episodes, 2, "--zenoh-config", str(conf),
+                  "--listen", f"tcp/127.0.0.1:{port}")
     try:
-        deadline = time.monotonic() + 120
-        while not (tmp_path / "run" / "processes.json").exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
+        _wait_for(tmp_path / "run" / "logs" / "env_server.log", "agents ready", 180)  # the router is up and in use
         with pytest.raises(SessionError, match="cannot open a Zenoh client session"):
             open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        assert proc.poll() is None, "the run ended before the check: it proved nothing"
         _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    outcomes, messages = engine("metl-es", 4, 2)
+    outcomes, messages = engine("metl-es", episodes, 2)
     ep = np.load(tmp_path / "run" / "episodes.npz")
     assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
     cmds = [p["cmd"] for p in json.loads((tmp_path / "run" / "processes.json").read_text())]
