@@ -39,9 +39,10 @@ from env_server.mnt_core import Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.node_cli import add_checkpoint_args, add_override_args, add_session_args, stop_on_sigterm
+from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_args, add_session_args, node_options,
+                               stop_on_sigterm)
 from protocol.recording import LATE, OK, REJECTED, NullRecorder, field_of, open_recorder
-from protocol.run_files import check_checkpoint_config, checkpoint_due, node_file, prune, write_atomic, write_json
+from protocol.run_files import AGENT_EXT, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import CONGESTION, Inbox, SessionError, callback, node_session
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
@@ -55,7 +56,7 @@ class NodeFailure(RuntimeError):
 
 
 @dataclass
-class AgentNodeConfig:
+class AgentNodeConfig(NodeOptions):
     agent: int
     scenario: str
     method: str
@@ -63,20 +64,10 @@ class AgentNodeConfig:
     seed: int
     run_id: str
     switch_episode: int | None = None
-    listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    mode: str | None = None
-    out: Path | None = None
     query_timeout: float = 10.0  # an advice get; an advisor that does not answer in time is skipped and counted
     step_timeout: float = 120.0  # for the next observation, or for the other agents' step announcements
     start_timeout: float = 300.0  # for the env server to start the run
     stop_timeout: float = 60.0  # after the final report, for the env server's stop
-    record: Path | None = None  # MCAP file of every message this node sends and receives (protocol/recording.py)
-    checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
-    checkpoint_dir: Path | None = None
-    resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
-    zenoh_config: Path | None = None  # a user Zenoh config file (TLS, authentication): protocol/session.py
-    env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's
     learner: dict = field(default_factory=dict)  # LearnerConfig fields
     transfer: dict = field(default_factory=dict)  # TransferConfig fields
 
@@ -86,7 +77,7 @@ class AgentNodeConfig:
         for name in ("query_timeout", "step_timeout", "start_timeout", "stop_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
-        check_checkpoint_config(self.checkpoint_every, self.checkpoint_dir, self.resume_episode, self.episodes)
+        super().__post_init__()
 
 
 @dataclass
@@ -640,17 +631,17 @@ class AgentNode:
             "episodes_done": episodes_done, "agent": self.i, "method": self.method.name, "seed": self.cfg.seed,
             "learner": self.learner.state_dict(), "sent": torch.from_numpy(self.sent[:episodes_done].copy()),
             "received": torch.from_numpy(self.received.copy()),
-            "traffic": {"tx": dict(self.traffic.tx), "rx": dict(self.traffic.rx), "rejected": dict(self.traffic.rejected)},
+            "traffic": self.traffic.state(),
         } | {name: getattr(self, name) for name in self._COUNTERS}
-        path = node_file(self.cfg.checkpoint_dir, episodes_done, self.name, "pt")
+        path = node_file(self.cfg.checkpoint_dir, episodes_done, self.name, AGENT_EXT)
         write_atomic(path, lambda tmp: torch.save(state, tmp))
-        prune(self.cfg.checkpoint_dir, self.name, "pt")
+        prune(self.cfg.checkpoint_dir, self.name, AGENT_EXT)
         self.log.info("checkpoint after episode %d: %s", episodes_done - 1, path)
 
     def _load_checkpoint(self, episodes_done: int) -> None:
         import torch
 
-        path = node_file(self.cfg.checkpoint_dir, episodes_done, self.name, "pt")
+        path = node_file(self.cfg.checkpoint_dir, episodes_done, self.name, AGENT_EXT)
         try:
             state = torch.load(path, weights_only=True)
             mine = (state["episodes_done"], state["agent"], state["method"], state["seed"])
@@ -661,8 +652,7 @@ class AgentNode:
             raise ValueError(f"cannot resume from {path}: {exc}") from None
         self.sent[:episodes_done] = state["sent"].numpy()
         self.received[:] = state["received"].numpy()
-        for name, counter in state["traffic"].items():
-            getattr(self.traffic, name).update(counter)
+        self.traffic.restore(state["traffic"])
         for name in self._COUNTERS:
             setattr(self, name, state[name])
         self.cursor = (episodes_done, 0)
@@ -723,11 +713,8 @@ def main(argv: list[str] | None = None) -> int:
     stop_on_sigterm()
     try:
         cfg = AgentNodeConfig(args.agent, args.scenario, args.method, args.episodes, args.seed, args.run_id,
-                              args.switch_episode, args.listen, args.connect, args.mode, args.out,
-                              args.query_timeout, args.step_timeout, args.start_timeout, record=args.record,
-                              checkpoint_every=args.checkpoint_every, checkpoint_dir=args.checkpoint_dir,
-                              resume_episode=args.resume_episode, zenoh_config=args.zenoh_config, env_overrides=args.env_overrides,
-                              learner=args.learner, transfer=args.transfer)
+                              args.switch_episode, args.query_timeout, args.step_timeout, args.start_timeout,
+                              learner=args.learner, transfer=args.transfer, **node_options(args))
         node = AgentNode(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)

@@ -16,7 +16,7 @@ import json
 import os
 import socket
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,13 +25,13 @@ from env_server.mnt_core import MNTBatch, scenario_config
 from protocol import messages as m
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.node_cli import add_checkpoint_args, add_override_args, add_session_args, stop_on_sigterm
+from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_args, add_session_args, node_options,
+                               stop_on_sigterm)
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
-from protocol.run_files import check_checkpoint_config, checkpoint_due, node_file, prune, write_atomic, write_json
+from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import CONGESTION, Inbox, SessionError, node_session
 
 EXIT_OK, EXIT_ABORTED = 0, 3
-RECORD_NODE = "env_server"  # the process name (processes.json), the node of its record file
 _RECORDED_RX = frozenset({"act", "ready", "report"})  # inbox tags that carry a message
 
 
@@ -40,24 +40,14 @@ class RunAborted(RuntimeError):
 
 
 @dataclass
-class EnvServerConfig:
+class EnvServerConfig(NodeOptions):
     scenario: str
     episodes: int
     seed: int
     run_id: str
-    listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    mode: str | None = None
-    out: Path | None = None
     ready_timeout: float = 300.0  # for every agent to be ready (15 agents importing torch on 2 cores take a while)
     action_timeout: float = 60.0  # for the actions of one step
     report_timeout: float = 60.0  # for the agents' final reports
-    record: Path | None = None  # MCAP file of every message this node sends and receives (protocol/recording.py)
-    checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
-    checkpoint_dir: Path | None = None
-    resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
-    zenoh_config: Path | None = None  # a user Zenoh config file (TLS, authentication): protocol/session.py
-    env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -65,7 +55,7 @@ class EnvServerConfig:
         for name in ("ready_timeout", "action_timeout", "report_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
-        check_checkpoint_config(self.checkpoint_every, self.checkpoint_dir, self.resume_episode, self.episodes)
+        super().__post_init__()
 
 
 class EnvServer:
@@ -185,7 +175,7 @@ class EnvServer:
         code = EXIT_ABORTED
         with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             self._session = session
-            self.rec = open_recorder(cfg.record, RECORD_NODE, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
+            self.rec = open_recorder(cfg.record, ENV_PROCESS, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
             self._obs_keys = [session.declare_keyexpr(k) for k in self._obs_keys]
             self._state_key = session.declare_keyexpr(self.keys.state)
             subs = [self.inbox.subscribe(session, self.keys.act(), "act"),
@@ -314,22 +304,21 @@ class EnvServer:
     def _save_checkpoint(self, episodes_done: int) -> None:
         """Outcomes, step counts and message counters of the episodes so far, as plain arrays (one .npz)."""
         cfg, e = self.cfg, episodes_done
-        counters = {"tx": dict(self.traffic.tx), "rx": dict(self.traffic.rx), "rejected": dict(self.traffic.rejected)}
         arrays = {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
-                  "agent_steps": self.agent_steps[:e], "counters": np.array(json.dumps(counters))}
+                  "agent_steps": self.agent_steps[:e], "counters": np.array(json.dumps(self.traffic.state()))}
 
         def write(tmp: Path) -> None:
             with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
                 np.savez(f, **arrays)
 
-        path = node_file(cfg.checkpoint_dir, e, RECORD_NODE, "npz")
+        path = node_file(cfg.checkpoint_dir, e, ENV_PROCESS, ENV_EXT)
         write_atomic(path, write)
-        prune(cfg.checkpoint_dir, RECORD_NODE, "npz")
+        prune(cfg.checkpoint_dir, ENV_PROCESS, ENV_EXT)
         self.log.info("checkpoint after episode %d: %s", e - 1, path)
 
     def _load_checkpoint(self, episodes_done: int) -> None:
         cfg, e = self.cfg, episodes_done
-        path = node_file(cfg.checkpoint_dir, e, RECORD_NODE, "npz")
+        path = node_file(cfg.checkpoint_dir, e, ENV_PROCESS, ENV_EXT)
         try:
             with np.load(path, allow_pickle=False) as z:
                 if int(z["episodes_done"]) != e or z["outcomes"].shape != (e, self.n):
@@ -339,9 +328,7 @@ class EnvServer:
                 counters = json.loads(str(z["counters"]))
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"cannot resume from {path}: {exc}") from None
-        self.traffic.tx.update(counters["tx"])
-        self.traffic.rx.update(counters["rx"])
-        self.traffic.rejected.update(counters["rejected"])
+        self.traffic.restore(counters)
         self.episodes_done = e
         self.log.info("resuming at episode %d from %s", e, path)
 
@@ -436,11 +423,8 @@ def main(argv: list[str] | None = None) -> int:
     log = node_logger(ENV_NODE)
     stop_on_sigterm()
     try:
-        cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.listen, args.connect,
-                              args.mode, args.out, args.ready_timeout, args.action_timeout, args.report_timeout,
-                              record=args.record, checkpoint_every=args.checkpoint_every,
-                              checkpoint_dir=args.checkpoint_dir, resume_episode=args.resume_episode, zenoh_config=args.zenoh_config,
-                              env_overrides=args.env_overrides)
+        cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.ready_timeout,
+                              args.action_timeout, args.report_timeout, **node_options(args))
         server = EnvServer(cfg)
     except ValueError as exc:
         log.error("configuration error: %s", exc)

@@ -45,7 +45,7 @@ from env_server.mnt_core import SCENARIOS, Outcome, scenario_config
 from protocol import messages as m
 from protocol.counters import cpu_s, peak_rss_kib
 from protocol.keys import Keys, agent_name, check_run_id
-from protocol.run_files import latest_complete, write_json
+from protocol.run_files import ENV_PROCESS, checkpoint_files, latest_complete, write_json
 from protocol.versions import versions
 from protocol.session import (Inbox, SessionError, check_can_listen, check_endpoint, default_listen, load_config_file,
                               open_session)
@@ -53,7 +53,6 @@ from protocol.session import (Inbox, SessionError, check_can_listen, check_endpo
 _ROOT = Path(__file__).resolve().parent.parent
 EXIT_FAILED, EXIT_CONFIG, EXIT_INTERRUPTED = 1, 2, 130
 RUN_CONFIG = "run_config.json"  # written before any child starts; what --resume reads
-ENV_NODE_FILE = "env_server"  # the env server's process and file name
 
 
 class ConfigError(ValueError):
@@ -90,7 +89,7 @@ class RunConfig:
     def validate(self) -> None:
         """Raise :class:`ConfigError` for anything that would make a child fail at start."""
         try:
-            mnt = scenario_config(self.scenario, **self.env_overrides)
+            scenario_config(self.scenario, **self.env_overrides)
             TransferConfig(**self.transfer)
             if self.learner:  # (importing the learner imports torch: only when there is something to check)
                 from agent_node.learner import LearnerConfig
@@ -157,8 +156,7 @@ class RunConfig:
         cfg.out = out
         if cfg.checkpoint_every is None:
             raise ConfigError(f"--resume {out}: the run was started without --checkpoint-every; nothing to resume")
-        names = [f"{ENV_NODE_FILE}.npz"] + [f"{agent_name(i)}.pt" for i in range(cfg.n_agents)]
-        episode = latest_complete(out / "checkpoints", names)
+        episode = latest_complete(out / "checkpoints", checkpoint_files(map(agent_name, range(cfg.n_agents))))
         if episode is None:
             raise ConfigError(f"--resume {out}: no complete checkpoint in {out / 'checkpoints'} (one is written after "
                               f"every {cfg.checkpoint_every} episodes)")
@@ -238,8 +236,8 @@ class Launcher:
         if cfg.checkpoint_every is not None:
             common += ["--checkpoint-every", str(cfg.checkpoint_every), "--checkpoint-dir", str(self.out / "checkpoints"),
                        "--resume-episode", str(cfg.resume_episode)]
-        children = [Child(ENV_NODE_FILE, py + ["env_server", "--listen", cfg.listen] + common + rec(ENV_NODE_FILE)
-                          + cfg.extra_args.get(ENV_NODE_FILE, []), logs / f"{ENV_NODE_FILE}.log")]
+        children = [Child(ENV_PROCESS, py + ["env_server", "--listen", cfg.listen] + common + rec(ENV_PROCESS)
+                          + cfg.extra_args.get(ENV_PROCESS, []), logs / f"{ENV_PROCESS}.log")]
         for i in range(cfg.n_agents):
             name = agent_name(i)
             cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method, "--connect", cfg.connect] + common
@@ -357,8 +355,8 @@ class Launcher:
     def _write_failure(self, reason: str, culprit: str | None) -> None:
         """``summary.json`` of a run that did not finish: what happened, how far it got, how to go on."""
         cfg = self.cfg
-        names = [f"{ENV_NODE_FILE}.npz"] + [f"{agent_name(i)}.pt" for i in range(cfg.n_agents)]
-        ckpt = latest_complete(self.out / "checkpoints", names) if cfg.checkpoint_every is not None else None
+        files = checkpoint_files(map(agent_name, range(cfg.n_agents)))
+        ckpt = latest_complete(self.out / "checkpoints", files) if cfg.checkpoint_every is not None else None
         done = self.progress[-1].episode + 1 if self.progress else cfg.resume_episode
         summary = {
             "ok": False,

@@ -23,6 +23,15 @@ class Traffic:
                              kind, reason, kind)
         self.rejected[kind] += 1
 
+    def state(self) -> dict[str, dict[str, int]]:
+        """The counters as plain dicts (for a checkpoint)."""
+        return {"tx": dict(self.tx), "rx": dict(self.rx), "rejected": dict(self.rejected)}
+
+    def restore(self, state: dict[str, dict[str, int]]) -> None:
+        """Add the counters of :meth:`state` (a resumed node goes on counting from them)."""
+        for name in ("tx", "rx", "rejected"):
+            getattr(self, name).update(state[name])
+
     def counts(self) -> dict[str, int]:
         """``<type>_tx`` and ``<type>_rx`` counts, for reports."""
         out = {f"{k}_tx": v for k, v in sorted(self.tx.items())}

@@ -5,7 +5,37 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+
+from protocol.run_files import check_checkpoint_config
+
+
+@dataclass(kw_only=True)
+class NodeOptions:
+    """The options every node takes (the arguments below), as the base of each node's config dataclass.
+
+    A subclass has an ``episodes`` field and calls ``super().__post_init__()`` after its own checks.
+    """
+
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    mode: str | None = None
+    out: Path | None = None
+    record: Path | None = None  # MCAP file of every message this node sends and receives (protocol/recording.py)
+    zenoh_config: Path | None = None  # a user Zenoh config file (TLS, authentication): protocol/session.py
+    checkpoint_every: int | None = None  # write the state after every K-th episode to checkpoint_dir
+    checkpoint_dir: Path | None = None
+    resume_episode: int = 0  # start here, from the checkpoint taken after episode resume_episode - 1
+    env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's
+
+    def __post_init__(self) -> None:
+        check_checkpoint_config(self.checkpoint_every, self.checkpoint_dir, self.resume_episode, self.episodes)
+
+
+def node_options(args: argparse.Namespace) -> dict:
+    """The :class:`NodeOptions` fields of a parsed command line, as keyword arguments."""
+    return {f.name: getattr(args, f.name) for f in fields(NodeOptions)}
 
 
 def add_session_args(p: argparse.ArgumentParser) -> None:

@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 KEEP_GENERATIONS = 2
+ENV_PROCESS = "env_server"  # the env server's process name: its log, record and checkpoint file names
+AGENT_EXT, ENV_EXT = "pt", "npz"  # checkpoint files: torch tensors (agents), plain arrays (env server)
 _GENERATION = re.compile(r"^ep(\d{8})$")
 
 
@@ -60,6 +62,11 @@ def write_json(path: Path, obj: Any) -> None:
 def node_file(root: Path, episodes_done: int, node: str, ext: str) -> Path:
     """``<root>/ep<episodes_done>/<node>.<ext>``."""
     return generation_dir(root, episodes_done) / f"{node}.{ext}"
+
+
+def checkpoint_files(agent_names: Iterable[str]) -> list[str]:
+    """The file names one generation holds when it is complete: the env server's and every agent's."""
+    return [f"{ENV_PROCESS}.{ENV_EXT}"] + [f"{name}.{AGENT_EXT}" for name in agent_names]
 
 
 def prune(root: Path, node: str, ext: str, keep: int = KEEP_GENERATIONS) -> None:
