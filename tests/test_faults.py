@@ -29,7 +29,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from test_runtime import ROOT, _wait_for, engine, free_port
+from test_runtime import ROOT, _wait_for, connect, engine, free_port
 
 N = 3  # agents of 3a5m
 AGENTS = [f"agent_{i}" for i in range(N)]
@@ -43,20 +43,6 @@ def start_run(out: Path, method: str, episodes: int, seed: int, run_id: str, por
         [sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", method, "--episodes", str(episodes),
          "--seed", str(seed), "--out", str(out), "--no-progress", "--run-id", run_id,
          "--listen", f"tcp/127.0.0.1:{port}", *extra], cwd=ROOT, stderr=subprocess.PIPE, text=True)
-
-
-def connect(port: int, timeout: float = 120.0):
-    """A client session to the run's router, retried until the launcher has opened it."""
-    from protocol.session import SessionError, open_session
-
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
-        except SessionError:
-            if time.monotonic() > deadline:
-                pytest.fail("the launcher's router never came up")
-            time.sleep(0.2)
 
 
 def finish(proc: subprocess.Popen, timeout: float = 300.0) -> str:

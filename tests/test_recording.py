@@ -16,7 +16,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,6 +27,7 @@ import pytest
 
 from protocol import messages as m
 from protocol.recording import (LATE, MAGIC, REJECTED, RX, TX, Recorder, RecordError, open_record, read_file)
+from test_runtime import connect, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 TRANSFER = ("experience", "advice_query", "advice_reply")
@@ -228,38 +228,22 @@ def test_a_run_dir_with_a_file_missing_or_unreadable_is_partial(tmp_path, capsys
 
 
 # ------------------------------------------------------------------------------ a real run
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def recorded_run(tmp_path_factory):
     """A 10-episode kt-hybrid run across its switch (episode 5), with garbage put on the wire during it."""
     import zenoh
 
     from protocol.keys import Keys
-    from protocol.session import open_session
 
     out = tmp_path_factory.mktemp("recorded-run")
-    port, run_id = _free_port(), "record-test"
+    port, run_id = free_port(), "record-test"
     keys = Keys(run_id)
     proc = subprocess.Popen(
         [sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", "kt-hybrid", "--episodes", "10",
          "--switch-episode", "5", "--seed", "4", "--out", str(out), "--no-progress", "--run-id", run_id,
          "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
-                break
-            except Exception:
-                if time.monotonic() > deadline:
-                    pytest.fail("the launcher's router never came up")
-                time.sleep(0.2)
-        with session:
+        with connect(port) as session:
             started = threading.Event()
             sub = session.declare_subscriber(keys.progress, lambda s: started.set())
             assert started.wait(180), "the run did not start"

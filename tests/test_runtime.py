@@ -59,6 +59,20 @@ def engine(method: str, episodes: int, seed: int, switch: int | None = None, env
     return np.array(outcomes), np.array(messages)
 
 
+def connect(port: int, timeout: float = 120.0):
+    """A client session to the router of a run on ``tcp/127.0.0.1:port``, retried until the env server listens."""
+    from protocol.session import SessionError, open_session
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        except SessionError:
+            if time.monotonic() > deadline:
+                pytest.fail("the run's router never came up")
+            time.sleep(0.2)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -131,7 +145,6 @@ def test_malformed_messages_are_dropped_counted_and_the_run_goes_on(tmp_path):
 
     from protocol import messages as m
     from protocol.keys import Keys
-    from protocol.session import open_session
 
     port, run_id, episodes, seed = free_port(), "garbage-test", 15, 5
     keys = Keys(run_id)
@@ -140,16 +153,7 @@ def test_malformed_messages_are_dropped_counted_and_the_run_goes_on(tmp_path):
          str(episodes), "--seed", str(seed), "--out", str(tmp_path), "--no-progress", "--run-id", run_id,
          "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            try:
-                session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
-                break
-            except Exception:
-                time.sleep(0.2)
-        else:
-            pytest.fail("the launcher's router never came up")
-        with session:
+        with connect(port) as session:
             started = threading.Event()
             sub = session.declare_subscriber(keys.progress, lambda s: started.set())
             assert started.wait(120), "the run did not start"
@@ -187,10 +191,7 @@ def test_malformed_messages_are_dropped_counted_and_the_run_goes_on(tmp_path):
 @pytest.mark.slow
 def test_an_advisor_that_does_not_answer_is_skipped_and_counted(tmp_path):
     """A queryable on advice/* that holds its first queries: those gets time out, are counted, the run goes on."""
-    import zenoh
-
     from protocol.keys import Keys
-    from protocol.session import open_session
 
     port, run_id = free_port(), "silent-advisor"
     keys = Keys(run_id)
@@ -200,16 +201,7 @@ def test_an_advisor_that_does_not_answer_is_skipped_and_counted(tmp_path):
          "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     held = []
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
-                break
-            except Exception:
-                if time.monotonic() > deadline:
-                    pytest.fail("the launcher's router never came up")
-                time.sleep(0.2)
-        with session:
+        with connect(port) as session:
             def on_query(q):
                 if len(held) < 3:
                     held.append(q)  # never answered, never dropped: the asker waits for its timeout
