@@ -186,6 +186,35 @@ class BatchedLearner:
         self.visits.load_arrays(state["visit_rows"].numpy(), state["visit_obs"].numpy(),
                                 state["visit_counts"].numpy())
 
+    @staticmethod
+    def concat_states(states: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """One :meth:`state_dict` of the rows of ``states`` one after another (shards of one batch, in order)."""
+        out: dict[str, torch.Tensor] = {}
+        offsets = np.cumsum([0] + [len(s["tau"]) for s in states[:-1]])
+        for key in states[0]:
+            parts = [s[key] for s in states]
+            if key == "visit_rows":
+                parts = [p + int(off) for p, off in zip(parts, offsets)]
+            out[key] = torch.cat(parts)
+        return out
+
+    @staticmethod
+    def slice_state(state: dict[str, torch.Tensor], start: int, stop: int) -> dict[str, torch.Tensor]:
+        """The :meth:`state_dict` of rows ``start .. stop - 1`` of ``state``."""
+        capacity = len(state["buffer.data"]) // len(state["tau"])
+        keep = (state["visit_rows"] >= start) & (state["visit_rows"] < stop)
+        out = {}
+        for key, value in state.items():
+            if key == "buffer.data":
+                out[key] = value[start * capacity : stop * capacity]
+            elif key == "visit_rows":
+                out[key] = value[keep] - start
+            elif key.startswith("visit_"):
+                out[key] = value[keep]
+            else:
+                out[key] = value[start:stop]
+        return out
+
     # ------------------------------------------------------------------ acting
     def q_values(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """Q(o, .) for ``obs[k]`` (K, D) by the online network of row k (or of row ``rows[k]``) -> (K, 5) float32.

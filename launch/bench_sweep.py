@@ -19,6 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=20, help="engine episodes measured")
     p.add_argument("--plain-seeds", type=int, default=2, help="seeds of the plain loop (its rate is per agent)")
     p.add_argument("--plain-episodes", type=int, default=3)
+    p.add_argument("--workers", type=int, default=None,
+                   help="engine worker processes (default: the usable cores, at most --seeds); "
+                        "one worker is measured too")
     p.add_argument("--threads", type=int, default=1, help="torch threads for both")
     p.add_argument("--no-memory", action="store_true", help="skip the 15a3m, 30-seed peak-RSS child")
     p.add_argument("--json", type=Path, help="write the figures here")
@@ -33,16 +36,27 @@ def main(args: argparse.Namespace) -> int:
     from protocol.versions import versions
     from launch.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
 
+    from launch.cmd_sweep import default_workers
+
     torch.set_num_threads(args.threads)
-    engine = engine_rate(args.scenario, args.method, args.seeds, args.episodes)
-    print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds: {engine['agent_steps_per_s']:9.0f} agent-steps/s")
+    workers = default_workers(args.seeds) if args.workers is None else args.workers
+    if not 1 <= workers <= args.seeds:
+        raise SystemExit(f"kth bench sweep: error: --workers must be in 1 .. {args.seeds}, got {workers}")
+    engines = [engine_rate(args.scenario, args.method, args.seeds, args.episodes, workers=w)
+               for w in sorted({1, workers})]
+    for e in engines:
+        print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
+              f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps'] / e['cpu_s']:.0f} per CPU-s)")
+    engine = engines[-1]
     plain = plain_loop_rate(args.scenario, args.plain_seeds, args.plain_episodes)
-    print(f"plain loop {args.scenario} x{args.plain_seeds} seeds:        {plain['agent_steps_per_s']:9.0f} agent-steps/s")
+    print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s")
     ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
-    # Per CPU-second of each side's own process: less sensitive to other load on a shared machine.
+    # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
     cpu_ratio = (engine["agent_steps"] / engine["cpu_s"]) / (plain["agent_steps"] / plain["cpu_s"])
-    print(f"ratio engine / plain loop: {ratio:.1f}x wall-clock, {cpu_ratio:.1f}x per CPU-second")
-    out = {"engine": engine, "plain_loop": plain, "ratio": ratio, "ratio_per_cpu_s": cpu_ratio,
+    print(f"ratio engine ({engine['workers']} worker(s)) / plain loop: {ratio:.1f}x wall-clock, "
+          f"{cpu_ratio:.1f}x per CPU-second")
+    out = {"engine": engine, "engine_by_workers": engines, "plain_loop": plain, "ratio": ratio,
+           "ratio_per_cpu_s": cpu_ratio,
            "engine_agent_steps_per_s": engine["agent_steps_per_s"],
            "plain_loop_agent_steps_per_s": plain["agent_steps_per_s"],
            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"}, "versions": versions()}

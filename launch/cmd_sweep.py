@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -45,6 +46,11 @@ def collect_overrides(args: argparse.Namespace) -> tuple[dict, dict, dict]:
             pick(("scale_form", "etl_mutation")))
 
 
+def default_workers(seeds: int) -> int:
+    """One worker per usable core, at most one per seed."""
+    return max(1, min(len(os.sched_getaffinity(0)), seeds))
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth sweep``."""
     p = subparsers.add_parser(
@@ -67,7 +73,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing sweep in --out")
     p.add_argument("--resume", type=Path, metavar="DIR", help="continue the sweep in DIR with its own config")
     p.add_argument("--checkpoint-minutes", type=float, default=10.0, help="checkpoint at least this often")
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes the seeds are split over (same results for any number; "
+                        "default: the usable cores, at most --seeds)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per worker")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_learner_options(p)
     p.set_defaults(func=main)
@@ -95,13 +104,17 @@ def main(args: argparse.Namespace) -> int:
         cfg.validate()
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        workers = default_workers(cfg.seeds) if args.workers is None else args.workers
+        if not 1 <= workers <= cfg.seeds:
+            raise ValueError(f"--workers must be in 1 .. {cfg.seeds} (the number of seeds), got {workers}")
         if args.resume is None:
             prepare_dir(out, cfg, args.force)
     except (ValueError, TypeError, SweepDirError) as err:
         print(f"kth sweep: error: {err}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
-    result = run_sweep(out, cfg, args.checkpoint_minutes, progress=not args.no_progress)
+    result = run_sweep(out, cfg, args.checkpoint_minutes, progress=not args.no_progress,
+                       workers=workers, threads=args.threads)
     if not result.complete:
         print(f"stopped; every finished block is on disk. Continue with: kth sweep --resume {out}", file=sys.stderr)
         return 130

@@ -9,6 +9,7 @@ order an agent node receives them (own experience first, then by sender id).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -52,6 +53,25 @@ class SweepEngine:
         #: _peer[j][b]: the row of agent j in row b's seed.
         self._peer = [(rows // n) * n + j for j in range(n)]
         self._receivers = np.array([receivers(k, n) for k in TRANSFER_KINDS], dtype=np.int64)
+
+    def state_dict(self) -> dict:
+        """The learners' state (see :meth:`BatchedLearner.state_dict`)."""
+        return self.learner.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict`."""
+        self.learner.load_state_dict(state)
+
+    def run_block(self, first: int, stop: int, on_episode: Callable[[], None] = lambda: None) -> list[EpisodeResult]:
+        """Episodes ``first .. stop - 1`` in order, calling ``on_episode`` after each."""
+        results = []
+        for e in range(first, stop):
+            results.append(self.run_episode(e))
+            on_episode()
+        return results
+
+    def close(self) -> None:
+        """Nothing to release (the interface of :class:`launch.shards.ShardedEngine`)."""
 
     def run_episode(self, episode: int) -> EpisodeResult:
         """Play and learn one episode (0-based) in every seed's field."""

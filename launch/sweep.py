@@ -27,7 +27,7 @@ from agent_node.methods import METHOD_NAMES, make_method
 from agent_node.transfer import TransferConfig
 from env_server.mnt_core import SCENARIOS, scenario_config
 from launch import metrics
-from launch.engine import SweepEngine
+from launch.shards import open_engine
 from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
 
@@ -161,8 +161,12 @@ class SweepResult:
     wall_s: float
 
 
-def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True) -> SweepResult:
-    """Run (or continue) the sweep in ``out``; returns whether every method finished."""
+def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True,
+              workers: int = 1, threads: int = 1) -> SweepResult:
+    """Run (or continue) the sweep in ``out``; returns whether every method finished.
+
+    ``workers`` > 1 splits the seeds over that many processes (the same results; see :mod:`launch.shards`).
+    """
     out = Path(out)
     progress_file = out / "progress.json"
     state = json.loads(progress_file.read_text()) if progress_file.exists() else {}
@@ -178,22 +182,19 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
             entry = state.setdefault(name, {"checkpoint_block": 0, "complete": False})
             if entry["complete"]:
                 continue
-            engine = SweepEngine(env_cfg, cfg.method(name), cfg.episodes, cfg.seed_list,
-                                 LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer))
+            engine = open_engine(env_cfg, cfg.method(name), cfg.episodes, cfg.seed_list,
+                                 LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer), workers, threads)
             start_block = entry["checkpoint_block"]
             ckpt = out / "checkpoints" / f"{name}.pt"
             if start_block:
-                engine.learner.load_state_dict(torch.load(ckpt, weights_only=True))
+                engine.load_state_dict(torch.load(ckpt, weights_only=True))
             outcomes = _outcomes_file(out / "outcomes" / f"{name}.npy", (cfg.seeds, cfg.episodes, env_cfg.n_agents))
             stream = metrics.BlockStream(out / "metrics" / f"{name}.arrows", keep_blocks=start_block)
             last_ckpt = time.monotonic()
             try:
                 for block in range(start_block, n_blocks):
                     e0, e1 = block * cfg.block, min((block + 1) * cfg.block, cfg.episodes)
-                    results = []
-                    for e in range(e0, e1):
-                        results.append(engine.run_episode(e))
-                        bar.update(1)
+                    results = engine.run_block(e0, e1, lambda: bar.update(1))
                     outcomes[:, e0:e1] = np.stack([r.outcomes for r in results], axis=1)
                     stream.write(metrics.block_table(
                         name, cfg.seed_list, block, e0, outcomes[:, e0:e1],
@@ -214,6 +215,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
                     if interrupt.requested:
                         break
             finally:
+                engine.close()
                 stream.close()
                 del outcomes
             if interrupt.requested:
@@ -233,8 +235,9 @@ def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
     return np.lib.format.open_memmap(path, mode="w+", dtype=np.int8, shape=shape)
 
 
-def _save_checkpoint(path: Path, engine: SweepEngine) -> None:
-    write_atomic(path, lambda tmp: torch.save(engine.learner.state_dict(), tmp))
+def _save_checkpoint(path: Path, engine) -> None:
+    state = engine.state_dict()
+    write_atomic(path, lambda tmp: torch.save(state, tmp))
 
 
 def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict:

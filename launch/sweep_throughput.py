@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import copy
 import multiprocessing as mp
+import os
 import random
 import resource
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,19 +24,36 @@ import torch
 from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.engine import SweepEngine
+from launch.shards import open_engine
 
 
-def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3) -> dict:
-    """Agent-steps per second of the engine over ``episodes`` after ``warmup`` episodes."""
+def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3, workers: int = 1) -> dict:
+    """Agent-steps per second of the engine (split over ``workers`` processes) over ``episodes`` after ``warmup``.
+
+    ``cpu_s`` is the CPU time of every process doing the work: this one and its workers.
+    """
     n_total = warmup + episodes
-    engine = SweepEngine(scenario_config(scenario), make_method(method, n_total), n_total, np.arange(seeds))
-    for e in range(warmup):
-        engine.run_episode(e)
-    steps, t0, c0 = 0, time.perf_counter(), time.process_time()
-    for e in range(warmup, n_total):
-        steps += int(engine.run_episode(e).agent_steps.sum())
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall}
+    engine = open_engine(scenario_config(scenario), make_method(method, n_total), n_total, np.arange(seeds),
+                         workers=workers)
+    try:
+        for e in range(warmup):
+            engine.run_episode(e)
+        pids = [os.getpid()] + [p.pid for p in getattr(engine, "_procs", [])]
+        steps, t0, c0 = 0, time.perf_counter(), _cpu_seconds(pids)
+        steps = sum(int(r.agent_steps.sum()) for r in engine.run_block(warmup, n_total))
+        wall, cpu = time.perf_counter() - t0, _cpu_seconds(pids) - c0
+    finally:
+        engine.close()
+    return {"workers": workers, "agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall}
+
+
+def _cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU seconds of live processes ``pids``, from /proc."""
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -> dict:

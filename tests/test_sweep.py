@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _sweep(out: Path, *extra: str) -> int:
     return kth(["sweep", "--scenario", "3a5m", "--seeds", "2", "--episodes", "12", "--block", "4",
-                "--no-progress", "--threads", "1", "--out", str(out), *extra])
+                "--no-progress", "--workers", "1", "--out", str(out), *extra])
 
 
 def test_block_table_and_summary_by_hand():
@@ -107,12 +107,13 @@ def test_existing_dir_is_not_overwritten(tmp_path, capsys):
 @pytest.mark.slow
 def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path):
     args = ["--scenario", "3a5m", "--methods", "metl-es", "--seeds", "2", "--episodes", "40", "--block", "2",
-            "--no-progress", "--threads", "1"]
+            "--no-progress"]
     whole = tmp_path / "whole"
-    assert kth(["sweep", *args, "--out", str(whole)]) == 0
+    assert kth(["sweep", *args, "--workers", "1", "--out", str(whole)]) == 0
 
+    # Cut with the seeds split over two worker processes, resumed in one: the same episodes.
     cut = tmp_path / "cut"
-    proc = subprocess.Popen([sys.executable, "-m", "launch", "sweep", *args, "--out", str(cut)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "launch", "sweep", *args, "--workers", "2", "--out", str(cut)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stream = cut / "metrics" / "metl-es.arrows"
     deadline = time.monotonic() + 120
@@ -126,7 +127,7 @@ def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path)
     assert 0 < progress["checkpoint_block"] < 20 and not progress["complete"]
     assert not (cut / "summary.json").exists()
 
-    assert kth(["sweep", "--resume", str(cut), "--no-progress", "--threads", "1"]) == 0
+    assert kth(["sweep", "--resume", str(cut), "--no-progress", "--workers", "1"]) == 0
     np.testing.assert_array_equal(np.load(cut / "outcomes" / "metl-es.npy"), np.load(whole / "outcomes" / "metl-es.npy"))
     a = pq.read_table(cut / "metrics.parquet").to_pylist()
     b = pq.read_table(whole / "metrics.parquet").to_pylist()
