@@ -43,7 +43,7 @@ from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_ar
                                stop_on_sigterm)
 from protocol.recording import LATE, OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.run_files import AGENT_EXT, checkpoint_due, node_file, prune, write_atomic, write_json
-from protocol.session import CONGESTION, Inbox, SessionError, callback, node_session
+from protocol.session import CONGESTION, Inbox, Outlets, SessionError, callback, node_session
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
 _TERMINAL = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
@@ -164,22 +164,23 @@ class AgentNode:
         self.t_start = time.perf_counter()
         self._session = None
         self._advice_key = self.keys.advice(self.i)
-        self.learner_s = 0.0  # time inside learner calls
+        self.learner_s = 0.0  # CPU time of the main thread inside learner calls
         self.rec = NullRecorder()
         if cfg.resume_episode:
             self._load_checkpoint(cfg.resume_episode)
 
     def _call(self, method: str, *args):
-        """``self.learner.<method>(*args)``, timed (the learner's own compute, reported apart)."""
-        t = time.perf_counter()
+        """``self.learner.<method>(*args)``, timed in CPU time (the learner's own compute, reported apart;
+        not inflated when the process waits for a core)."""
+        t = time.thread_time()
         out = getattr(self.learner, method)(*args)
-        self.learner_s += time.perf_counter() - t
+        self.learner_s += time.thread_time() - t
         return out
 
     # ================================================================ wiring
     def _put(self, key, msg: m.Message) -> None:
         payload = m.encode(msg)
-        self._session.put(key, payload, congestion_control=CONGESTION)
+        self._outlets.put(key, payload)
         self.traffic.tx[msg.TYPE] += 1
         self.rec.tx(key, msg.TYPE, payload)
 
@@ -207,9 +208,8 @@ class AgentNode:
                                           if self.method.switch_episode is not None else ""), cfg.episodes, cfg.seed)
         with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             self._session = session
-            self._act_key = session.declare_keyexpr(self.keys.act(self.i))
-            self._step_key = session.declare_keyexpr(self.keys.step(self.i))
-            self._exp_key = session.declare_keyexpr(self.keys.exp(self.i))
+            self._act_key, self._step_key, self._exp_key = self.keys.act(self.i), self.keys.step(self.i), self.keys.exp(self.i)
+            self._outlets = Outlets(session, [self._act_key, self._step_key, self._exp_key])
 
             ib, keys = self.inbox, self.keys
             subs = [

@@ -29,7 +29,7 @@ from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_ar
                                stop_on_sigterm)
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due, node_file, prune, write_atomic, write_json
-from protocol.session import CONGESTION, Inbox, SessionError, node_session
+from protocol.session import Inbox, Outlets, SessionError, node_session
 
 EXIT_OK, EXIT_ABORTED = 0, 3
 _RECORDED_RX = frozenset({"act", "ready", "report"})  # inbox tags that carry a message
@@ -83,7 +83,7 @@ class EnvServer:
         self.loop_s = 0.0
         self.loop_cpu_s = 0.0
         self.startup_s = 0.0
-        self._session = None
+        self._outlets: Outlets | None = None
         self.rec = NullRecorder()
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
         if cfg.resume_episode:
@@ -97,7 +97,7 @@ class EnvServer:
     # ---------------------------------------------------------------- wiring
     def _put(self, key, msg: m.Message) -> None:
         payload = m.encode(msg)
-        self._session.put(key, payload, congestion_control=CONGESTION)
+        self._outlets.put(key, payload)
         self.traffic.tx[msg.TYPE] += 1
         self.rec.tx(key, msg.TYPE, payload)
 
@@ -174,10 +174,8 @@ class EnvServer:
                       ", ".join([f"listening on {e}" for e in cfg.listen] + [f"connecting to {e}" for e in cfg.connect]))
         code = EXIT_ABORTED
         with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
-            self._session = session
             self.rec = open_recorder(cfg.record, ENV_PROCESS, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
-            self._obs_keys = [session.declare_keyexpr(k) for k in self._obs_keys]
-            self._state_key = session.declare_keyexpr(self.keys.state)
+            self._outlets = Outlets(session, [*self._obs_keys, self.keys.state])
             subs = [self.inbox.subscribe(session, self.keys.act(), "act"),
                     self.inbox.subscribe(session, self.keys.ready(), "ready"),
                     self.inbox.subscribe(session, self.keys.report(), "report"),
@@ -250,7 +248,7 @@ class EnvServer:
         for i in range(self.n):
             self._put(self._obs_keys[i], m.Observation(episode, step, i, obs[i], mask[i], feasible[i],
                                                        bool(status[i] == 0), final, reward[i], int(status[i])))
-        self._put(self._state_key, m.EnvState(episode, step, env.pos[0], env.bearing[0], status, reward,
+        self._put(self.keys.state, m.EnvState(episode, step, env.pos[0], env.bearing[0], status, reward,
                                               env.target[0], env.mines[0], final))
 
     def _play(self, episode: int) -> None:

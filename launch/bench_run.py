@@ -5,10 +5,18 @@ nodes are (both clients of a router in a third session): the median round trip o
 ``get``/reply, and of one pub/sub ping-pong (its half is the two-hop one-way floor, one message
 client -> router -> client). Then it runs real ``kth run``s for n = 3, 5, 10, 15 (scenarios
 3a5m, 5a10m, 10a5m, 15a3m) and each method, and reports env-steps/s, the per-step time, the
-learners' own compute per step (time inside learner calls: the larger of the slowest agent's
+learners' own compute per step (CPU time inside learner calls: the larger of the slowest agent's
 and all agents' shared over the cores), the rest (communication, the nodes' own Python and
 scheduling) in units of the two-hop floor, the CPU time of all processes per step, advice
-timeouts and the peak RSS of the agent processes.
+timeouts, the peak RSS of the agent processes and the host's steal time during the run (the
+share of CPU time the hypervisor gave to other machines: on this shared host it swings from 0
+to 50 %, and every figure with it).
+
+After the first run of each (n, method) it measures the bare lockstep floor
+(:mod:`launch.lockstep_floor`): the run's observation and action messages between n + 1
+processes with no node code, once without compute and once with each agent spinning for the
+learners' measured CPU per agent-step. That is what the middleware and the host allow; the real
+run's shortfall against it is the nodes' own work.
 
 With ``--record both`` (the default) every (n, method) runs with and without MCAP recording
 (``--repeats`` pairs, the order alternating), and the recording's cost is the ratio of the
@@ -29,6 +37,7 @@ import time
 from pathlib import Path
 
 from agent_node.methods import METHOD_NAMES
+from protocol.counters import host_cpu_ticks, steal_share
 from protocol.session import CONGESTION, default_listen, open_session
 
 SCENARIO_OF_N = {3: "3a5m", 5: "5a10m", 10: "10a5m", 15: "15a3m"}
@@ -105,8 +114,9 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record:
            str(episodes), "--seed", str(seed), "--out", str(out), "--force", "--no-progress"]
     if not record:
         cmd.append("--no-record")
-    t0 = time.perf_counter()
+    t0, host0 = time.perf_counter(), host_cpu_ticks()
     proc = subprocess.run(cmd, cwd=str(_ROOT), capture_output=True, text=True)
+    steal = steal_share(host0, host_cpu_ticks())
     if proc.returncode != 0:
         return {"n": n, "scenario": scenario, "method": method, "record": record, "ok": False,
                 "error": proc.stderr[-2000:]}
@@ -129,7 +139,7 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record:
         "transfer_messages": s["transfer_messages"], "advice_timeouts": s["advice_timeouts"],
         "cpu_ms_per_env_step": s["cpu_ms_per_env_step"],
         "max_agent_rss_mib": max(agent_rss), "env_server_rss_mib": s["peak_rss_mib"]["env_server"],
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": time.perf_counter() - t0, "host_steal_share": steal,
         "record_write_cpu_s": write_cpu,
         "loop_cpu_s_total": sum(s["loop_cpu_s"].values()),
     }
@@ -180,6 +190,18 @@ def recording_cost(rows: list[dict]) -> list[dict]:
     return out
 
 
+def _lockstep_row(n: int, method: str, learner_ms: float) -> dict:
+    """The bare lockstep floor at n: without compute, and with each agent busy for the learners' measured time."""
+    from launch.lockstep_floor import lockstep_floor
+
+    bare, busy = lockstep_floor(n), lockstep_floor(n, work_us=1000.0 * learner_ms)
+    print(f"        bare lockstep (the run's messages, no node code): {bare['steps_per_s']:7.1f} steps/s; with "
+          f"{1000.0 * learner_ms:.0f} us busy per agent-step (the learners' measured compute): "
+          f"{busy['steps_per_s']:7.1f} steps/s, CPU {busy['cpu_ms_per_step']:.2f} ms/step "
+          f"(host steal {100 * bare['host_steal_share']:.0f} / {100 * busy['host_steal_share']:.0f} %)", flush=True)
+    return {"n": n, "method": method, "bare": bare, "with_learner_compute": busy}
+
+
 def run(args: argparse.Namespace) -> int:
     ns = [int(x) for x in args.n.split(",")]
     methods = [x for x in args.methods.split(",") if x]
@@ -200,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = [(n, meth, record) for n in ns for meth in methods
             for rep in range(args.repeats if len(modes) > 1 else 1)
             for record in (modes if rep % 2 == 0 else modes[::-1])]  # alternate the order against drift
+    lockstep = []
     with tempfile.TemporaryDirectory(prefix="kth-bench-run-") as tmp:
         for n, meth, record in jobs:
             r = bench_one(n, meth, args.episodes, args.seed, Path(tmp), record)
@@ -210,7 +233,9 @@ def run(args: argparse.Namespace) -> int:
                       f" = learners {r['learner_ms_per_step']:5.2f} + other {r['other_ms_per_step']:6.2f} ms"
                       f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); CPU {r['cpu_ms_per_env_step']['total']:.2f} ms/step;"
                       f" timeouts {r['advice_timeouts']};"
-                      f" agent RSS {r['max_agent_rss_mib']:.0f} MiB", flush=True)
+                      f" agent RSS {r['max_agent_rss_mib']:.0f} MiB; host steal {100 * r['host_steal_share']:.0f} %", flush=True)
+                if args.lockstep_floor and not any((x["n"], x["method"]) == (n, meth) for x in lockstep):
+                    lockstep.append(_lockstep_row(n, meth, r["learner_ms_per_step_sum"] / n))
             else:
                 print(f"  n={n:2d} {meth:11s} {tag} FAILED: {r['error'].strip().splitlines()[-1:]}", flush=True)
             rows.append(r)
@@ -223,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{c['pairs']} pairs: {', '.join(f'{x:.2f}' for x in c['throughput_ratios'])}); CPU per env step "
                   f"ratio {c['cpu_ratio']:.3f}; the recorders' own CPU "
                   + ("-" if share is None else f"{100 * share:.1f} %") + " of the loop CPU", flush=True)
-    result = {"bench": "run", "zenoh_floor": floor, "runs": rows, "recording": recording,
+    result = {"bench": "run", "zenoh_floor": floor, "runs": rows, "recording": recording, "lockstep_floor": lockstep,
               "episodes": args.episodes, "seed": args.seed,
               "command": "kth bench run " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["bench", "run"] else [])}
     if args.json:
@@ -244,6 +269,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record", choices=("both", "on", "off"), default="both",
                    help="MCAP recording: both = each run with and without, reported as a ratio")
     p.add_argument("--repeats", type=int, default=1, help="with --record both: pairs of runs per n and method")
+    p.add_argument("--no-lockstep-floor", dest="lockstep_floor", action="store_false",
+                   help="skip the bare lockstep floor (the run's messages between n+1 processes with no node code)")
     p.add_argument("--json", default=None, metavar="FILE")
     p.set_defaults(func=run)
 

@@ -46,10 +46,12 @@ def main(args: argparse.Namespace) -> int:
                for w in sorted({1, workers})]
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
-              f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps'] / e['cpu_s']:.0f} per CPU-s)")
+              f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps'] / e['cpu_s']:.0f} per CPU-s; "
+              f"host steal {100 * e['host_steal_share']:.0f} %)")
     engine = engines[-1]
     plain = plain_loop_rate(args.scenario, args.plain_seeds, args.plain_episodes)
-    print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s")
+    print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
+          f"({plain['agent_steps'] / plain['cpu_s']:.0f} per CPU-s; host steal {100 * plain['host_steal_share']:.0f} %)")
     ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
     # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
     cpu_ratio = (engine["agent_steps"] / engine["cpu_s"]) / (plain["agent_steps"] / plain["cpu_s"])

@@ -70,6 +70,10 @@ class SweepEngine:
             on_episode()
         return results
 
+    def worker_pids(self) -> list[int]:
+        """No worker processes: the engine runs in this one."""
+        return []
+
     def close(self) -> None:
         """Nothing to release (the interface of :class:`launch.shards.ShardedEngine`)."""
 

@@ -161,6 +161,10 @@ class ShardedEngine:
             start = stop
         self._ask_all(requests)
 
+    def worker_pids(self) -> list[int]:
+        """The worker processes' ids."""
+        return [p.pid for p in self._procs]
+
     def close(self) -> None:
         """Stop the workers (they also exit when this process does)."""
         for conn in self._conns:

@@ -16,7 +16,6 @@ import random
 import resource
 import time
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -25,6 +24,7 @@ from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.engine import SweepEngine
 from launch.shards import open_engine
+from protocol.counters import cpu_s_of, host_cpu_ticks, steal_share
 
 
 def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3, workers: int = 1) -> dict:
@@ -38,22 +38,15 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
     try:
         for e in range(warmup):
             engine.run_episode(e)
-        pids = [os.getpid()] + [p.pid for p in getattr(engine, "_procs", [])]
-        steps, t0, c0 = 0, time.perf_counter(), _cpu_seconds(pids)
+        pids = [os.getpid(), *engine.worker_pids()]
+        host0, t0, c0 = host_cpu_ticks(), time.perf_counter(), cpu_s_of(pids)
         steps = sum(int(r.agent_steps.sum()) for r in engine.run_block(warmup, n_total))
-        wall, cpu = time.perf_counter() - t0, _cpu_seconds(pids) - c0
+        wall, cpu = time.perf_counter() - t0, cpu_s_of(pids) - c0
+        steal = steal_share(host0, host_cpu_ticks())
     finally:
         engine.close()
-    return {"workers": workers, "agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall}
-
-
-def _cpu_seconds(pids: list[int]) -> float:
-    """User + system CPU seconds of live processes ``pids``, from /proc."""
-    total = 0
-    for pid in pids:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
-    return total / os.sysconf("SC_CLK_TCK")
+    return {"workers": workers, "agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall,
+            "host_steal_share": steal}
 
 
 def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -> dict:
@@ -77,7 +70,7 @@ def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -
     t0 = c0 = 0.0
     for episode in range(warmup + episodes):
         if episode == warmup:
-            steps, t0, c0 = 0, time.perf_counter(), time.process_time()
+            steps, t0, c0, host0 = 0, time.perf_counter(), time.process_time(), host_cpu_ticks()
         for s, env in enumerate(envs):
             obs, infos = env.reset(seed=1000 * s + episode)
             while env.agents:
@@ -116,7 +109,8 @@ def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -
                             ag["target"].load_state_dict(ag["net"].state_dict())
                 obs, infos = next_obs, next_infos
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall}
+    return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall,
+            "host_steal_share": steal_share(host0, host_cpu_ticks())}
 
 
 def _peak_rss_child(scenario: str, seeds: int, episodes: int, queue) -> None:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import logging
+import os
 import resource
 from collections import Counter
+from pathlib import Path
 
 
 class Traffic:
@@ -48,6 +50,31 @@ def cpu_s() -> float:
     """User + system CPU seconds of this process so far."""
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
+
+
+def cpu_s_of(pids: list[int]) -> float:
+    """User + system CPU seconds so far of the live processes ``pids`` (Linux ``/proc/<pid>/stat``)."""
+    ticks = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        ticks += int(fields[11]) + int(fields[12])  # utime, stime: fields 14 and 15 of stat
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+_PROC_STAT_FIELDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+
+
+def host_cpu_ticks() -> dict[str, int]:
+    """The machine's CPU time counters over all cores (the ``cpu`` line of ``/proc/stat``), in clock ticks."""
+    line = Path("/proc/stat").read_text().splitlines()[0].split()
+    return dict(zip(_PROC_STAT_FIELDS, map(int, line[1 : 1 + len(_PROC_STAT_FIELDS)])))
+
+
+def steal_share(before: dict[str, int], after: dict[str, int]) -> float:
+    """The share of CPU time between two :func:`host_cpu_ticks` that the hypervisor gave to others (steal)."""
+    d = {k: after[k] - before[k] for k in _PROC_STAT_FIELDS}
+    total = sum(d.values())
+    return d["steal"] / total if total > 0 else 0.0
 
 
 def node_logger(name: str) -> logging.Logger:

@@ -462,7 +462,7 @@ class Report(Message):
     peak_rss_kib: int
     wall_s: float
     agent_steps: int
-    learner_s: float  # time spent inside the learner's calls (its own compute)
+    learner_s: float  # CPU time of the node's main thread inside the learner's calls (its own compute)
     cpu_s: float  # user + system CPU time of the process from its first observation to the report
     timings: dict[str, float]  # latency percentiles in ms (advice get round trip, query arrival to answer)
 

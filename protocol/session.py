@@ -5,10 +5,17 @@
   ``client`` connecting to it. Other endpoints (another host) only when the user passes them.
 * Multicast and gossip scouting are off: a node talks to the endpoints it is given, nothing else.
 * Everything that is counted is sent with ``CongestionControl.BLOCK`` (the default DROP lost
-  messages of a burst) and with ``session.put``/``session.get``, not declared publishers or
-  queriers: in Zenoh 1.x a client sends undeclared puts and gets to its router, which routes them
-  by the subscriptions it knows, so a node's messages cannot be filtered out on the sending side
-  before the sender has heard of a new subscriber (the ready barrier relies on it).
+  messages of a burst).
+* The keys a node sends on every step (observations, env state, actions, step announcements,
+  experience) go through publishers declared when the session opens (:class:`Outlets`); the rest
+  (``ctl/...``) and advice gets are undeclared ``session.put``/``session.get``. Declared
+  publishers made a bare lockstep loop of n = 3 here 1.8-2.6x faster (1,000-1,180 steps/s against
+  390-640 with ``session.put``; in a real run 1.13x, median of 5 pairs). In Zenoh 1.x a client's declared publisher filters on the
+  sending side, sending only once it has heard of a matching subscriber. That is safe here because
+  every node declares its subscribers and publishers before its first ``ready``, the env server
+  (the router) starts the run only after every ``ready``, and a router forwards declarations and
+  data on each link in order: no node sends a per-step message before it has heard of every
+  subscriber of the run.
 * Always ``with zenoh.open(cfg) as s:``: a process with callback subscribers that exits without
   closing its session hangs. Start processes with ``spawn`` or ``subprocess``, never ``fork``.
 * An optional user Zenoh config file (JSON5, e.g. TLS certificates or user/password
@@ -103,6 +110,26 @@ def load_config_file(path: str | Path) -> zenoh.Config:
             raise SessionError(f"Zenoh config file {path} sets {key!r}: a node's mode, endpoints and scouting come "
                                "from --mode, --listen and --connect, not from the file")
     return cfg
+
+
+class Outlets:
+    """Where a node sends: a declared publisher for each of its per-step keys, ``session.put`` for any other key.
+
+    Declare it right after the session opens, before the node's subscribers and its first ``ready``
+    (see the module notes on sending-side filtering).
+    """
+
+    def __init__(self, session: zenoh.Session, per_step_keys: Iterable[str]) -> None:
+        self._session = session
+        self._publishers = {k: session.declare_publisher(k, congestion_control=CONGESTION) for k in per_step_keys}
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Send ``payload`` on ``key`` with ``CongestionControl.BLOCK``."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            self._session.put(key, payload, congestion_control=CONGESTION)
+        else:
+            publisher.put(payload)
 
 
 def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = (),

@@ -88,7 +88,9 @@ def test_bad_input_fails_before_work(tmp_path, capsys):
     assert "unknown scenario" in capsys.readouterr().err
     assert _sweep(tmp_path / "d", "--methods", "kt-hybrid", "--switch-episode", "13") == 2
     assert "beyond the 12 episodes" in capsys.readouterr().err
-    assert not any((tmp_path / d).exists() for d in "abcd")
+    assert _sweep(tmp_path / "e", "--workers", "3") == 2  # 2 seeds
+    assert "--workers must be in 1 .. 2" in capsys.readouterr().err
+    assert not any((tmp_path / d).exists() for d in "abcde")
 
 
 @pytest.mark.slow
