@@ -13,8 +13,8 @@ share of CPU time the hypervisor gave to other machines: on this shared host it 
 to 50 %, and every figure with it).
 
 After the first run of each (n, method) it measures the bare lockstep floor
-(:mod:`launch.lockstep_floor`): the run's observation and action messages between n + 1
-processes with no node code, once without compute and once with each agent spinning for the
+(:mod:`launch.lockstep_floor`): a run's observation and action messages (not its transfer
+messages) between n + 1 processes with no node code, once without compute and once with each agent spinning for the
 learners' measured CPU per agent-step. That is what the middleware and the host allow; the real
 run's shortfall against it is the nodes' own work.
 
@@ -195,7 +195,7 @@ def _lockstep_row(n: int, method: str, learner_ms: float) -> dict:
     from launch.lockstep_floor import lockstep_floor
 
     bare, busy = lockstep_floor(n), lockstep_floor(n, work_us=1000.0 * learner_ms)
-    print(f"        bare lockstep (the run's messages, no node code): {bare['steps_per_s']:7.1f} steps/s; with "
+    print(f"        bare lockstep (observations and actions only, no node code): {bare['steps_per_s']:7.1f} steps/s; with "
           f"{1000.0 * learner_ms:.0f} us busy per agent-step (the learners' measured compute): "
           f"{busy['steps_per_s']:7.1f} steps/s, CPU {busy['cpu_ms_per_step']:.2f} ms/step "
           f"(host steal {100 * bare['host_steal_share']:.0f} / {100 * busy['host_steal_share']:.0f} %)", flush=True)
@@ -270,7 +270,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="MCAP recording: both = each run with and without, reported as a ratio")
     p.add_argument("--repeats", type=int, default=1, help="with --record both: pairs of runs per n and method")
     p.add_argument("--no-lockstep-floor", dest="lockstep_floor", action="store_false",
-                   help="skip the bare lockstep floor (the run's messages between n+1 processes with no node code)")
+                   help="skip the bare lockstep floor (observations and actions between n+1 processes, no node code)")
     p.add_argument("--json", default=None, metavar="FILE")
     p.set_defaults(func=run)
 

@@ -1,4 +1,4 @@
-"""The bare lockstep floor of ``kth bench run``: a run's message pattern with no node code.
+"""The bare lockstep floor of ``kth bench run``: a run's observations and actions with no node code.
 
 One router (this process, where the env server would be) and n client processes (the agents').
 Each step the router puts an observation-sized payload to every agent on its own key and waits
@@ -45,7 +45,7 @@ def _agent(endpoint: str, prefix: str, i: int, work_us: float) -> None:
 
 
 def lockstep_floor(n: int, work_us: float = 0.0, steps: int = 1000, warmup: int = 50) -> dict:
-    """Lockstep steps/s of a router and ``n`` agent processes exchanging a run's messages."""
+    """Lockstep steps/s of a router and ``n`` agent processes exchanging a run's observations and actions."""
     listen = default_listen()
     prefix = f"kthfloor/{os.getpid()}/{time.time_ns()}"
     with open_session("peer", listen=[listen]) as s:
