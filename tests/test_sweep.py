@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -116,12 +117,12 @@ def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path)
     # Cut with the seeds split over two worker processes, resumed in one: the same episodes.
     cut = tmp_path / "cut"
     proc = subprocess.Popen([sys.executable, "-m", "launch", "sweep", *args, "--workers", "2", "--out", str(cut)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     stream = cut / "metrics" / "metl-es.arrows"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and (not stream.exists() or stream.stat().st_size < 3000):
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the workers get it too, and must leave it to the parent
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "--resume" in err
