@@ -6,15 +6,16 @@ episodes. Step t of episode e, for this agent i (SPEC section 4):
 
 1. ``Observation(e, t)`` arrives. If t > 0 it ends step t - 1 first: it builds its own
    transition from the observation (reward, outcome, next observation and mask), publishes its
-   experience if it decided to share it, waits until every other agent has announced its step
-   t - 1 broadcast count and those experiences are in, then calls ``end_step`` with its own
-   transition and the received ones by sender id. Only then may it answer queries for step t.
+   experience if it decided to share it, waits until the experiences of step t - 1 that the
+   observation's ``shared`` counts announce (each agent's count, relayed by the env server from its
+   action) are in, then calls ``end_step`` with its own transition and the received ones by sender
+   id. Only then may it answer queries for step t.
 2. If the observation is final the episode is over. Otherwise it calls ``decide``; with an
    advice rule ``ask``, and when asking one Zenoh ``get`` on ``advice/*`` whose replies
    (one per qualifying advisor, on the advisor's own key) come back through a callback; the
    main thread keeps answering other agents' queries while it waits. Then ``adopt``, ``share``
-   (the broadcast count of step t is known now: it depends only on the end-of-(t-1) state), the
-   step announcement to the other agents, and the action to the env server (active agents only).
+   (the broadcast count of step t is known now: it depends only on the end-of-(t-1) state), and
+   the action with that count to the env server (active agents only; a done agent shares nothing).
 
 Queries for a step this node has not reached (it has not ended the previous step yet) are kept
 and answered as soon as it has: every answer of step t uses the state as it stood at the end
@@ -48,7 +49,7 @@ from protocol.session import CONGESTION, Inbox, Outlets, SessionError, callback,
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
 _TERMINAL = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
 _KIND = {k: i for i, k in enumerate(TRANSFER_KINDS)}
-_RECORDED_RX = frozenset({"obs", "exp", "step", "stop", "query", "reply"})  # inbox tags that carry a message
+_RECORDED_RX = frozenset({"obs", "exp", "stop", "query", "reply"})  # inbox tags that carry a message
 
 
 class NodeFailure(RuntimeError):
@@ -65,7 +66,7 @@ class AgentNodeConfig(NodeOptions):
     run_id: str
     switch_episode: int | None = None
     query_timeout: float = 10.0  # an advice get; an advisor that does not answer in time is skipped and counted
-    step_timeout: float = 120.0  # for the next observation, or for the other agents' step announcements
+    step_timeout: float = 120.0  # for the next observation, or for the experiences it announces
     start_timeout: float = 300.0  # for the env server to start the run
     stop_timeout: float = 60.0  # after the final report, for the env server's stop
     learner: dict = field(default_factory=dict)  # LearnerConfig fields
@@ -150,10 +151,9 @@ class AgentNode:
         self.stop: m.Stop | None = None
         self.observations: deque[m.Observation] = deque()
         self.own: _Own | None = None  # decided, waiting for the next observation
-        self.ending: tuple[_Own, m.Observation] | None = None  # next observation in, waiting for announcements
+        self.ending: tuple[_Own, m.Observation] | None = None  # next observation in, waiting for experiences
         self.get: _Get | None = None
         self.queries: list[tuple[m.AdviceQuery, object]] = []  # deferred (message, zenoh query)
-        self.announced: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
         self.experiences: dict[tuple[int, int], dict[int, list[m.Experience]]] = defaultdict(lambda: defaultdict(list))
         self._qid = 0
         self._env_gone_at: float | None = None
@@ -208,14 +208,13 @@ class AgentNode:
                                           if self.method.switch_episode is not None else ""), cfg.episodes, cfg.seed)
         with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             self._session = session
-            self._act_key, self._step_key, self._exp_key = self.keys.act(self.i), self.keys.step(self.i), self.keys.exp(self.i)
-            self._outlets = Outlets(session, [self._act_key, self._step_key, self._exp_key])
+            self._act_key, self._exp_key = self.keys.act(self.i), self.keys.exp(self.i)
+            self._outlets = Outlets(session, [self._act_key, self._exp_key])
 
             ib, keys = self.inbox, self.keys
             subs = [
                 ib.subscribe(session, keys.obs(self.i), "obs"),
                 ib.subscribe(session, keys.exp(), "exp", remote_only=True),
-                ib.subscribe(session, keys.step(), "step", remote_only=True),
                 ib.subscribe(session, keys.stop, "stop"),
                 ib.liveliness(session, keys.alive(ENV_NODE), "alive"),
                 ib.queryable(session, self._advice_key, "query"),
@@ -262,8 +261,8 @@ class AgentNode:
                                   f"finished ({waited:.0f} s)")
         elif self.ending is not None:
             if waited > cfg.step_timeout:
-                own, _ = self.ending
-                raise NodeFailure(f"waited {waited:.0f} s for {self._missing(own.episode, own.step)} of episode "
+                own, obs = self.ending
+                raise NodeFailure(f"waited {waited:.0f} s for {self._missing(own.episode, own.step, obs.shared)} of episode "
                                   f"{own.episode} step {own.step}")
         elif not self.started:
             if waited > cfg.start_timeout:
@@ -277,11 +276,10 @@ class AgentNode:
             raise NodeFailure(f"no observation for episode {self.cursor[0]} step {self.cursor[1]} within "
                               f"{cfg.step_timeout:g} s")
 
-    def _missing(self, episode: int, step: int) -> str:
-        ann = self.announced.get((episode, step), {})
+    def _missing(self, episode: int, step: int, shared: np.ndarray) -> str:
         exps = self.experiences.get((episode, step), {})
-        missing = [agent_name(j) + " announcement" for j in range(self.n) if j != self.i and j not in ann]
-        missing += [f"{agent_name(j)} experience(s)" for j, c in ann.items() if len(exps.get(j, ())) < c]
+        missing = [f"{agent_name(j)} experience(s)" for j in range(self.n)
+                   if j != self.i and len(exps.get(j, ())) < shared[j]]
         return ", ".join(missing) or "nothing"
 
     def _out_of_reach(self, kind: str, who: int, k: tuple[int, int]) -> bool:
@@ -336,18 +334,6 @@ class AgentNode:
                     self.traffic.reject("obs", f"observation of agent_{msg.agent} on {key}")
                 else:
                     self.observations.append(msg)
-        elif tag == "step":
-            msg = self._decode(m.StepAnnounce, key, payload)
-            if msg is not None and self._sender_ok("step", key, msg.agent):
-                k = (msg.episode, msg.step)
-                if self._out_of_reach("step", msg.agent, k):
-                    pass
-                elif k < self.cursor:
-                    self.traffic.reject("step", f"announcement of agent_{msg.agent} for a step already ended {k}")
-                elif msg.agent in self.announced[k]:
-                    self.traffic.reject("step", f"second announcement of agent_{msg.agent} for {k}")
-                else:
-                    self.announced[k][msg.agent] = msg.count
         elif tag == "exp":
             msg = self._decode(m.Experience, key, payload)
             if msg is not None and self._sender_ok("exp", key, msg.sender):
@@ -405,18 +391,13 @@ class AgentNode:
                 self._put(self._exp_key, exp)
                 self.sent[own.episode, _KIND["experience"]] += 1
             self.ending = (own, obs)
-            return  # _advance ends the step once the other agents' announcements are in
+            return  # _advance ends the step once the experiences the observation announces are in
         self._begin_step(obs)
 
     def _inputs_complete(self, own: _Own, obs: m.Observation) -> bool:
-        if not own.phase.share:
-            return True  # no agent broadcasts in this phase: nothing is announced, nothing to wait for
-        k = (own.episode, own.step)
-        ann = self.announced.get(k, {})
-        if len(ann) < self.n - 1:
-            return False
-        exps = self.experiences.get(k, {})
-        return all(len(exps.get(j, ())) >= c for j, c in ann.items())
+        """Every experience of step t - 1 that ``obs.shared`` announces has arrived."""
+        exps = self.experiences.get((own.episode, own.step), {})
+        return all(len(exps.get(j, ())) >= c for j, c in enumerate(obs.shared.tolist()) if j != self.i)
 
     def _end_step(self) -> None:
         from agent_node.learner import Incoming
@@ -426,7 +407,6 @@ class AgentNode:
         self.ending = None
         self._progress()
         k = (own.episode, own.step)
-        ann = self.announced.pop(k, {})
         exps = self.experiences.pop(k, {})
         reward = np.array([obs.reward], dtype=np.float32)
         mine = Transitions(own.obs, own.executed, reward, obs.obs[None], obs.feasible[None],
@@ -434,7 +414,7 @@ class AgentNode:
         incoming = []
         for j in range(self.n):  # by sender id, as the engine
             got = exps.get(j, [])
-            count = ann.get(j, 0)
+            count = 0 if j == self.i else int(obs.shared[j])
             if len(got) > count:
                 self.traffic.reject("exp", f"{len(got) - count} more experience(s) from agent_{j} than announced")
             for e in got[:count]:
@@ -548,10 +528,8 @@ class AgentNode:
         if phase.share:
             own.q_exec = own.decision.q[np.arange(1), executed].astype(np.float64)
             own.shared = int(self._call("share", own.q_exec, own.active)[0])
-        if phase.share:  # the count is 0 by the method in a phase that does not share: not announced
-            self._put(self._step_key, m.StepAnnounce(own.episode, own.step, self.i, own.shared, bool(own.active[0])))
-        if own.active[0]:
-            self._put(self._act_key, m.Action(own.episode, own.step, self.i, int(executed[0])))
+        if own.active[0]:  # the count rides in the action; the env server relays it to every agent
+            self._put(self._act_key, m.Action(own.episode, own.step, self.i, int(executed[0]), own.shared))
 
     # =============================================================== advice
     def _on_query(self, key: str, payload: bytes, extra) -> None:

@@ -114,7 +114,7 @@ class EnvServer:
         self.traffic.rx[kind.TYPE] += 1
         return msg
 
-    def _handle(self, item, expect_actions: dict[int, int] | None = None, step_key: tuple[int, int] | None = None,
+    def _handle(self, item, expect_actions: dict[int, m.Action] | None = None, step_key: tuple[int, int] | None = None,
                 active: np.ndarray | None = None) -> None:
         """Process one inbox item and record it (rx) if it carries a message, marked as dropped or not."""
         if item[0] not in _RECORDED_RX:
@@ -126,7 +126,7 @@ class EnvServer:
         finally:
             self.rec.rx(item[1], item[0], item[2], REJECTED if self.traffic.rejected.total() > rejected else OK)
 
-    def _dispatch(self, item, expect_actions: dict[int, int] | None = None, step_key: tuple[int, int] | None = None,
+    def _dispatch(self, item, expect_actions: dict[int, m.Action] | None = None, step_key: tuple[int, int] | None = None,
                   active: np.ndarray | None = None) -> None:
         """Process one inbox item; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
         tag, key, payload, _ = item
@@ -151,7 +151,7 @@ class EnvServer:
             elif msg.agent in expect_actions:
                 self.traffic.reject("act", f"second action of {agent_name(msg.agent)} for step {msg.step}")
             else:
-                expect_actions[msg.agent] = msg.action
+                expect_actions[msg.agent] = msg
         elif tag == "ready":
             msg = self._decode(m.Ready, key, payload)
             if msg is not None and msg.agent not in self.ready:
@@ -241,13 +241,14 @@ class EnvServer:
                 raise RunAborted(f"{agent_name(i)} runs method {r.method} (switch {r.switch_episode}), agent_0 runs "
                                  f"{first.method} (switch {first.switch_episode})")
 
-    def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool) -> None:
+    def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool, shared: np.ndarray) -> None:
+        """Every agent's observation of ``step`` (with ``shared``, the counts of step - 1 relayed), then the state."""
         env = self.env
         obs, mask, feasible = env.observe()[0], env.action_mask()[0], env.feasible_mask()[0]
         status = env.status[0]
         for i in range(self.n):
             self._put(self._obs_keys[i], m.Observation(episode, step, i, obs[i], mask[i], feasible[i],
-                                                       bool(status[i] == 0), final, reward[i], int(status[i])))
+                                                       bool(status[i] == 0), final, reward[i], int(status[i]), shared))
         self._put(self.keys.state, m.EnvState(episode, step, env.pos[0], env.bearing[0], status, reward,
                                               env.target[0], env.mines[0], final))
 
@@ -255,25 +256,26 @@ class EnvServer:
         env, n = self.env, self.n
         env.reset([self.cfg.seed], episode)
         step = 0
-        self._publish(episode, step, np.zeros(n, np.float32), False)
+        self._publish(episode, step, np.zeros(n, np.float32), False, np.zeros(n, np.int64))
         while not env.field_done[0]:
             active = env.active[0].copy()
             actions = self._wait_actions(episode, step, active)
             act = np.full((1, n), 2, dtype=np.int64)
+            shared = np.zeros(n, np.int64)  # an agent that did not act shares nothing
             for i, a in actions.items():
-                act[0, i] = a
+                act[0, i], shared[i] = a.action, a.shared
             self.agent_steps[episode] += int(active.sum())
             reward = env.step(act)[0]
             step += 1
-            self._publish(episode, step, reward, bool(env.field_done[0]))
+            self._publish(episode, step, reward, bool(env.field_done[0]), shared)
         self.outcomes[episode] = env.status[0]
         self.steps[episode] = step
         self.episodes_done = episode + 1
         self._put(self.keys.progress, m.Progress(episode, step, env.status[0], int(self.steps[: episode + 1].sum()),
                                                  time.perf_counter() - self.t_start))
 
-    def _wait_actions(self, episode: int, step: int, active: np.ndarray) -> dict[int, int]:
-        actions: dict[int, int] = {}
+    def _wait_actions(self, episode: int, step: int, active: np.ndarray) -> dict[int, m.Action]:
+        actions: dict[int, m.Action] = {}
         want = int(active.sum())
         deadline = time.monotonic() + self.cfg.action_timeout
         while len(actions) < want:

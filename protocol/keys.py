@@ -75,10 +75,6 @@ class Keys:
         return f"{self.root}/advice/{_who(agent)}"
 
     # -- control traffic
-    def step(self, agent: int | str = "*") -> str:
-        """Agent -> other agents: how many experiences it broadcasts in a step."""
-        return f"{self.root}/ctl/step/{_who(agent)}"
-
     def ready(self, agent: int | str = "*") -> str:
         """Agent -> env server: subscriptions are declared; repeated until the run starts."""
         return f"{self.root}/ctl/ready/{_who(agent)}"

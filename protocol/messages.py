@@ -25,7 +25,11 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+#: 2: an agent's count of experiences per step rides in its ``act`` and is relayed by the env server in
+#: every ``obs`` of the next step (``shared``), instead of a ``step`` announcement from every agent to
+#: every other (version 1).
+SCHEMA_VERSION = 2
+_MAX_SHARED = 1024
 N_ACTIONS = 5
 N_OUTCOMES = 5  # active, target, mine, collision, timeout
 N_BEARINGS = 8
@@ -192,6 +196,8 @@ class Observation(Message):
     agent's previous move (step t - 1): its reward, its status after it, and the geometric action mask
     of ``obs`` (the next mask of that transition); at t = 0 they are 0, 0 (active) and the mask of ``obs``.
     ``mask`` = ``feasible`` and ``active``. ``final``: the field is done, no action is expected.
+    ``shared[j]``: the experiences agent j broadcast for step t - 1, as its action said (0 for an agent
+    that did not act; all 0 at t = 0). It is every agent's announcement of SPEC section 4, relayed.
     """
 
     TYPE: ClassVar[str] = "obs"
@@ -205,12 +211,13 @@ class Observation(Message):
     final: bool
     reward: float  # float32 value
     outcome: int
+    shared: np.ndarray  # (n,) int64
 
     def wire(self):
         return {"episode": int(self.episode), "step": int(self.step), "agent": int(self.agent),
                 "obs": _f32bytes(self.obs), "mask": _bools(self.mask), "feasible": _bools(self.feasible),
                 "active": bool(self.active), "final": bool(self.final), "reward": float(np.float32(self.reward)),
-                "outcome": int(self.outcome)}
+                "outcome": int(self.outcome), "shared": _ints(self.shared)}
 
     @classmethod
     def parse(cls, d, ctx):
@@ -218,9 +225,12 @@ class Observation(Message):
                 _agent(d["agent"], "agent", ctx), _f32vec(d["obs"], "obs", ctx.obs_dim),
                 _boolvec(d["mask"], "mask", N_ACTIONS), _boolvec(d["feasible"], "feasible", N_ACTIONS),
                 _bool(d["active"], "active"), _bool(d["final"], "final"), _f32(d["reward"], "reward"),
-                _int(d["outcome"], "outcome", 0, N_OUTCOMES - 1))
+                _int(d["outcome"], "outcome", 0, N_OUTCOMES - 1),
+                _intvec(d["shared"], "shared", ctx.n_agents, 0, _MAX_SHARED))
         if d["mask"] != [f and m.active for f in d["feasible"]]:
             raise MessageError("mask must equal feasible AND active")
+        if m.step == 0 and m.shared.any():
+            raise MessageError("no experience is shared before step 0")
         if m.active and m.outcome != 0:
             raise MessageError("an active agent has outcome 0 (active)")
         if m.final and m.active:
@@ -230,22 +240,28 @@ class Observation(Message):
 
 @dataclass(eq=False)
 class Action(Message):
-    """Agent -> env server: its action in step ``step`` (only agents that are active send one)."""
+    """Agent -> env server: its action in step ``step`` (only agents that are active send one).
+
+    ``shared``: how many experiences of this step the agent broadcasts (0 in a phase that does not
+    share); the env server relays it to every agent in the next observation.
+    """
 
     TYPE: ClassVar[str] = "act"
     episode: int
     step: int
     agent: int
     action: int
+    shared: int = 0
 
     def wire(self):
         return {"episode": int(self.episode), "step": int(self.step), "agent": int(self.agent),
-                "action": int(self.action)}
+                "action": int(self.action), "shared": int(self.shared)}
 
     @classmethod
     def parse(cls, d, ctx):
         return cls(_int(d["episode"], "episode", 0, _MAX_STEP), _int(d["step"], "step", 0, _MAX_STEP),
-                   _agent(d["agent"], "agent", ctx), _int(d["action"], "action", 0, N_ACTIONS - 1))
+                   _agent(d["agent"], "agent", ctx), _int(d["action"], "action", 0, N_ACTIONS - 1),
+                   _int(d["shared"], "shared", 0, _MAX_SHARED))
 
 
 @dataclass(eq=False)
@@ -310,30 +326,6 @@ class Experience(Message):
                    _int(d["action"], "action", 0, N_ACTIONS - 1), _f32(d["reward"], "reward"),
                    _f32vec(d["next_obs"], "next_obs", ctx.obs_dim), _boolvec(d["next_mask"], "next_mask", N_ACTIONS),
                    _bool(d["terminal"], "terminal"), _f64(d["q"], "q"))
-
-
-@dataclass(eq=False)
-class StepAnnounce(Message):
-    """Agent -> other agents: it broadcasts ``count`` experiences for step ``step`` (sent by every agent)."""
-
-    TYPE: ClassVar[str] = "step"
-    episode: int
-    step: int
-    agent: int
-    count: int
-    active: bool
-
-    def wire(self):
-        return {"episode": int(self.episode), "step": int(self.step), "agent": int(self.agent),
-                "count": int(self.count), "active": bool(self.active)}
-
-    @classmethod
-    def parse(cls, d, ctx):
-        m = cls(_int(d["episode"], "episode", 0, _MAX_STEP), _int(d["step"], "step", 0, _MAX_STEP),
-                _agent(d["agent"], "agent", ctx), _int(d["count"], "count", 0, 1024), _bool(d["active"], "active"))
-        if m.count and not m.active:
-            raise MessageError("an agent that is done broadcasts nothing")
-        return m
 
 
 @dataclass(eq=False)
@@ -511,7 +503,7 @@ class Stop(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    m.TYPE: m for m in (Observation, Action, EnvState, Experience, StepAnnounce, AdviceQuery, AdviceReply,
+    m.TYPE: m for m in (Observation, Action, EnvState, Experience, AdviceQuery, AdviceReply,
                         Ready, Progress, Report, Stop)
 }
 #: The transfer kind (SPEC section 4) of the message types that are transfer traffic.

@@ -64,7 +64,7 @@ OK, REJECTED, LATE = "ok", "rejected", "late"
 KIND_NAME = {"exp": "experience", "query": "advice_query", "reply": "advice_reply"}
 TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
 ENVIRONMENT_KINDS = ("obs", "act", "state")
-CONTROL_KINDS = ("step", "ready", "report", "progress", "stop")
+CONTROL_KINDS = ("ready", "report", "progress", "stop")
 
 
 def kind_name(msg_type: str) -> str:

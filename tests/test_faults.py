@@ -81,10 +81,9 @@ def valid_samples(agent: int, episodes: int, seed: int) -> dict:
     feas = np.array([True, True, False, True, True])
     other = (agent + 1) % N
     return {
-        "obs": m.Observation(0, 0, agent, z, feas, feas, True, False, np.float32(0.0), 0),
+        "obs": m.Observation(0, 0, agent, z, feas, feas, True, False, np.float32(0.0), 0, np.zeros(N, np.int64)),
         "act": m.Action(0, 0, agent, 1),
         "exp": m.Experience(0, 0, agent, z, 1, np.float32(-0.5), z, feas, False, 0.25),
-        "step": m.StepAnnounce(0, 0, agent, 1, True),
         "query": m.AdviceQuery(0, 0, agent, "kt", z, feas, 3, 0.5),
         "reply": m.AdviceReply(0, 0, other, agent, 2, 4, 0.75),
         # switch_episode None: its wrong-type mutants are all invalid (an int one would be a valid switch)
@@ -146,7 +145,9 @@ def mutations(msg, rng: random.Random, others: list) -> list[tuple[str, bytes]]:
     del d[rng.choice(fields)]
     out.append(("missing field", msgpack.packb(d, use_bin_type=True)))
     out.append(("extra field", msgpack.packb(base | {"admin": True}, use_bin_type=True)))
-    out.append(("schema version", msgpack.packb(base | {"v": rng.choice([0, 2, "1", 1.0, None])}, use_bin_type=True)))
+    v = m.SCHEMA_VERSION
+    out.append(("schema version", msgpack.packb(base | {"v": rng.choice([0, v - 1, v + 1, str(v), float(v), None])},
+                                                use_bin_type=True)))
     out.append(("unknown type", msgpack.packb(base | {"t": rng.choice(["pickle", "", 1, None])}, use_bin_type=True)))
     out.append(("other message", m.encode(rng.choice(others))))
     out.append(("not a map", msgpack.packb(rng.choice([[1, 2, 3], "obs", 42, None, b"\x00" * 8]), use_bin_type=True)))
@@ -162,8 +163,6 @@ def receivers(key: str, root: str) -> list[tuple[str, str]]:
         return [("env_server", "act")]
     if rest[:1] == ["exp"] and len(rest) == 2:
         return [(a, "exp") for a in AGENTS]
-    if rest[:2] == ["ctl", "step"] and len(rest) == 3:
-        return [(a, "step") for a in AGENTS]
     if rest[:2] in (["ctl", "ready"], ["ctl", "report"]) and len(rest) == 3:
         return [("env_server", rest[1])]
     if rest == ["ctl", "stop"]:
@@ -179,7 +178,7 @@ def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tup
 
     far = 10**6  # an episode that never comes
     puts: list[tuple[str, bytes, str]] = []
-    per_key = {"obs": keys.obs, "act": keys.act, "exp": keys.exp, "step": keys.step, "ready": keys.ready,
+    per_key = {"obs": keys.obs, "act": keys.act, "exp": keys.exp, "ready": keys.ready,
                "report": keys.report}
     for i in range(N):
         s = valid_samples(i, episodes, seed)
@@ -192,14 +191,13 @@ def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tup
             puts.append((key, m.encode(impostor), f"{kind} of agent_{(i + 1) % N} on {key}"))
         o = s["obs"]
         puts.append((keys.obs(i), m.encode(m.Observation(far, 0, i, o.obs, o.mask, o.feasible, True, False,
-                                                         np.float32(0.0), 0)), "obs of an episode that never comes"))
+                                                         np.float32(0.0), 0, np.zeros(N, np.int64))),
+                     "obs of an episode that never comes"))
         puts.append((keys.act(i), m.encode(m.Action(far, 0, i, 1)), "act when none is expected"))
         puts.append((keys.exp(i), m.encode(s["exp"]), "exp of a step that has ended"))  # its own key names i
-        puts.append((keys.step(i), m.encode(s["step"]), "step of a step that has ended"))
         e = s["exp"]
         puts.append((keys.exp(i), m.encode(m.Experience(far, 0, i, e.obs, 1, e.reward, e.next_obs, e.next_mask, False,
                                                         0.5)), "exp of an episode that never comes"))
-        puts.append((keys.step(i), m.encode(m.StepAnnounce(episodes, 0, i, 1, True)), "step beyond the run"))
         puts.append((keys.report(i), m.encode(s["report"]), "report before the last episode"))
     s0 = valid_samples(0, episodes, seed)
     others = [v for k, v in s0.items() if k not in ("stop", "progress")]

@@ -27,13 +27,12 @@ def samples() -> list[m.Message]:
     obs[0], obs[1], obs[2] = np.float32(1e-45), np.float32(-0.0), np.float32(1 / 3)
     feas = np.array([True, True, False, True, False])
     return [
-        m.Observation(4, 7, 2, obs, feas.copy(), feas, True, False, np.float32(1 / 7), 0),
-        m.Observation(4, 9, 1, obs, np.zeros(5, bool), feas, False, True, np.float32(0.0), 4),
-        m.Action(4, 7, 2, 3),
+        m.Observation(4, 7, 2, obs, feas.copy(), feas, True, False, np.float32(1 / 7), 0, np.array([1, 0, 2])),
+        m.Observation(4, 9, 1, obs, np.zeros(5, bool), feas, False, True, np.float32(0.0), 4, np.zeros(3, np.int64)),
+        m.Action(4, 7, 2, 3, 1),
         m.EnvState(1, 3, np.array([[0, 1], [15, 15], [3, 4]]), np.array([0, 7, 2]), np.array([0, 1, 3]),
                    np.array([0.5, 1.0, 0.0], np.float32), np.array([5, 6]), RNG.integers(0, 16, (5, 2)), False),
         m.Experience(4, 7, 1, obs, 2, np.float32(1 / 3), f32(28), feas, False, 0.123456789012345678),
-        m.StepAnnounce(4, 7, 0, 1, True),
         m.AdviceQuery(4, 7, 2, "kt", obs, feas, 12, 0.987654321),
         m.AdviceReply(4, 7, 0, 2, 4, 13, 1.0),
         m.Ready(1, "3a5m", "kt-hybrid", 10, 100, -5, 1234, "host-a"),
@@ -106,7 +105,7 @@ def mutated(msg: m.Message, **changes) -> bytes:
     return pack(d)
 
 
-OBS, ACT, STATE, EXP, STEP, QUERY, REPLY = (samples()[i] for i in (0, 2, 3, 4, 5, 6, 7))
+OBS, ACT, STATE, EXP, QUERY, REPLY = (samples()[i] for i in (0, 2, 3, 4, 5, 6))
 
 REJECTIONS = {
     "not msgpack": b"\xc1\xff\x00garbage",
@@ -148,7 +147,12 @@ REJECTIONS = {
     "significance NaN": mutated(QUERY, significance=float("nan")),
     "unknown advice kind": mutated(QUERY, kind="oracle"),
     "self advice": mutated(REPLY, advisor=2),
-    "count of a done agent": mutated(STEP, active=False),
+    "shared of too few agents": mutated(OBS, shared=[0, 0]),
+    "shared negative": mutated(OBS, shared=[0, -1, 0]),
+    "shared as bools": mutated(OBS, shared=[False, False, True]),
+    "shared before step 0": mutated(OBS, step=0, shared=[0, 1, 0]),
+    "action shared negative": mutated(ACT, shared=-1),
+    "action shared as float": mutated(ACT, shared=1.0),
     "position off the field": mutated(STATE, positions=[[0, 1], [16, 15], [3, 4]]),
     "wrong number of mines": mutated(STATE, mines=[[1, 1]] * 4),
     "bearing out of range": mutated(STATE, bearings=[0, 8, 2]),
@@ -188,8 +192,8 @@ def test_report_counters_are_checked():
 
 
 def test_error_messages_name_the_problem():
-    with pytest.raises(m.MessageError, match="schema version 2"):
-        m.decode(mutated(OBS, v=2), CTX)
+    with pytest.raises(m.MessageError, match="schema version 1, expected 2"):  # a node of before the relayed counts
+        m.decode(mutated(OBS, v=1), CTX)
     with pytest.raises(m.MessageError, match="agent_|agent = 3"):
         m.decode(mutated(ACT, agent=3), CTX)
     with pytest.raises(m.MessageError, match="missing field.*reward"):
@@ -206,7 +210,6 @@ def test_key_layout():
     assert k.state == "kth/run-1/env/state"
     assert k.exp(0) == "kth/run-1/exp/agent_0"
     assert k.advice() == "kth/run-1/advice/*"
-    assert k.step(1) == "kth/run-1/ctl/step/agent_1"
     assert k.alive("env") == "kth/run-1/ctl/alive/env"
     assert k.ready(0) == "kth/run-1/ctl/ready/agent_0" and k.report() == "kth/run-1/ctl/report/*"
     assert (k.progress, k.stop) == ("kth/run-1/ctl/progress", "kth/run-1/ctl/stop")

@@ -157,14 +157,13 @@ def test_malformed_messages_are_dropped_counted_and_the_run_goes_on(tmp_path):
             started = threading.Event()
             sub = session.declare_subscriber(keys.progress, lambda s: started.set())
             assert started.wait(120), "the run did not start"
-            bad_version = msgpack.packb({"v": 99, "t": "step", "episode": 0, "step": 0, "agent": 2, "count": 0,
-                                         "active": True})
+            bad_version = msgpack.packb({"v": 99, "t": "exp", "episode": 0, "step": 0, "sender": 2})
             stale_action = m.encode(m.Action(0, 0, 1, 2))  # episode 0 is over
             foreign = m.encode(m.Stop(True, "not an observation"))
             put = lambda k, p: session.put(k, p, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
             put(keys.exp(0), b"\xc1 not msgpack")
             put(keys.exp(9), b"\x93\x01\x02\x03")
-            put(keys.step(2), bad_version)
+            put(keys.exp(2), bad_version)
             put(keys.act(1), stale_action)
             put(keys.obs(0), foreign)
             done = threading.Event()
@@ -179,8 +178,8 @@ def test_malformed_messages_are_dropped_counted_and_the_run_goes_on(tmp_path):
     assert proc.returncode == 0, err
     summary = json.loads((tmp_path / "summary.json").read_text())
     rej = summary["rejected_messages"]
-    # each garbage exp and step reaches all 3 agents (the injector is remote to every one), the query all 3 queryables
-    assert rej == {"exp": 6, "step": 3, "act": 1, "obs": 1, "query": 3}, rej
+    # each of the 3 garbage exps reaches all 3 agents (the injector is remote to every one), the query all 3 queryables
+    assert rej == {"exp": 9, "act": 1, "obs": 1, "query": 3}, rej
     outcomes, messages = engine("metl-es", episodes, seed)
     ep = np.load(tmp_path / "episodes.npz")
     assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
