@@ -180,6 +180,15 @@ def mnt_config(rec: Record):
     return mnt
 
 
+def _decode(data: bytes, ctx: m.Context, kind: type[m.Message]) -> m.Message:
+    """A recorded message the env server accepted; a :class:`RecordError` if this kth cannot decode it."""
+    try:
+        return m.decode(data, ctx, kind)
+    except m.MessageError as exc:
+        raise RecordError(f"a recorded {kind.TYPE!r} message does not decode with this kth's wire schema "
+                          f"{m.SCHEMA_VERSION} ({exc}); re-play needs a record of this schema") from None
+
+
 def load_episode(rec: Record, episode: int) -> Episode:
     """Episode ``episode``'s states and accepted actions, from the env server's file."""
     mnt = mnt_config(rec)
@@ -193,11 +202,11 @@ def load_episode(rec: Record, episode: int) -> Episode:
             ep = _episode_of(msg.data)
             seen_any.add(ep)
             if ep == episode:
-                st = m.decode(msg.data, ctx, m.EnvState)
+                st = _decode(msg.data, ctx, m.EnvState)
                 states[st.step] = st
         elif ch.type == "act" and ch.direction == RX and ch.status == OK:
             if _episode_of(msg.data) == episode:
-                a = m.decode(msg.data, ctx, m.Action)
+                a = _decode(msg.data, ctx, m.Action)
                 actions[a.step][a.agent] = a.action
     if not states:
         have = sorted(e for e in seen_any if e is not None)

@@ -336,3 +336,16 @@ def test_no_record(tmp_path, capsys):
     assert json.loads((tmp_path / "summary.json").read_text())["record"] is None
     code, _, err = _replay(capsys, tmp_path)
     assert code == 2 and "not recorded" in err
+
+
+def test_replay_of_a_record_of_the_old_schema_is_a_clear_error():
+    import msgpack
+
+    from env_server.mnt_core import scenario_config
+    from launch.replay import _decode
+
+    ctx = m.Context.of(scenario_config("3a5m"))
+    v1_action = msgpack.packb({"v": 1, "t": "act", "episode": 0, "step": 0, "agent": 0, "action": 1})
+    with pytest.raises(RecordError, match=f"wire schema {m.SCHEMA_VERSION}.*schema version 1"):
+        _decode(v1_action, ctx, m.Action)
+    assert _decode(m.encode(m.Action(0, 0, 0, 1, 1)), ctx, m.Action).shared == 1
