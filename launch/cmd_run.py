@@ -624,7 +624,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
     p.add_argument("--query-timeout", type=float, default=10.0, help="seconds an advisee waits for advice")
     p.add_argument("--step-timeout", type=float, default=120.0,
-                   help="seconds a node waits for an observation or the other agents' step announcements")
+                   help="seconds a node waits for an observation or for the experiences it announces")
     p.add_argument("--progress-timeout", type=float, default=600.0,
                    help="fail when no episode finishes for this many seconds")
     p.add_argument("--block", type=int, default=100, help="episodes per metrics block")

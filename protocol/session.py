@@ -6,7 +6,7 @@
 * Multicast and gossip scouting are off: a node talks to the endpoints it is given, nothing else.
 * Everything that is counted is sent with ``CongestionControl.BLOCK`` (the default DROP lost
   messages of a burst).
-* The keys a node sends on every step (observations, env state, actions, step announcements,
+* The keys a node sends on every step (observations, env state, actions,
   experience) go through publishers declared when the session opens (:class:`Outlets`); the rest
   (``ctl/...``) and advice gets are undeclared ``session.put``/``session.get``. Declared
   publishers made a bare lockstep loop of n = 3 here 1.8-2.6x faster (1,000-1,180 steps/s against
