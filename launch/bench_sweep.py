@@ -36,12 +36,13 @@ def main(args: argparse.Namespace) -> int:
     from protocol.versions import versions
     from launch.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
 
-    from launch.cmd_sweep import default_workers
+    from launch.cmd_sweep import resolve_workers
 
     torch.set_num_threads(args.threads)
-    workers = default_workers(args.seeds) if args.workers is None else args.workers
-    if not 1 <= workers <= args.seeds:
-        raise SystemExit(f"kth bench sweep: error: --workers must be in 1 .. {args.seeds}, got {workers}")
+    try:
+        workers = resolve_workers(args.workers, args.seeds)
+    except ValueError as err:
+        raise SystemExit(f"kth bench sweep: error: {err}") from None
     engines = [engine_rate(args.scenario, args.method, args.seeds, args.episodes, workers=w)
                for w in sorted({1, workers})]
     for e in engines:

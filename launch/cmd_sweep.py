@@ -46,9 +46,13 @@ def collect_overrides(args: argparse.Namespace) -> tuple[dict, dict, dict]:
             pick(("scale_form", "etl_mutation")))
 
 
-def default_workers(seeds: int) -> int:
-    """One worker per usable core, at most one per seed."""
-    return max(1, min(len(os.sched_getaffinity(0)), seeds))
+def resolve_workers(workers: int | None, seeds: int) -> int:
+    """``workers``, or by default one per usable core and at most one per seed; ValueError outside 1 .. seeds."""
+    if workers is None:
+        return max(1, min(len(os.sched_getaffinity(0)), seeds))
+    if not 1 <= workers <= seeds:
+        raise ValueError(f"--workers must be in 1 .. {seeds} (the number of seeds), got {workers}")
+    return workers
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -104,9 +108,7 @@ def main(args: argparse.Namespace) -> int:
         cfg.validate()
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
-        workers = default_workers(cfg.seeds) if args.workers is None else args.workers
-        if not 1 <= workers <= cfg.seeds:
-            raise ValueError(f"--workers must be in 1 .. {cfg.seeds} (the number of seeds), got {workers}")
+        workers = resolve_workers(args.workers, cfg.seeds)
         if args.resume is None:
             prepare_dir(out, cfg, args.force)
     except (ValueError, TypeError, SweepDirError) as err:

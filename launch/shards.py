@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import signal
 from typing import Any, Callable
 
@@ -74,7 +75,7 @@ class ShardedEngine:
         if not 1 <= workers <= len(seeds):
             raise ValueError(f"workers must be in 1 .. {len(seeds)} (the number of seeds), got {workers}")
         self.n_agents = env_cfg.n_agents
-        self.slices = [s for s in np.array_split(seeds, workers)]
+        self.slices = list(np.array_split(seeds, workers))
         ctx = mp.get_context("spawn")
         self._conns, self._procs = [], []
         for part in self.slices:
@@ -91,13 +92,17 @@ class ShardedEngine:
         """Play and learn one episode in every worker; the results in seed order."""
         return self.run_block(episode, episode + 1)[0]
 
-    def _ask_all(self, requests: list[bytes]) -> list[bytes]:
-        """Send one request to each worker (they work at once), then gather the replies in order."""
+    def _send_all(self, requests: list[bytes]) -> None:
+        """One request to each worker (they then work at once)."""
         for conn, proc, req in zip(self._conns, self._procs, requests):
             try:
                 conn.send_bytes(req)
             except OSError:
                 self._died(proc)
+
+    def _ask_all(self, requests: list[bytes]) -> list[bytes]:
+        """Send one request to each worker, then gather the replies in order."""
+        self._send_all(requests)
         replies = []
         for conn, proc in zip(self._conns, self._procs):
             try:
@@ -116,16 +121,13 @@ class ShardedEngine:
 
         ``on_episode`` is called once per episode finished by every worker (for a progress bar).
         """
-        for conn, proc in zip(self._conns, self._procs):
-            try:
-                conn.send_bytes(b"block %d %d" % (first, stop))
-            except OSError:
-                self._died(proc)
+        self._send_all([b"block %d %d" % (first, stop)] * len(self._conns))
         done = [0] * len(self._conns)
         parts: list[dict | None] = [None] * len(self._conns)
         shown = 0
         while any(p is None for p in parts):
-            for i in [i for i, p in enumerate(parts) if p is None and self._conns[i].poll(0.5)]:
+            pending = [self._conns[i] for i, p in enumerate(parts) if p is None]
+            for i in [self._conns.index(c) for c in mp_connection.wait(pending, timeout=0.5)]:
                 try:
                     msg = self._conns[i].recv_bytes()
                 except (EOFError, OSError):
