@@ -1,6 +1,6 @@
 """The agent node: one learner (a :class:`BatchedLearner` of one row) in its own process, over Zenoh.
 
-It makes exactly the learner calls that :meth:`launch.engine.SweepEngine.run_episode` makes
+It makes exactly the learner calls that :meth:`launch.sweep.engine.SweepEngine.run_episode` makes
 for its row, in the same order and with one-row arrays, so that both runtimes give the same
 episodes. Step t of episode e, for this agent i (SPEC section 4):
 

@@ -7,8 +7,8 @@ import importlib
 import sys
 
 #: Subcommand modules; each has ``register(subparsers)`` that adds its parser and sets ``func``.
-COMMANDS = ("launch.cmd_show", "launch.cmd_bench", "launch.cmd_sweep", "launch.cmd_report", "launch.cmd_run",
-            "launch.cmd_replay", "launch.cmd_scale")
+COMMANDS = ("launch.commands.show", "launch.commands.bench", "launch.commands.sweep", "launch.commands.report", "launch.commands.run",
+            "launch.commands.replay", "launch.commands.scale")
 
 
 def build_parser() -> argparse.ArgumentParser:

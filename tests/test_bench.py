@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from launch.lockstep_floor import lockstep_floor
-from launch.sweep_throughput import engine_rate
+from launch.bench.lockstep_floor import lockstep_floor
+from launch.bench.sweep_throughput import engine_rate
 
 
 def test_engine_rate_counts_the_same_agent_steps_for_one_and_two_workers():

@@ -38,9 +38,9 @@ MB = 1 << 20
 
 def start_run(out: Path, method: str, episodes: int, seed: int, run_id: str, port: int,
               *extra: str) -> subprocess.Popen:
-    """``kth run`` (``python -m launch.cmd_run``) in the background, its router on ``tcp/127.0.0.1:port``."""
+    """``kth run`` (``python -m launch.run``) in the background, its router on ``tcp/127.0.0.1:port``."""
     return subprocess.Popen(
-        [sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", method, "--episodes", str(episodes),
+        [sys.executable, "-m", "launch.run", "--scenario", "3a5m", "--method", method, "--episodes", str(episodes),
          "--seed", str(seed), "--out", str(out), "--no-progress", "--run-id", run_id,
          "--listen", f"tcp/127.0.0.1:{port}", *extra], cwd=ROOT, stderr=subprocess.PIPE, text=True)
 
@@ -535,7 +535,7 @@ def test_a_default_run_listens_on_loopback_only(tmp_path):
     """Every process of a default ``kth run`` (launcher, env server, agents): each TCP listener and UDP socket is on
     127.0.0.1 or ::1; the env server (the router) listens on its port, the launcher (a client) on none."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "launch.cmd_run", "--method", "idqn", "--episodes", "100000", "--out", str(tmp_path),
+        [sys.executable, "-m", "launch.run", "--method", "idqn", "--episodes", "100000", "--out", str(tmp_path),
          "--no-progress", "--no-record"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for(tmp_path / "logs" / "env_server.log", "agents ready", 180)

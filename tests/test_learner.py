@@ -674,13 +674,13 @@ def _engine_available() -> bool:
 
 @pytest.mark.skipif(not _engine_available(),
                     reason="env_server/mnt_core.py has no MNTBatch.feasible_mask yet (another engineer is adding it); "
-                           "launch/engine.py needs it for the next-state mask of every transition")
+                           "launch/sweep/engine.py needs it for the next-state mask of every transition")
 @pytest.mark.parametrize("name", ["idqn", "metl-es", "etl", "kt-hybrid"])
 def test_engine_seed_batch_independence(name, one_thread):
     """Seed 1 run beside seed 0 gives exactly the episodes of seed 1 run alone."""
     from agent_node.methods import make_method
     from env_server.mnt_core import scenario_config
-    from launch.engine import SweepEngine
+    from launch.sweep.engine import SweepEngine
 
     n_episodes = 6
     env_cfg = scenario_config("3a5m")

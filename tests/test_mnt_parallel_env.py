@@ -281,7 +281,8 @@ def _kth(argv: list[str]) -> int:
     """``kth show`` / ``kth bench env`` parsed by their own modules (the full CLI also imports torch)."""
     import argparse
 
-    from launch import bench_env, cmd_show
+    from launch.bench import env as bench_env
+    from launch.commands import show as cmd_show
 
     parser = argparse.ArgumentParser(prog="kth")
     commands = parser.add_subparsers(dest="command", required=True)

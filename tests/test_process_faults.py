@@ -30,7 +30,7 @@ NODE_FILES = ["env_server.npz", "agent_0.pt", "agent_1.pt", "agent_2.pt"]
 
 def _start(out: Path, method: str, episodes: int, seed: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", method, "--episodes", str(episodes),
+        [sys.executable, "-m", "launch.run", "--scenario", "3a5m", "--method", method, "--episodes", str(episodes),
          "--seed", str(seed), "--out", str(out), "--no-progress", *extra], cwd=ROOT, stderr=subprocess.PIPE, text=True)
 
 
@@ -91,7 +91,7 @@ def test_a_killed_run_resumes_and_ends_with_the_episodes_of_an_uninterrupted_one
     stopped = json.loads((tmp_path / "summary.json").read_text())
     assert stopped["ok"] is False and stopped["checkpoint_episodes"] < episodes
 
-    r = subprocess.run([sys.executable, "-m", "launch.cmd_run", "--resume", str(tmp_path), "--no-progress"],
+    r = subprocess.run([sys.executable, "-m", "launch.run", "--resume", str(tmp_path), "--no-progress"],
                        cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "summary.json").read_text())
@@ -123,7 +123,7 @@ def test_resume_errors_fail_before_any_child_starts(tmp_path):
     (tmp_path / "empty" / "run_config.json").write_text(json.dumps(done["config"] | {"checkpoint_every": 5}))
     cases[tmp_path / "empty"] = "no complete checkpoint"
     for path, needle in cases.items():
-        r = subprocess.run([sys.executable, "-m", "launch.cmd_run", "--resume", str(path)], cwd=ROOT,
+        r = subprocess.run([sys.executable, "-m", "launch.run", "--resume", str(path)], cwd=ROOT,
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and needle in r.stderr, (path, r.stderr)
         assert not (path / "logs").exists() or path.name == "nothing"

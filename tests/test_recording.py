@@ -239,7 +239,7 @@ def recorded_run(tmp_path_factory):
     port, run_id = free_port(), "record-test"
     keys = Keys(run_id)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", "kt-hybrid", "--episodes", "10",
+        [sys.executable, "-m", "launch.run", "--scenario", "3a5m", "--method", "kt-hybrid", "--episodes", "10",
          "--switch-episode", "5", "--seed", "4", "--out", str(out), "--no-progress", "--run-id", run_id,
          "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
@@ -263,7 +263,7 @@ def recorded_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_the_record_of_a_real_run_equals_its_counters(recorded_run, capsys):
-    from launch import replay
+    from launch.record import analysis as replay
 
     out = recorded_run
     summary = json.loads((out / "summary.json").read_text())
@@ -305,7 +305,7 @@ def test_the_record_of_a_real_run_equals_its_counters(recorded_run, capsys):
 def test_a_recorded_episode_replays_on_a_fresh_mnt(recorded_run, episode, tmp_path, capsys):
     from PIL import Image
 
-    from launch import replay
+    from launch.record import analysis as replay
 
     out = recorded_run
     ep = np.load(out / "episodes.npz")
@@ -328,7 +328,7 @@ def test_a_recorded_episode_replays_on_a_fresh_mnt(recorded_run, episode, tmp_pa
 
 @pytest.mark.slow
 def test_no_record(tmp_path, capsys):
-    proc = subprocess.run([sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", "idqn",
+    proc = subprocess.run([sys.executable, "-m", "launch.run", "--scenario", "3a5m", "--method", "idqn",
                            "--episodes", "1", "--out", str(tmp_path), "--no-progress", "--no-record"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -342,7 +342,7 @@ def test_replay_of_a_record_of_the_old_schema_is_a_clear_error():
     import msgpack
 
     from env_server.mnt_core import scenario_config
-    from launch.replay import _decode
+    from launch.record.analysis import _decode
 
     ctx = m.Context.of(scenario_config("3a5m"))
     v1_action = msgpack.packb({"v": 1, "t": "act", "episode": 0, "step": 0, "agent": 0, "action": 1})

@@ -25,15 +25,15 @@ import pytest
 from agent_node.accounting import TRANSFER_KINDS, receivers
 from agent_node.methods import make_method
 from env_server.mnt_core import Outcome, scenario_config
-from launch.engine import SweepEngine
+from launch.sweep.engine import SweepEngine
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def kth_run(out: Path, method: str, episodes: int, seed: int, *extra: str, cli: bool = True, timeout: float = 300):
-    """``kth run`` (``python -m launch run``); ``cli=False``: ``python -m launch.cmd_run``, the same command
+    """``kth run`` (``python -m launch run``); ``cli=False``: ``python -m launch.run``, the same command
     without importing every other subcommand (seconds faster on a busy machine)."""
-    entry = ["launch", "run"] if cli else ["launch.cmd_run"]
+    entry = ["launch", "run"] if cli else ["launch.run"]
     cmd = [sys.executable, "-m", *entry, "--scenario", "3a5m", "--method", method, "--episodes",
            str(episodes), "--seed", str(seed), "--out", str(out), "--no-progress", *extra]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
@@ -195,7 +195,7 @@ def test_an_advisor_that_does_not_answer_is_skipped_and_counted(tmp_path):
     port, run_id = free_port(), "silent-advisor"
     keys = Keys(run_id)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "launch.cmd_run", "--scenario", "3a5m", "--method", "etl", "--episodes", "4",
+        [sys.executable, "-m", "launch.run", "--scenario", "3a5m", "--method", "etl", "--episodes", "4",
          "--seed", "3", "--out", str(tmp_path), "--no-progress", "--run-id", run_id, "--query-timeout", "0.5",
          "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     held = []
@@ -286,7 +286,7 @@ def test_nodes_started_by_hand(tmp_path):
 
 # ------------------------------------------------------------------ configuration errors
 def _run_cli(tmp_path, capsys, *argv):
-    from launch.cmd_run import standalone
+    from launch.commands.run import standalone
 
     code = standalone(["--out", str(tmp_path), "--no-progress", *argv])
     return code, capsys.readouterr().err

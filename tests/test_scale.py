@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from launch import cmd_scale
+from launch.commands import scale as cmd_scale
 
 
 def test_slope_of_power_laws():

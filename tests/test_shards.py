@@ -9,8 +9,8 @@ import torch
 from agent_node.learner import BatchedLearner
 from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
-from launch.engine import SweepEngine
-from launch.shards import ShardedEngine
+from launch.sweep.engine import SweepEngine
+from launch.sweep.shards import ShardedEngine
 
 
 def _assert_same(a, b) -> None:

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from launch.cli import main as kth
-from launch.metrics import block_table, summarize
+from launch.sweep.metrics import block_table, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 

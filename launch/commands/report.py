@@ -41,7 +41,7 @@ def load_partial(dirs: list[Path]):
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    from launch import metrics
+    from launch.sweep import metrics
 
     parts = []
     for d in dirs:
@@ -140,7 +140,7 @@ def main(args: argparse.Namespace) -> int:
             return 2
         import pyarrow.parquet as pq
 
-        from launch import metrics, plots
+        from launch.sweep import metrics, plots
 
         args.plots.mkdir(parents=True, exist_ok=True)
         merged = metrics.write_parquet(

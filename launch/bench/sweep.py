@@ -1,6 +1,6 @@
 """``kth bench sweep``: the batched engine beside a plain per-agent loop, measured in one run.
 
-See :mod:`launch.sweep_throughput` for what each side does.
+See :mod:`launch.bench.sweep_throughput` for what each side does.
 """
 
 from __future__ import annotations
@@ -34,9 +34,9 @@ def main(args: argparse.Namespace) -> int:
 
     from protocol.run_files import write_json
     from protocol.versions import versions
-    from launch.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
+    from launch.bench.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
 
-    from launch.cmd_sweep import resolve_workers
+    from launch.commands.sweep import resolve_workers
 
     torch.set_num_threads(args.threads)
     try:

@@ -90,7 +90,7 @@ def main(args: argparse.Namespace) -> int:
     """Run ``kth sweep``."""
     import torch  # heavy imports here, so that `kth --help` and other commands start fast
 
-    from launch.sweep import SweepConfig, SweepDirError, load_config, prepare_dir, run_sweep
+    from launch.sweep.runner import SweepConfig, SweepDirError, load_config, prepare_dir, run_sweep
 
     try:
         if args.resume is not None:

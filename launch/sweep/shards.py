@@ -21,7 +21,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from launch.engine import EpisodeResult, SweepEngine
+from launch.sweep.engine import EpisodeResult, SweepEngine
 
 _RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps")
 

@@ -26,8 +26,8 @@ from agent_node.learner import LearnerConfig
 from agent_node.methods import METHOD_NAMES, make_method
 from agent_node.transfer import TransferConfig
 from env_server.mnt_core import SCENARIOS, scenario_config
-from launch import metrics
-from launch.shards import open_engine
+from launch.sweep import metrics
+from launch.sweep.shards import open_engine
 from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
 
@@ -165,7 +165,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
               workers: int = 1, threads: int = 1) -> SweepResult:
     """Run (or continue) the sweep in ``out``; returns whether every method finished.
 
-    ``workers`` > 1 splits the seeds over that many processes (the same results; see :mod:`launch.shards`).
+    ``workers`` > 1 splits the seeds over that many processes (the same results; see :mod:`launch.sweep.shards`).
     """
     out = Path(out)
     progress_file = out / "progress.json"
@@ -242,7 +242,7 @@ def _save_checkpoint(path: Path, engine) -> None:
 
 def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict:
     """Write metrics.parquet, summary.json and the plots of a complete sweep."""
-    from launch import plots
+    from launch.sweep import plots
 
     tables = [metrics.read_stream(out / "metrics" / f"{m}.arrows") for m in cfg.methods]
     table = metrics.write_parquet(tables, out / "metrics.parquet")

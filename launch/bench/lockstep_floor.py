@@ -62,7 +62,7 @@ def lockstep_floor(n: int, work_us: float = 0.0, steps: int = 1000, warmup: int 
         live = s.liveliness().declare_subscriber(f"{prefix}/alive/*", on_token, history=True)
         keys = [f"{prefix}/obs/{i}" for i in range(n)]
         out = Outlets(s, keys)
-        agents = [subprocess.Popen([sys.executable, "-m", "launch.lockstep_floor", listen, prefix, str(i), str(work_us)],
+        agents = [subprocess.Popen([sys.executable, "-m", "launch.bench.lockstep_floor", listen, prefix, str(i), str(work_us)],
                                    cwd=str(_ROOT)) for i in range(n)]
         try:
             if not ready.wait(60):

@@ -6,7 +6,7 @@ import argparse
 import importlib
 
 #: Benchmark modules; each has ``register(subparsers)`` adding one ``kth bench NAME`` parser.
-BENCHES = ("launch.bench_env", "launch.bench_sweep", "launch.bench_run")
+BENCHES = ("launch.bench.env", "launch.bench.sweep", "launch.bench.run")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -88,7 +88,7 @@ def _print_text(res: dict, out=None) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from launch import replay
+    from launch.record import analysis as replay
     from protocol.recording import RecordError, open_record
 
     path = Path(args.path)

@@ -13,7 +13,7 @@ share of CPU time the hypervisor gave to other machines: on this shared host it 
 to 50 %, and every figure with it).
 
 After the first run of each (n, method) it measures the bare lockstep floor
-(:mod:`launch.lockstep_floor`): a run's observation and action messages (not its transfer
+(:mod:`launch.bench.lockstep_floor`): a run's observation and action messages (not its transfer
 messages) between n + 1 processes with no node code, once without compute and once with each agent spinning for the
 learners' measured CPU per agent-step. That is what the middleware and the host allow; the real
 run's shortfall against it is the nodes' own work.
@@ -69,7 +69,7 @@ def zenoh_floor(rounds: int = 2000, payload: int = 200) -> dict:
     with open_session("peer", listen=[listen]) as router, open_session("client", connect=[listen]) as s:
         seen = threading.Event()
         live = s.liveliness().declare_subscriber(f"{prefix}/alive", lambda smp: seen.set(), history=True)
-        echo = subprocess.Popen([sys.executable, "-m", "launch.bench_run", "--echo", listen, prefix],
+        echo = subprocess.Popen([sys.executable, "-m", "launch.bench.run", "--echo", listen, prefix],
                                 stdin=subprocess.PIPE, cwd=str(_ROOT))
         try:
             if not seen.wait(60):
@@ -110,7 +110,7 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record:
     """One real ``kth run`` (recording its messages or not); its throughput, the learners' compute and memory."""
     scenario = SCENARIO_OF_N[n]
     out = work / f"{scenario}-{method}-{'rec' if record else 'norec'}"
-    cmd = [sys.executable, "-m", "launch.cmd_run", "--scenario", scenario, "--method", method, "--episodes",
+    cmd = [sys.executable, "-m", "launch.run", "--scenario", scenario, "--method", method, "--episodes",
            str(episodes), "--seed", str(seed), "--out", str(out), "--force", "--no-progress"]
     if not record:
         cmd.append("--no-record")
@@ -192,7 +192,7 @@ def recording_cost(rows: list[dict]) -> list[dict]:
 
 def _lockstep_row(n: int, method: str, learner_ms: float) -> dict:
     """The bare lockstep floor at n: without compute, and with each agent busy for the learners' measured time."""
-    from launch.lockstep_floor import lockstep_floor
+    from launch.bench.lockstep_floor import lockstep_floor
 
     bare, busy = lockstep_floor(n), lockstep_floor(n, work_us=1000.0 * learner_ms)
     print(f"        bare lockstep (observations and actions only, no node code): {bare['steps_per_s']:7.1f} steps/s; with "

@@ -68,7 +68,7 @@ def make_run(out: Path, n: int, method: str, episodes: int, seed: int, switch: i
         want["switch_episode"] = switch
     if reuse and _recorded(d, want):
         return {"ok": True, "reused": True}
-    cmd = [sys.executable, "-m", "launch.cmd_run", "--scenario", SCENARIO_OF_N[n], "--method", method, "--episodes",
+    cmd = [sys.executable, "-m", "launch.run", "--scenario", SCENARIO_OF_N[n], "--method", method, "--episodes",
            str(episodes), "--seed", str(seed), "--out", str(d), "--force", "--no-progress"]
     if switch is not None and method == "kt-hybrid":
         cmd += ["--switch-episode", str(switch)]
@@ -82,7 +82,7 @@ def make_run(out: Path, n: int, method: str, episodes: int, seed: int, switch: i
 
 def measure(out: Path, n: int, method: str) -> dict:
     """Counts of one run read back from its MCAP record, per episode and per env step."""
-    from launch.replay import mnt_config
+    from launch.record.analysis import mnt_config
     from protocol.recording import RX, TX, open_record
 
     d = run_dir(out, n, method)

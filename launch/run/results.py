@@ -1,0 +1,148 @@
+"""The results of a run: ``summary.json`` (finished or failed) and ``metrics.parquet``."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from agent_node.accounting import TRANSFER_KINDS, receivers
+from env_server.mnt_core import Outcome
+from launch.run.config import RunConfig
+from launch.run.supervise import Child
+from launch.sweep import metrics
+from protocol import messages as m
+from protocol.counters import peak_rss_kib
+from protocol.keys import agent_name
+from protocol.run_files import checkpoint_files, latest_complete, write_json
+from protocol.versions import versions
+
+
+def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejected: Counter,
+              launcher_cpu_ms: float | None) -> dict:
+    """``summary.json`` and ``metrics.parquet`` of a finished run, from the files its processes wrote."""
+    out = Path(cfg.out)
+    res = json.loads((out / "env_results.json").read_text())
+    ep = np.load(out / "episodes.npz")
+    outcomes, messages = ep["outcomes"], ep["messages"]
+    n, n_ep = cfg.n_agents, len(outcomes)
+    if n_ep != cfg.episodes or len(res["agents"]) != n:
+        raise ValueError(f"{n_ep} of {cfg.episodes} episodes, {len(res['agents'])} of {n} agent reports")
+    agents = res["agents"]
+    sent = {k: int(messages[:, i].sum()) for i, k in enumerate(TRANSFER_KINDS)}
+    final = max(1, int(round(n_ep * 0.1)))
+    rejected: dict[str, int] = dict(res["rejected_messages"])
+    for rep in [*agents.values(), {"rejected": launcher_rejected}]:
+        for k, v in rep["rejected"].items():
+            rejected[k] = rejected.get(k, 0) + v
+    rate = lambda o, rows=slice(None): float((outcomes[rows] == o).mean())  # noqa: E731
+    summary = {
+        "ok": True,
+        "runtime": "kth run",
+        "run_id": cfg.run_id,
+        "scenario": res["scenario"],
+        "method": cfg.method,
+        "switch_episode": cfg.switch_episode,
+        "n_agents": n,
+        "episodes": n_ep,
+        "resumed_at_episode": cfg.resume_episode,
+        "seed": cfg.seed,
+        "success_rate": rate(Outcome.TARGET),
+        "final_success_rate": rate(Outcome.TARGET, slice(n_ep - final, None)),
+        "mine_rate": rate(Outcome.MINE),
+        "collision_rate": rate(Outcome.COLLISION),
+        "timeout_rate": rate(Outcome.TIMEOUT),
+        "transfer_messages": sent,
+        "transfer_messages_total": sum(sent.values()),
+        "transfer_messages_per_episode": {k: v / n_ep for k, v in sent.items()},
+        "deliveries": int(sum(v * receivers(k, n) for k, v in sent.items())),
+        "deliveries_by_kind": {k: v * receivers(k, n) for k, v in sent.items()},
+        "received_messages": {k: sum(a["received"][k] for a in agents.values()) for k in TRANSFER_KINDS},
+        "rejected_messages": rejected,
+        "rejected_messages_by_node": {"launcher": dict(launcher_rejected), "env_server": res["rejected_messages"]}
+        | {name: a["rejected"] for name, a in agents.items()},
+        "advice_timeouts": sum(a["advice_timeouts"] for a in agents.values()),
+        "late_replies": sum(a["late_replies"] for a in agents.values()),
+        "environment_messages": {"env_server": res["env_messages"]}
+        | {name: a["env_messages"] for name, a in agents.items()},
+        "env_steps": res["env_steps"],
+        "agent_steps": res["agent_steps"],
+        "env_steps_per_s": res["env_steps_per_s"],
+        "loop_s": res["loop_s"],
+        "startup_s": res["startup_s"],
+        "wall_s": wall,
+        "learner_s": {name: a["learner_s"] for name, a in agents.items()},
+        "loop_cpu_s": {"env_server": res["cpu_s"]} | {name: a["cpu_s"] for name, a in agents.items()},
+        "cpu_ms_per_env_step": cpu_per_step(res, agents, launcher_cpu_ms),
+        "advice_timings_ms": {name: a["timings"] for name, a in agents.items() if a["timings"]},
+        "peak_rss_mib": {"launcher": peak_rss_kib() / 1024, "env_server": res["peak_rss_kib"] / 1024}
+        | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
+        "processes": [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd)} for c in children],
+        "record": str(out / "record") if cfg.record else None,
+        "versions": versions(),
+    }
+    write_json(out / "summary.json", summary)
+    write_metrics(cfg, outcomes, messages, ep["agent_steps"])
+    return summary
+
+def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict:
+    """CPU milliseconds per env step during the episodes: every node's (the env server's includes the
+    router's work), and this launcher's, measured between the first and the last progress message."""
+    steps = max(res["env_steps"], 1)
+    out = {"env_server": 1000.0 * res["cpu_s"] / steps}
+    out |= {name: 1000.0 * a["cpu_s"] / steps for name, a in agents.items()}
+    if launcher_cpu_ms is not None:
+        out["launcher"] = launcher_cpu_ms
+    out["total"] = sum(out.values())
+    return out
+
+def write_metrics(cfg: RunConfig, outcomes: np.ndarray, messages: np.ndarray, agent_steps: np.ndarray) -> None:
+    """``metrics.parquet`` with the columns of ``kth sweep`` (one seed)."""
+    n = cfg.n_agents
+    tables = []
+    for block, e0 in enumerate(range(0, len(outcomes), cfg.block)):
+        e1 = min(e0 + cfg.block, len(outcomes))
+        msg = messages[e0:e1][None]
+        deliveries = (msg * np.array([receivers(k, n) for k in TRANSFER_KINDS])).sum(-1)
+        tables.append(metrics.block_table(cfg.method, np.array([cfg.seed]), block, e0, outcomes[e0:e1][None],
+                                          msg, deliveries, agent_steps[e0:e1][None]))
+    metrics.write_parquet(tables, Path(cfg.out) / "metrics.parquet")
+
+
+def write_failure(cfg: RunConfig, children: list[Child], progress: list[m.Progress], reason: str,
+                  culprit: str | None, detected_at: float | None, wall: float) -> None:
+    """``summary.json`` of a run that did not finish: what happened, how far it got, how to go on."""
+    out = Path(cfg.out)
+    files = checkpoint_files(map(agent_name, range(cfg.n_agents)))
+    ckpt = latest_complete(out / "checkpoints", files) if cfg.checkpoint_every is not None else None
+    done = progress[-1].episode + 1 if progress else cfg.resume_episode
+    summary = {
+        "ok": False,
+        "runtime": "kth run",
+        "run_id": cfg.run_id,
+        "failure": reason,
+        "failed_process": culprit,
+        "detected_at": detected_at,  # Unix time the launcher saw the failure (before stopping the others)
+        "stopped_at": time.time(),
+        "exit_codes": {c.name: c.code for c in children},
+        "episodes": cfg.episodes,
+        "episodes_done": done,
+        "resumed_at_episode": cfg.resume_episode,
+        "checkpoint_episodes": ckpt,
+        "resume": f"kth run --resume {out}" if ckpt else None,
+        "wall_s": wall,
+        "logs": str(out / "logs"),
+        "record": str(out / "record") if cfg.record else None,
+        "config": cfg.to_json(),
+        "versions": versions(),
+    }
+    write_json(out / "summary.json", summary)
+    hint = f"; go on with: kth run --resume {out}" if ckpt else ""
+    print(f"kth run: {done} of {cfg.episodes} episodes done; {out / 'summary.json'}{hint}", file=sys.stderr)
