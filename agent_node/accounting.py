@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
+from protocol.constants import TRANSFER_KINDS
 
 
 def receivers(kind: str, n_agents: int) -> int:

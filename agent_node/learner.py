@@ -20,34 +20,12 @@ import numpy as np
 import torch
 
 from agent_node import transfer
+from agent_node.config import LearnerConfig
 from agent_node.methods import Phase
 from agent_node.policy import epsilon_greedy, greedy
 from agent_node.qnet import QNet, forward, init_qnet, sgd_step
 from agent_node.replay import Minibatch, ReplayBuffer, Transitions
 from protocol.keyed_random import Purpose, uniforms
-
-
-@dataclass(frozen=True)
-class LearnerConfig:
-    """The shared learner; every field marked [choice] in SPEC section 2 is here."""
-
-    hidden: int = 36
-    lr: float = 0.5
-    gamma: float = 0.5  # [choice]
-    buffer_size: int = 10_000  # [choice]
-    batch_size: int = 32  # [choice]
-    target_sync: int = 100  # [choice] learning steps between target-network copies
-    eps_start: float = 0.5
-    eps_end: float = 0.005
-
-    def __post_init__(self) -> None:
-        for name in ("hidden", "buffer_size", "batch_size", "target_sync"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not 0 <= self.gamma < 1:
-            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
 
 
 @dataclass

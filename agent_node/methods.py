@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from protocol.options import option
+
 
 @dataclass(frozen=True)
 class Phase:
@@ -65,6 +67,12 @@ class Method:
     def uses_advice(self) -> bool:
         """True when some episode of this method asks for advice."""
         return any(p is not None and p.advice is not None for p in _PHASES[self.name])
+
+
+def switch_episode_option():
+    """KT-Hybrid's E as an option (kth sweep, kth run and the agent node)."""
+    return option(None, "KT-Hybrid's E, the first episode of the Boosting phase", min=0,
+                  default_text="10% of --episodes")
 
 
 def default_switch_episode(n_episodes: int) -> int:

@@ -35,19 +35,20 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.accounting import TRANSFER_KINDS
-from env_server.mnt_core import Outcome, scenario_config
+from agent_node.methods import switch_episode_option
+from env_server.mnt_core import scenario_config, scenario_option
 from protocol import messages as m
+from protocol.constants import (EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED, EXIT_OK, EXIT_STOPPED,
+                                TERMINAL_OUTCOMES, TRANSFER_KINDS, Outcome)
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_args, add_session_args, node_options,
-                               stop_on_sigterm)
+from protocol.node_cli import (NodeOptions, node_parser, query_timeout_option, run_id_option, seed_option,
+                               step_timeout_option, stop_on_sigterm)
+from protocol.options import REQUIRED, check, given, option
 from protocol.recording import LATE, OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.run_files import AGENT_EXT, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import CONGESTION, Inbox, Outlets, SessionError, callback, node_session
 
-EXIT_OK, EXIT_CONFIG, EXIT_FAILED, EXIT_STOPPED = 0, 2, 3, 4
-_TERMINAL = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
 _KIND = {k: i for i, k in enumerate(TRANSFER_KINDS)}
 _RECORDED_RX = frozenset({"obs", "exp", "stop", "query", "reply"})  # inbox tags that carry a message
 
@@ -56,28 +57,25 @@ class NodeFailure(RuntimeError):
     """The node cannot go on; the message says what it waited for."""
 
 
-@dataclass
+@dataclass(kw_only=True)
 class AgentNodeConfig(NodeOptions):
-    agent: int
-    scenario: str
-    method: str
-    episodes: int
-    seed: int
-    run_id: str
-    switch_episode: int | None = None
-    query_timeout: float = 10.0  # an advice get; an advisor that does not answer in time is skipped and counted
-    step_timeout: float = 120.0  # for the next observation, or for the experiences it announces
-    start_timeout: float = 300.0  # for the env server to start the run
-    stop_timeout: float = 60.0  # after the final report, for the env server's stop
-    learner: dict = field(default_factory=dict)  # LearnerConfig fields
-    transfer: dict = field(default_factory=dict)  # TransferConfig fields
+    agent: int = option(REQUIRED, "agent id, 0-based", min=0)
+    scenario: str = scenario_option()
+    method: str = option(REQUIRED, "the transfer method")
+    episodes: int = option(REQUIRED, "training episodes of the run", min=1)
+    seed: int = seed_option()
+    run_id: str = run_id_option()
+    switch_episode: int | None = switch_episode_option()
+    query_timeout: float = query_timeout_option()
+    step_timeout: float = step_timeout_option()
+    start_timeout: float = option(300.0, "seconds to wait for the env server to start the run", above=0)
+    stop_timeout: float = option(60.0, "seconds to wait for the env server's stop after the final report", above=0)
+    learner: dict = option(help="LearnerConfig fields (agent_node/config.py), e.g. '{\"lr\": 0.1}'", factory=dict)
+    transfer: dict = option(help="TransferConfig fields (agent_node/config.py), e.g. '{\"etl_mutation\": 0.2}'",
+                            factory=dict)
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        for name in ("query_timeout", "step_timeout", "start_timeout", "stop_timeout"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0")
+        check(self)
         super().__post_init__()
 
 
@@ -244,8 +242,9 @@ class AgentNode:
             now = time.monotonic()
             if not self.started and now - last_ready >= 0.5:
                 self._put(self.keys.ready(self.i), m.Ready(
-                    self.i, self.mnt.name, self.method.name, self.method.switch_episode, self.cfg.episodes,
-                    self.cfg.seed, os.getpid(), socket.gethostname(), self.cfg.resume_episode))
+                    agent=self.i, scenario=self.mnt.name, method=self.method.name,
+                    switch_episode=self.method.switch_episode, episodes=self.cfg.episodes, seed=self.cfg.seed,
+                    pid=os.getpid(), host=socket.gethostname(), start_episode=self.cfg.resume_episode))
                 last_ready = now
             self._check_timeout(now)
             item = self.inbox.get(0.25 if not self.started else 0.5)
@@ -387,7 +386,7 @@ class AgentNode:
             self.own = None
             if own.shared:
                 exp = m.Experience(own.episode, own.step, self.i, own.obs[0], int(own.executed[0]), obs.reward,
-                                   obs.obs, obs.feasible, obs.outcome in _TERMINAL, float(own.q_exec[0]))
+                                   obs.obs, obs.feasible, obs.outcome in TERMINAL_OUTCOMES, float(own.q_exec[0]))
                 self._put(self._exp_key, exp)
                 self.sent[own.episode, _KIND["experience"]] += 1
             self.ending = (own, obs)
@@ -410,7 +409,7 @@ class AgentNode:
         exps = self.experiences.pop(k, {})
         reward = np.array([obs.reward], dtype=np.float32)
         mine = Transitions(own.obs, own.executed, reward, obs.obs[None], obs.feasible[None],
-                           np.array([obs.outcome in _TERMINAL]))
+                           np.array([obs.outcome in TERMINAL_OUTCOMES]))
         incoming = []
         for j in range(self.n):  # by sender id, as the engine
             got = exps.get(j, [])
@@ -638,10 +637,12 @@ class AgentNode:
 
     # ================================================================= end
     def report(self) -> m.Report:
-        return m.Report(self.i, self.cfg.episodes, self.sent.sum(0), self.sent, self.received,
-                        dict(self.traffic.rejected), self.advice_timeouts, self.late_replies, self.traffic.counts(),
-                        peak_rss_kib(), time.perf_counter() - self.t_start, self.agent_steps, self.learner_s,
-                        cpu_s() - self._cpu0, self._timings())
+        return m.Report(agent=self.i, episodes=self.cfg.episodes, sent=self.sent.sum(0), sent_per_episode=self.sent,
+                        received=self.received, rejected=dict(self.traffic.rejected),
+                        advice_timeouts=self.advice_timeouts, late_replies=self.late_replies,
+                        env_messages=self.traffic.counts(), peak_rss_kib=peak_rss_kib(),
+                        wall_s=time.perf_counter() - self.t_start, agent_steps=self.agent_steps,
+                        learner_s=self.learner_s, cpu_s=cpu_s() - self._cpu0, timings=self._timings())
 
     def _timings(self) -> dict[str, float]:
         out = {}
@@ -666,23 +667,9 @@ class AgentNode:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from agent_node.methods import METHOD_NAMES
-    p = argparse.ArgumentParser(prog="python -m agent_node", description="One learner node of a kth run.")
-    p.add_argument("--agent", type=int, required=True, help="agent id, 0-based")
-    p.add_argument("--scenario", default="3a5m")
-    p.add_argument("--method", required=True, choices=METHOD_NAMES)
-    p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--switch-episode", type=int, default=None, help="KT-Hybrid's E (default: 10%% of the episodes)")
-    p.add_argument("--run-id", required=True)
-    add_session_args(p)
-    p.add_argument("--out", type=Path, default=None, help="write agent_<i>.json (this node's report) here")
-    p.add_argument("--query-timeout", type=float, default=10.0)
-    p.add_argument("--step-timeout", type=float, default=120.0)
-    p.add_argument("--start-timeout", type=float, default=300.0)
-    add_checkpoint_args(p)
-    add_override_args(p)
-    return p
+    """``python -m agent_node``, generated from :class:`AgentNodeConfig`."""
+    return node_parser(AgentNodeConfig, "python -m agent_node", "One learner node of a kth run; --out gets "
+                       "agent_<i>.json (this node's report).")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -690,10 +677,7 @@ def main(argv: list[str] | None = None) -> int:
     log = node_logger(f"agent_{args.agent}")
     stop_on_sigterm()
     try:
-        cfg = AgentNodeConfig(args.agent, args.scenario, args.method, args.episodes, args.seed, args.run_id,
-                              args.switch_episode, args.query_timeout, args.step_timeout, args.start_timeout,
-                              learner=args.learner, transfer=args.transfer, **node_options(args))
-        node = AgentNode(cfg)
+        node = AgentNode(AgentNodeConfig(**given(args, AgentNodeConfig)))
     except ValueError as exc:
         log.error("configuration error: %s", exc)
         return EXIT_CONFIG
@@ -704,10 +688,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     except NodeFailure as exc:
         log.error("%s", exc)
-        return EXIT_FAILED
+        return EXIT_NODE_FAILED
     except KeyboardInterrupt:
         log.error("interrupted")
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

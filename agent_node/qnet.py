@@ -16,9 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from protocol.constants import N_ACTIONS
 from protocol.keyed_random import Purpose, uniforms
-
-N_ACTIONS = 5
 
 
 @dataclass

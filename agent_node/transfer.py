@@ -6,34 +6,11 @@ batches, an agent node on batches of one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from agent_node.config import TransferConfig
 from agent_node.policy import random_feasible
-
-SCALE_FORMS = ("text", "printed")
-
-
-@dataclass(frozen=True)
-class TransferConfig:
-    """Parameters of the transfer rules; defaults are the paper's or SPEC's [choice] values."""
-
-    share_a: float = 5.0  # Eq. 13
-    share_b: float = 0.001  # Eq. 13
-    scale_form: str = "text"  # "text": Q * (1 + exp(a - b tau)); "printed": Q / (1 + exp(a - b tau))
-    etl_mutation: float = 0.1  # eTL: probability that an adopted advice becomes a random feasible action
-    adhoc_v_ask: float = 0.5
-    adhoc_v_give_visit: float = 0.4
-    adhoc_v_give_td: float = 1.5
-    adhoc_ask_budget: int = 1000
-    adhoc_give_budget: int = 1000
-
-    def __post_init__(self) -> None:
-        if self.scale_form not in SCALE_FORMS:
-            raise ValueError(f"scale_form must be one of {SCALE_FORMS}, got {self.scale_form!r}")
-        if not 0.0 <= self.etl_mutation <= 1.0:
-            raise ValueError(f"etl_mutation must be in [0, 1], got {self.etl_mutation}")
+from protocol.constants import N_ACTIONS
 
 
 # ------------------------------------------------------------ experience sharing
@@ -116,7 +93,7 @@ def adhoc_td_give_probability(visits: np.ndarray, q: np.ndarray, mask: np.ndarra
     return np.where(n > 0, 1.0 - (1.0 + v_b) ** (-np.sqrt(n) * np.abs(spread)), 0.0)
 
 
-def majority_vote(actions: np.ndarray, valid: np.ndarray, n_actions: int = 5) -> np.ndarray:
+def majority_vote(actions: np.ndarray, valid: np.ndarray, n_actions: int = N_ACTIONS) -> np.ndarray:
     """Most frequent action among the valid answers (B, K), ties to the lowest action; -1 if none."""
     votes = (valid[..., None] & (actions[..., None] == np.arange(n_actions))).sum(-2)
     return np.where(valid.any(-1), votes.argmax(-1), -1)

@@ -32,29 +32,18 @@ from __future__ import annotations
 import functools
 import numbers
 from dataclasses import dataclass, field, replace
-from enum import IntEnum
 
 import numpy as np
 
+from protocol.constants import N_ACTIONS, Outcome
 from protocol.keyed_random import FIELD, Purpose, random_bits
+from protocol.options import check, option, options_of
 
-N_ACTIONS = 5
 N_DIRECTIONS = 8
 #: (dx, dy) of each bearing: N, NE, E, SE, S, SW, W, NW.
 DIRECTIONS = np.array(
     [(0, -1), (1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1)], dtype=np.int64
 )
-
-
-class Outcome(IntEnum):
-    """An agent's status; every value but ACTIVE ends its episode."""
-
-    ACTIVE = 0
-    TARGET = 1
-    MINE = 2
-    COLLISION = 3
-    TIMEOUT = 4
-
 
 OUTCOME_NAMES = tuple(o.name.lower() for o in Outcome)
 
@@ -67,14 +56,15 @@ def _is_int(value) -> bool:
 
 @dataclass(frozen=True)
 class MNTConfig:
-    """Everything that fixes the task; named scenarios are presets of it."""
+    """Everything that fixes the task; named scenarios are presets of it. Every field but ``name`` is an option."""
 
-    n_agents: int = 3
-    n_mines: int = 5
-    size: int = 16
-    max_steps: int = 30
-    agent_sonar: bool = True
-    reward_mode: str = "immediate"
+    n_agents: int = option(3, "agents in the field", min=1, cli=False)
+    n_mines: int = option(5, "mines in the field", min=0, default_text="the scenario's")
+    size: int = option(16, "the field is size x size cells", min=2)
+    max_steps: int = option(30, "steps per episode", min=1)
+    agent_sonar: bool = option(True, "give 18-float observations without the agent sonar")
+    reward_mode: str = option("immediate", "'immediate' pays 1/(1+distance) every step, 'sparse' only the target",
+                              choices=REWARD_MODES)
     name: str = field(default="custom", compare=False)
 
     def __post_init__(self) -> None:
@@ -86,21 +76,12 @@ class MNTConfig:
         if not isinstance(self.agent_sonar, (bool, np.bool_)):
             raise TypeError(f"agent_sonar must be True or False, got {self.agent_sonar!r}")
         object.__setattr__(self, "agent_sonar", bool(self.agent_sonar))
-        if self.n_agents < 1:
-            raise ValueError(f"n_agents must be >= 1, got {self.n_agents}")
-        if self.n_mines < 0:
-            raise ValueError(f"n_mines must be >= 0, got {self.n_mines}")
-        if self.size < 2:
-            raise ValueError(f"size must be >= 2, got {self.size}")
+        check(self)
         if self.n_agents + 1 + self.n_mines > self.size * self.size:
             raise ValueError(
                 f"{self.n_agents} agents, a target and {self.n_mines} mines do not fit "
                 f"in a {self.size}x{self.size} field"
             )
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.reward_mode not in REWARD_MODES:
-            raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {self.reward_mode!r}")
 
     @property
     def obs_dim(self) -> int:
@@ -119,11 +100,17 @@ SCENARIOS: dict[str, MNTConfig] = {
 #: about 1 MB at 16, 22 MB at 64, 55 MB at 100).
 MAX_SIZE = 253
 
-OVERRIDABLE = ("size", "n_mines", "max_steps", "agent_sonar", "reward_mode")
+#: The fields a run may set over its scenario's: every option of :class:`MNTConfig`.
+OVERRIDABLE = tuple(f.name for f in options_of(MNTConfig))
+
+
+def scenario_option():
+    """The ``--scenario`` option (checked by :func:`scenario_config`, so that a bad name reads "unknown scenario")."""
+    return option("3a5m", f"the MNT scenario: {', '.join(SCENARIOS)}")
 
 
 def scenario_config(scenario: str = "3a5m", **overrides) -> MNTConfig:
-    """The named scenario with ``size``, ``n_mines``, ``max_steps``, ``agent_sonar``, ``reward_mode`` overridden."""
+    """The named scenario with any of :data:`OVERRIDABLE` overridden."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     unknown = set(overrides) - set(OVERRIDABLE)

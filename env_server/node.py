@@ -21,17 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
-from env_server.mnt_core import MNTBatch, scenario_config
+from env_server.mnt_core import MNTBatch, scenario_config, scenario_option
 from protocol import messages as m
+from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED, EXIT_OK, TRANSFER_KINDS
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_args, add_session_args, node_options,
-                               stop_on_sigterm)
+from protocol.node_cli import NodeOptions, node_parser, run_id_option, seed_option, stop_on_sigterm
+from protocol.options import REQUIRED, check, given, option
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
 from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due, node_file, prune, write_atomic, write_json
 from protocol.session import Inbox, Outlets, SessionError, node_session
 
-EXIT_OK, EXIT_ABORTED = 0, 3
 _RECORDED_RX = frozenset({"act", "ready", "report"})  # inbox tags that carry a message
 
 
@@ -39,22 +39,19 @@ class RunAborted(RuntimeError):
     """The run cannot go on (an agent left, did not answer in time, or has another configuration)."""
 
 
-@dataclass
+@dataclass(kw_only=True)
 class EnvServerConfig(NodeOptions):
-    scenario: str
-    episodes: int
-    seed: int
-    run_id: str
-    ready_timeout: float = 300.0  # for every agent to be ready (15 agents importing torch on 2 cores take a while)
-    action_timeout: float = 60.0  # for the actions of one step
-    report_timeout: float = 60.0  # for the agents' final reports
+    scenario: str = scenario_option()
+    episodes: int = option(REQUIRED, "training episodes of the run", min=1)
+    seed: int = seed_option()
+    run_id: str = run_id_option()
+    # 15 agents importing torch on 2 cores take a while
+    ready_timeout: float = option(300.0, "seconds to wait for every agent to be ready", above=0)
+    action_timeout: float = option(60.0, "seconds to wait for the actions of one step", above=0)
+    report_timeout: float = option(60.0, "seconds to wait for the agents' final reports", above=0)
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        for name in ("ready_timeout", "action_timeout", "report_timeout"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0")
+        check(self)
         super().__post_init__()
 
 
@@ -172,7 +169,7 @@ class EnvServer:
         cfg = self.cfg
         self.log.info("run %s: %s, %d episodes, seed %d; %s", cfg.run_id, self.mnt.name, cfg.episodes, cfg.seed,
                       ", ".join([f"listening on {e}" for e in cfg.listen] + [f"connecting to {e}" for e in cfg.connect]))
-        code = EXIT_ABORTED
+        code = EXIT_NODE_FAILED
         with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             self.rec = open_recorder(cfg.record, ENV_PROCESS, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
             self._outlets = Outlets(session, [*self._obs_keys, self.keys.state])
@@ -370,7 +367,7 @@ class EnvServer:
         out = Path(self.cfg.out)
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "env_results.json", self.results(code))
-        per_agent = np.zeros((self.n, self.cfg.episodes, len(m.TRANSFER_KINDS)), dtype=np.int64)
+        per_agent = np.zeros((self.n, self.cfg.episodes, len(TRANSFER_KINDS)), dtype=np.int64)
         for i, r in self.reports.items():
             per_agent[i, : r.episodes] = r.sent_per_episode
         np.savez(out / "episodes.npz", outcomes=self.outcomes[: self.episodes_done],
@@ -386,8 +383,8 @@ def node_index(name: str) -> int:
 def report_dict(r: m.Report) -> dict:
     """A report as JSON (without the per-episode array, which goes to ``episodes.npz``)."""
     return {
-        "sent": dict(zip(m.TRANSFER_KINDS, map(int, r.sent))),
-        "received": dict(zip(m.TRANSFER_KINDS, map(int, r.received))),
+        "sent": dict(zip(TRANSFER_KINDS, map(int, r.sent))),
+        "received": dict(zip(TRANSFER_KINDS, map(int, r.received))),
         "rejected": dict(r.rejected),
         "advice_timeouts": r.advice_timeouts,
         "late_replies": r.late_replies,
@@ -403,19 +400,9 @@ def report_dict(r: m.Report) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m env_server", description="The MNT env-server node of a kth run.")
-    p.add_argument("--scenario", default="3a5m")
-    p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--run-id", required=True)
-    add_session_args(p)
-    p.add_argument("--out", type=Path, default=None, help="write env_results.json and episodes.npz here")
-    p.add_argument("--ready-timeout", type=float, default=300.0)
-    p.add_argument("--action-timeout", type=float, default=60.0)
-    p.add_argument("--report-timeout", type=float, default=60.0)
-    add_checkpoint_args(p)
-    add_override_args(p, learner=False)
-    return p
+    """``python -m env_server``, generated from :class:`EnvServerConfig`."""
+    return node_parser(EnvServerConfig, "python -m env_server", "The MNT env-server node of a kth run; "
+                       "--out gets env_results.json and episodes.npz.")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -423,17 +410,15 @@ def main(argv: list[str] | None = None) -> int:
     log = node_logger(ENV_NODE)
     stop_on_sigterm()
     try:
-        cfg = EnvServerConfig(args.scenario, args.episodes, args.seed, args.run_id, args.ready_timeout,
-                              args.action_timeout, args.report_timeout, **node_options(args))
-        server = EnvServer(cfg)
+        server = EnvServer(EnvServerConfig(**given(args, EnvServerConfig)))
     except ValueError as exc:
         log.error("configuration error: %s", exc)
-        return 2
+        return EXIT_CONFIG
     try:
         return server.run()
     except SessionError as exc:
         log.error("%s", exc)
-        return 2
+        return EXIT_CONFIG
     except KeyboardInterrupt:
         log.error("interrupted")
-        return 130
+        return EXIT_INTERRUPTED

@@ -25,17 +25,15 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from protocol.constants import N_ACTIONS, N_OUTCOMES, TRANSFER_KINDS
+
 #: 2: an agent's count of experiences per step rides in its ``act`` and is relayed by the env server in
 #: every ``obs`` of the next step (``shared``), instead of a ``step`` announcement from every agent to
 #: every other (version 1).
 SCHEMA_VERSION = 2
 _MAX_SHARED = 1024
-N_ACTIONS = 5
-N_OUTCOMES = 5  # active, target, mine, collision, timeout
 N_BEARINGS = 8
 ADVICE_KINDS = ("kt", "adhoc-td", "adhoc-visit")
-#: Counter names in reports, in this order (agent_node.accounting.TRANSFER_KINDS).
-TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
 _MAX_INT = 2**63 - 1
 _MAX_STEP = 2**31 - 1
 _MAX_STR = 4096
@@ -506,8 +504,6 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     m.TYPE: m for m in (Observation, Action, EnvState, Experience, AdviceQuery, AdviceReply,
                         Ready, Progress, Report, Stop)
 }
-#: The transfer kind (SPEC section 4) of the message types that are transfer traffic.
-TRANSFER_KIND_OF = {"exp": "experience", "query": "advice_query", "reply": "advice_reply"}
 _FIELDS = {t: frozenset(f.name for f in fields(m)) for t, m in MESSAGE_TYPES.items()}
 
 

@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
+from protocol.constants import TRANSFER_KIND_OF
 from protocol.versions import versions
 
 #: Layout of a kth record (profile, channel metadata, metadata records). A reader refuses newer ones.
@@ -61,15 +62,13 @@ MAGIC = b"\x89MCAP0\r\n"
 TX, RX = "tx", "rx"
 OK, REJECTED, LATE = "ok", "rejected", "late"
 #: The name of a message type in counts: the transfer kinds by their counter names, the others by their tag.
-KIND_NAME = {"exp": "experience", "query": "advice_query", "reply": "advice_reply"}
-TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
 ENVIRONMENT_KINDS = ("obs", "act", "state")
 CONTROL_KINDS = ("ready", "report", "progress", "stop")
 
 
 def kind_name(msg_type: str) -> str:
     """``experience``, ``advice_query``, ``advice_reply`` for transfer messages; the type tag otherwise."""
-    return KIND_NAME.get(msg_type, msg_type)
+    return TRANSFER_KIND_OF.get(msg_type, msg_type)
 
 
 # =============================================================================== recording

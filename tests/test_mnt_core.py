@@ -655,7 +655,7 @@ def test_bad_configs():
         scenario_config("3a5m", size="16")
     with pytest.raises(TypeError, match="agent_sonar must be True or False"):
         scenario_config("3a5m", agent_sonar="yes")
-    with pytest.raises(ValueError, match="reward_mode"):
+    with pytest.raises(ValueError, match="--reward-mode must be one of"):
         scenario_config("3a5m", reward_mode="dense")
     with pytest.raises(ValueError, match="do not fit"):
         scenario_config("15a3m", size=4)

@@ -302,7 +302,7 @@ def _run_cli(tmp_path, capsys, *argv):
     (("--episodes", "0"), "episodes"),
     (("--run-id", "a/b"), "run id"),
     (("--lr", "0"), "lr must be > 0"),
-    (("--max-steps", "0"), "max_steps"),
+    (("--max-steps", "0"), "--max-steps must be >= 1"),
     (("--checkpoint-every", "0"), "--checkpoint-every must be >= 1"),
 ])
 def test_config_errors_fail_before_any_child_starts(tmp_path, capsys, argv, needle):

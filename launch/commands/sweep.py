@@ -6,44 +6,13 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from agent_node.methods import METHOD_NAMES
-from env_server.mnt_core import SCENARIOS
-
-
-def add_learner_options(parser: argparse.ArgumentParser) -> None:
-    """Options of the shared learner, transfer rules and environment; the defaults are SPEC's and the scenario's.
-
-    Options not given are left out of the namespace (``argparse.SUPPRESS``), so that only what the
-    user set becomes an override.
-    """
-    opt = dict(default=argparse.SUPPRESS)
-    g = parser.add_argument_group("shared learner (the same for every method)")
-    g.add_argument("--lr", type=float, help="SGD learning rate (default 0.5)", **opt)
-    g.add_argument("--gamma", type=float, help="discount (default 0.5)", **opt)
-    g.add_argument("--buffer-size", type=int, help="replay capacity per agent (default 10000)", **opt)
-    g.add_argument("--batch-size", type=int, help="replay minibatch (default 32)", **opt)
-    g.add_argument("--target-sync", type=int, help="learning steps between target copies (default 100)", **opt)
-    g = parser.add_argument_group("transfer rules")
-    g.add_argument("--scale-form", choices=("text", "printed"),
-                   help="Eq. 13: 'text' Q*(1+exp(a-b*tau)) (default) or 'printed' Q/(1+exp(a-b*tau))", **opt)
-    g.add_argument("--etl-mutation", type=float, help="eTL mutation probability (default 0.1)", **opt)
-    g = parser.add_argument_group("environment overrides")
-    g.add_argument("--size", type=int, help="field size (default 16)", **opt)
-    g.add_argument("--n-mines", type=int, help="mines (default: the scenario's)", **opt)
-    g.add_argument("--max-steps", type=int, help="steps per episode (default 30)", **opt)
-    g.add_argument("--no-agent-sonar", action="store_const", const=False, dest="agent_sonar",
-                   help="18-float observations without agent sonar", **opt)
-    g.add_argument("--reward-mode", choices=("immediate", "sparse"), help="default immediate", **opt)
-
-
-def collect_overrides(args: argparse.Namespace) -> tuple[dict, dict, dict]:
-    """(env overrides, learner fields, transfer fields) given on the command line."""
-    pick = lambda names: {k: getattr(args, k) for k in names if hasattr(args, k)}  # noqa: E731
-    return (pick(("size", "n_mines", "max_steps", "agent_sonar", "reward_mode")),
-            pick(("lr", "gamma", "buffer_size", "batch_size", "target_sync")),
-            pick(("scale_form", "etl_mutation")))
+from launch.commands.options import add_override_options, collect_overrides
+from launch.sweep.config import SweepConfig
+from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED
+from protocol.options import add_options, check, given, option
 
 
 def resolve_workers(workers: int | None, seeds: int) -> int:
@@ -55,6 +24,24 @@ def resolve_workers(workers: int | None, seeds: int) -> int:
     return workers
 
 
+@dataclass(kw_only=True)
+class SweepCommand:
+    """The options of one ``kth sweep`` invocation that do not change its results."""
+
+    out: Path | None = option(None, "output directory (required unless --resume)", default_text="none")
+    force: bool = option(False, "overwrite an existing sweep in --out")
+    resume: Path | None = option(None, "continue the sweep in DIR with its own config", metavar="DIR",
+                                 default_text="a new sweep")
+    checkpoint_minutes: float = option(10.0, "checkpoint at least this often, in minutes", above=0)
+    workers: int | None = option(None, "processes the seeds are split over (same results for any number)",
+                                 default_text="the usable cores, at most --seeds")
+    threads: int = option(1, "torch intra-op threads per worker", min=1)
+    progress: bool = option(True, "no progress bar")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth sweep``."""
     p = subparsers.add_parser(
@@ -62,27 +49,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train every (seed, agent) learner of each method in one process, batched, with the "
                     "same transfer code as the agent nodes. Writes per-block metrics, outcomes, summary.json "
                     "and plots to --out. Ctrl-C finishes the current block and checkpoints; --resume goes on.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--scenario", default="3a5m", help=f"one of {', '.join(SCENARIOS)}")
-    p.add_argument("--methods", default="idqn,metl-es,etl,kt-hybrid",
-                   help=f"comma-separated, from {', '.join(METHOD_NAMES)}")
-    p.add_argument("--seeds", type=int, default=30, help="number of independent runs")
-    p.add_argument("--seed", type=int, default=0, help="first seed; runs use seeds S .. S+seeds-1")
-    p.add_argument("--episodes", type=int, default=100_000, help="training episodes per run")
-    p.add_argument("--switch-episode", type=int, default=None,
-                   help="KT-Hybrid's E, the first Boosting episode (default: 10%% of --episodes)")
-    p.add_argument("--block", type=int, default=100, help="episodes per metrics block")
-    p.add_argument("--out", type=Path, help="output directory (required unless --resume)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing sweep in --out")
-    p.add_argument("--resume", type=Path, metavar="DIR", help="continue the sweep in DIR with its own config")
-    p.add_argument("--checkpoint-minutes", type=float, default=10.0, help="checkpoint at least this often")
-    p.add_argument("--workers", type=int, default=None,
-                   help="processes the seeds are split over (same results for any number; "
-                        "default: the usable cores, at most --seeds)")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per worker")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_learner_options(p)
+    add_options(p, SweepConfig)
+    add_options(p, SweepCommand)
+    add_override_options(p)
     p.set_defaults(func=main)
 
 
@@ -90,36 +60,32 @@ def main(args: argparse.Namespace) -> int:
     """Run ``kth sweep``."""
     import torch  # heavy imports here, so that `kth --help` and other commands start fast
 
-    from launch.sweep.runner import SweepConfig, SweepDirError, load_config, prepare_dir, run_sweep
+    from launch.sweep.runner import SweepDirError, load_config, prepare_dir, run_sweep
 
     try:
-        if args.resume is not None:
-            out = args.resume
+        cmd = SweepCommand(**given(args, SweepCommand))
+        if cmd.resume is not None:
+            out = cmd.resume
             cfg = load_config(out)
         else:
-            if args.out is None:
+            if cmd.out is None:
                 raise SweepDirError("--out DIR is required (or --resume DIR)")
             env, learner, transfer = collect_overrides(args)
-            cfg = SweepConfig(
-                scenario=args.scenario, methods=[m.strip() for m in args.methods.split(",") if m.strip()],
-                seeds=args.seeds, seed=args.seed, episodes=args.episodes, switch_episode=args.switch_episode,
-                block=args.block, env_overrides=env, learner=learner, transfer=transfer)
-            out = args.out
+            cfg = replace(SweepConfig(**given(args, SweepConfig)), env_overrides=env, learner=learner,
+                          transfer=transfer)
+            out = cmd.out
         cfg.validate()
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {args.threads}")
-        workers = resolve_workers(args.workers, cfg.seeds)
-        if args.resume is None:
-            prepare_dir(out, cfg, args.force)
+        workers = resolve_workers(cmd.workers, cfg.seeds)
+        if cmd.resume is None:
+            prepare_dir(out, cfg, cmd.force)
     except (ValueError, TypeError, SweepDirError) as err:
         print(f"kth sweep: error: {err}", file=sys.stderr)
-        return 2
-    torch.set_num_threads(args.threads)
-    result = run_sweep(out, cfg, args.checkpoint_minutes, progress=not args.no_progress,
-                       workers=workers, threads=args.threads)
+        return EXIT_CONFIG
+    torch.set_num_threads(cmd.threads)
+    result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers, threads=cmd.threads)
     if not result.complete:
         print(f"stopped; every finished block is on disk. Continue with: kth sweep --resume {out}", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     summary = json.loads((Path(out) / "summary.json").read_text())
     for name, m in summary["methods"].items():
         msgs = m["transfer_messages_per_episode"]

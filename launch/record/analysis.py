@@ -20,11 +20,10 @@ import msgpack
 import numpy as np
 
 from protocol import messages as m
-from protocol.recording import (CONTROL_KINDS, ENVIRONMENT_KINDS, LATE, OK, REJECTED, RX, TRANSFER_KINDS, TX,
-                                Record, RecordError, kind_name)
+from protocol.constants import TRANSFER_KIND_OF, TRANSFER_KINDS
+from protocol.recording import CONTROL_KINDS, ENVIRONMENT_KINDS, LATE, OK, REJECTED, RX, TX, Record, RecordError, kind_name
 
 ENV_SERVER = "env_server"
-_TRANSFER_TYPES = ("exp", "query", "reply")
 
 
 def _episode_of(data: bytes) -> int | None:
@@ -68,7 +67,7 @@ def analyse(rec: Record, timeline: str = "second", bin_s: float | None = None) -
         size = len(msg.data)
         sent_bytes[kind] += size
         ep = _episode_of(msg.data)
-        transfer = msg.channel.type in _TRANSFER_TYPES
+        transfer = msg.channel.type in TRANSFER_KIND_OF
         if transfer and ep is not None:
             per_ep[ep][kind] += 1
         slot = ep_msgs[ep]

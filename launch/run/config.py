@@ -5,17 +5,19 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from agent_node.methods import make_method
-from agent_node.transfer import TransferConfig
-from env_server.mnt_core import scenario_config
+from agent_node.config import LearnerConfig, TransferConfig
+from agent_node.methods import make_method, switch_episode_option
+from env_server.mnt_core import scenario_config, scenario_option
 from protocol.keys import agent_name, check_run_id
+from protocol.node_cli import (checkpoint_every_option, query_timeout_option, run_id_option, seed_option,
+                               step_timeout_option, zenoh_config_option)
+from protocol.options import check, option
 from protocol.run_files import checkpoint_files, latest_complete
 from protocol.session import SessionError, check_can_listen, check_endpoint, default_listen, load_config_file
 
-EXIT_FAILED, EXIT_CONFIG, EXIT_INTERRUPTED = 1, 2, 130
 RUN_CONFIG = "run_config.json"  # written before any child starts; what --resume reads
 
 
@@ -23,46 +25,47 @@ class ConfigError(ValueError):
     """A configuration that must fail before any child starts."""
 
 
-@dataclass
+@dataclass(kw_only=True)
 class RunConfig:
-    scenario: str
-    method: str
-    episodes: int
-    seed: int
-    out: Path
-    switch_episode: int | None = None
-    run_id: str | None = None
-    listen: str | None = None
-    force: bool = False
-    query_timeout: float = 10.0
-    step_timeout: float = 120.0
-    block: int = 100
-    progress: bool = True
-    progress_timeout: float = 600.0  # seconds without a finished episode before the run is declared stalled
-    record: bool = True  # every child records its messages to record/<name>.mcap
-    checkpoint_every: int | None = None  # every node writes its state to checkpoints/ after every K-th episode
-    listen_auto: bool = False  # --listen was not given: a resumed run takes a new free port
-    resume_episode: int = 0  # this invocation starts at this episode, from checkpoints/ (kth run --resume)
-    env_overrides: dict = field(default_factory=dict)  # MNTConfig fields over the scenario's (as kth sweep)
-    learner: dict = field(default_factory=dict)  # LearnerConfig fields (as kth sweep)
-    transfer: dict = field(default_factory=dict)  # TransferConfig fields (as kth sweep)
-    zenoh_config: str | None = None  # a user Zenoh config file for the router and every child (docs/security.md)
+    """Every option of ``kth run`` (the fields with ``cli=False`` are state, not options)."""
+
+    scenario: str = scenario_option()
+    method: str = option("kt-hybrid", "the transfer method: idqn, metl-es, etl, kt-hybrid, adhoc-td, adhoc-visit")
+    episodes: int = option(1000, "training episodes", min=1)
+    seed: int = seed_option()
+    out: Path | None = option(None, "run directory (required unless --resume)", default_text="none")
+    switch_episode: int | None = switch_episode_option()
+    run_id: str | None = run_id_option(None, "from the config and time")
+    listen: str | None = option(None, "the env server's (the router's) endpoint", metavar="ENDPOINT",
+                                default_text="tcp/127.0.0.1:<a free port>")
+    force: bool = option(False, "overwrite a previous run in --out")
+    query_timeout: float = query_timeout_option()
+    step_timeout: float = step_timeout_option()
+    block: int = option(100, "episodes per metrics block", min=1)
+    progress: bool = option(True, "no progress bar")
+    progress_timeout: float = option(600.0, "fail when no episode finishes for this many seconds", above=0)
+    record: bool = option(True, "do not record the messages to record/<name>.mcap (read a record with kth replay)")
+    checkpoint_every: int | None = checkpoint_every_option()
+    zenoh_config: str | None = zenoh_config_option()
+    listen_auto: bool = option(False, "--listen was not given: a resumed run takes a new free port", cli=False)
+    resume_episode: int = option(0, "this invocation starts here, from checkpoints/ (kth run --resume)", cli=False)
+    env_overrides: dict = option(help="MNTConfig fields over the scenario's", cli=False, factory=dict)
+    learner: dict = option(help="LearnerConfig fields", cli=False, factory=dict)
+    transfer: dict = option(help="TransferConfig fields", cli=False, factory=dict)
     #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
-    extra_args: dict[str, list[str]] = field(default_factory=dict)
+    extra_args: dict[str, list[str]] = option(help="extra arguments per child", cli=False, factory=dict)
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` for anything that would make a child fail at start."""
+        if self.out is None:
+            raise ConfigError("--out DIR is required (or --resume DIR)")
         try:
             scenario_config(self.scenario, **self.env_overrides)
             TransferConfig(**self.transfer)
-            if self.learner:  # (importing the learner imports torch: only when there is something to check)
-                from agent_node.learner import LearnerConfig
-
-                LearnerConfig(**self.learner)
+            LearnerConfig(**self.learner)
+            check(self)
         except (TypeError, ValueError) as exc:
             raise ConfigError(str(exc)) from None
-        if self.episodes < 1:
-            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
         try:
             method = make_method(self.method, self.episodes, self.switch_episode)
         except ValueError as exc:
@@ -80,13 +83,6 @@ class RunConfig:
                 load_config_file(self.zenoh_config)
         except (ValueError, SessionError) as exc:
             raise ConfigError(str(exc)) from None
-        if self.block < 1:
-            raise ConfigError(f"--block must be >= 1, got {self.block}")
-        if self.checkpoint_every is not None and self.checkpoint_every < 1:
-            raise ConfigError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
-        for name in ("query_timeout", "step_timeout", "progress_timeout"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"--{name.replace('_', '-')} must be > 0")
         out = Path(self.out)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} exists and is not a directory")

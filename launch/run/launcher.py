@@ -18,15 +18,19 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from agent_node.node import AgentNodeConfig
 from env_server.mnt_core import scenario_config
-from launch.run.config import EXIT_FAILED, EXIT_INTERRUPTED, RUN_CONFIG, RunConfig
+from env_server.node import EnvServerConfig
+from launch.run.config import RUN_CONFIG, RunConfig
 from launch.run.progress import Progress
 from launch.run.results import summarize, write_failure
 from launch.run.supervise import Child, failure_text, first_failed, stop_all, tail, wait_agents
 from protocol import messages as m
+from protocol.constants import EXIT_FAILED, EXIT_INTERRUPTED
 from protocol.counters import cpu_s
 from protocol.keys import Keys, agent_name
 from protocol.run_files import ENV_PROCESS, write_json
+from protocol.options import to_argv
 from protocol.session import Inbox, SessionError, open_session
 from protocol.versions import versions
 
@@ -47,30 +51,31 @@ class Launcher:
         self._detected_at: float | None = None
         self.t0 = time.perf_counter()
 
-    def _commands(self) -> list[Child]:
+    def _node_options(self, name: str) -> dict:
+        """The options every child takes, from the run's config (:class:`protocol.node_cli.NodeOptions` fields)."""
         cfg = self.cfg
-        py = [sys.executable, "-m"]
-        common = ["--scenario", cfg.scenario, "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
-                  "--run-id", cfg.run_id, "--out", str(self.out)]
-        logs = self.out / "logs"
-        rec = (lambda name: ["--record", str(self.out / "record" / f"{name}.mcap")]) if cfg.record else (lambda name: [])
-        if cfg.env_overrides:
-            common += ["--env-overrides", json.dumps(cfg.env_overrides)]
-        if cfg.zenoh_config is not None:
-            common += ["--zenoh-config", cfg.zenoh_config]
-        if cfg.checkpoint_every is not None:
-            common += ["--checkpoint-every", str(cfg.checkpoint_every), "--checkpoint-dir", str(self.out / "checkpoints"),
-                       "--resume-episode", str(cfg.resume_episode)]
-        children = [Child(ENV_PROCESS, py + ["env_server", "--listen", cfg.listen] + common + rec(ENV_PROCESS)
-                          + cfg.extra_args.get(ENV_PROCESS, []), logs / f"{ENV_PROCESS}.log")]
+        checkpoints = cfg.checkpoint_every is not None
+        return dict(scenario=cfg.scenario, episodes=cfg.episodes, seed=cfg.seed, run_id=cfg.run_id, out=self.out,
+                    env_overrides=cfg.env_overrides, zenoh_config=cfg.zenoh_config,
+                    checkpoint_every=cfg.checkpoint_every,
+                    checkpoint_dir=self.out / "checkpoints" if checkpoints else None,
+                    resume_episode=cfg.resume_episode,
+                    record=self.out / "record" / f"{name}.mcap" if cfg.record else None)
+
+    def _commands(self) -> list[Child]:
+        """Every child's command line, written from its config dataclass (the one its parser is generated from)."""
+        cfg, py, logs = self.cfg, [sys.executable, "-m"], self.out / "logs"
+        env_cfg = EnvServerConfig(listen=[cfg.listen], **self._node_options(ENV_PROCESS))
+        children = [Child(ENV_PROCESS, py + ["env_server"] + to_argv(env_cfg) + cfg.extra_args.get(ENV_PROCESS, []),
+                          logs / f"{ENV_PROCESS}.log")]
         for i in range(cfg.n_agents):
             name = agent_name(i)
-            cmd = py + ["agent_node", "--agent", str(i), "--method", cfg.method, "--connect", cfg.connect] + common
-            cmd += [a for k in ("learner", "transfer") if getattr(cfg, k) for a in (f"--{k}", json.dumps(getattr(cfg, k)))]
-            if cfg.switch_episode is not None:
-                cmd += ["--switch-episode", str(cfg.switch_episode)]
-            cmd += ["--query-timeout", str(cfg.query_timeout), "--step-timeout", str(cfg.step_timeout)] + rec(name)
-            children.append(Child(name, cmd + cfg.extra_args.get(name, []), logs / f"{name}.log"))
+            agent_cfg = AgentNodeConfig(agent=i, method=cfg.method, connect=[cfg.connect], learner=cfg.learner,
+                                        transfer=cfg.transfer, switch_episode=cfg.switch_episode,
+                                        query_timeout=cfg.query_timeout, step_timeout=cfg.step_timeout,
+                                        **self._node_options(name))
+            children.append(Child(name, py + ["agent_node"] + to_argv(agent_cfg) + cfg.extra_args.get(name, []),
+                                  logs / f"{name}.log"))
         return children
 
     def _child_env(self) -> dict[str, str]:

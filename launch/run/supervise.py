@@ -10,6 +10,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from protocol.constants import EXIT_NODE_FAILED, EXIT_STOPPED
+
 
 @dataclass
 class Child:
@@ -48,8 +50,8 @@ def first_failed(env_child: Child, dead: list[Child]) -> Child:
         if c.code < 0:
             return 0
         if c is env_child:
-            return 2 if c.code == 3 else 1
-        return 3 if c.code == 4 else 1
+            return 2 if c.code == EXIT_NODE_FAILED else 1
+        return 3 if c.code == EXIT_STOPPED else 1
 
     return min(dead, key=rank)
 

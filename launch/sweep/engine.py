@@ -19,9 +19,9 @@ from agent_node.methods import Method
 from agent_node.policy import epsilon
 from agent_node.replay import Transitions
 from agent_node.transfer import TransferConfig
-from env_server.mnt_core import MNTBatch, MNTConfig, Outcome
+from env_server.mnt_core import MNTBatch, MNTConfig
+from protocol.constants import N_ACTIONS, TERMINAL_OUTCOMES, Outcome
 
-TERMINAL_OUTCOMES = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
 _TARGET = int(Outcome.TARGET)
 
 
@@ -90,7 +90,7 @@ class SweepEngine:
         agent_steps = np.zeros(s, dtype=np.int64)
         rows = np.arange(b)
         step = 0
-        obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, 5)
+        obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
         while not env.field_done.all():
             active = env.active.reshape(b)
             mask = feasible & active[:, None]
@@ -105,7 +105,7 @@ class SweepEngine:
                 messages[:, 2] += answers.gives.reshape(s, n * n).sum(1)
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
-            next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, 5)
+            next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
             own = Transitions(obs, executed, reward, next_obs, feasible, np.isin(status, TERMINAL_OUTCOMES))
             incoming: list[Incoming] = []
             if phase.share:

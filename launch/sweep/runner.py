@@ -15,85 +15,20 @@ from __future__ import annotations
 import json
 import signal
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from agent_node.learner import LearnerConfig
-from agent_node.methods import METHOD_NAMES, make_method
-from agent_node.transfer import TransferConfig
-from env_server.mnt_core import SCENARIOS, scenario_config
+from agent_node.config import LearnerConfig, TransferConfig
+from env_server.mnt_core import scenario_config
 from launch.sweep import metrics
+from launch.sweep.config import SweepConfig
 from launch.sweep.shards import open_engine
 from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
-
-
-@dataclass
-class SweepConfig:
-    """Everything that determines a sweep's results."""
-
-    scenario: str = "3a5m"
-    methods: list[str] = field(default_factory=lambda: ["idqn", "metl-es", "etl", "kt-hybrid"])
-    seeds: int = 30
-    seed: int = 0
-    episodes: int = 100_000
-    switch_episode: int | None = None
-    block: int = 100
-    env_overrides: dict = field(default_factory=dict)
-    learner: dict = field(default_factory=dict)
-    transfer: dict = field(default_factory=dict)
-
-    def validate(self) -> None:
-        """Raise ValueError naming the first problem; builds every object once to check it."""
-        if self.scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {self.scenario!r}; known: {', '.join(SCENARIOS)}")
-        if not self.methods:
-            raise ValueError("no method given")
-        for m in self.methods:
-            if m not in METHOD_NAMES:
-                raise ValueError(f"unknown method {m!r}; known: {', '.join(METHOD_NAMES)}")
-        if len(set(self.methods)) != len(self.methods):
-            raise ValueError(f"a method is listed twice: {self.methods}")
-        if self.seeds < 1:
-            raise ValueError(f"--seeds must be >= 1, got {self.seeds}")
-        if self.seed < 0:
-            raise ValueError(f"--seed must be >= 0, got {self.seed}")
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.block < 1:
-            raise ValueError(f"--block must be >= 1, got {self.block}")
-        if self.switch_episode is not None and "kt-hybrid" not in self.methods:
-            raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
-        scenario_config(self.scenario, **self.env_overrides)
-        LearnerConfig(**self.learner)
-        TransferConfig(**self.transfer)
-        for m in self.methods:
-            self.method(m)
-
-    def method(self, name: str):
-        """The method object, with KT-Hybrid's E defaulted to 10 % of the episodes."""
-        return make_method(name, self.episodes, self.switch_episode if name == "kt-hybrid" else None)
-
-    @property
-    def seed_list(self) -> np.ndarray:
-        """Seeds S .. S + seeds - 1."""
-        return np.arange(self.seed, self.seed + self.seeds)
-
-    def to_json(self) -> dict:
-        """Plain data, with the resolved switch episode."""
-        d = asdict(self)
-        if "kt-hybrid" in self.methods:
-            d["switch_episode"] = self.method("kt-hybrid").switch_episode
-        return d
-
-    @staticmethod
-    def from_json(d: dict) -> "SweepConfig":
-        """Inverse of :meth:`to_json`."""
-        return SweepConfig(**d)
 
 
 class SweepDirError(RuntimeError):

@@ -1,0 +1,75 @@
+"""The configuration of a sweep, torch-free: its fields are the options of ``kth sweep`` (protocol/options.py)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from agent_node.config import LearnerConfig, TransferConfig
+from agent_node.methods import METHOD_NAMES, make_method, switch_episode_option
+from env_server.mnt_core import scenario_config, scenario_option
+from protocol.options import check, option
+
+DEFAULT_METHODS = ("idqn", "metl-es", "etl", "kt-hybrid")
+
+
+def method_list(text: str) -> list[str]:
+    """``--methods a,b,c`` as a list."""
+    return [m.strip() for m in text.split(",") if m.strip()]
+
+
+@dataclass
+class SweepConfig:
+    """Everything that determines a sweep's results (``config.json`` holds it)."""
+
+    scenario: str = scenario_option()
+    methods: list[str] = option(help=f"comma-separated, from {', '.join(METHOD_NAMES)}", parse=method_list,
+                                factory=lambda: list(DEFAULT_METHODS))
+    seeds: int = option(30, "number of independent runs", min=1)
+    seed: int = option(0, "first seed; runs use seeds S .. S+seeds-1", min=0)
+    episodes: int = option(100_000, "training episodes per run", min=1)
+    switch_episode: int | None = switch_episode_option()
+    block: int = option(100, "episodes per metrics block", min=1)
+    env_overrides: dict = option(help="MNT fields over the scenario's", cli=False, factory=dict)
+    learner: dict = option(help="LearnerConfig fields", cli=False, factory=dict)
+    transfer: dict = option(help="TransferConfig fields", cli=False, factory=dict)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first problem; builds every object once to check it."""
+        scenario_config(self.scenario, **self.env_overrides)
+        if not self.methods:
+            raise ValueError("no method given")
+        for m in self.methods:
+            if m not in METHOD_NAMES:
+                raise ValueError(f"unknown method {m!r}; known: {', '.join(METHOD_NAMES)}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"a method is listed twice: {self.methods}")
+        check(self)
+        if self.switch_episode is not None and "kt-hybrid" not in self.methods:
+            raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
+        LearnerConfig(**self.learner)
+        TransferConfig(**self.transfer)
+        for m in self.methods:
+            self.method(m)
+
+    def method(self, name: str):
+        """The method object, with KT-Hybrid's E defaulted to 10 % of the episodes."""
+        return make_method(name, self.episodes, self.switch_episode if name == "kt-hybrid" else None)
+
+    @property
+    def seed_list(self) -> np.ndarray:
+        """Seeds S .. S + seeds - 1."""
+        return np.arange(self.seed, self.seed + self.seeds)
+
+    def to_json(self) -> dict:
+        """Plain data, with the resolved switch episode."""
+        d = asdict(self)
+        if "kt-hybrid" in self.methods:
+            d["switch_episode"] = self.method("kt-hybrid").switch_episode
+        return d
+
+    @staticmethod
+    def from_json(d: dict) -> "SweepConfig":
+        """Inverse of :meth:`to_json`."""
+        return SweepConfig(**d)
