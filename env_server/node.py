@@ -28,11 +28,11 @@ from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
 from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_args, add_session_args, node_options,
                                stop_on_sigterm)
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
-from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due, node_file, prune, write_atomic, write_json
-from protocol.session import Inbox, Outlets, SessionError, node_session
+from protocol.checkpoint import Checkpoints
+from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due, write_json
+from protocol.session import Inbox, Outlets, Sample, SessionError, TokenChange, node_session
 
 EXIT_OK, EXIT_ABORTED = 0, 3
-_RECORDED_RX = frozenset({"act", "ready", "report"})  # inbox tags that carry a message
 
 
 class RunAborted(RuntimeError):
@@ -77,6 +77,7 @@ class EnvServer:
         self.agent_steps = np.zeros(e, dtype=np.int64)
         self.ready: dict[int, m.Ready] = {}
         self.reports: dict[int, m.Report] = {}
+        self.started = False  # every agent was ready: the ready barrier is over
         self.alive: set[str] = set()
         self.episodes_done = 0
         self.t_start = time.perf_counter()
@@ -86,6 +87,7 @@ class EnvServer:
         self._outlets: Outlets | None = None
         self.rec = NullRecorder()
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
+        self.checkpoints = Checkpoints(cfg.checkpoint_dir, ENV_PROCESS, ENV_EXT, self.log)
         if cfg.resume_episode:
             self._load_checkpoint(cfg.resume_episode)
         if cfg.out is not None:
@@ -114,32 +116,34 @@ class EnvServer:
         self.traffic.rx[kind.TYPE] += 1
         return msg
 
-    def _handle(self, item, expect_actions: dict[int, m.Action] | None = None, step_key: tuple[int, int] | None = None,
-                active: np.ndarray | None = None) -> None:
+    def _handle(self, item: Sample | TokenChange, expect_actions: dict[int, m.Action] | None = None,
+                step_key: tuple[int, int] | None = None, active: np.ndarray | None = None) -> None:
         """Process one inbox item and record it (rx) if it carries a message, marked as dropped or not."""
-        if item[0] not in _RECORDED_RX:
-            self._dispatch(item, expect_actions, step_key, active)
+        if isinstance(item, TokenChange):
+            self._on_token(item)
             return
         rejected = self.traffic.rejected.total()
         try:
             self._dispatch(item, expect_actions, step_key, active)
         finally:
-            self.rec.rx(item[1], item[0], item[2], REJECTED if self.traffic.rejected.total() > rejected else OK)
+            self.rec.rx(item.key, item.tag, item.payload, REJECTED if self.traffic.rejected.total() > rejected else OK)
 
-    def _dispatch(self, item, expect_actions: dict[int, m.Action] | None = None, step_key: tuple[int, int] | None = None,
-                  active: np.ndarray | None = None) -> None:
-        """Process one inbox item; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
-        tag, key, payload, _ = item
-        if tag == "alive":
-            node = self.keys.last_chunk(key)
-            if payload == b"+":
-                self.alive.add(node)
-            else:
-                self.alive.discard(node)
-                i = node_index(node)
-                if 0 <= i < self.n and (self.episodes_done < self.cfg.episodes or i not in self.reports):
-                    raise RunAborted(f"{node} left the run (its session closed or its process died)")
-        elif tag == "act":
+    def _on_token(self, item: TokenChange) -> None:
+        """An agent whose liveliness token goes away before its report is in aborts the run."""
+        node = self.keys.last_chunk(item.key)
+        if item.alive:
+            self.alive.add(node)
+            return
+        self.alive.discard(node)
+        i = node_index(node)
+        if 0 <= i < self.n and (self.episodes_done < self.cfg.episodes or i not in self.reports):
+            raise RunAborted(f"{node} left the run (its session closed or its process died)")
+
+    def _dispatch(self, item: Sample, expect_actions: dict[int, m.Action] | None = None,
+                  step_key: tuple[int, int] | None = None, active: np.ndarray | None = None) -> None:
+        """Process one message; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
+        tag, key, payload = item
+        if tag == "act":
             msg = self._decode(m.Action, key, payload)
             if msg is None:
                 return
@@ -152,20 +156,60 @@ class EnvServer:
                 self.traffic.reject("act", f"second action of {agent_name(msg.agent)} for step {msg.step}")
             else:
                 expect_actions[msg.agent] = msg
-        elif tag == "ready":
-            msg = self._decode(m.Ready, key, payload)
-            if msg is not None and msg.agent not in self.ready:
-                self.ready[msg.agent] = msg
-        elif tag == "report":
-            msg = self._decode(m.Report, key, payload)
-            if msg is None:
-                return
-            if self.episodes_done < self.cfg.episodes:
-                self.traffic.reject("report", f"report of {agent_name(msg.agent)} before the last episode is over")
-            elif msg.agent in self.reports:
-                self.traffic.reject("report", f"second report of {agent_name(msg.agent)}")
-            else:
-                self.reports[msg.agent] = msg
+        elif tag in m.ANSWERED_CONTROL:
+            try:
+                msg = m.decode(payload, self.ctx, m.MESSAGE_TYPES[tag])
+                if parse_agent(self.keys.last_chunk(key)) != msg.agent:
+                    raise m.MessageError(f"the key does not name the message's agent {msg.agent}")
+                self.traffic.rx[tag] += 1
+                (self._on_ready if tag == "ready" else self._on_report)(msg)
+            except m.MessageError as exc:
+                self._reject_control(tag, key, str(exc))
+
+    def _on_ready(self, msg: m.Ready) -> None:
+        """Keep the first ready of each agent; :class:`~protocol.messages.MessageError` if its configuration
+        is not the run's (the env server's scenario, episodes, seed and start episode; the first ready's method)."""
+        i, cfg = msg.agent, self.cfg
+        if self.started or i in self.ready:
+            return  # repeats of a ready that was already accepted, still on their way
+        if msg.start_episode != cfg.resume_episode:
+            raise m.MessageError(f"{agent_name(i)} starts at episode {msg.start_episode}, the env server at episode "
+                                 f"{cfg.resume_episode} (resumed from different checkpoints)")
+        if (msg.scenario, msg.episodes, msg.seed) != (self.mnt.name, cfg.episodes, cfg.seed):
+            raise m.MessageError(
+                f"{agent_name(i)} runs scenario {msg.scenario}, {msg.episodes} episodes, seed {msg.seed}; the env "
+                f"server runs {self.mnt.name}, {cfg.episodes} episodes, seed {cfg.seed}")
+        first = next(iter(self.ready.values()), None)
+        if first is not None and (msg.method, msg.switch_episode) != (first.method, first.switch_episode):
+            raise m.MessageError(f"{agent_name(i)} runs method {msg.method} (switch {msg.switch_episode}), "
+                                 f"{agent_name(first.agent)} runs {first.method} (switch {first.switch_episode})")
+        self.ready[i] = msg
+
+    def _on_report(self, msg: m.Report) -> None:
+        """Keep an agent's report of the whole run, once it is over."""
+        if self.episodes_done < self.cfg.episodes:
+            raise m.MessageError(f"report of {agent_name(msg.agent)} before the last episode is over")
+        if msg.agent in self.reports:
+            raise m.MessageError(f"second report of {agent_name(msg.agent)}")
+        if msg.episodes != self.cfg.episodes:
+            raise m.MessageError(f"report of {agent_name(msg.agent)} for {msg.episodes} episodes; the run has "
+                                 f"{self.cfg.episodes}")
+        self.reports[msg.agent] = msg
+
+    def _reject_control(self, kind: str, key: str, reason: str) -> None:
+        """Count a rejected ready or report and tell the agent its key names (if any) why, in an ``error``.
+
+        Fatal (the run aborts) when it can only be the agent's own message that is missing: a ready before the
+        run starts, a report after the last episode from an agent whose report is not in."""
+        self.traffic.reject(kind, f"{reason} on {key}")
+        i = parse_agent(self.keys.last_chunk(key))
+        if i is None or i >= self.n:
+            return  # no agent of this run to tell
+        fatal = not self.started if kind == "ready" else (self.episodes_done == self.cfg.episodes
+                                                           and i not in self.reports)
+        self._put(self.keys.error(i), m.Error(i, kind, reason, fatal))
+        if fatal:
+            raise RunAborted(f"the {kind} of {agent_name(i)} was rejected: {reason[:200]}")
 
     # ------------------------------------------------------------------ run
     def run(self) -> int:
@@ -223,23 +267,9 @@ class EnvServer:
             item = self.inbox.get(min(left, 0.5))
             if item is not None:
                 self._handle(item)
-        self._check_configs()
+        self.started = True
         self.log.info("all %d agents ready after %.2f s; method %s", self.n, time.perf_counter() - self.t_start,
                       self.ready[0].method)
-
-    def _check_configs(self) -> None:
-        cfg, first = self.cfg, self.ready[0]
-        for i, r in sorted(self.ready.items()):
-            if r.start_episode != cfg.resume_episode:
-                raise RunAborted(f"{agent_name(i)} starts at episode {r.start_episode}, the env server at episode "
-                                 f"{cfg.resume_episode} (resumed from different checkpoints)")
-            if (r.scenario, r.episodes, r.seed) != (self.mnt.name, cfg.episodes, cfg.seed):
-                raise RunAborted(
-                    f"{agent_name(i)} runs scenario {r.scenario}, {r.episodes} episodes, seed {r.seed}; the env server "
-                    f"runs {self.mnt.name}, {cfg.episodes} episodes, seed {cfg.seed}")
-            if (r.method, r.switch_episode) != (first.method, first.switch_episode):
-                raise RunAborted(f"{agent_name(i)} runs method {r.method} (switch {r.switch_episode}), agent_0 runs "
-                                 f"{first.method} (switch {first.switch_episode})")
 
     def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool, shared: np.ndarray) -> None:
         """Every agent's observation of ``step`` (with ``shared``, the counts of step - 1 relayed), then the state."""
@@ -303,34 +333,22 @@ class EnvServer:
     # ----------------------------------------------------------- checkpoints
     def _save_checkpoint(self, episodes_done: int) -> None:
         """Outcomes, step counts and message counters of the episodes so far, as plain arrays (one .npz)."""
-        cfg, e = self.cfg, episodes_done
-        arrays = {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
-                  "agent_steps": self.agent_steps[:e], "counters": np.array(json.dumps(self.traffic.state()))}
-
-        def write(tmp: Path) -> None:
-            with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
-                np.savez(f, **arrays)
-
-        path = node_file(cfg.checkpoint_dir, e, ENV_PROCESS, ENV_EXT)
-        write_atomic(path, write)
-        prune(cfg.checkpoint_dir, ENV_PROCESS, ENV_EXT)
-        self.log.info("checkpoint after episode %d: %s", e - 1, path)
+        e = episodes_done
+        self.checkpoints.save(e, {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
+                                  "agent_steps": self.agent_steps[:e],
+                                  "counters": np.array(json.dumps(self.traffic.state()))})
 
     def _load_checkpoint(self, episodes_done: int) -> None:
-        cfg, e = self.cfg, episodes_done
-        path = node_file(cfg.checkpoint_dir, e, ENV_PROCESS, ENV_EXT)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if int(z["episodes_done"]) != e or z["outcomes"].shape != (e, self.n):
-                    raise ValueError(f"checkpoint {path} holds {int(z['episodes_done'])} episodes of "
-                                     f"{z['outcomes'].shape[1]} agents, expected {e} of {self.n}")
-                self.outcomes[:e], self.steps[:e], self.agent_steps[:e] = z["outcomes"], z["steps"], z["agent_steps"]
-                counters = json.loads(str(z["counters"]))
-        except (OSError, KeyError, ValueError) as exc:
-            raise ValueError(f"cannot resume from {path}: {exc}") from None
-        self.traffic.restore(counters)
+        e = episodes_done
+
+        def restore(state: dict) -> None:
+            if state["outcomes"].shape != (e, self.n):
+                raise ValueError(f"it holds outcomes of {state['outcomes'].shape[1]} agents, expected {self.n}")
+            self.outcomes[:e], self.steps[:e], self.agent_steps[:e] = state["outcomes"], state["steps"], state["agent_steps"]
+            self.traffic.restore(json.loads(str(state["counters"])))
+
+        self.checkpoints.load(e, {"episodes_done": e}, restore)
         self.episodes_done = e
-        self.log.info("resuming at episode %d from %s", e, path)
 
     # -------------------------------------------------------------- results
     def results(self, code: int) -> dict:

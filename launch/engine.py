@@ -95,12 +95,13 @@ class SweepEngine:
             active = env.active.reshape(b)
             mask = feasible & active[:, None]
             agent_steps += active.reshape(s, n).sum(1)
-            decision = learner.decide(obs, mask, active, episode, step, eps)
+            decision = learner.decide(obs=obs, mask=mask, active=active, episode=episode, step=step, eps=eps)
             executed = decision.action
             if phase.advice is not None:
-                asking = learner.ask(phase.advice, obs, active, episode, step)
+                asking = learner.ask(kind=phase.advice, obs=obs, active=active, episode=episode, step=step)
                 answers = self._answers(phase.advice, obs, mask, asking, decision.significance, episode, step)
-                executed = learner.adopt(phase.advice, decision, obs, mask, answers, phase.mutate, episode, step)
+                executed = learner.adopt(kind=phase.advice, decision=decision, obs=obs, mask=mask, answers=answers,
+                                         mutate=phase.mutate, episode=episode, step=step)
                 messages[:, 1] += asking.reshape(s, n).sum(1)
                 messages[:, 2] += answers.gives.reshape(s, n * n).sum(1)
             reward = env.step(executed.reshape(s, n)).reshape(b)
@@ -110,12 +111,13 @@ class SweepEngine:
             incoming: list[Incoming] = []
             if phase.share:
                 q_exec = decision.q[rows, executed].astype(np.float64)
-                shared = learner.share(q_exec, active)
+                shared = learner.share(q_executed=q_exec, acted=active)
                 messages[:, 0] += shared.reshape(s, n).sum(1)
                 for j, src in enumerate(self._peer):
                     valid = shared[src] & (learner.agents != j)
                     incoming.append(Incoming(np.full(b, j), valid, own.take(src), q_exec[src]))
-            learner.end_step(phase, own, active, incoming, active & (status == _TARGET), obs, episode, step)
+            learner.end_step(phase=phase, own=own, acted=active, incoming=incoming,
+                             reached_target=active & (status == _TARGET), obs=obs, episode=episode, step=step)
             obs = next_obs  # the state does not change between the end of a step and the next observation
             step += 1
         return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps)
@@ -139,8 +141,9 @@ class SweepEngine:
         pairs_advisor = (seed_base[:, None] + np.arange(n)).reshape(-1)
         keep = pairs_advisor != pairs_advisee
         pi, pj = pairs_advisee[keep], pairs_advisor[keep]
-        ans = learner.answer(kind, obs[pi], mask[pi], learner.successes[pi], significance[pi],
-                             learner.agents[pi], np.ones(pi.size, bool), episode, step, rows=pj)
+        ans = learner.answer(kind=kind, obs=obs[pi], mask=mask[pi], successes=learner.successes[pi],
+                             significance=significance[pi], advisee=learner.agents[pi], valid=np.ones(pi.size, bool),
+                             episode=episode, step=step, rows=pj)
         col = learner.agents[pj]
         for field in ("gives", "action", "successes", "significance"):
             getattr(out, field)[pi, col] = getattr(ans, field)

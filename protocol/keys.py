@@ -87,6 +87,10 @@ class Keys:
         """Agent -> env server: the agent's counters at the end of the run."""
         return f"{self.root}/ctl/report/{_who(agent)}"
 
+    def error(self, agent: int | str = "*") -> str:
+        """Env server -> agent: a ``ready`` or ``report`` on that agent's key was rejected, and why."""
+        return f"{self.root}/ctl/error/{_who(agent)}"
+
     @property
     def progress(self) -> str:
         """Env server -> launcher/viewers: one message per finished episode."""

@@ -36,6 +36,16 @@ N_BEARINGS = 8
 ADVICE_KINDS = ("kt", "adhoc-td", "adhoc-visit")
 #: Counter names in reports, in this order (agent_node.accounting.TRANSFER_KINDS).
 TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
+#: The message types an agent sends and receives: the only ones its report may count.
+AGENT_SENDS = ("ready", "act", "exp", "query", "reply", "report")
+AGENT_RECEIVES = ("obs", "exp", "query", "reply", "stop", "error")
+#: ``env_messages`` keys of a report: ``<type>_tx`` of what an agent sends, ``<type>_rx`` of what it receives.
+REPORT_MESSAGE_KEYS = frozenset([f"{t}_tx" for t in AGENT_SENDS] + [f"{t}_rx" for t in AGENT_RECEIVES])
+#: ``timings`` keys of a report: ``<latency>_<statistic>``, in ms.
+REPORT_TIMING_KEYS = frozenset(f"{lat}_{stat}" for lat in ("get_rtt_ms", "answer_ms") for stat in ("p50", "p90", "max"))
+#: The control messages of an agent that the env server answers with an :class:`Error` when it rejects them.
+ANSWERED_CONTROL = ("ready", "report")
+_MAX_REASON = 512  # characters of a rejection reason that an Error carries
 _MAX_INT = 2**63 - 1
 _MAX_STEP = 2**31 - 1
 _MAX_STR = 4096
@@ -136,16 +146,24 @@ def _cells(v: Any, name: str, n: int, size: int) -> np.ndarray:
     return np.array([_intvec(c, name + "[]", 2, 0, size - 1) for c in v], dtype=np.int64).reshape(n, 2)
 
 
-def _counter_map(v: Any, name: str) -> dict[str, int]:
-    if type(v) is not dict or len(v) > 64:
-        raise MessageError(f"{name} must be a map of at most 64 string -> integer entries")
-    return {_str(k, name + " key"): _int(x, f"{name}[{k}]") for k, x in v.items()}
+def _keyed_map(v: Any, name: str, keys: frozenset[str] | tuple[str, ...], value, what: str) -> dict:
+    """A map whose keys are among ``keys`` and whose values pass ``value(x, name)``."""
+    if type(v) is not dict or len(v) > len(keys):
+        raise MessageError(f"{name} must be a map of string -> {what}, keys among {', '.join(sorted(keys))}")
+    out = {}
+    for k, x in v.items():
+        if type(k) is not str or k not in keys:
+            shown = repr(k)[:40]
+            raise MessageError(f"{name} key {shown} is not one of {', '.join(sorted(keys))}")
+        out[k] = value(x, f"{name}[{k}]")
+    return out
 
 
-def _float_map(v: Any, name: str) -> dict[str, float]:
-    if type(v) is not dict or len(v) > 64:
-        raise MessageError(f"{name} must be a map of at most 64 string -> float entries")
-    return {_str(k, name + " key"): _f64(x, f"{name}[{k}]") for k, x in v.items()}
+def _nonneg_f64(v: Any, name: str) -> float:
+    x = _f64(v, name)
+    if x < 0:
+        raise MessageError(f"{name} = {x} is negative")
+    return x
 
 
 def _f32bytes(a: np.ndarray) -> bytes:
@@ -478,12 +496,18 @@ class Report(Message):
         per_ep = np.frombuffer(per, dtype="<i8").astype(np.int64).reshape(episodes, k)
         if (per_ep < 0).any():
             raise MessageError("sent_per_episode holds a negative count")
-        return cls(_agent(d["agent"], "agent", ctx), episodes, _intvec(d["sent"], "sent", k, 0, _MAX_INT), per_ep,
-                   _intvec(d["received"], "received", k, 0, _MAX_INT), _counter_map(d["rejected"], "rejected"),
+        sent = _intvec(d["sent"], "sent", k, 0, _MAX_INT)
+        if not np.array_equal(sent, per_ep.sum(0)):
+            raise MessageError(f"sent {sent.tolist()} is not the sum of sent_per_episode {per_ep.sum(0).tolist()}")
+        return cls(_agent(d["agent"], "agent", ctx), episodes, sent, per_ep,
+                   _intvec(d["received"], "received", k, 0, _MAX_INT),
+                   _keyed_map(d["rejected"], "rejected", AGENT_RECEIVES, _int, "integer"),
                    _int(d["advice_timeouts"], "advice_timeouts"), _int(d["late_replies"], "late_replies"),
-                   _counter_map(d["env_messages"], "env_messages"), _int(d["peak_rss_kib"], "peak_rss_kib"),
-                   _f64(d["wall_s"], "wall_s"), _int(d["agent_steps"], "agent_steps"), _f64(d["learner_s"], "learner_s"),
-                   _f64(d["cpu_s"], "cpu_s"), _float_map(d["timings"], "timings"))
+                   _keyed_map(d["env_messages"], "env_messages", REPORT_MESSAGE_KEYS, _int, "integer"),
+                   _int(d["peak_rss_kib"], "peak_rss_kib"), _nonneg_f64(d["wall_s"], "wall_s"),
+                   _int(d["agent_steps"], "agent_steps"), _nonneg_f64(d["learner_s"], "learner_s"),
+                   _nonneg_f64(d["cpu_s"], "cpu_s"),
+                   _keyed_map(d["timings"], "timings", REPORT_TIMING_KEYS, _nonneg_f64, "float (ms)"))
 
 
 @dataclass(eq=False)
@@ -502,9 +526,33 @@ class Stop(Message):
         return cls(_bool(d["ok"], "ok"), _str(d["reason"], "reason"))
 
 
+@dataclass(eq=False)
+class Error(Message):
+    """Env server -> agent ``agent``: a control message on that agent's key (``about``: its type) was rejected.
+
+    ``fatal``: the env server aborts the run because of it (a ``stop`` with ``ok`` false follows);
+    the agent then exits. Otherwise the run goes on (the message was out of place, e.g. not the agent's own).
+    """
+
+    TYPE: ClassVar[str] = "error"
+    agent: int
+    about: str
+    reason: str
+    fatal: bool
+
+    def wire(self):
+        return {"agent": int(self.agent), "about": self.about, "reason": self.reason[:_MAX_REASON],
+                "fatal": bool(self.fatal)}
+
+    @classmethod
+    def parse(cls, d, ctx):
+        return cls(_agent(d["agent"], "agent", ctx), _str(d["about"], "about", ANSWERED_CONTROL),
+                   _str(d["reason"], "reason"), _bool(d["fatal"], "fatal"))
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     m.TYPE: m for m in (Observation, Action, EnvState, Experience, AdviceQuery, AdviceReply,
-                        Ready, Progress, Report, Stop)
+                        Ready, Progress, Report, Stop, Error)
 }
 #: The transfer kind (SPEC section 4) of the message types that are transfer traffic.
 TRANSFER_KIND_OF = {"exp": "experience", "query": "advice_query", "reply": "advice_reply"}

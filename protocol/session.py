@@ -34,7 +34,7 @@ import re
 import socket
 import time
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, NamedTuple
 
 import zenoh
 
@@ -211,31 +211,58 @@ def callback(fn, drop=None) -> zenoh.handlers.Callback:
     return zenoh.handlers.Callback(fn, drop, indirect=CALLBACK_INDIRECT)
 
 
+class Sample(NamedTuple):
+    """A publication a subscriber received (``tag``: what the subscription is for, e.g. ``obs``)."""
+
+    tag: str
+    key: str
+    payload: bytes
+
+
+class QueryItem(NamedTuple):
+    """A query a queryable received; the main thread replies to it (or not) and drops it."""
+
+    tag: str
+    key: str
+    payload: bytes
+    query: zenoh.Query
+    arrived: float  # time.perf_counter() when the callback saw it
+
+
+class TokenChange(NamedTuple):
+    """A liveliness token on a followed key appeared (``alive``) or went away."""
+
+    tag: str
+    key: str
+    alive: bool
+
+
 class Inbox:
     """One FIFO of everything a node's callbacks receive, drained by its main thread.
 
-    Callbacks run on Zenoh's threads and only enqueue ``(tag, key, payload, query)``; all decoding,
-    counting and answering happens in the main thread, which is where the node waits anyway.
+    Callbacks run on Zenoh's threads and only enqueue an item (:class:`Sample`, :class:`QueryItem`,
+    :class:`TokenChange`, or a node's own kinds); all decoding, counting and answering happens in the
+    main thread, which is where the node waits anyway.
     """
 
     def __init__(self) -> None:
         self.q: queue.SimpleQueue = queue.SimpleQueue()
 
     def subscribe(self, session: zenoh.Session, key: str, tag: str, remote_only: bool = False):
-        """Subscribe ``key``; every sample becomes ``(tag, key, payload bytes, None)``.
+        """Subscribe ``key``; every sample becomes a :class:`Sample`.
 
         ``remote_only``: ignore this session's own publications on ``key``.
         """
         put = self.q.put
 
         def on_sample(sample: zenoh.Sample) -> None:
-            put((tag, str(sample.key_expr), sample.payload.to_bytes(), None))
+            put(Sample(tag, str(sample.key_expr), sample.payload.to_bytes()))
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         return session.declare_subscriber(key, callback(on_sample), allowed_origin=origin)
 
     def queryable(self, session: zenoh.Session, key: str, tag: str):
-        """Declare a queryable on ``key``; every query becomes ``(tag, key, payload bytes, (query, arrival time))``.
+        """Declare a queryable on ``key``; every query becomes a :class:`QueryItem`.
 
         The main thread must reply to (or not) and then ``drop()`` every query, or the asker
         waits for its timeout.
@@ -244,17 +271,17 @@ class Inbox:
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload
-            put((tag, str(query.key_expr), payload.to_bytes() if payload is not None else b"",
-                 (query, time.perf_counter())))
+            put(QueryItem(tag, str(query.key_expr), payload.to_bytes() if payload is not None else b"", query,
+                          time.perf_counter()))
 
         return session.declare_queryable(key, callback(on_query))
 
     def liveliness(self, session: zenoh.Session, key: str, tag: str):
-        """Follow liveliness tokens on ``key`` (history included): ``(tag, key, b"+" or b"-", None)``."""
+        """Follow liveliness tokens on ``key`` (history included): a :class:`TokenChange` each."""
         put = self.q.put
 
         def on_token(sample: zenoh.Sample) -> None:
-            put((tag, str(sample.key_expr), b"+" if sample.kind == zenoh.SampleKind.PUT else b"-", None))
+            put(TokenChange(tag, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
         return session.liveliness().declare_subscriber(key, on_token, history=True)
 

@@ -38,6 +38,7 @@ def samples() -> list[m.Message]:
         m.Ready(1, "3a5m", "kt-hybrid", 10, 100, -5, 1234, "host-a"),
         m.Ready(2, "3a5m", "idqn", None, 100, 0, 1, "h"),
         m.Progress(9, 30, np.array([1, 2, 4]), 300, 1.5),
+        m.Error(2, "ready", "ready: schema version 1, expected 2", True),
         m.Report(1, 2, np.array([3, 2, 1]), np.array([[1, 1, 0], [2, 1, 1]]), np.array([4, 0, 5]),
                  {"exp": 2}, 0, 1, {"obs_rx": 10, "act_tx": 9}, 250_000, 3.25, 40, 1.5, 2.75,
                  {"get_rtt_ms_p50": 0.4}),
@@ -191,6 +192,29 @@ def test_report_counters_are_checked():
         m.decode(mutated(rep, timings={"x": float("nan")}), CTX)
 
 
+@pytest.mark.parametrize("change,needle", [
+    ({"env_messages": {"obs_rx": 10, "act_sent": 9}}, "env_messages key 'act_sent'"),
+    ({"env_messages": {"state_rx": 1}}, "env_messages key 'state_rx'"),  # agents do not receive the state
+    ({"env_messages": {"obs_rx": 1.0}}, "env_messages\\[obs_rx\\] must be an integer"),
+    ({"env_messages": {b"obs_rx": 1}}, "env_messages key b.obs_rx."),
+    ({"env_messages": []}, "env_messages must be a map"),
+    ({"timings": {"get_rtt_ms_p50": 1}}, "timings\\[get_rtt_ms_p50\\] must be a float"),
+    ({"timings": {"get_rtt_ms_p99": 1.0}}, "timings key 'get_rtt_ms_p99'"),
+    ({"timings": {"answer_ms_max": -1.0}}, "negative"),
+    ({"timings": {"answer_ms_max": float("inf")}}, "finite"),
+    ({"timings": [0.4]}, "timings must be a map"),
+    ({"rejected": {"act": 1}}, "rejected key 'act'"),  # agents never receive actions
+    ({"sent": [3, 2, 0]}, "not the sum of sent_per_episode"),
+    ({"wall_s": -0.5}, "wall_s = -0.5 is negative"),
+])
+def test_report_fields_are_checked_one_by_one(change, needle):
+    """A report's maps have a fixed key scheme and its numbers agree with each other (protocol/README.md)."""
+    rep = samples()[-2]
+    assert m.decode(mutated(rep), CTX) is not None
+    with pytest.raises(m.MessageError, match=needle):
+        m.decode(mutated(rep, **change), CTX)
+
+
 def test_error_messages_name_the_problem():
     with pytest.raises(m.MessageError, match="schema version 1, expected 2"):  # a node of before the relayed counts
         m.decode(mutated(OBS, v=1), CTX)
@@ -213,6 +237,7 @@ def test_key_layout():
     assert k.alive("env") == "kth/run-1/ctl/alive/env"
     assert k.ready(0) == "kth/run-1/ctl/ready/agent_0" and k.report() == "kth/run-1/ctl/report/*"
     assert (k.progress, k.stop) == ("kth/run-1/ctl/progress", "kth/run-1/ctl/stop")
+    assert k.error(1) == "kth/run-1/ctl/error/agent_1"
     assert k.last_chunk(k.exp(12)) == "agent_12"
 
 
