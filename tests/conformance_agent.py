@@ -1,0 +1,125 @@
+"""A minimal kth agent written from protocol/README.md alone: plain zenoh and msgpack, random policy, method idqn.
+
+It joins a run as one agent beside other agents and leaves after the env server's ``stop``. An idqn agent sends
+no transfer messages, so it needs no queryable and no ``exp`` subscription; everything else is here: the session,
+the ready barrier, the step loop, the report and the error answer. Try it beside two agent nodes::
+
+    python -m env_server --episodes 5 --run-id demo --listen tcp/127.0.0.1:7447 &
+    python -m agent_node --agent 0 --method idqn --episodes 5 --run-id demo --connect tcp/127.0.0.1:7447 &
+    python -m agent_node --agent 1 --method idqn --episodes 5 --run-id demo --connect tcp/127.0.0.1:7447 &
+    python tests/conformance_agent.py --agent 2 --episodes 5 --run-id demo --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import random
+import resource
+import socket
+import sys
+import time
+from collections import Counter
+from typing import Callable
+
+import msgpack
+import zenoh
+
+SCHEMA_VERSION = 2
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def encode(msg_type: str, **fields) -> bytes:
+    return msgpack.packb({"v": SCHEMA_VERSION, "t": msg_type, **fields}, use_bin_type=True)
+
+
+def cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def run(args: argparse.Namespace, edit_report: Callable[[dict], dict] = lambda r: r) -> int:
+    """Play every episode as agent ``args.agent``; 0 when the env server ends the run with ``ok: true``."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    root, me = f"kth/{args.run_id}", f"agent_{args.agent}"
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    sent, rng, t0 = Counter(), random.Random(args.seed), time.perf_counter()
+    steps, cpu0 = 0, None
+    deadline = time.monotonic() + args.timeout
+    while True:  # the env server may not listen yet
+        try:
+            session = zenoh.open(conf)
+            break
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.25)
+    with session:
+        # publishers and subscriptions first, then the liveliness token, then the first ready
+        # (keep every declared object: dropping one undeclares it)
+        act = session.declare_publisher(f"{root}/env/act/{me}", congestion_control=BLOCK)
+        keys = {"obs": f"env/obs/{me}", "stop": "ctl/stop", "error": f"ctl/error/{me}"}
+        subs = [session.declare_subscriber(f"{root}/{key}", lambda s, t=tag: inbox.put((t, s.payload.to_bytes())))
+                for tag, key in keys.items()]  # noqa: F841 (held until the end)
+        token = session.liveliness().declare_token(f"{root}/ctl/alive/{me}")  # noqa: F841 (held until the end)
+        ready = encode("ready", agent=args.agent, scenario=args.scenario, method="idqn", switch_episode=None,
+                       episodes=args.episodes, seed=args.seed, pid=os.getpid(), host=socket.gethostname(),
+                       start_episode=0)
+        while time.monotonic() < deadline:
+            if cpu0 is None:  # not started: ready every 0.5 s until the first observation
+                session.put(f"{root}/ctl/ready/{me}", ready, congestion_control=BLOCK)
+                sent["ready_tx"] += 1
+            try:
+                tag, payload = inbox.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            msg = msgpack.unpackb(payload)
+            if tag == "error":
+                print(f"{me}: the env server rejected a {msg['about']}: {msg['reason']}", file=sys.stderr)
+                if msg["fatal"]:
+                    return 1
+            elif tag == "stop":
+                print(f"{me}: stop, ok {msg['ok']}: {msg['reason']}", file=sys.stderr)
+                return 0 if msg["ok"] else 1
+            elif tag == "obs":
+                sent["obs_rx"] += 1
+                cpu0 = cpu_s() if cpu0 is None else cpu0
+                if msg["active"] and not msg["final"]:
+                    action = rng.choice([a for a, ok in enumerate(msg["mask"]) if ok] or [0])
+                    act.put(encode("act", episode=msg["episode"], step=msg["step"], agent=args.agent, action=action,
+                                   shared=0))
+                    sent["act_tx"] += 1
+                    steps += 1
+                elif msg["final"] and msg["episode"] == args.episodes - 1:  # the run's last step: report
+                    report = dict(agent=args.agent, episodes=args.episodes, sent=[0, 0, 0],
+                                  sent_per_episode=bytes(8 * 3 * args.episodes), received=[0, 0, 0], rejected={},
+                                  advice_timeouts=0, late_replies=0, env_messages=dict(sent),
+                                  peak_rss_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                                  wall_s=time.perf_counter() - t0, agent_steps=steps, learner_s=0.0,
+                                  cpu_s=cpu_s() - cpu0, timings={})
+                    session.put(f"{root}/ctl/report/{me}", encode("report", **edit_report(report)),
+                                congestion_control=BLOCK)
+    print(f"{me}: no stop within {args.timeout:g} s", file=sys.stderr)
+    return 1
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--agent", type=int, required=True)
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--run-id", required=True)
+    p.add_argument("--connect", required=True, metavar="ENDPOINT", help="the env server's, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--scenario", default="3a5m")
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (also seeds this agent's random policy)")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    return p
+
+
+if __name__ == "__main__":
+    sys.exit(run(parser().parse_args()))
