@@ -271,7 +271,7 @@ class AgentNode:
         rep = self.report()
         self.wire.put(self.wire.keys.report(self.i), rep)
         if self.cfg.out is not None:
-            from env_server.node import report_dict
+            from env_server.results import report_dict
 
             out = Path(self.cfg.out)
             out.mkdir(parents=True, exist_ok=True)

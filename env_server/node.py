@@ -13,30 +13,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from env_server.mnt_core import MNTBatch, scenario_config
 from protocol import messages as m
-from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
+from protocol.counters import Traffic, cpu_s, node_logger
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
 from protocol.node_cli import (NodeOptions, add_checkpoint_args, add_override_args, add_session_args, node_options,
                                stop_on_sigterm)
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
+from env_server.control import Control, RunAborted
+from env_server.results import write_results
 from protocol.checkpoint import Checkpoints
-from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due, write_json
+from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due
 from protocol.session import Inbox, Outlets, Sample, SessionError, TokenChange, node_session
 
 EXIT_OK, EXIT_ABORTED = 0, 3
-
-
-class RunAborted(RuntimeError):
-    """The run cannot go on (an agent left, did not answer in time, or has another configuration)."""
 
 
 @dataclass
@@ -75,9 +71,8 @@ class EnvServer:
         self.outcomes = np.zeros((e, n), dtype=np.int8)
         self.steps = np.zeros(e, dtype=np.int64)
         self.agent_steps = np.zeros(e, dtype=np.int64)
-        self.ready: dict[int, m.Ready] = {}
-        self.reports: dict[int, m.Report] = {}
-        self.started = False  # every agent was ready: the ready barrier is over
+        self.control = Control(self.n, self.ctx, self.keys, self.traffic, self._put, cfg, self.mnt.name)
+        self.ready, self.reports = self.control.ready, self.control.reports
         self.alive: set[str] = set()
         self.episodes_done = 0
         self.t_start = time.perf_counter()
@@ -157,59 +152,7 @@ class EnvServer:
             else:
                 expect_actions[msg.agent] = msg
         elif tag in m.ANSWERED_CONTROL:
-            try:
-                msg = m.decode(payload, self.ctx, m.MESSAGE_TYPES[tag])
-                if parse_agent(self.keys.last_chunk(key)) != msg.agent:
-                    raise m.MessageError(f"the key does not name the message's agent {msg.agent}")
-                self.traffic.rx[tag] += 1
-                (self._on_ready if tag == "ready" else self._on_report)(msg)
-            except m.MessageError as exc:
-                self._reject_control(tag, key, str(exc))
-
-    def _on_ready(self, msg: m.Ready) -> None:
-        """Keep the first ready of each agent; :class:`~protocol.messages.MessageError` if its configuration
-        is not the run's (the env server's scenario, episodes, seed and start episode; the first ready's method)."""
-        i, cfg = msg.agent, self.cfg
-        if self.started or i in self.ready:
-            return  # repeats of a ready that was already accepted, still on their way
-        if msg.start_episode != cfg.resume_episode:
-            raise m.MessageError(f"{agent_name(i)} starts at episode {msg.start_episode}, the env server at episode "
-                                 f"{cfg.resume_episode} (resumed from different checkpoints)")
-        if (msg.scenario, msg.episodes, msg.seed) != (self.mnt.name, cfg.episodes, cfg.seed):
-            raise m.MessageError(
-                f"{agent_name(i)} runs scenario {msg.scenario}, {msg.episodes} episodes, seed {msg.seed}; the env "
-                f"server runs {self.mnt.name}, {cfg.episodes} episodes, seed {cfg.seed}")
-        first = next(iter(self.ready.values()), None)
-        if first is not None and (msg.method, msg.switch_episode) != (first.method, first.switch_episode):
-            raise m.MessageError(f"{agent_name(i)} runs method {msg.method} (switch {msg.switch_episode}), "
-                                 f"{agent_name(first.agent)} runs {first.method} (switch {first.switch_episode})")
-        self.ready[i] = msg
-
-    def _on_report(self, msg: m.Report) -> None:
-        """Keep an agent's report of the whole run, once it is over."""
-        if self.episodes_done < self.cfg.episodes:
-            raise m.MessageError(f"report of {agent_name(msg.agent)} before the last episode is over")
-        if msg.agent in self.reports:
-            raise m.MessageError(f"second report of {agent_name(msg.agent)}")
-        if msg.episodes != self.cfg.episodes:
-            raise m.MessageError(f"report of {agent_name(msg.agent)} for {msg.episodes} episodes; the run has "
-                                 f"{self.cfg.episodes}")
-        self.reports[msg.agent] = msg
-
-    def _reject_control(self, kind: str, key: str, reason: str) -> None:
-        """Count a rejected ready or report and tell the agent its key names (if any) why, in an ``error``.
-
-        Fatal (the run aborts) when it can only be the agent's own message that is missing: a ready before the
-        run starts, a report after the last episode from an agent whose report is not in."""
-        self.traffic.reject(kind, f"{reason} on {key}")
-        i = parse_agent(self.keys.last_chunk(key))
-        if i is None or i >= self.n:
-            return  # no agent of this run to tell
-        fatal = not self.started if kind == "ready" else (self.episodes_done == self.cfg.episodes
-                                                           and i not in self.reports)
-        self._put(self.keys.error(i), m.Error(i, kind, reason, fatal))
-        if fatal:
-            raise RunAborted(f"the {kind} of {agent_name(i)} was rejected: {reason[:200]}")
+            self.control.receive(tag, key, payload, self.episodes_done == self.cfg.episodes)
 
     # ------------------------------------------------------------------ run
     def run(self) -> int:
@@ -248,7 +191,7 @@ class EnvServer:
             finally:
                 if t_loop is not None and not self.loop_s:
                     self.loop_s = time.perf_counter() - t_loop
-                self._write_results(code)
+                write_results(self, code == EXIT_OK)
                 time.sleep(0.05)  # let the stop message leave before the session closes
                 token.undeclare()
                 for s in subs:
@@ -267,7 +210,7 @@ class EnvServer:
             item = self.inbox.get(min(left, 0.5))
             if item is not None:
                 self._handle(item)
-        self.started = True
+        self.control.started = True
         self.log.info("all %d agents ready after %.2f s; method %s", self.n, time.perf_counter() - self.t_start,
                       self.ready[0].method)
 
@@ -350,74 +293,8 @@ class EnvServer:
         self.checkpoints.load(e, {"episodes_done": e}, restore)
         self.episodes_done = e
 
-    # -------------------------------------------------------------- results
-    def results(self, code: int) -> dict:
-        """What the launcher reads: outcomes, throughput, counters, and every agent's report."""
-        done = self.episodes_done
-        first = self.ready.get(0)
-        env_steps = int(self.steps[:done].sum())
-        return {
-            "ok": code == EXIT_OK,
-            "run_id": self.cfg.run_id,
-            "scenario": self.mnt.name,
-            "n_agents": self.n,
-            "episodes": self.cfg.episodes,
-            "episodes_done": done,
-            "seed": self.cfg.seed,
-            "method": first.method if first else None,
-            "switch_episode": first.switch_episode if first else None,
-            "env_steps": env_steps,
-            "agent_steps": int(self.agent_steps[:done].sum()),
-            "startup_s": self.startup_s,
-            "loop_s": self.loop_s,
-            "resumed_at_episode": self.cfg.resume_episode,
-            "env_steps_per_s": int(self.steps[self.cfg.resume_episode:done].sum()) / self.loop_s if self.loop_s > 0 else 0.0,
-            "env_messages": self.traffic.counts(),
-            "rejected_messages": dict(self.traffic.rejected),
-            "peak_rss_kib": peak_rss_kib(),
-            "cpu_s": self.loop_cpu_s,
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.cfg).items()},
-            "agents": {agent_name(i): report_dict(r) for i, r in sorted(self.reports.items())},
-        }
-
-    def _write_results(self, code: int) -> None:
-        if self.cfg.out is None:
-            return
-        out = Path(self.cfg.out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "env_results.json", self.results(code))
-        per_agent = np.zeros((self.n, self.cfg.episodes, len(m.TRANSFER_KINDS)), dtype=np.int64)
-        for i, r in self.reports.items():
-            per_agent[i, : r.episodes] = r.sent_per_episode
-        np.savez(out / "episodes.npz", outcomes=self.outcomes[: self.episodes_done],
-                 steps=self.steps[: self.episodes_done], agent_steps=self.agent_steps[: self.episodes_done],
-                 messages=per_agent.sum(0)[: self.episodes_done], messages_per_agent=per_agent[:, : self.episodes_done],
-                 reports_complete=np.array(len(self.reports) == self.n))
-
-
 def node_index(name: str) -> int:
     return parse_agent(name) if parse_agent(name) is not None else -1
-
-
-def report_dict(r: m.Report) -> dict:
-    """A report as JSON (without the per-episode array, which goes to ``episodes.npz``)."""
-    return {
-        "sent": dict(zip(m.TRANSFER_KINDS, map(int, r.sent))),
-        "received": dict(zip(m.TRANSFER_KINDS, map(int, r.received))),
-        "rejected": dict(r.rejected),
-        "advice_timeouts": r.advice_timeouts,
-        "late_replies": r.late_replies,
-        "env_messages": dict(r.env_messages),
-        "peak_rss_kib": r.peak_rss_kib,
-        "wall_s": r.wall_s,
-        "agent_steps": r.agent_steps,
-        "learner_s": r.learner_s,
-        "cpu_s": r.cpu_s,
-        "timings": dict(r.timings),
-        "episodes": r.episodes,
-    }
 
 
 def build_parser() -> argparse.ArgumentParser:
