@@ -91,6 +91,7 @@ def valid_samples(agent: int, episodes: int, seed: int) -> dict:
         "report": m.Report(agent, episodes, np.zeros(3, np.int64), np.zeros((episodes, 3), np.int64),
                            np.zeros(3, np.int64), {}, 0, 0, {}, 1, 0.5, 1, 0.5, 0.5, {}),
         "stop": m.Stop(True, "forged"),
+        "error": m.Error(agent, "ready", "forged", False),
         "state": m.EnvState(0, 0, np.zeros((N, 2), np.int64), np.zeros(N, np.int64), np.zeros(N, np.int64),
                             np.zeros(N, np.float32), np.array([1, 1]), np.zeros((ctx.n_mines, 2), np.int64), False),
         "progress": m.Progress(0, 1, np.zeros(N, np.int64), 1, 0.5),
@@ -165,6 +166,8 @@ def receivers(key: str, root: str) -> list[tuple[str, str]]:
         return [(a, "exp") for a in AGENTS]
     if rest[:2] in (["ctl", "ready"], ["ctl", "report"]) and len(rest) == 3:
         return [("env_server", rest[1])]
+    if rest[:2] == ["ctl", "error"] and len(rest) == 3:
+        return [(rest[2], "error")] if rest[2] in AGENTS else []
     if rest == ["ctl", "stop"]:
         return [(a, "stop") for a in AGENTS]
     if rest == ["ctl", "progress"]:
@@ -179,7 +182,7 @@ def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tup
     far = 10**6  # an episode that never comes
     puts: list[tuple[str, bytes, str]] = []
     per_key = {"obs": keys.obs, "act": keys.act, "exp": keys.exp, "ready": keys.ready,
-               "report": keys.report}
+               "report": keys.report, "error": keys.error}
     for i in range(N):
         s = valid_samples(i, episodes, seed)
         others = [v for k, v in s.items() if k not in ("stop", "progress")]
