@@ -1,6 +1,6 @@
 """The step order of one agent node (SPEC section 4): observations in, learner calls, experiences and actions out.
 
-It makes exactly the learner calls that :meth:`launch.engine.SweepEngine.run_episode` makes
+It makes exactly the learner calls that :meth:`launch.sweep.engine.SweepEngine.run_episode` makes
 for its row, in the same order and with one-row arrays, so that both runtimes give the same
 episodes. Step t of episode e, for this agent i (SPEC section 4):
 
