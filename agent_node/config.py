@@ -11,6 +11,9 @@ from dataclasses import dataclass
 from protocol.options import check, option
 
 SCALE_FORMS = ("text", "printed")
+BOOST_LEARNING = ("online", "replay", "window")
+ON_OFF = ("on", "off")
+TAU_UNITS = ("updates", "episodes")
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,37 @@ class TransferConfig:
     adhoc_v_give_td: float = option(1.5, "AdHocTD: v_b of P_give", min=0, finite=True)
     adhoc_ask_budget: int = option(1000, "AdHoc: advice an agent may take in a run", min=0)
     adhoc_give_budget: int = option(1000, "AdHoc: advice an agent may give in a run", min=0)
+    # The readings of docs/spec.md, "Readings as options"; the defaults are the reading of the published results.
+    boost_learning: str = option("online", "Boosting phase (Eq. 21): 'online' one step on the latest own transition, "
+                                 "'replay' the Igniting phase's replay learning, 'window' minibatches from the latest "
+                                 "--boost-window own transitions", choices=BOOST_LEARNING)
+    boost_window: int = option(1000, "own transitions the Boosting window holds (it starts empty at E)", min=1)
+    boost_lr: float | None = option(None, "SGD learning rate in the Boosting phase", above=0, finite=True,
+                                    default_text="the learner's --lr")
+    boost_advice: str = option("on", "'off': the Boosting phase asks nobody (it still learns as --boost-learning)",
+                               choices=ON_OFF)
+    tau_unit: str = option("updates", "what tau of Eq. 13 counts: the agent's learning 'updates' or 'episodes'",
+                           choices=TAU_UNITS)
+    ask_prob: float = option(1.0, "probability that an acting agent asks for advice in a step (KT rules: the "
+                             "Boosting phase and eTL), a keyed draw", min=0, max=1)
 
     def __post_init__(self) -> None:
         check(self)
+
+
+def check_together(learner: LearnerConfig, transfer: TransferConfig) -> None:
+    """ValueError for options that do not fit together across the two configs."""
+    if transfer.boost_learning == "window" and transfer.boost_window < learner.batch_size:
+        raise ValueError(f"--boost-window {transfer.boost_window} is smaller than a minibatch "
+                         f"(--batch-size {learner.batch_size})")
+
+
+def readings(mnt, learner: LearnerConfig, transfer: TransferConfig) -> dict:
+    """Every reading of docs/spec.md that a run makes, resolved (defaults included), for config files and reports."""
+    return {"boost_learning": transfer.boost_learning,
+            "boost_window": transfer.boost_window if transfer.boost_learning == "window" else None,
+            "boost_lr": learner.lr if transfer.boost_lr is None else transfer.boost_lr,
+            "boost_advice": transfer.boost_advice, "tau_unit": transfer.tau_unit, "share_a": transfer.share_a,
+            "share_b": transfer.share_b, "scale_form": transfer.scale_form, "ask_prob": transfer.ask_prob,
+            "etl_mutation": transfer.etl_mutation, "collision": mnt.collision, "n_agents": mnt.n_agents,
+            "reward_mode": mnt.reward_mode, "gamma": learner.gamma}

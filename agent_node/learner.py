@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from agent_node import transfer
-from agent_node.config import LearnerConfig
+from agent_node.config import LearnerConfig, check_together
 from agent_node.methods import Phase
 from agent_node.policy import epsilon_greedy, greedy
 from agent_node.qnet import QNet, forward, init_qnet, sgd_step
@@ -111,6 +111,7 @@ class BatchedLearner:
         n_agents: int,
         steps_per_episode: int = 30,
     ) -> None:
+        check_together(cfg, transfer_cfg)
         self.cfg, self.transfer_cfg = cfg, transfer_cfg
         self.steps_per_episode = steps_per_episode
         self.seeds = np.asarray(seeds, dtype=np.int64)
@@ -120,6 +121,9 @@ class BatchedLearner:
         self.online: QNet = init_qnet(self.seeds, self.agents, obs_dim, cfg.hidden)
         self.target: QNet = self.online.clone()
         self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim)
+        #: The Boosting window (--boost-learning window): own transitions from the switch episode on.
+        self.window = ReplayBuffer(b, transfer_cfg.boost_window, obs_dim) if transfer_cfg.boost_learning == "window" \
+            else None
         self._all_rows = np.arange(b)
         self.tau = np.zeros(b, dtype=np.int64)  # learning steps (updates made)
         self.successes = np.zeros(b, dtype=np.int64)  # l: episodes that reached the target
@@ -144,8 +148,9 @@ class BatchedLearner:
         """
         state = {f"online.{i}": t for i, t in enumerate(self.online.tensors())}
         state |= {f"target.{i}": t for i, t in enumerate(self.target.tensors())}
-        state |= {"buffer.data": self.buffer.data, "buffer.size": torch.from_numpy(self.buffer.size),
-                  "buffer.ptr": torch.from_numpy(self.buffer.ptr)}
+        for name, buf in self._buffers():
+            state |= {f"{name}.data": buf.data, f"{name}.size": torch.from_numpy(buf.size),
+                      f"{name}.ptr": torch.from_numpy(buf.ptr)}
         state |= {name: torch.from_numpy(getattr(self, name)) for name in self._ARRAYS}
         state |= {k: torch.from_numpy(v) for k, v in self.visits.to_arrays(self.buffer.obs_dim).items()}
         return state
@@ -155,14 +160,18 @@ class BatchedLearner:
         for net, prefix in ((self.online, "online"), (self.target, "target")):
             for i, t in enumerate(net.tensors()):
                 t.copy_(state[f"{prefix}.{i}"])
-        self.buffer.data.copy_(state["buffer.data"])
-        self.buffer.size = state["buffer.size"].numpy().copy()
-        self.buffer.ptr = state["buffer.ptr"].numpy().copy()
+        for name, buf in self._buffers():
+            buf.data.copy_(state[f"{name}.data"])
+            buf.size = state[f"{name}.size"].numpy().copy()
+            buf.ptr = state[f"{name}.ptr"].numpy().copy()
         for name in self._ARRAYS:
             setattr(self, name, state[name].numpy().copy())
         self._pending_max_q = self.max_q.copy()
         self.visits.load_arrays(state["visit_rows"].numpy(), state["visit_obs"].numpy(),
                                 state["visit_counts"].numpy())
+
+    def _buffers(self) -> list[tuple[str, ReplayBuffer]]:
+        return [("buffer", self.buffer)] + ([("window", self.window)] if self.window is not None else [])
 
     @staticmethod
     def concat_states(states: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -179,11 +188,11 @@ class BatchedLearner:
     @staticmethod
     def slice_state(state: dict[str, torch.Tensor], start: int, stop: int) -> dict[str, torch.Tensor]:
         """The :meth:`state_dict` of rows ``start .. stop - 1`` of ``state``."""
-        capacity = len(state["buffer.data"]) // len(state["tau"])
         keep = (state["visit_rows"] >= start) & (state["visit_rows"] < stop)
         out = {}
         for key, value in state.items():
-            if key == "buffer.data":
+            if key.endswith(".data"):  # a replay buffer (or the Boosting window): capacity rows per learner
+                capacity = len(value) // len(state["tau"])
                 out[key] = value[start * capacity : stop * capacity]
             elif key == "visit_rows":
                 out[key] = value[keep] - start
@@ -244,8 +253,11 @@ class BatchedLearner:
 
     def ask(self, kind: str, obs: np.ndarray, active: np.ndarray, episode: int, step: int) -> np.ndarray:
         """(B,) bool: the learner queries the others this step."""
-        if kind == "kt":
-            return active.copy()  # [choice] ask probability 1
+        if kind == "kt":  # --ask-prob, a keyed draw per acting agent and step (default 1: always)
+            p = self.transfer_cfg.ask_prob
+            if p >= 1.0:
+                return active.copy()
+            return active & (self._draw(Purpose.ASK, episode, step, 1)[:, 0] < p)
         keys = self._state_keys(obs)
         fresh = np.array([k not in adv for k, adv in zip(keys, self._advised)], dtype=bool)
         p = transfer.adhoc_ask_probability(self.visits.get(keys), self.transfer_cfg.adhoc_v_ask)
@@ -304,9 +316,13 @@ class BatchedLearner:
         return executed
 
     # --------------------------------------------------------------- after step
-    def share(self, q_executed: np.ndarray, acted: np.ndarray) -> np.ndarray:
-        """(B,) bool: broadcast this step's experience (Eq. 11-13), with tau and Qbar of step t-1."""
-        return acted & transfer.share_trigger(q_executed, self.tau, self.q_slots, self.transfer_cfg)
+    def share(self, q_executed: np.ndarray, acted: np.ndarray, episode: int) -> np.ndarray:
+        """(B,) bool: broadcast this step's experience (Eq. 11-13), with tau and Qbar of step t-1.
+
+        tau (--tau-unit) counts the learner's updates, or the episodes before this one.
+        """
+        tau = self.tau if self.transfer_cfg.tau_unit == "updates" else np.full(len(self.tau), episode, np.int64)
+        return acted & transfer.share_trigger(q_executed, tau, self.q_slots, self.transfer_cfg)
 
     def end_step(self, phase: Phase, own: Transitions, acted: np.ndarray, incoming: Sequence[Incoming],
                  reached_target: np.ndarray, obs: np.ndarray, episode: int, step: int) -> None:
@@ -315,6 +331,8 @@ class BatchedLearner:
             self.buffer.add(acted, own)
             for inc in incoming:
                 self.buffer.add(inc.valid, inc.transitions)
+        elif phase.learning == "window":
+            self.window.add(acted, own)
         for inc in incoming:
             rows = np.flatnonzero(inc.valid)
             self.q_slots[rows, inc.sender[rows]] = inc.q[rows]
@@ -327,14 +345,16 @@ class BatchedLearner:
             self.visits.add(acted, self._state_keys(obs))
 
     def _learn(self, phase: Phase, own: Transitions, acted: np.ndarray, episode: int, step: int) -> None:
-        """One SGD step for every learner that acted: a replay minibatch, or its latest transition (Eq. 21).
+        """One SGD step for every learner that acted: a minibatch of the replay buffer (or of the Boosting window),
+        or its latest transition (Eq. 21), at the phase's learning rate.
 
         Each network's numbers depend only on its own slice, so the learners that do not learn this
         step are either left out of the batch (when they are many) or carried with a zero step.
         """
         cfg = self.cfg
-        replay = phase.learning == "replay"
-        learning = acted & (self.buffer.size >= cfg.batch_size) if replay else acted
+        store = self.buffer if phase.learning == "replay" else self.window if phase.learning == "window" else None
+        replay = store is not None
+        learning = acted & (store.size >= cfg.batch_size) if replay else acted
         rows = learning.nonzero()[0]
         if rows.size == 0:
             return
@@ -342,7 +362,7 @@ class BatchedLearner:
         batch_rows = rows if compact else self._all_rows
         if replay:
             u = self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)
-            batch = self.buffer.sample(batch_rows, u[rows] if compact else u)
+            batch = store.sample(batch_rows, u[rows] if compact else u)
         else:
             batch = Minibatch.unpack(own.take(batch_rows).pack()[:, None], self.buffer.obs_dim)
         if compact:
@@ -354,7 +374,8 @@ class BatchedLearner:
         q_next = np.where(batch.next_mask.any(2) & ~batch.terminal, q_next, np.float32(0.0))
         y = batch.reward + cfg.gamma * q_next
         every = rows.size == len(learning)
-        sgd_step(online, batch.obs, batch.action, y, cfg.lr, None if compact or every else learning)
+        lr = cfg.lr if phase.lr is None else phase.lr
+        sgd_step(online, batch.obs, batch.action, y, lr, None if compact or every else learning)
         if compact:
             self.online.put(index, online)
         self.tau[rows] += 1

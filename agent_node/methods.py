@@ -6,9 +6,11 @@ is on, and whether the learner learns from replay or online from its latest tran
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Iterable
 
-from protocol.options import option
+from agent_node.config import TransferConfig
+from protocol.options import flag, option
 
 
 @dataclass(frozen=True)
@@ -17,15 +19,26 @@ class Phase:
 
     share: bool  # broadcast experiences by Eq. 11-13 (3.1)
     advice: str | None  # None, "kt" (Eq. 14-15, 3.2), "adhoc-td" or "adhoc-visit" (3.4)
-    learning: str  # "replay" (buffer of own and received experiences) or "online" (Eq. 21)
+    learning: str  # "replay" (buffer of own and received experiences), "online" (Eq. 21) or "window"
     mutate: bool = False  # eTL's stochastic mutation of adopted advice
+    lr: float | None = None  # the SGD rate of this phase; None: the learner's
+    window: int | None = None  # "window" learning: minibatches from the latest this many own transitions
 
 
 _IDQN = Phase(share=False, advice=None, learning="replay")
 _SHARE = Phase(share=True, advice=None, learning="replay")
-_BOOST = Phase(share=False, advice="kt", learning="online")
 
-#: name -> (phase before the switch episode, phase from it on or None if there is no switch)
+
+
+def boost_phase(cfg: TransferConfig) -> Phase:
+    """KT-Hybrid's Boosting phase as the readings in ``cfg`` make it (default: advice, online learning, Eq. 21)."""
+    return Phase(share=False, advice="kt" if cfg.boost_advice == "on" else None, learning=cfg.boost_learning,
+                 lr=cfg.boost_lr, window=cfg.boost_window if cfg.boost_learning == "window" else None)
+
+
+_BOOST = boost_phase(TransferConfig())
+
+#: name -> (phase before the switch episode, the default phase from it on or None if there is no switch)
 _PHASES: dict[str, tuple[Phase, Phase | None]] = {
     "idqn": (_IDQN, None),
     "metl-es": (_SHARE, None),
@@ -44,6 +57,7 @@ class Method:
 
     name: str
     switch_episode: int | None = None
+    boost: Phase = field(default=_BOOST, compare=False)  # the phase from the switch on (--boost-* readings)
 
     def __post_init__(self) -> None:
         if self.name not in _PHASES:
@@ -60,13 +74,14 @@ class Method:
         """The rules in force in ``episode`` (0-based)."""
         before, after = _PHASES[self.name]
         if after is not None and episode >= self.switch_episode:
-            return after
+            return self.boost
         return before
 
     @property
     def uses_advice(self) -> bool:
         """True when some episode of this method asks for advice."""
-        return any(p is not None and p.advice is not None for p in _PHASES[self.name])
+        before, after = _PHASES[self.name]
+        return before.advice is not None or (after is not None and self.boost.advice is not None)
 
 
 def switch_episode_option():
@@ -80,8 +95,10 @@ def default_switch_episode(n_episodes: int) -> int:
     return n_episodes // 10
 
 
-def make_method(name: str, n_episodes: int, switch_episode: int | None = None) -> Method:
-    """The method ``name`` for a run of ``n_episodes``, with E defaulted for methods that switch."""
+def make_method(name: str, n_episodes: int, switch_episode: int | None = None,
+                transfer: TransferConfig | None = None) -> Method:
+    """The method ``name`` for a run of ``n_episodes``, with E defaulted for methods that switch, and the
+    Boosting phase of ``transfer``'s readings."""
     if name not in _PHASES:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}")
     if _PHASES[name][1] is None:
@@ -89,4 +106,24 @@ def make_method(name: str, n_episodes: int, switch_episode: int | None = None) -
     e = default_switch_episode(n_episodes) if switch_episode is None else switch_episode
     if e > n_episodes:
         raise ValueError(f"switch episode {e} is beyond the {n_episodes} episodes of the run")
-    return Method(name, e)
+    return Method(name, e, boost_phase(transfer or TransferConfig()))
+
+
+#: Options of the Boosting phase (TransferConfig fields): an error for a run with no method that has one.
+BOOST_OPTIONS = ("boost_learning", "boost_window", "boost_lr", "boost_advice")
+
+
+def check_transfer_options(methods: Iterable[str], transfer: dict) -> None:
+    """ValueError for a reading given (a key of the ``transfer`` overrides) that no method of the run uses."""
+    methods = list(methods)
+    boosting = [m for m in methods if _PHASES[m][1] is not None]
+    for name in BOOST_OPTIONS:
+        if name in transfer and not boosting:
+            raise ValueError(f"{flag(name)} applies to the Boosting phase, and no method of the run "
+                             f"({', '.join(methods)}) has one (kt-hybrid does)")
+    if "boost_window" in transfer and transfer.get("boost_learning") != "window":
+        raise ValueError("--boost-window applies to --boost-learning window")
+    kt = [m for m in methods if any(p is not None and p.advice == "kt" for p in _PHASES[m])]
+    if "ask_prob" in transfer and not kt:
+        raise ValueError(f"--ask-prob applies to the KT advice rules (etl, kt-hybrid), and no method of the run "
+                         f"({', '.join(methods)}) uses them")

@@ -39,7 +39,7 @@ from agent_node.methods import switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
 from protocol import messages as m
 from protocol.constants import (EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED, EXIT_OK, EXIT_STOPPED,
-                                TERMINAL_OUTCOMES, TRANSFER_KINDS, Outcome)
+                                TRANSFER_KINDS, Outcome)
 from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
 from protocol.node_cli import (NodeOptions, node_parser, query_timeout_option, run_id_option, seed_option,
@@ -114,7 +114,7 @@ class AgentNode:
 
         torch.set_num_threads(1)
         from agent_node.learner import BatchedLearner, LearnerConfig
-        from agent_node.methods import make_method
+        from agent_node.methods import check_transfer_options, make_method
         from agent_node.transfer import TransferConfig
 
         self.cfg = cfg
@@ -122,7 +122,6 @@ class AgentNode:
         self.n = self.mnt.n_agents
         if not 0 <= cfg.agent < self.n:
             raise ValueError(f"--agent {cfg.agent} is not an agent of {self.mnt.name} (0..{self.n - 1})")
-        self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode)
         self.i = cfg.agent
         self.name = agent_name(cfg.agent)
         self.ctx = m.Context.of(self.mnt)
@@ -131,6 +130,8 @@ class AgentNode:
             self.learner_cfg, transfer_cfg = LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer)
         except TypeError as exc:
             raise ValueError(f"--learner / --transfer: {exc}") from None
+        self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode, transfer_cfg)
+        check_transfer_options([cfg.method], cfg.transfer)
         self.learner = BatchedLearner(self.learner_cfg, transfer_cfg, self.mnt.obs_dim,
                                       np.array([cfg.seed], dtype=np.int64), np.array([cfg.agent], dtype=np.int64), self.n,
                                       self.mnt.max_steps)
@@ -386,7 +387,7 @@ class AgentNode:
             self.own = None
             if own.shared:
                 exp = m.Experience(own.episode, own.step, self.i, own.obs[0], int(own.executed[0]), obs.reward,
-                                   obs.obs, obs.feasible, obs.outcome in TERMINAL_OUTCOMES, float(own.q_exec[0]))
+                                   obs.obs, obs.feasible, obs.outcome in self.mnt.terminal_outcomes, float(own.q_exec[0]))
                 self._put(self._exp_key, exp)
                 self.sent[own.episode, _KIND["experience"]] += 1
             self.ending = (own, obs)
@@ -409,7 +410,7 @@ class AgentNode:
         exps = self.experiences.pop(k, {})
         reward = np.array([obs.reward], dtype=np.float32)
         mine = Transitions(own.obs, own.executed, reward, obs.obs[None], obs.feasible[None],
-                           np.array([obs.outcome in TERMINAL_OUTCOMES]))
+                           np.array([obs.outcome in self.mnt.terminal_outcomes]))
         incoming = []
         for j in range(self.n):  # by sender id, as the engine
             got = exps.get(j, [])
@@ -526,7 +527,7 @@ class AgentNode:
         own.executed = executed
         if phase.share:
             own.q_exec = own.decision.q[np.arange(1), executed].astype(np.float64)
-            own.shared = int(self._call("share", own.q_exec, own.active)[0])
+            own.shared = int(self._call("share", own.q_exec, own.active, own.episode)[0])
         if own.active[0]:  # the count rides in the action; the env server relays it to every agent
             self._put(self._act_key, m.Action(own.episode, own.step, self.i, int(executed[0]), own.shared))
 

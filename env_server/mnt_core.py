@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from protocol.constants import N_ACTIONS, Outcome
+from protocol.constants import N_ACTIONS, TERMINAL_OUTCOMES, Outcome
 from protocol.keyed_random import FIELD, Purpose, random_bits
 from protocol.options import check, option, options_of
 
@@ -48,6 +48,8 @@ DIRECTIONS = np.array(
 OUTCOME_NAMES = tuple(o.name.lower() for o in Outcome)
 
 REWARD_MODES = ("immediate", "sparse")
+#: What a collision is to the learner (docs/spec.md, "Collisions").
+COLLISION_MODES = ("terminal", "reference")
 
 
 def _is_int(value) -> bool:
@@ -58,13 +60,16 @@ def _is_int(value) -> bool:
 class MNTConfig:
     """Everything that fixes the task; named scenarios are presets of it. Every field but ``name`` is an option."""
 
-    n_agents: int = option(3, "agents in the field", min=1, cli=False)
+    n_agents: int = option(3, "agents in the field (mines and size unchanged)", min=1, default_text="the scenario's")
     n_mines: int = option(5, "mines in the field", min=0, default_text="the scenario's")
     size: int = option(16, "the field is size x size cells", min=2)
     max_steps: int = option(30, "steps per episode", min=1)
     agent_sonar: bool = option(True, "give 18-float observations without the agent sonar")
     reward_mode: str = option("immediate", "'immediate' pays 1/(1+distance) every step, 'sparse' only the target",
                               choices=REWARD_MODES)
+    collision: str = option("terminal", "'terminal': a collision ends the agent's episode with reward 0, not "
+                            "bootstrapped; 'reference' (the Java simulator): the move pays its ordinary reward and is "
+                            "learnt bootstrapped from o', then the agent stops", choices=COLLISION_MODES)
     name: str = field(default="custom", compare=False)
 
     def __post_init__(self) -> None:
@@ -82,6 +87,13 @@ class MNTConfig:
                 f"{self.n_agents} agents, a target and {self.n_mines} mines do not fit "
                 f"in a {self.size}x{self.size} field"
             )
+
+    @property
+    def terminal_outcomes(self) -> tuple[int, ...]:
+        """Outcomes a learner does not bootstrap from: target, mine, and a collision unless ``collision`` is reference."""
+        if self.collision == "terminal":
+            return TERMINAL_OUTCOMES
+        return tuple(o for o in TERMINAL_OUTCOMES if o != Outcome.COLLISION)
 
     @property
     def obs_dim(self) -> int:
@@ -341,6 +353,7 @@ class MNTBatch:
         self.t = np.zeros(r, dtype=np.int64)
         tab = self._tab = _tables(config.size, config.agent_sonar)
         self._reward = tab.reward[config.reward_mode]
+        self._collision_pays = config.collision == "reference"
         ss = config.size * config.size
         self._s = np.zeros((n, r), dtype=np.int64)  # agent states (cell * 8 + bearing), agent-major
         self._status = np.zeros((n, r), dtype=np.int8)  # ``status``, agent-major
@@ -580,7 +593,8 @@ class MNTBatch:
         collide = np.logical_or.reduce(same & self._not_self, 1)
         np.copyto(status, np.where(collide, _COLLISION, kind), where=active)
         np.copyto(self._stopped, where, where=collide)
-        reward *= active > collide  # paid: active and not colliding (0 on a mine already)
+        # Paid: active and not colliding (0 on a mine already); with collision "reference" a collided move pays too.
+        reward *= active if self._collision_pays else active > collide
 
         # An agent with no feasible action turns 180 degrees before it is observed: an active one,
         # and one that times out now (its next observation is what a learner bootstraps from).

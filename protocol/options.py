@@ -131,8 +131,8 @@ def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls, 
             shown = meta["default_text"] or ("none" if default is None else
                                               ",".join(map(str, default)) if isinstance(default, list) else _shown(default))
             text = f"{text} (default: {shown})" if not meta["repeat"] else text
-        if meta["choices"] is not None:
-            kw["choices"] = meta["choices"]
+        if meta["choices"] is not None:  # shown here, checked by check(): a bad value is a one-line error
+            kw["metavar"] = "{" + ",".join(map(str, meta["choices"])) + "}"
         if meta["metavar"] is not None:
             kw["metavar"] = meta["metavar"]
         if meta["parse"] is not None:

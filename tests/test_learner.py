@@ -115,7 +115,7 @@ def test_share_uses_tau_and_slots_of_previous_step_and_slots_fill_from_incoming(
     lr = make_learner(3)
     acted = np.array([True, False, True])
     # tau = 0, no slot heard: f = Q * 149.4 > 0 -> every acting learner shares
-    assert lr.share(np.array([0.1, 0.1, 0.1]), acted).tolist() == [True, False, True]
+    assert lr.share(np.array([0.1, 0.1, 0.1]), acted, 0).tolist() == [True, False, True]
     own = transitions([0.1, 0.2, 0.3], [0, 1, 2], [False] * 3)
     incoming = [
         Incoming(np.full(3, 1), np.array([True, False, True]), own, np.array([0.9, 0.9, 0.9])),
@@ -127,10 +127,10 @@ def test_share_uses_tau_and_slots_of_previous_step_and_slots_fill_from_incoming(
     lr.tau[:] = 5000  # f = 2Q
     # row 0: Qbar = (0.9 + 0.3) / 2 = 0.6, f = 2 * 0.3 = 0.6 -> not > (strict)
     # row 1: Qbar = 0, f = 0.6 -> share;  row 2: Qbar = 0.9 / 2 = 0.45, f = 2 * 0.23 = 0.46 -> share
-    got = lr.share(np.array([0.3, 0.3, 0.23]), np.ones(3, bool))
+    got = lr.share(np.array([0.3, 0.3, 0.23]), np.ones(3, bool), 0)
     assert got.tolist() == [False, True, True]
     # a learner that did not act never shares
-    assert lr.share(np.array([0.3, 0.3, 0.23]), np.zeros(3, bool)).tolist() == [False, False, False]
+    assert lr.share(np.array([0.3, 0.3, 0.23]), np.zeros(3, bool), 0).tolist() == [False, False, False]
 
 
 def test_slots_are_latest_broadcast_and_never_reset():

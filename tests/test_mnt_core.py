@@ -647,8 +647,10 @@ def test_two_agents_on_one_cell_is_a_bad_layout():
 def test_bad_configs():
     with pytest.raises(ValueError, match="unknown scenario 'nope'"):
         scenario_config("nope")
-    with pytest.raises(ValueError, match="unknown override.*n_agents"):
-        scenario_config("3a5m", n_agents=4)
+    with pytest.raises(ValueError, match="unknown override.*name"):
+        scenario_config("3a5m", name="mine")
+    with pytest.raises(ValueError, match="--collision must be one of terminal, reference"):
+        scenario_config("3a5m", collision="soft")
     with pytest.raises(ValueError, match="unknown override.*colour"):
         scenario_config("3a5m", colour="red")
     with pytest.raises(TypeError, match="size must be an integer"):

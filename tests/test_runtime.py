@@ -48,9 +48,9 @@ def engine(method: str, episodes: int, seed: int, switch: int | None = None, env
     from agent_node.transfer import TransferConfig
 
     torch.set_num_threads(1)  # as the agent nodes; also far faster for one seed on a busy machine
-    eng = SweepEngine(scenario_config("3a5m", **(env or {})), make_method(method, episodes, switch), episodes,
-                      seeds=[seed], learner_cfg=LearnerConfig(**(learner or {})),
-                      transfer_cfg=TransferConfig(**(transfer or {})))
+    tc = TransferConfig(**(transfer or {}))
+    eng = SweepEngine(scenario_config("3a5m", **(env or {})), make_method(method, episodes, switch, tc), episodes,
+                      seeds=[seed], learner_cfg=LearnerConfig(**(learner or {})), transfer_cfg=tc)
     outcomes, messages = [], []
     for e in range(episodes):
         r = eng.run_episode(e)
@@ -282,6 +282,41 @@ def test_nodes_started_by_hand(tmp_path):
     outcomes, messages = engine("etl", 6, 2)
     ep = np.load(tmp_path / "episodes.npz")
     assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
+
+
+#: Every reading of docs/spec.md set away from its default (the first case), and the advice readings with advice on.
+READINGS = {
+    "all": (["--boost-learning", "window", "--boost-window", "40", "--boost-lr", "0.25", "--boost-advice", "off",
+             "--tau-unit", "episodes", "--share-a", "4", "--share-b", "0.002", "--ask-prob", "0.5",
+             "--collision", "reference", "--n-agents", "4"],
+            {"collision": "reference", "n_agents": 4},
+            {"boost_learning": "window", "boost_window": 40, "boost_lr": 0.25, "boost_advice": "off",
+             "tau_unit": "episodes", "share_a": 4.0, "share_b": 0.002, "ask_prob": 0.5}),
+    "advice": (["--boost-learning", "replay", "--boost-lr", "0.3", "--ask-prob", "0.5", "--collision", "reference"],
+               {"collision": "reference"}, {"boost_learning": "replay", "boost_lr": 0.3, "ask_prob": 0.5}),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(READINGS))
+def test_run_matches_engine_with_readings_off_their_defaults(tmp_path, case):
+    argv, env, transfer = READINGS[case]
+    episodes, switch, seed = 12, 4, 5
+    proc = kth_run(tmp_path, "kt-hybrid", episodes, seed, "--switch-episode", str(switch), *argv, cli=False)
+    assert proc.returncode == 0, proc.stderr
+    outcomes, messages = engine("kt-hybrid", episodes, seed, switch, env=env, transfer=transfer)
+    ep = np.load(tmp_path / "episodes.npz")
+    assert np.array_equal(ep["outcomes"], outcomes), "episodes differ from the engine's"
+    assert np.array_equal(ep["messages"], messages), "per-episode transfer messages differ from the engine's"
+    n = env.get("n_agents", 3)
+    assert ep["outcomes"].shape == (episodes, n)
+    assert messages[:switch, 0].sum() > 0 and messages[switch:, 0].sum() == 0
+    assert (messages[switch:, 1].sum() > 0) == (case == "advice")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["rejected_messages"] == {} and summary["advice_timeouts"] == 0
+    run_cfg = json.loads((tmp_path / "run_config.json").read_text())
+    assert run_cfg["env_overrides"] == env and run_cfg["transfer"] == transfer
+    assert summary["readings"]["collision"] == "reference" and summary["readings"]["n_agents"] == n
 
 
 # ------------------------------------------------------------------ configuration errors

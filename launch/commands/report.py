@@ -100,6 +100,24 @@ def markdown_table(table: dict[str, dict[str, dict]], with_paper: bool = True) -
     return "\n".join(rows)
 
 
+def readings_text(dirs: list[Path]) -> str:
+    """One line per dir: the readings (docs/spec.md, "Readings as options") its results were made with; a reading
+    off its default is in bold. Results of a version that did not record them made today's defaults."""
+    from agent_node.config import LearnerConfig, TransferConfig, readings
+    from env_server.mnt_core import scenario_config
+
+    lines = ["Readings (docs/spec.md; **bold**: not the default):"]
+    for d in dirs:
+        path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
+        saved = json.loads(path.read_text())
+        scenario = saved.get("scenario") or saved.get("config", {}).get("scenario", "3a5m")
+        default = readings(scenario_config(scenario), LearnerConfig(), TransferConfig())
+        got = saved.get("readings", default)
+        cells = [f"**{k} {v}**" if v != default.get(k) else f"{k} {v}" for k, v in got.items() if v is not None]
+        lines.append(f"- {d}: " + ", ".join(cells) + ("" if "readings" in saved else " (not recorded: the defaults)"))
+    return "\n".join(lines)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth report``."""
     p = subparsers.add_parser("report", help="Table 1 (methods x scenarios) as Markdown from sweep dirs",
@@ -126,7 +144,7 @@ def main(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"kth report: error: {err}", file=sys.stderr)
         return 2
-    text = markdown_table(table, with_paper=not args.no_paper)
+    text = markdown_table(table, with_paper=not args.no_paper) + "\n\n" + readings_text(args.dirs)
     if partial is not None:
         finished = all((Path(d) / "summary.json").exists() for d in args.dirs)
         why = "every sweep has finished" if finished else "the sweeps had not finished"

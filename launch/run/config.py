@@ -8,8 +8,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from agent_node.config import LearnerConfig, TransferConfig
-from agent_node.methods import make_method, switch_episode_option
+from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
+from agent_node.methods import check_transfer_options, make_method, switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
 from protocol.keys import agent_name, check_run_id
 from protocol.node_cli import (checkpoint_every_option, query_timeout_option, run_id_option, seed_option,
@@ -61,13 +61,13 @@ class RunConfig:
             raise ConfigError("--out DIR is required (or --resume DIR)")
         try:
             scenario_config(self.scenario, **self.env_overrides)
-            TransferConfig(**self.transfer)
-            LearnerConfig(**self.learner)
+            check_together(LearnerConfig(**self.learner), TransferConfig(**self.transfer))
             check(self)
         except (TypeError, ValueError) as exc:
             raise ConfigError(str(exc)) from None
         try:
             method = make_method(self.method, self.episodes, self.switch_episode)
+            check_transfer_options([self.method], self.transfer)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         self.switch_episode = method.switch_episode
@@ -124,6 +124,11 @@ class RunConfig:
         if cfg.listen_auto:
             cfg.listen = None
         return cfg
+
+    def readings(self) -> dict:
+        """The readings of docs/spec.md this run makes, defaults included (run_config.json and summary.json)."""
+        return readings(scenario_config(self.scenario, **self.env_overrides), LearnerConfig(**self.learner),
+                        TransferConfig(**self.transfer))
 
     @property
     def connect(self) -> str:

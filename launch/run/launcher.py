@@ -180,7 +180,7 @@ class Launcher:
         if not cfg.resume_episode:
             for stale in (out / "logs").glob("*.log"):
                 stale.unlink()
-        write_json(out / RUN_CONFIG, cfg.to_json() | {"versions": versions()})
+        write_json(out / RUN_CONFIG, cfg.to_json() | {"readings": cfg.readings(), "versions": versions()})
 
     def _watch(self, inbox: Inbox, ctx: m.Context) -> tuple[str, str | None] | None:
         """Wait for the env server to finish; if any child dies first, why and which one (None: a stall)."""

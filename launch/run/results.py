@@ -84,6 +84,7 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "peak_rss_mib": {"launcher": peak_rss_kib() / 1024, "env_server": res["peak_rss_kib"] / 1024}
         | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
+        "readings": cfg.readings(),
         "processes": [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd)} for c in children],
         "record": str(out / "record") if cfg.record else None,
         "versions": versions(),

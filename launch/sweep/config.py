@@ -6,8 +6,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from agent_node.config import LearnerConfig, TransferConfig
-from agent_node.methods import METHOD_NAMES, make_method, switch_episode_option
+from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
+from agent_node.methods import METHOD_NAMES, check_transfer_options, make_method, switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
 from protocol.options import check, option
 
@@ -48,14 +48,20 @@ class SweepConfig:
         check(self)
         if self.switch_episode is not None and "kt-hybrid" not in self.methods:
             raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
-        LearnerConfig(**self.learner)
-        TransferConfig(**self.transfer)
+        check_together(LearnerConfig(**self.learner), TransferConfig(**self.transfer))
+        check_transfer_options(self.methods, self.transfer)
         for m in self.methods:
             self.method(m)
 
     def method(self, name: str):
-        """The method object, with KT-Hybrid's E defaulted to 10 % of the episodes."""
-        return make_method(name, self.episodes, self.switch_episode if name == "kt-hybrid" else None)
+        """The method object, with KT-Hybrid's E defaulted to 10 % of the episodes and its Boosting readings."""
+        return make_method(name, self.episodes, self.switch_episode if name == "kt-hybrid" else None,
+                           TransferConfig(**self.transfer))
+
+    def readings(self) -> dict:
+        """The readings of docs/spec.md this sweep makes, defaults included (config.json and summary.json)."""
+        return readings(scenario_config(self.scenario, **self.env_overrides), LearnerConfig(**self.learner),
+                        TransferConfig(**self.transfer))
 
     @property
     def seed_list(self) -> np.ndarray:

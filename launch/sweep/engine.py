@@ -20,7 +20,7 @@ from agent_node.policy import epsilon
 from agent_node.replay import Transitions
 from agent_node.transfer import TransferConfig
 from env_server.mnt_core import MNTBatch, MNTConfig
-from protocol.constants import N_ACTIONS, TERMINAL_OUTCOMES, Outcome
+from protocol.constants import N_ACTIONS, Outcome
 
 _TARGET = int(Outcome.TARGET)
 
@@ -53,6 +53,7 @@ class SweepEngine:
         #: _peer[j][b]: the row of agent j in row b's seed.
         self._peer = [(rows // n) * n + j for j in range(n)]
         self._receivers = np.array([receivers(k, n) for k in TRANSFER_KINDS], dtype=np.int64)
+        self._terminal = env_cfg.terminal_outcomes  # outcomes not bootstrapped from (--collision)
 
     def state_dict(self) -> dict:
         """The learners' state (see :meth:`BatchedLearner.state_dict`)."""
@@ -106,11 +107,11 @@ class SweepEngine:
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
             next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
-            own = Transitions(obs, executed, reward, next_obs, feasible, np.isin(status, TERMINAL_OUTCOMES))
+            own = Transitions(obs, executed, reward, next_obs, feasible, np.isin(status, self._terminal))
             incoming: list[Incoming] = []
             if phase.share:
                 q_exec = decision.q[rows, executed].astype(np.float64)
-                shared = learner.share(q_exec, active)
+                shared = learner.share(q_exec, active, episode)
                 messages[:, 0] += shared.reshape(s, n).sum(1)
                 for j, src in enumerate(self._peer):
                     valid = shared[src] & (learner.agents != j)

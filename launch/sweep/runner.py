@@ -55,7 +55,7 @@ def prepare_dir(out: Path, cfg: SweepConfig, force: bool) -> None:
         d.mkdir(parents=True, exist_ok=True)
     for f in ("progress.json", "summary.json", "metrics.parquet", "success.png", "messages.png"):
         (out / f).unlink(missing_ok=True)
-    write_json(cfg_file, {"config": cfg.to_json(), "versions": versions()})
+    write_json(cfg_file, {"config": cfg.to_json(), "readings": cfg.readings(), "versions": versions()})
 
 
 def load_config(out: Path) -> SweepConfig:
@@ -189,6 +189,7 @@ def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict
         "agent_steps_per_s": agent_steps / wall_s if wall_s > 0 else None,
         "agent_steps_this_session": agent_steps,
         "config": cfg.to_json(),
+        "readings": cfg.readings(),
         "versions": versions(),
     }
     write_json(out / "summary.json", summary)
