@@ -78,7 +78,7 @@ class AgentNode:
 
         torch.set_num_threads(1)
         from agent_node.learner import BatchedLearner, LearnerConfig
-        from agent_node.methods import make_method
+        from agent_node.methods import check_transfer_options, make_method
         from agent_node.transfer import TransferConfig
 
         self.cfg = cfg
@@ -86,13 +86,14 @@ class AgentNode:
         self.n = self.mnt.n_agents
         if not 0 <= cfg.agent < self.n:
             raise ValueError(f"--agent {cfg.agent} is not an agent of {self.mnt.name} (0..{self.n - 1})")
-        self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode)
         self.i = cfg.agent
         self.name = agent_name(cfg.agent)
         try:
             self.learner_cfg, transfer_cfg = LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer)
         except TypeError as exc:
             raise ValueError(f"--learner / --transfer: {exc}") from None
+        self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode, transfer_cfg)
+        check_transfer_options([cfg.method], cfg.transfer)
         self.counters = Counters(cfg.episodes)
         self.learner = TimedLearner(BatchedLearner(
             self.learner_cfg, transfer_cfg, self.mnt.obs_dim, np.array([cfg.seed], dtype=np.int64),
@@ -103,7 +104,7 @@ class AgentNode:
         self.advisor = Advisor(self.wire, self.counters, self.learner, self.method)
         self.checkpoints = Checkpoints(cfg.checkpoint_dir, self.name, AGENT_EXT, self.log)
         self.steps = Steps(self.wire, self.learner, self.counters, self.asker, self.advisor, self.method, self.n,
-                           cfg.episodes, self.learner_cfg, self._episode_ended)
+                           cfg.episodes, self.learner_cfg, self.mnt.terminal_outcomes, self._episode_ended)
         self.finished = False  # final report sent
         self.stop: m.Stop | None = None
         self._env_gone_at: float | None = None
@@ -132,6 +133,7 @@ class AgentNode:
                 if self.stop.ok:
                     self.log.info("run finished; %.1f s", time.perf_counter() - self.counters.t_start)
                     return EXIT_OK
+                self._drain(0.5)  # an error answer sent before the stop may come in after it (another subscriber)
                 self.log.error("the env server stopped the run: %s", self.stop.reason)
                 return EXIT_STOPPED
             now = time.monotonic()
@@ -145,6 +147,12 @@ class AgentNode:
             item = self.wire.inbox.get(0.25 if not self.steps.started else 0.5)
             if item is not None:
                 self._receive(item)
+
+    def _drain(self, grace: float) -> None:
+        """Receive what comes in within ``grace`` seconds (a fatal error among it raises :class:`NodeRejected`)."""
+        deadline = time.monotonic() + grace
+        while (item := self.wire.inbox.get(max(0.0, deadline - time.monotonic()))) is not None:
+            self._receive(item)
 
     def _check_timeout(self, now: float) -> None:
         steps, cfg = self.steps, self.cfg

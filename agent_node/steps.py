@@ -35,7 +35,7 @@ from agent_node.advice import Advisor, Asker
 from agent_node.counters import KIND, Counters
 from agent_node.wiring import Wiring
 from protocol import messages as m
-from protocol.constants import TERMINAL_OUTCOMES, Outcome
+from protocol.constants import Outcome
 from protocol.counters import cpu_s
 from protocol.keys import agent_name
 from protocol.session import Sample
@@ -65,9 +65,11 @@ class Steps:
     """
 
     def __init__(self, wire: Wiring, learner: Any, counters: Counters, asker: Asker, advisor: Advisor, method: Any,
-                 n: int, episodes: int, learner_cfg: Any, on_episode_end: Callable[[int], None]) -> None:
+                 n: int, episodes: int, learner_cfg: Any, terminal: tuple[int, ...],
+                 on_episode_end: Callable[[int], None]) -> None:
         self.wire, self.learner, self.counters, self.asker, self.advisor = wire, learner, counters, asker, advisor
         self.method, self.n, self.i, self.episodes, self.learner_cfg = method, n, wire.i, episodes, learner_cfg
+        self.terminal = terminal  # outcomes not bootstrapped from (--collision)
         self.on_episode_end = on_episode_end
         self.started = False  # the first observation came
         self.waiting_since = time.monotonic()  # when the node last got something it waited for
@@ -132,7 +134,7 @@ class Steps:
             self.own = None
             if own.shared:
                 exp = m.Experience(own.episode, own.step, self.i, own.obs[0], int(own.executed[0]), obs.reward,
-                                   obs.obs, obs.feasible, obs.outcome in TERMINAL_OUTCOMES, float(own.q_exec[0]))
+                                   obs.obs, obs.feasible, obs.outcome in self.terminal, float(own.q_exec[0]))
                 self.wire.put(self.wire.exp_key, exp)
                 self.counters.sent[own.episode, KIND["experience"]] += 1
             self.ending = (own, obs)
@@ -154,7 +156,7 @@ class Steps:
         exps = self.experiences.pop((own.episode, own.step), {})
         reward = np.array([obs.reward], dtype=np.float32)
         mine = Transitions(own.obs, own.executed, reward, obs.obs[None], obs.feasible[None],
-                           np.array([obs.outcome in TERMINAL_OUTCOMES]))
+                           np.array([obs.outcome in self.terminal]))
         incoming = []
         for j in range(self.n):  # by sender id, as the engine
             got = exps.get(j, [])
@@ -211,6 +213,6 @@ class Steps:
         own.executed = executed
         if phase.share:
             own.q_exec = own.decision.q[np.arange(1), executed].astype(np.float64)
-            own.shared = int(self.learner.share(q_executed=own.q_exec, acted=own.active)[0])
+            own.shared = int(self.learner.share(q_executed=own.q_exec, acted=own.active, episode=own.episode)[0])
         if own.active[0]:  # the count rides in the action; the env server relays it to every agent
             self.wire.put(self.wire.act_key, m.Action(own.episode, own.step, self.i, int(executed[0]), own.shared))
