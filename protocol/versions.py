@@ -6,7 +6,7 @@ import platform
 import sys
 from importlib import metadata
 
-_PACKAGES = ("kth", "numpy", "torch", "eclipse-zenoh", "msgpack", "mcap", "pettingzoo", "gymnasium", "pyarrow")
+_PACKAGES = ("kth", "numpy", "torch", "eclipse-zenoh", "msgpack", "mcap", "pettingzoo", "gymnasium", "pyarrow", "scipy")
 
 
 def versions() -> dict[str, str]:

@@ -1,4 +1,6 @@
-"""``kth report``: the paper's Table 1 layout (methods x scenarios, mean success rate +- std) from sweep dirs."""
+"""``kth report``: the paper's Table 1 layout (methods x scenarios, mean success rate +- std) from sweep dirs,
+then the statistics of :mod:`launch.sweep.stats`: mean and IQM with 95 % CIs per method, paired differences
+against a ``--baseline``, and the IQM across scenarios with a stratified bootstrap (Markdown, or ``--json``)."""
 
 from __future__ import annotations
 
@@ -18,18 +20,38 @@ PAPER_TABLE_1 = {
 
 
 def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
-    """scenario -> method -> summary entry, from each dir's summary.json."""
+    """scenario -> method -> summary entry, from each dir's summary.json.
+
+    A summary written before the statistics existed (no ``per_seed``) is summarised again from the
+    dir's ``metrics.parquet`` when there is one, so that its intervals and paired figures can be shown.
+    """
     table: dict[str, dict[str, dict]] = {}
     for d in dirs:
         path = Path(d) / "summary.json"
         if not path.exists():
             raise FileNotFoundError(f"{d}: no summary.json (is the sweep complete? `kth sweep --resume {d}`)")
         summary = json.loads(path.read_text())
-        for method, entry in summary["methods"].items():
+        if "methods" not in summary:
+            raise ValueError(f"{d}: summary.json holds no per-method results (not a kth sweep dir)")
+        methods = summary["methods"]
+        if any("per_seed" not in e for e in methods.values()) and (Path(d) / "metrics.parquet").exists():
+            methods = _resummarize(Path(d), methods)
+        for method, entry in methods.items():
             if method in table.setdefault(summary["scenario"], {}):
                 raise ValueError(f"{d}: {summary['scenario']}/{method} appears in two dirs")
             table[summary["scenario"]][method] = entry
     return table
+
+
+def _resummarize(d: Path, methods: dict[str, dict]) -> dict[str, dict]:
+    import pyarrow.parquet as pq
+
+    from launch.sweep import metrics
+
+    episodes = {e["episodes"] for e in methods.values()}
+    if len(episodes) != 1:
+        return methods
+    return metrics.summarize(pq.read_table(d / "metrics.parquet"), episodes.pop())
 
 
 def load_partial(dirs: list[Path]):
@@ -100,6 +122,137 @@ def markdown_table(table: dict[str, dict[str, dict]], with_paper: bool = True) -
     return "\n".join(rows)
 
 
+#: The per-seed figures the statistics are of: (summary key of the mean, per_seed key, column title).
+FIGURES = (("success_mean", "success", "success"), ("final_success_mean", "final_success", "final"),
+           ("eval_success_final", "eval_success_final", "greedy final"))
+
+
+def _present(entries, key: str) -> bool:
+    return any(key in e.get("per_seed", {}) for e in entries)
+
+
+def paired_figures(table: dict[str, dict[str, dict]], baseline: str) -> dict[str, dict[str, dict]]:
+    """scenario -> method -> figure -> :func:`launch.sweep.stats.paired` of the method against ``baseline``.
+
+    ValueError when the baseline is missing from a scenario or its seeds do not match a method's.
+    """
+    from launch.sweep import stats
+
+    out: dict[str, dict[str, dict]] = {}
+    for scenario, methods in table.items():
+        base = methods.get(baseline)
+        if base is None:
+            raise ValueError(f"--baseline {baseline} is not among the methods of {scenario} ({', '.join(methods)})")
+        if "per_seed" not in base:
+            raise ValueError(f"{scenario}/{baseline}: no per-seed results (a summary without metrics.parquet)")
+        out[scenario] = {}
+        for method, e in methods.items():
+            if method == baseline:
+                continue
+            if "per_seed" not in e:
+                raise ValueError(f"{scenario}/{method}: no per-seed results (a summary without metrics.parquet)")
+            figures = {}
+            for _, key, _ in FIGURES:
+                if key in e["per_seed"] and key in base["per_seed"]:
+                    try:
+                        figures[key] = stats.paired(e["per_seed"][key], e["per_seed"]["seed"],
+                                                    base["per_seed"][key], base["per_seed"]["seed"])
+                    except stats.PairingError as err:
+                        raise ValueError(f"{scenario}: {method} against {baseline}: {err}") from None
+            out[scenario][method] = figures
+    return out
+
+
+def across_scenarios(table: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]]:
+    """method -> figure -> :func:`launch.sweep.stats.stratified_iqm` over every scenario the method ran in
+    (only with two or more scenarios)."""
+    from launch.sweep import stats
+
+    if len(table) < 2:
+        return {}
+    out: dict[str, dict[str, dict]] = {}
+    for method in dict.fromkeys(m for s in table.values() for m in s):
+        entries = [s[method] for s in table.values() if method in s and "per_seed" in s[method]]
+        if len(entries) < 2:
+            continue
+        out[method] = {key: stats.stratified_iqm([e["per_seed"][key] for e in entries])
+                       for _, key, _ in FIGURES if all(key in e["per_seed"] for e in entries)}
+    return out
+
+
+def _pct(v: float | None, ci: list[float] | None = None, sign: bool = False) -> str:
+    if v is None:
+        return "-"
+    text = f"{100 * v:+.2f}" if sign else f"{100 * v:.2f}"
+    return text if ci is None else f"{text} [{100 * ci[0]:.2f}, {100 * ci[1]:.2f}]"
+
+
+def statistics_markdown(table: dict[str, dict[str, dict]], paired: dict | None, baseline: str | None,
+                        across: dict) -> str:
+    """Per scenario: mean and IQM with 95 % CIs; paired differences against the baseline; IQM across scenarios."""
+    rows: list[str] = []
+    for scenario, methods in table.items():
+        figures = [f for f in FIGURES if any(f[0] in e for e in methods.values())]
+        rows += ["", f"### {scenario}: mean and IQM over seeds, % [95 % CI]", "",
+                 "| method | " + " | ".join(f"{t} mean | {t} IQM" for _, _, t in figures) + " |",
+                 "|---|" + "---|---|" * len(figures)]
+        for method, e in methods.items():
+            cells = []
+            for mean_key, key, _ in figures:
+                cells.append(_pct(e.get(mean_key), e.get(f"{key}_ci95")))
+                cells.append(_pct(e.get(f"{key}_iqm"), e.get(f"{key}_iqm_ci95")))
+            rows.append(f"| {method} | " + " | ".join(cells) + " |")
+        if paired is not None:
+            keys = [f for f in FIGURES if any(f[1] in p for p in paired[scenario].values())]
+            rows += ["", f"### {scenario}: paired by seed against {baseline}", "",
+                     "| method | " + " | ".join(f"{t} difference, points [95 % CI] | wins | P(improvement)"
+                                              for _, _, t in keys) + " |",
+                     "|---|" + "---|---|---|" * len(keys)]
+            for method, p in paired[scenario].items():
+                cells = []
+                for _, key, _ in keys:
+                    f = p.get(key)
+                    cells += ["-", "-", "-"] if f is None else [
+                        _pct(f["mean_diff"], f["diff_ci95"], sign=True), f"{f['wins']}/{f['seeds']}",
+                        f"{f['prob_improvement']:.2f}"]
+                rows.append(f"| {method} | " + " | ".join(cells) + " |")
+    if across:
+        keys = [f for f in FIGURES if any(f[1] in a for a in across.values())]
+        rows += ["", f"### Across {len(table)} scenarios: IQM of all runs, % [95 % CI, stratified bootstrap]", "",
+                 "| method | runs | " + " | ".join(f"{t} IQM" for _, _, t in keys) + " |",
+                 "|---|---|" + "---|" * len(keys)]
+        for method, a in across.items():
+            runs = next(iter(a.values()))["runs"]
+            rows.append(f"| {method} | {runs} | " + " | ".join(
+                _pct(a[key]["iqm"], a[key]["iqm_ci95"]) if key in a else "-" for _, key, _ in keys) + " |")
+    rows += ["", "Mean: t interval over seeds; IQM (interquartile mean, scipy.stats.trim_mean 0.25): percentile "
+                 "bootstrap over seeds; paired: t interval of the per-seed differences, wins = seeds where the "
+                 "method is higher, P(improvement) = P(a run of the method beats a run of the baseline) over all "
+                 "pairs, ties one half; across scenarios: runs resampled within each scenario. Bootstrap: "
+                 "scipy.stats.bootstrap, fixed seed (launch/sweep/stats.py)."]
+    return "\n".join(rows)
+
+
+def report_json(table: dict[str, dict[str, dict]], paired: dict | None, baseline: str | None, across: dict) -> dict:
+    """What ``kth report --json`` prints: per scenario the methods' summary entries and paired figures."""
+    from launch.sweep import stats
+
+    scenarios = {s: {"methods": methods} | ({"paired": paired[s]} if paired is not None else {})
+                 for s, methods in table.items()}
+    return {"scenarios": scenarios, "baseline": baseline, "across_scenarios": across, "statistics": stats.DESCRIPTION}
+
+
+def _switch_episode(dirs: list[Path]) -> int | None:
+    """KT-Hybrid's E from the dirs' config.json (the first that has one)."""
+    for d in dirs:
+        cfg_file = Path(d) / "config.json"
+        if cfg_file.exists():
+            e = json.loads(cfg_file.read_text())["config"].get("switch_episode")
+            if e is not None:
+                return e
+    return None
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth report``."""
     p = subparsers.add_parser("report", help="Table 1 (methods x scenarios) as Markdown from sweep dirs",
@@ -112,6 +265,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-paper", action="store_true", help="leave out the paper's numbers")
     p.add_argument("--partial", action="store_true",
                    help="sweeps still running or stopped: summarise the episodes every method has finished")
+    p.add_argument("--baseline", metavar="METHOD", default=None,
+                   help="also compare every method with METHOD, paired by seed (difference, 95 %% CI, wins, "
+                        "probability of improvement)")
+    p.add_argument("--json", action="store_true",
+                   help="print (and --out write) the figures as JSON instead of Markdown")
     p.set_defaults(func=main)
 
 
@@ -123,14 +281,23 @@ def main(args: argparse.Namespace) -> int:
             table, partial, episodes = load_partial(args.dirs)
         else:
             table = load_summaries(args.dirs)
+        paired = paired_figures(table, args.baseline) if args.baseline is not None else None
+        across = across_scenarios(table)
     except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"kth report: error: {err}", file=sys.stderr)
         return 2
-    text = markdown_table(table, with_paper=not args.no_paper)
-    if partial is not None:
-        finished = all((Path(d) / "summary.json").exists() for d in args.dirs)
-        why = "every sweep has finished" if finished else "the sweeps had not finished"
-        text = f"**Partial**: the first {episodes} episodes of each run ({why}).\n\n" + text
+    if args.json:
+        doc = report_json(table, paired, args.baseline, across)
+        if partial is not None:
+            doc["partial_episodes"] = episodes
+        text = json.dumps(doc, indent=2)
+    else:
+        text = markdown_table(table, with_paper=not args.no_paper)
+        text += "\n" + statistics_markdown(table, paired, args.baseline, across)
+        if partial is not None:
+            finished = all((Path(d) / "summary.json").exists() for d in args.dirs)
+            why = "every sweep has finished" if finished else "the sweeps had not finished"
+            text = f"**Partial**: the first {episodes} episodes of each run ({why}).\n\n" + text
     print(text)
     if args.out:
         args.out.write_text(text + "\n")
@@ -148,5 +315,6 @@ def main(args: argparse.Namespace) -> int:
             args.plots / "metrics.parquet")
         scenario = next(iter(table))
         seeds = sorted({e["seeds"] for e in table[scenario].values()})
-        plots.plot_sweep(merged, args.plots, title=f"{scenario}, {'/'.join(map(str, seeds))} seeds")
+        plots.plot_sweep(merged, args.plots, title=f"{scenario}, {'/'.join(map(str, seeds))} seeds",
+                         switch_episode=_switch_episode(args.dirs))
     return 0

@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 
 from agent_node.accounting import TRANSFER_KINDS
 from env_server.mnt_core import Outcome
+from launch.sweep import stats
 
 OUTCOME_COLUMNS = ("success", "mine", "collision", "timeout")
 _OUTCOME_OF = dict(zip(OUTCOME_COLUMNS, (Outcome.TARGET, Outcome.MINE, Outcome.COLLISION, Outcome.TIMEOUT)))
@@ -100,6 +101,8 @@ def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1) -> 
     ``success_mean``/``success_std``: mean and sample std over seeds of each seed's success rate over
     the whole training; ``final_success_mean``: the same over the last ``final_fraction`` of the episodes.
     Transfer messages and deliveries are per episode (all agents of a field together), averaged over seeds.
+    ``success_ci95``, ``success_iqm``, ``success_iqm_ci95`` and the same of ``final_success`` are
+    :func:`launch.sweep.stats.describe`'s; ``per_seed`` holds the per-seed values they come from.
     """
     out: dict[str, dict] = {}
     methods = list(dict.fromkeys(table.column("method").to_pylist()))
@@ -125,17 +128,20 @@ def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1) -> 
         final = start >= final_start
         if not final.any():
             final = start == start.max()
+        final_success = per_seed("success", final)
         entry = {
             "seeds": len(seeds),
             "episodes": int(episodes[seed == seeds[0]].sum()),
             "success_mean": float(success.mean()),
             "success_std": float(success.std(ddof=1)) if len(seeds) > 1 else 0.0,
-            "final_success_mean": float(per_seed("success", final).mean()),
+            "final_success_mean": float(final_success.mean()),
         }
         for col in ("mine", "collision", "timeout"):
             entry[f"{col}_mean"] = float(per_seed(col).mean())
         entry["transfer_messages_per_episode"] = {k: sum_per_episode(k) for k in TRANSFER_KINDS}
         entry["deliveries_per_episode"] = sum_per_episode("deliveries")
         entry["agent_steps"] = int(np.asarray(t["agent_steps"]).sum())
+        entry |= stats.describe(success, "success") | stats.describe(final_success, "final_success")
+        entry["per_seed"] = {"seed": seeds.tolist(), "success": success.tolist(), "final_success": final_success.tolist()}
         out[method] = entry
     return out

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from agent_node.config import LearnerConfig, TransferConfig
 from env_server.mnt_core import scenario_config
-from launch.sweep import metrics
+from launch.sweep import metrics, stats
 from launch.sweep.config import SweepConfig
 from launch.sweep.shards import open_engine
 from protocol.run_files import write_atomic, write_json
@@ -188,9 +188,11 @@ def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict
         "wall_s": wall_s,
         "agent_steps_per_s": agent_steps / wall_s if wall_s > 0 else None,
         "agent_steps_this_session": agent_steps,
+        "statistics": stats.DESCRIPTION,
         "config": cfg.to_json(),
         "versions": versions(),
     }
     write_json(out / "summary.json", summary)
-    plots.plot_sweep(table, out, title=f"{cfg.scenario}, {cfg.seeds} seeds")
+    plots.plot_sweep(table, out, title=f"{cfg.scenario}, {cfg.seeds} seeds",
+                     switch_episode=cfg.to_json().get("switch_episode"))
     return summary
