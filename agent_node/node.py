@@ -2,8 +2,8 @@
 
 One job per module: this one holds the node's options, its main loop (ready, timeouts, what comes in,
 checkpoints, the final report) and its command line; the step order is :mod:`agent_node.steps`, the advice
-gets and answers :mod:`agent_node.advice`, the Zenoh side :mod:`agent_node.wiring`, the report's counters
-:mod:`agent_node.counters`. All Zenoh callbacks only enqueue; the main thread does all the work.
+gets and answers :mod:`agent_node.advice`, the greedy evaluation steps :mod:`agent_node.evaluation`, the
+Zenoh side :mod:`agent_node.wiring`, the report's counters :mod:`agent_node.counters`. All Zenoh callbacks only enqueue; the main thread does all the work.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 
 from agent_node.advice import Advisor, Asker, GetDone, Reply, ReplyError
 from agent_node.counters import Counters
+from agent_node.evaluation import Evaluator
 from agent_node.steps import Steps
 from agent_node.timed import TimedLearner
 from agent_node.wiring import Wiring
@@ -104,6 +105,7 @@ class AgentNode:
         self.checkpoints = Checkpoints(cfg.checkpoint_dir, self.name, AGENT_EXT, self.log)
         self.steps = Steps(self.wire, self.learner, self.counters, self.asker, self.advisor, self.method, self.n,
                            cfg.episodes, self.learner_cfg, self._episode_ended)
+        self.evaluator = Evaluator(self.wire, self.steps, self.learner)
         self.finished = False  # final report sent
         self.stop: m.Stop | None = None
         self._env_gone_at: float | None = None
@@ -128,6 +130,8 @@ class AgentNode:
         last_ready = 0.0
         while True:
             self.steps.advance()
+            while self.evaluator.answer_ready():  # only between training steps; then training may go on
+                self.steps.advance()
             if self.stop is not None and (self.finished or not self.stop.ok):
                 if self.stop.ok:
                     self.log.info("run finished; %.1f s", time.perf_counter() - self.counters.t_start)
@@ -212,6 +216,8 @@ class AgentNode:
                         self.steps.observations.append(msg)
             case Sample(tag="exp"):
                 self.steps.on_experience(item)
+            case Sample(tag="eval_obs"):
+                self.evaluator.on_sample(item)
             case Sample(tag="stop"):
                 msg = self.wire.decode(m.Stop, item.key, item.payload)
                 if msg is not None:

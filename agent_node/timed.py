@@ -6,7 +6,7 @@ import time
 from typing import Any
 
 #: The calls of a step (SPEC section 4): timed. Anything else (state_dict, successes, ...) passes through.
-TIMED_CALLS = frozenset({"start_episode", "decide", "ask", "answer", "adopt", "share", "end_step"})
+TIMED_CALLS = frozenset({"start_episode", "decide", "ask", "answer", "adopt", "share", "end_step", "q_values"})
 
 
 class TimedLearner:

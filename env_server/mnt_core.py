@@ -290,7 +290,7 @@ _OBSERVE_LANES = 1 << 20
 _BITS_CHUNK = 128
 
 
-def _layout_cells(seeds: np.ndarray, episode, size: int, k: int) -> np.ndarray:
+def _layout_cells(seeds: np.ndarray, episode, size: int, k: int, purpose: Purpose = Purpose.LAYOUT) -> np.ndarray:
     """(R, k) the first k cells of each field's keyed random permutation: the k smallest keys, in order.
 
     Equal to ``argsort(bits)[:, :k]`` on distinct keys. The k smallest are found
@@ -302,7 +302,7 @@ def _layout_cells(seeds: np.ndarray, episode, size: int, k: int) -> np.ndarray:
     cells = np.empty((r, k), dtype=np.int64)
     for lo in range(0, r, _BITS_CHUNK):
         hi_ = min(r, lo + _BITS_CHUNK)
-        bits = random_bits(seeds[lo:hi_], FIELD, episode[lo:hi_], 0, Purpose.LAYOUT, size * size)
+        bits = random_bits(seeds[lo:hi_], FIELD, episode[lo:hi_], 0, purpose, size * size)
         top = (bits >> np.uint64(32)).astype(np.uint32)
         threshold = np.partition(top, k - 1, axis=1)[:, k - 1 : k]
         flat = np.flatnonzero(top <= threshold)
@@ -395,15 +395,16 @@ class MNTBatch:
         return np.stack([self.x, self.y], axis=-1)
 
     # ----------------------------------------------------------------- reset
-    def reset(self, seeds, episode) -> None:
-        """Draw each field's layout from the keyed generator at (seed, episode)."""
+    def reset(self, seeds, episode, purpose: Purpose = Purpose.LAYOUT) -> None:
+        """Draw each field's layout from the keyed generator at (seed, episode) (``purpose``: a training
+        layout, or ``Purpose.EVAL_LAYOUT`` for greedy evaluation's own stream)."""
         cfg = self.config
         n, size = cfg.n_agents, cfg.size
         seeds = np.asarray(seeds, dtype=np.int64)
         if seeds.size not in (1, self.n_fields) or seeds.ndim > 1:
             raise ValueError(f"seeds must be one integer or one per field ({self.n_fields}), got shape {seeds.shape}")
         seeds = np.broadcast_to(seeds.reshape(-1), (self.n_fields,))
-        cells = _layout_cells(seeds, episode, size, n + 1 + cfg.n_mines)
+        cells = _layout_cells(seeds, episode, size, n + 1 + cfg.n_mines, purpose)
         self._place_cells(cells[:, :n], cells[:, n], cells[:, n + 1 :])
 
     def reset_layout(self, agents, target, mines) -> None:

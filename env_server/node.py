@@ -6,7 +6,9 @@ action of every active agent, steps the field and publishes the next observation
 :class:`~protocol.messages.EnvState`. Layouts come from ``MNTBatch.reset([seed], e)``, the
 same keyed draw as the sweep engine's. After the last episode it gathers every agent's
 :class:`~protocol.messages.Report`, publishes :class:`~protocol.messages.Stop` and writes its
-results (``env_results.json`` and ``episodes.npz``) for the launcher.
+results (``env_results.json`` and ``episodes.npz``) for the launcher. With ``--eval-every K
+--eval-episodes M`` it plays greedy evaluation episodes after training episodes K, 2K, ...
+(:mod:`env_server.evaluation`); the agents need no option for it.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from env_server.evaluation import Evaluator, step_text
 from env_server.mnt_core import MNTBatch, scenario_config, scenario_option
+from protocol import evaluation
 from protocol import messages as m
 from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED, EXIT_OK
 from protocol.counters import Traffic, cpu_s, node_logger
@@ -45,9 +49,12 @@ class EnvServerConfig(NodeOptions):
     ready_timeout: float = option(300.0, "seconds to wait for every agent to be ready", above=0)
     action_timeout: float = option(60.0, "seconds to wait for the actions of one step", above=0)
     report_timeout: float = option(60.0, "seconds to wait for the agents' final reports", above=0)
+    eval_every: int | None = evaluation.every_option()
+    eval_episodes: int | None = evaluation.episodes_option()
 
     def __post_init__(self) -> None:
         check(self)
+        evaluation.check_options(self.eval_every, self.eval_episodes)
         super().__post_init__()
 
 
@@ -68,6 +75,7 @@ class EnvServer:
         self.outcomes = np.zeros((e, n), dtype=np.int8)
         self.steps = np.zeros(e, dtype=np.int64)
         self.agent_steps = np.zeros(e, dtype=np.int64)
+        self.evals = Evaluator(cfg.eval_every, cfg.eval_episodes, e, n, self.keys)
         self.control = Control(self.n, self.ctx, self.keys, self.traffic, self._put, cfg, self.mnt.name)
         self.ready, self.reports = self.control.ready, self.control.reports
         self.alive: set[str] = set()
@@ -109,7 +117,7 @@ class EnvServer:
         return msg
 
     def _handle(self, item: Sample | TokenChange, expect_actions: dict[int, m.Action] | None = None,
-                step_key: tuple[int, int] | None = None, active: np.ndarray | None = None) -> None:
+                step_key: tuple | None = None, active: np.ndarray | None = None) -> None:
         """Process one inbox item and record it (rx) if it carries a message, marked as dropped or not."""
         if isinstance(item, TokenChange):
             self._on_token(item)
@@ -132,20 +140,21 @@ class EnvServer:
             raise RunAborted(f"{node} left the run (its session closed or its process died)")
 
     def _dispatch(self, item: Sample, expect_actions: dict[int, m.Action] | None = None,
-                  step_key: tuple[int, int] | None = None, active: np.ndarray | None = None) -> None:
+                  step_key: tuple | None = None, active: np.ndarray | None = None) -> None:
         """Process one message; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
         tag, key, payload = item
-        if tag == "act":
-            msg = self._decode(m.Action, key, payload)
+        if tag in ("act", "eval_act"):
+            msg = self._decode(m.Action if tag == "act" else m.EvalAction, key, payload)
             if msg is None:
                 return
-            if expect_actions is None or (msg.episode, msg.step) != step_key:
-                self.traffic.reject("act", f"action of {agent_name(msg.agent)} for episode {msg.episode} step "
-                                           f"{msg.step} when none is expected from it")
+            got = (msg.episode, msg.step) if tag == "act" else ("eval", msg.after, msg.episode, msg.step)
+            if expect_actions is None or got != step_key:
+                self.traffic.reject(tag, f"action of {agent_name(msg.agent)} for {step_text(got)} when none is "
+                                         f"expected from it")
             elif not active[msg.agent]:
-                self.traffic.reject("act", f"{agent_name(msg.agent)} is done and sent an action")
+                self.traffic.reject(tag, f"{agent_name(msg.agent)} is done and sent an action")
             elif msg.agent in expect_actions:
-                self.traffic.reject("act", f"second action of {agent_name(msg.agent)} for step {msg.step}")
+                self.traffic.reject(tag, f"second action of {agent_name(msg.agent)} for {step_text(got)}")
             else:
                 expect_actions[msg.agent] = msg
         elif tag in m.ANSWERED_CONTROL:
@@ -159,8 +168,9 @@ class EnvServer:
         code = EXIT_NODE_FAILED
         with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             self.rec = open_recorder(cfg.record, ENV_PROCESS, cfg.run_id, cfg.__dict__, field_of(self.mnt), self.log)
-            self._outlets = Outlets(session, [*self._obs_keys, self.keys.state])
+            self._outlets = Outlets(session, [*self._obs_keys, *self.evals.obs_keys, self.keys.state])
             subs = [self.inbox.subscribe(session, self.keys.act(), "act"),
+                    self.inbox.subscribe(session, self.keys.eval_act(), "eval_act"),
                     self.inbox.subscribe(session, self.keys.ready(), "ready"),
                     self.inbox.subscribe(session, self.keys.report(), "report"),
                     self.inbox.liveliness(session, self.keys.alive(), "alive")]
@@ -172,6 +182,8 @@ class EnvServer:
                 t_loop, cpu0 = time.perf_counter(), cpu_s()
                 for episode in range(cfg.resume_episode, cfg.episodes):
                     self._play(episode)
+                    if self.evals.follows(episode + 1):
+                        self.evals.play(self.env, cfg.seed, episode + 1, self._put, self._wait_actions)
                     if checkpoint_due(cfg.checkpoint_every, episode + 1, cfg.episodes):
                         self._save_checkpoint(episode + 1)
                 self.loop_s = time.perf_counter() - t_loop
@@ -229,7 +241,7 @@ class EnvServer:
         self._publish(episode, step, np.zeros(n, np.float32), False, np.zeros(n, np.int64))
         while not env.field_done[0]:
             active = env.active[0].copy()
-            actions = self._wait_actions(episode, step, active)
+            actions = self._wait_actions((episode, step), active)
             act = np.full((1, n), 2, dtype=np.int64)
             shared = np.zeros(n, np.int64)  # an agent that did not act shares nothing
             for i, a in actions.items():
@@ -244,19 +256,20 @@ class EnvServer:
         self._put(self.keys.progress, m.Progress(episode, step, env.status[0], int(self.steps[: episode + 1].sum()),
                                                  time.perf_counter() - self.t_start))
 
-    def _wait_actions(self, episode: int, step: int, active: np.ndarray) -> dict[int, m.Action]:
-        actions: dict[int, m.Action] = {}
+    def _wait_actions(self, step_key: tuple, active: np.ndarray) -> dict[int, m.Message]:
+        """The action of every ``active`` agent for ``step_key``: (episode, step), or ("eval", after, j, step)."""
+        actions: dict[int, m.Message] = {}
         want = int(active.sum())
         deadline = time.monotonic() + self.cfg.action_timeout
         while len(actions) < want:
             left = deadline - time.monotonic()
             if left <= 0:
                 missing = [agent_name(i) for i in np.flatnonzero(active) if i not in actions]
-                raise RunAborted(f"no action from {', '.join(missing)} for episode {episode} step {step} "
+                raise RunAborted(f"no action from {', '.join(missing)} for {step_text(step_key)} "
                                  f"within {self.cfg.action_timeout:g} s")
             item = self.inbox.get(left)
             if item is not None:
-                self._handle(item, actions, (episode, step), active)
+                self._handle(item, actions, step_key, active)
         return actions
 
     def _gather_reports(self) -> None:
@@ -276,7 +289,7 @@ class EnvServer:
         e = episodes_done
         self.checkpoints.save(e, {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
                                   "agent_steps": self.agent_steps[:e],
-                                  "counters": np.array(json.dumps(self.traffic.state()))})
+                                  "counters": np.array(json.dumps(self.traffic.state()))} | self.evals.state())
 
     def _load_checkpoint(self, episodes_done: int) -> None:
         e = episodes_done
@@ -286,6 +299,7 @@ class EnvServer:
                 raise ValueError(f"it holds outcomes of {state['outcomes'].shape[1]} agents, expected {self.n}")
             self.outcomes[:e], self.steps[:e], self.agent_steps[:e] = state["outcomes"], state["steps"], state["agent_steps"]
             self.traffic.restore(json.loads(str(state["counters"])))
+            self.evals.restore(state, e)
 
         self.checkpoints.load(e, {"episodes_done": e}, restore)
         self.episodes_done = e

@@ -61,7 +61,8 @@ def write_results(server: Any, ok: bool) -> None:
         per_agent[i, : r.episodes] = r.sent_per_episode
     np.savez(out / "episodes.npz", outcomes=server.outcomes[:done], steps=server.steps[:done],
              agent_steps=server.agent_steps[:done], messages=per_agent.sum(0)[:done],
-             messages_per_agent=per_agent[:, :done], reports_complete=np.array(len(server.reports) == n))
+             messages_per_agent=per_agent[:, :done], reports_complete=np.array(len(server.reports) == n),
+             **server.evals.arrays())
 
 
 def report_dict(r: m.Report) -> dict:

@@ -37,6 +37,7 @@ class Purpose(IntEnum):
     ASK = 6
     GIVE = 7
     RANDOM_POLICY = 8
+    EVAL_LAYOUT = 9
 
 
 def _mix(z: np.ndarray) -> np.ndarray:

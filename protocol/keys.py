@@ -60,6 +60,14 @@ class Keys:
         """Agent -> env server: the agent's action of a step."""
         return f"{self.root}/env/act/{_who(agent)}"
 
+    def eval_obs(self, agent: int | str = "*") -> str:
+        """Env server -> agent: the observation of each step of a greedy evaluation episode."""
+        return f"{self.root}/env/eval_obs/{_who(agent)}"
+
+    def eval_act(self, agent: int | str = "*") -> str:
+        """Agent -> env server: the agent's greedy action in an evaluation step."""
+        return f"{self.root}/env/eval_act/{_who(agent)}"
+
     @property
     def state(self) -> str:
         """Env server -> viewers: the field after every step."""

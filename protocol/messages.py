@@ -29,7 +29,9 @@ from protocol.constants import N_ACTIONS, N_OUTCOMES, TRANSFER_KINDS
 
 #: 2: an agent's count of experiences per step rides in its ``act`` and is relayed by the env server in
 #: every ``obs`` of the next step (``shared``), instead of a ``step`` announcement from every agent to
-#: every other (version 1).
+#: every other (version 1). The greedy evaluation's ``eval_obs`` and ``eval_act`` are two more types of
+#: version 2, on keys of their own: the other types are unchanged, so a node that never evaluates
+#: never sees them.
 SCHEMA_VERSION = 2
 _MAX_SHARED = 1024
 N_BEARINGS = 8
@@ -278,6 +280,58 @@ class Action(Message):
         return cls(_int(d["episode"], "episode", 0, _MAX_STEP), _int(d["step"], "step", 0, _MAX_STEP),
                    _agent(d["agent"], "agent", ctx), _int(d["action"], "action", 0, N_ACTIONS - 1),
                    _int(d["shared"], "shared", 0, _MAX_SHARED))
+
+
+@dataclass(eq=False)
+class EvalObservation(Message):
+    """Env server -> agent, in every step of a greedy evaluation episode in which the agent is active.
+
+    ``after``: the training episodes played before this evaluation (the agent answers with its learner as
+    it stood after training episode ``after - 1``); ``episode``: the evaluation episode, 0 .. M - 1;
+    ``step``: the step about to be played. The agent answers with an :class:`EvalAction`: its greedy
+    action (epsilon 0) over ``mask``; it learns nothing and sends no transfer message. An agent that is
+    done gets no message (it has nothing to learn from the episode), so every one sent is answered.
+    """
+
+    TYPE: ClassVar[str] = "eval_obs"
+    after: int
+    episode: int
+    step: int
+    agent: int
+    obs: np.ndarray  # (D,) float32
+    mask: np.ndarray  # (5,) bool: the feasible actions of obs
+
+    def wire(self):
+        return {"after": int(self.after), "episode": int(self.episode), "step": int(self.step),
+                "agent": int(self.agent), "obs": _f32bytes(self.obs), "mask": _bools(self.mask)}
+
+    @classmethod
+    def parse(cls, d, ctx):
+        return cls(_int(d["after"], "after", 1, _MAX_STEP), _int(d["episode"], "episode", 0, _MAX_STEP),
+                   _int(d["step"], "step", 0, _MAX_STEP), _agent(d["agent"], "agent", ctx),
+                   _f32vec(d["obs"], "obs", ctx.obs_dim), _boolvec(d["mask"], "mask", N_ACTIONS))
+
+
+@dataclass(eq=False)
+class EvalAction(Message):
+    """Agent -> env server: its greedy action in step ``step`` of evaluation episode ``episode`` after ``after``."""
+
+    TYPE: ClassVar[str] = "eval_act"
+    after: int
+    episode: int
+    step: int
+    agent: int
+    action: int
+
+    def wire(self):
+        return {"after": int(self.after), "episode": int(self.episode), "step": int(self.step),
+                "agent": int(self.agent), "action": int(self.action)}
+
+    @classmethod
+    def parse(cls, d, ctx):
+        return cls(_int(d["after"], "after", 1, _MAX_STEP), _int(d["episode"], "episode", 0, _MAX_STEP),
+                   _int(d["step"], "step", 0, _MAX_STEP), _agent(d["agent"], "agent", ctx),
+                   _int(d["action"], "action", 0, N_ACTIONS - 1))
 
 
 @dataclass(eq=False)
@@ -549,8 +603,8 @@ class Error(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    m.TYPE: m for m in (Observation, Action, EnvState, Experience, AdviceQuery, AdviceReply,
-                        Ready, Progress, Report, Stop, Error)
+    m.TYPE: m for m in (Observation, Action, EvalObservation, EvalAction, EnvState, Experience, AdviceQuery,
+                        AdviceReply, Ready, Progress, Report, Stop, Error)
 }
 _FIELDS = {t: frozenset(f.name for f in fields(m)) for t, m in MESSAGE_TYPES.items()}
 

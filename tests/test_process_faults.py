@@ -78,7 +78,8 @@ def test_kill_9_fails_the_run_fast_with_a_summary_and_readable_records(tmp_path,
 @pytest.mark.slow
 def test_a_killed_run_resumes_and_ends_with_the_episodes_of_an_uninterrupted_one(tmp_path):
     method, episodes, seed, switch = "kt-hybrid", 24, 7, 8
-    proc = _start(tmp_path, method, episodes, seed, "--switch-episode", str(switch), "--checkpoint-every", "3")
+    proc = _start(tmp_path, method, episodes, seed, "--switch-episode", str(switch), "--checkpoint-every", "3",
+                  "--eval-every", "4", "--eval-episodes", "1")  # the env server's checkpoints carry the evaluations
     try:
         _wait_checkpoint(tmp_path, 3, proc)
         procs = {p["name"]: p["pid"] for p in json.loads((tmp_path / "processes.json").read_text())}
@@ -101,6 +102,10 @@ def test_a_killed_run_resumes_and_ends_with_the_episodes_of_an_uninterrupted_one
     ep = np.load(tmp_path / "episodes.npz")
     assert np.array_equal(ep["outcomes"], outcomes)
     assert np.array_equal(ep["messages"], messages)
+    from test_eval import _trace
+
+    _, evals, _ = _trace(method, episodes, {4, 8, 12, 16, 20, 24}, seeds=(seed,), switch=switch, m=1)
+    assert np.array_equal(ep["eval_outcomes"], np.stack([e[0] for e in evals[::2]]))
     assert s["transfer_messages"] == dict(zip(["experience", "advice_query", "advice_reply"],
                                               map(int, messages.sum(0))))
     assert (tmp_path / "record.part1").is_dir()  # the first attempt's record is kept beside the new one

@@ -38,6 +38,8 @@ def samples() -> list[m.Message]:
         m.Ready(1, "3a5m", "kt-hybrid", 10, 100, -5, 1234, "host-a"),
         m.Ready(2, "3a5m", "idqn", None, 100, 0, 1, "h"),
         m.Progress(9, 30, np.array([1, 2, 4]), 300, 1.5),
+        m.EvalObservation(100, 2, 5, 1, obs, feas.copy()),
+        m.EvalAction(100, 2, 5, 1, 4),
         m.Error(2, "ready", "ready: schema version 1, expected 2", True),
         m.Report(1, 2, np.array([3, 2, 1]), np.array([[1, 1, 0], [2, 1, 1]]), np.array([4, 0, 5]),
                  {"exp": 2}, 0, 1, {"obs_rx": 10, "act_tx": 9}, 250_000, 3.25, 40, 1.5, 2.75,
@@ -107,6 +109,7 @@ def mutated(msg: m.Message, **changes) -> bytes:
 
 
 OBS, ACT, STATE, EXP, QUERY, REPLY = (samples()[i] for i in (0, 2, 3, 4, 5, 6))
+EVAL_OBS, EVAL_ACT = (s for s in samples() if s.TYPE in ("eval_obs", "eval_act"))
 
 REJECTIONS = {
     "not msgpack": b"\xc1\xff\x00garbage",
@@ -157,6 +160,10 @@ REJECTIONS = {
     "position off the field": mutated(STATE, positions=[[0, 1], [16, 15], [3, 4]]),
     "wrong number of mines": mutated(STATE, mines=[[1, 1]] * 4),
     "bearing out of range": mutated(STATE, bearings=[0, 8, 2]),
+    "evaluation before any training": mutated(EVAL_OBS, after=0),
+    "evaluation obs with a training field": mutated(EVAL_OBS, shared=[0, 0, 0]),
+    "evaluation action out of range": mutated(EVAL_ACT, action=5),
+    "evaluation action of no agent": mutated(EVAL_ACT, agent=3),
 }
 
 
@@ -232,6 +239,7 @@ def test_key_layout():
     assert k.obs(2) == "kth/run-1/env/obs/agent_2"
     assert k.act() == "kth/run-1/env/act/*"
     assert k.state == "kth/run-1/env/state"
+    assert (k.eval_obs(1), k.eval_act()) == ("kth/run-1/env/eval_obs/agent_1", "kth/run-1/env/eval_act/*")
     assert k.exp(0) == "kth/run-1/exp/agent_0"
     assert k.advice() == "kth/run-1/advice/*"
     assert k.alive("env") == "kth/run-1/ctl/alive/env"

@@ -110,7 +110,7 @@ def test_existing_dir_is_not_overwritten(tmp_path, capsys):
 @pytest.mark.slow
 def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path):
     args = ["--scenario", "3a5m", "--methods", "metl-es", "--seeds", "2", "--episodes", "40", "--block", "2",
-            "--no-progress"]
+            "--eval-every", "3", "--eval-episodes", "2", "--no-progress"]  # evaluation points inside and at block ends
     whole = tmp_path / "whole"
     assert kth(["sweep", *args, "--workers", "1", "--out", str(whole)]) == 0
 
@@ -135,4 +135,5 @@ def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path)
     a = pq.read_table(cut / "metrics.parquet").to_pylist()
     b = pq.read_table(whole / "metrics.parquet").to_pylist()
     assert a == b
+    assert pq.read_table(cut / "eval.parquet").to_pylist() == pq.read_table(whole / "eval.parquet").to_pylist()
     assert not (cut / "checkpoints" / "metl-es.pt").exists()

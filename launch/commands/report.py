@@ -57,7 +57,8 @@ def _resummarize(d: Path, methods: dict[str, dict]) -> dict[str, dict]:
 def load_partial(dirs: list[Path]):
     """Summaries of sweeps still running or stopped, over the episodes every method has finished.
 
-    Returns (scenario -> method -> summary entry, the truncated per-block table, episodes covered).
+    Returns (scenario -> method -> summary entry, the truncated per-block table, the truncated greedy
+    evaluation table, episodes covered).
     """
     import numpy as np
     import pyarrow as pa
@@ -73,26 +74,29 @@ def load_partial(dirs: list[Path]):
         cfg = json.loads(cfg_file.read_text())["config"]
         for method in cfg["methods"]:
             t = metrics.read_stream(Path(d) / "metrics" / f"{method}.arrows")
+            ev = metrics.read_stream(Path(d) / "metrics" / f"{method}.eval.arrows", metrics.EVAL_SCHEMA)
             blocks = np.asarray(t["block"])
             full = [b for b in np.unique(blocks) if (blocks == b).sum() == cfg["seeds"]]
             done = 0
             while done in full:
                 done += 1
-            parts.append((cfg, t, done))
+            parts.append((cfg, t, ev, done))
     if not parts:
         raise ValueError("no methods found")
-    blocks_done = min(done for _, _, done in parts)
-    block = {cfg["block"] for cfg, _, _ in parts}
+    blocks_done = min(done for *_, done in parts)
+    block = {cfg["block"] for cfg, *_ in parts}
     if len(block) != 1 or blocks_done == 0:
         raise ValueError("the sweeps differ in --block, or some method has no finished block yet")
     episodes = blocks_done * block.pop()
     table: dict[str, dict[str, dict]] = {}
-    kept = []
-    for cfg, t, _ in parts:
+    kept, kept_evals = [], []
+    for cfg, t, ev, _ in parts:
         t = t.filter(pc.less(t["block"], blocks_done))
+        ev = ev.filter(pc.less(ev["block"], blocks_done))  # an evaluation is written before its block's rows
         kept.append(t)
-        table.setdefault(cfg["scenario"], {}).update(metrics.summarize(t, episodes))
-    return table, pa.concat_tables(kept), episodes
+        kept_evals.append(ev)
+        table.setdefault(cfg["scenario"], {}).update(metrics.summarize(t, episodes, evals=ev))
+    return table, pa.concat_tables(kept), pa.concat_tables(kept_evals), episodes
 
 
 def markdown_table(table: dict[str, dict[str, dict]], with_paper: bool = True) -> str:
@@ -275,10 +279,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``kth report``."""
-    partial = None
+    partial = partial_evals = None
     try:
         if args.partial:
-            table, partial, episodes = load_partial(args.dirs)
+            table, partial, partial_evals, episodes = load_partial(args.dirs)
         else:
             table = load_summaries(args.dirs)
         paired = paired_figures(table, args.baseline) if args.baseline is not None else None
@@ -313,8 +317,11 @@ def main(args: argparse.Namespace) -> int:
         merged = metrics.write_parquet(
             [partial] if partial is not None else [pq.read_table(Path(d) / "metrics.parquet") for d in args.dirs],
             args.plots / "metrics.parquet")
+        evals = [partial_evals] if partial is not None else [
+            pq.read_table(Path(d) / "eval.parquet") for d in args.dirs if (Path(d) / "eval.parquet").exists()]
+        evals = metrics.write_parquet(evals, args.plots / "eval.parquet", metrics.EVAL_SCHEMA) if evals else None
         scenario = next(iter(table))
         seeds = sorted({e["seeds"] for e in table[scenario].values()})
         plots.plot_sweep(merged, args.plots, title=f"{scenario}, {'/'.join(map(str, seeds))} seeds",
-                         switch_episode=_switch_episode(args.dirs))
+                         switch_episode=_switch_episode(args.dirs), evals=evals)
     return 0

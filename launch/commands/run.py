@@ -10,8 +10,11 @@ Run directory::
 
     summary.json        success rates, transfer messages by kind, deliveries, rejected messages,
                         advice timeouts, env-steps/s, wall time, peak RSS per process, config, versions
-    episodes.npz        outcomes (E, n), steps, agent_steps, messages (E, 3), messages_per_agent (n, E, 3)
+                        (with --eval-every: eval_success_final and the greedy evaluation's points, eval)
+    episodes.npz        outcomes (E, n), steps, agent_steps, messages (E, 3), messages_per_agent (n, E, 3),
+                        eval_after (P,) and eval_outcomes (P, M, n) of the greedy evaluations
     metrics.parquet     per-block rows (launch/sweep/metrics.py SCHEMA), as kth sweep writes
+    eval.parquet        with --eval-every: one row per evaluation point (metrics.EVAL_SCHEMA), as kth sweep
     env_results.json    the env server's results, with every agent's report
     agent_<i>.json      each agent's own report
     processes.json      name, pid and command of every child

@@ -91,6 +91,7 @@ def main(args: argparse.Namespace) -> int:
         msgs = m["transfer_messages_per_episode"]
         print(f"{name:12s} success {100 * m['success_mean']:6.2f}% +- {100 * m['success_std']:5.2f}  "
               f"final {100 * m['final_success_mean']:6.2f}%  messages/episode "
-              f"exp {msgs['experience']:.2f} query {msgs['advice_query']:.2f} reply {msgs['advice_reply']:.2f}")
+              f"exp {msgs['experience']:.2f} query {msgs['advice_query']:.2f} reply {msgs['advice_reply']:.2f}"
+              + (f"  greedy final {100 * m['eval_success_final']:6.2f}%" if "eval_success_final" in m else ""))
     print(f"{summary['agent_steps_per_s']:.0f} agent-steps/s; results in {out}")
     return 0

@@ -31,7 +31,9 @@ def _episode_of(data: bytes) -> int | None:
         d = msgpack.unpackb(data, raw=False)
     except Exception:
         return None
-    e = d.get("episode") if type(d) is dict else None
+    if type(d) is not dict or d.get("t") in (m.EvalObservation.TYPE, m.EvalAction.TYPE):
+        return None  # a greedy evaluation's "episode" is not a training episode
+    e = d.get("episode")
     return e if type(e) is int else None
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from agent_node.config import LearnerConfig, TransferConfig
 from agent_node.methods import make_method, switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
+from protocol import evaluation
 from protocol.keys import agent_name, check_run_id
 from protocol.node_cli import (checkpoint_every_option, query_timeout_option, run_id_option, seed_option,
                                step_timeout_option, zenoh_config_option)
@@ -46,6 +47,8 @@ class RunConfig:
     progress_timeout: float = option(600.0, "fail when no episode finishes for this many seconds", above=0)
     record: bool = option(True, "do not record the messages to record/<name>.mcap (read a record with kth replay)")
     checkpoint_every: int | None = checkpoint_every_option()
+    eval_every: int | None = evaluation.every_option()
+    eval_episodes: int | None = evaluation.episodes_option()
     zenoh_config: str | None = zenoh_config_option()
     listen_auto: bool = option(False, "--listen was not given: a resumed run takes a new free port", cli=False)
     resume_episode: int = option(0, "this invocation starts here, from checkpoints/ (kth run --resume)", cli=False)
@@ -64,6 +67,7 @@ class RunConfig:
             TransferConfig(**self.transfer)
             LearnerConfig(**self.learner)
             check(self)
+            evaluation.check_options(self.eval_every, self.eval_episodes)
         except (TypeError, ValueError) as exc:
             raise ConfigError(str(exc)) from None
         try:

@@ -65,7 +65,8 @@ class Launcher:
     def _commands(self) -> list[Child]:
         """Every child's command line, written from its config dataclass (the one its parser is generated from)."""
         cfg, py, logs = self.cfg, [sys.executable, "-m"], self.out / "logs"
-        env_cfg = EnvServerConfig(listen=[cfg.listen], **self._node_options(ENV_PROCESS))
+        env_cfg = EnvServerConfig(listen=[cfg.listen], eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes,
+                                  **self._node_options(ENV_PROCESS))
         children = [Child(ENV_PROCESS, py + ["env_server"] + to_argv(env_cfg) + cfg.extra_args.get(ENV_PROCESS, []),
                           logs / f"{ENV_PROCESS}.log")]
         for i in range(cfg.n_agents):

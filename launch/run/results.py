@@ -17,6 +17,7 @@ from env_server.mnt_core import Outcome
 from launch.run.config import RunConfig
 from launch.run.supervise import Child
 from launch.sweep import metrics
+from protocol import evaluation
 from protocol import messages as m
 from protocol.counters import peak_rss_kib
 from protocol.keys import agent_name
@@ -88,9 +89,12 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "record": str(out / "record") if cfg.record else None,
         "versions": versions(),
     }
+    if cfg.eval_every is not None:
+        summary |= write_evals(cfg, ep["eval_after"], ep["eval_outcomes"])
     write_json(out / "summary.json", summary)
     write_metrics(cfg, outcomes, messages, ep["agent_steps"])
     return summary
+
 
 def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict:
     """CPU milliseconds per env step during the episodes: every node's (the env server's includes the
@@ -114,6 +118,20 @@ def write_metrics(cfg: RunConfig, outcomes: np.ndarray, messages: np.ndarray, ag
         tables.append(metrics.block_table(cfg.method, np.array([cfg.seed]), block, e0, outcomes[e0:e1][None],
                                           msg, deliveries, agent_steps[e0:e1][None]))
     metrics.write_parquet(tables, Path(cfg.out) / "metrics.parquet")
+
+
+def write_evals(cfg: RunConfig, after: np.ndarray, outcomes: np.ndarray) -> dict:
+    """``eval.parquet`` (the rows of ``kth sweep``, one seed) and the summary's greedy evaluation keys."""
+    if len(after) != len(evaluation.points(cfg.episodes, cfg.eval_every)):
+        raise ValueError(f"{len(after)} of {len(evaluation.points(cfg.episodes, cfg.eval_every))} evaluations")
+    seed = np.array([cfg.seed])
+    table = metrics.write_parquet(
+        [metrics.eval_table(cfg.method, seed, (int(a) - 1) // cfg.block, int(a), o[None]) for a, o in zip(after, outcomes)],
+        Path(cfg.out) / "eval.parquet", metrics.EVAL_SCHEMA)
+    rates = {c: np.asarray(table[c]).tolist() for c in metrics.EVAL_COLUMNS}
+    final = {"eval_success_final": rates["eval_success"][-1]} if len(after) else {}
+    return final | {"eval": {"every": cfg.eval_every, "episodes": cfg.eval_episodes,
+                             "after_episodes": after.tolist()} | rates}
 
 
 def write_failure(cfg: RunConfig, children: list[Child], progress: list[m.Progress], reason: str,

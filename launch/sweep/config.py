@@ -9,6 +9,7 @@ import numpy as np
 from agent_node.config import LearnerConfig, TransferConfig
 from agent_node.methods import METHOD_NAMES, make_method, switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
+from protocol import evaluation
 from protocol.options import check, option
 
 DEFAULT_METHODS = ("idqn", "metl-es", "etl", "kt-hybrid")
@@ -31,6 +32,8 @@ class SweepConfig:
     episodes: int = option(100_000, "training episodes per run", min=1)
     switch_episode: int | None = switch_episode_option()
     block: int = option(100, "episodes per metrics block", min=1)
+    eval_every: int | None = evaluation.every_option()
+    eval_episodes: int | None = evaluation.episodes_option()
     env_overrides: dict = option(help="MNT fields over the scenario's", cli=False, factory=dict)
     learner: dict = option(help="LearnerConfig fields", cli=False, factory=dict)
     transfer: dict = option(help="TransferConfig fields", cli=False, factory=dict)
@@ -46,6 +49,7 @@ class SweepConfig:
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"a method is listed twice: {self.methods}")
         check(self)
+        evaluation.check_options(self.eval_every, self.eval_episodes)
         if self.switch_episode is not None and "kt-hybrid" not in self.methods:
             raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
         LearnerConfig(**self.learner)

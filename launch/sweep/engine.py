@@ -16,11 +16,12 @@ import numpy as np
 from agent_node.accounting import TRANSFER_KINDS, receivers
 from agent_node.learner import Answers, BatchedLearner, Incoming, LearnerConfig
 from agent_node.methods import Method
-from agent_node.policy import epsilon
+from agent_node.policy import epsilon, greedy
 from agent_node.replay import Transitions
 from agent_node.transfer import TransferConfig
 from env_server.mnt_core import MNTBatch, MNTConfig
 from protocol.constants import N_ACTIONS, TERMINAL_OUTCOMES, Outcome
+from protocol.evaluation import LAYOUT_PURPOSE
 
 _TARGET = int(Outcome.TARGET)
 
@@ -121,6 +122,24 @@ class SweepEngine:
             obs = next_obs  # the state does not change between the end of a step and the next observation
             step += 1
         return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps)
+
+    def evaluate(self, n_episodes: int) -> np.ndarray:
+        """(S, M, n) int8 outcomes of M greedy episodes on the evaluation layouts 0 .. M - 1.
+
+        Epsilon 0 over the feasible actions, by the online networks only: no learning, no transfer,
+        no learner state touched (``q_values`` is a pure forward pass). The field is reset by the next
+        training episode.
+        """
+        env, learner = self.env, self.learner
+        s, n, dim = len(self.seeds), self.env_cfg.n_agents, self.env_cfg.obs_dim
+        out = np.empty((s, n_episodes, n), dtype=np.int8)
+        for j in range(n_episodes):
+            env.reset(self.seeds, j, LAYOUT_PURPOSE)
+            while not env.field_done.all():
+                mask = env.feasible_mask().reshape(s * n, 5) & env.active.reshape(s * n)[:, None]
+                env.step(greedy(learner.q_values(env.observe().reshape(s * n, dim)), mask).reshape(s, n))
+            out[:, j] = env.status
+        return out
 
     def _answers(self, kind: str, obs: np.ndarray, mask: np.ndarray, asking: np.ndarray,
                  significance: np.ndarray, episode: int, step: int) -> Answers:

@@ -4,10 +4,12 @@ Layout of a sweep directory::
 
     config.json           the full configuration, seeds and versions
     metrics/<m>.arrows    per-block rows of method m, appended as blocks finish
+    metrics/<m>.eval.arrows  greedy evaluation rows of method m (with --eval-every), likewise
     outcomes/<m>.npy      (seeds, episodes, agents) int8 outcome of every agent-episode
     checkpoints/<m>.pt    learner state at the last checkpointed block (tensors only)
     progress.json         blocks finished and checkpointed per method
     metrics.parquet, summary.json, success.png, messages.png   when the sweep is complete
+    eval.parquet, eval.png                                     too, with --eval-every
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from env_server.mnt_core import scenario_config
 from launch.sweep import metrics, stats
 from launch.sweep.config import SweepConfig
 from launch.sweep.shards import open_engine
+from protocol import evaluation
 from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
 
@@ -53,7 +56,8 @@ def prepare_dir(out: Path, cfg: SweepConfig, force: bool) -> None:
             for f in d.iterdir():
                 f.unlink()
         d.mkdir(parents=True, exist_ok=True)
-    for f in ("progress.json", "summary.json", "metrics.parquet", "success.png", "messages.png"):
+    for f in ("progress.json", "summary.json", "metrics.parquet", "success.png", "messages.png", "eval.parquet",
+              "eval.png"):
         (out / f).unlink(missing_ok=True)
     write_json(cfg_file, {"config": cfg.to_json(), "versions": versions()})
 
@@ -125,11 +129,18 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
                 engine.load_state_dict(torch.load(ckpt, weights_only=True))
             outcomes = _outcomes_file(out / "outcomes" / f"{name}.npy", (cfg.seeds, cfg.episodes, env_cfg.n_agents))
             stream = metrics.BlockStream(out / "metrics" / f"{name}.arrows", keep_blocks=start_block)
+            eval_stream = metrics.BlockStream(out / "metrics" / f"{name}.eval.arrows", keep_blocks=start_block,
+                                              schema=metrics.EVAL_SCHEMA)
             last_ckpt = time.monotonic()
             try:
                 for block in range(start_block, n_blocks):
                     e0, e1 = block * cfg.block, min((block + 1) * cfg.block, cfg.episodes)
-                    results = engine.run_block(e0, e1, lambda: bar.update(1))
+                    results = []
+                    for a, b in _segments(e0, e1, cfg.eval_every):
+                        results += engine.run_block(a, b, lambda: bar.update(1))
+                        if evaluation.follows(b, cfg.eval_every):
+                            eval_stream.write(metrics.eval_table(name, cfg.seed_list, block, b,
+                                                                 engine.evaluate(cfg.eval_episodes)))
                     outcomes[:, e0:e1] = np.stack([r.outcomes for r in results], axis=1)
                     stream.write(metrics.block_table(
                         name, cfg.seed_list, block, e0, outcomes[:, e0:e1],
@@ -152,6 +163,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
             finally:
                 engine.close()
                 stream.close()
+                eval_stream.close()
                 del outcomes
             if interrupt.requested:
                 break
@@ -162,6 +174,13 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     if complete:
         finish(out, cfg, agent_steps, wall)
     return SweepResult(complete, agent_steps, wall)
+
+
+def _segments(first: int, stop: int, every: int | None) -> list[tuple[int, int]]:
+    """Episodes ``first .. stop - 1`` cut after every evaluation point, as (start, stop) pairs."""
+    cuts = [p for p in evaluation.points(stop, every) if first < p < stop]
+    bounds = [first, *cuts, stop]
+    return list(zip(bounds[:-1], bounds[1:]))
 
 
 def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
@@ -181,9 +200,14 @@ def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict
 
     tables = [metrics.read_stream(out / "metrics" / f"{m}.arrows") for m in cfg.methods]
     table = metrics.write_parquet(tables, out / "metrics.parquet")
+    evals = None
+    if cfg.eval_every is not None:
+        evals = metrics.write_parquet(
+            [metrics.read_stream(out / "metrics" / f"{m}.eval.arrows", metrics.EVAL_SCHEMA) for m in cfg.methods],
+            out / "eval.parquet", metrics.EVAL_SCHEMA)
     summary = {
         "scenario": cfg.scenario,
-        "methods": metrics.summarize(table, cfg.episodes),
+        "methods": metrics.summarize(table, cfg.episodes, evals=evals),
         "agent_steps": int(np.asarray(table["agent_steps"]).sum()),
         "wall_s": wall_s,
         "agent_steps_per_s": agent_steps / wall_s if wall_s > 0 else None,
@@ -194,5 +218,5 @@ def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict
     }
     write_json(out / "summary.json", summary)
     plots.plot_sweep(table, out, title=f"{cfg.scenario}, {cfg.seeds} seeds",
-                     switch_episode=cfg.to_json().get("switch_episode"))
+                     switch_episode=cfg.to_json().get("switch_episode"), evals=evals)
     return summary

@@ -38,7 +38,7 @@ def _unpack(data: bytes) -> dict[str, np.ndarray]:
 
 
 def _worker(conn, engine_args: tuple, engine_kwargs: dict, threads: int) -> None:
-    """Serve ``episode``, ``state`` and ``load`` requests until ``stop`` or the pipe closes."""
+    """Serve ``block``, ``eval``, ``state`` and ``load`` requests until ``stop`` or the pipe closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (finish the block)
     torch.set_num_threads(threads)
     engine = SweepEngine(*engine_args, **engine_kwargs)
@@ -53,6 +53,8 @@ def _worker(conn, engine_args: tuple, engine_kwargs: dict, threads: int) -> None
                     results.append(engine.run_episode(e))
                     conn.send_bytes(b".")  # one episode done (progress)
                 conn.send_bytes(_pack({f: np.stack([getattr(r, f) for r in results]) for f in _RESULT_FIELDS}))
+            elif op == b"eval":
+                conn.send_bytes(_pack({"outcomes": engine.evaluate(int(arg))}))
             elif op == b"state":
                 conn.send_bytes(_pack({k: v.numpy() for k, v in engine.state_dict().items()}))
             elif op == b"load":
@@ -143,6 +145,11 @@ class ShardedEngine:
             shown = min(done)
         return [EpisodeResult(*(np.concatenate([p[f][k] for p in parts]) for f in _RESULT_FIELDS))
                 for k in range(stop - first)]
+
+    def evaluate(self, n_episodes: int) -> np.ndarray:
+        """(S, M, n) outcomes of M greedy episodes in every worker, in seed order (see :meth:`SweepEngine.evaluate`)."""
+        parts = self._ask_all([b"eval %d" % n_episodes] * len(self._conns))
+        return np.concatenate([_unpack(p)["outcomes"] for p in parts])
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The learner state of all rows, as one :class:`SweepEngine` of every seed would give it."""
