@@ -136,7 +136,7 @@ class SweepEngine:
         for j in range(n_episodes):
             env.reset(self.seeds, j, LAYOUT_PURPOSE)
             while not env.field_done.all():
-                mask = env.feasible_mask().reshape(s * n, 5) & env.active.reshape(s * n)[:, None]
+                mask = env.feasible_mask().reshape(s * n, N_ACTIONS) & env.active.reshape(s * n)[:, None]
                 env.step(greedy(learner.q_values(env.observe().reshape(s * n, dim)), mask).reshape(s, n))
             out[:, j] = env.status
         return out
