@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_learner import NEXT_MASK, check_update, const_q, end, make_learner, prepared, snapshot, transitions
+from test_learner import NEXT_MASK, check_update, end, make_learner, prepared, snapshot, transitions
 
 from agent_node.config import TransferConfig
 from agent_node.methods import Phase, check_transfer_options, make_method
