@@ -1,4 +1,4 @@
-"""How transfer messages are counted (SPEC section 4), shared by both runtimes."""
+"""How transfer messages are counted (docs/spec.md section 4), shared by both runtimes."""
 
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ TAU_UNITS = ("updates", "episodes")
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    """The shared I-DQN learner (docs/spec.md, "The learner")."""
+    """The shared I-DQN learner (docs/spec.md section 2)."""
 
     hidden: int = option(36, "units in each of the two hidden layers", min=1)
     lr: float = option(0.5, "SGD learning rate", above=0, finite=True)
@@ -35,7 +35,7 @@ class LearnerConfig:
 
 @dataclass(frozen=True)
 class TransferConfig:
-    """Parameters of the transfer rules (docs/spec.md, "Transfer methods")."""
+    """Parameters of the transfer rules (docs/spec.md section 3)."""
 
     share_a: float = option(5.0, "a of Eq. 13's sharing scale", finite=True)
     share_b: float = option(0.001, "b of Eq. 13's sharing scale", finite=True)
@@ -48,7 +48,7 @@ class TransferConfig:
     adhoc_v_give_td: float = option(1.5, "AdHocTD: v_b of P_give", min=0, finite=True)
     adhoc_ask_budget: int = option(1000, "AdHoc: advice an agent may take in a run", min=0)
     adhoc_give_budget: int = option(1000, "AdHoc: advice an agent may give in a run", min=0)
-    # The readings of docs/spec.md, "Readings as options"; the defaults are the reading of the published results.
+    # The readings of docs/spec.md section 6; the defaults are the reading of the published results.
     boost_learning: str = option("online", "Boosting phase (Eq. 21): 'online' one step on the latest own transition, "
                                  "'replay' the Igniting phase's replay learning, 'window' minibatches from the latest "
                                  "--boost-window own transitions", choices=BOOST_LEARNING)

@@ -1,4 +1,4 @@
-"""The I-DQN learner every method shares (SPEC section 2), batched over learners.
+"""The I-DQN learner every method shares (docs/spec.md section 2), batched over learners.
 
 Row b of every array is one learner, keyed by ``(seeds[b], agents[b])``. The sweep engine
 holds all (seed, agent) learners in one instance; an agent node holds one row. A step
@@ -6,7 +6,7 @@ calls, in this order: :meth:`decide`; for advice, :meth:`ask` (advisee), :meth:`
 (advisors, once per query) and :meth:`adopt` (advisee); after the environment step,
 :meth:`share`; then :meth:`end_step` with the step's own and received experiences.
 
-Step timing (SPEC section 4): every decision and answer in step t uses the state as it
+Step timing (docs/spec.md section 4): every decision and answer in step t uses the state as it
 stood at the end of step t-1. State that step t changes (``M``, visit counts, the give
 budget, counters, networks) is staged and committed in :meth:`end_step`.
 """

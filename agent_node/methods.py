@@ -1,4 +1,4 @@
-"""The six transfer methods as phases of one learner (SPEC section 3).
+"""The six transfer methods as phases of one learner (docs/spec.md section 3).
 
 A method says, for each episode, whether experiences are broadcast, which advice rule
 is on, and whether the learner learns from replay or online from its latest transition.

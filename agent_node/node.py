@@ -2,7 +2,7 @@
 
 It makes exactly the learner calls that :meth:`launch.sweep.engine.SweepEngine.run_episode` makes
 for its row, in the same order and with one-row arrays, so that both runtimes give the same
-episodes. Step t of episode e, for this agent i (SPEC section 4):
+episodes. Step t of episode e, for this agent i (docs/spec.md section 4):
 
 1. ``Observation(e, t)`` arrives. If t > 0 it ends step t - 1 first: it builds its own
    transition from the observation (reward, outcome, next observation and mask), publishes its
@@ -387,7 +387,8 @@ class AgentNode:
             self.own = None
             if own.shared:
                 exp = m.Experience(own.episode, own.step, self.i, own.obs[0], int(own.executed[0]), obs.reward,
-                                   obs.obs, obs.feasible, obs.outcome in self.mnt.terminal_outcomes, float(own.q_exec[0]))
+                                   obs.obs, obs.feasible, obs.outcome in self.mnt.terminal_outcomes,
+                                   float(own.q_exec[0]))
                 self._put(self._exp_key, exp)
                 self.sent[own.episode, _KIND["experience"]] += 1
             self.ending = (own, obs)

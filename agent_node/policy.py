@@ -1,4 +1,4 @@
-"""Action choice over feasible actions: greedy, random and epsilon-greedy (SPEC section 2)."""
+"""Action choice over feasible actions: greedy, random and epsilon-greedy (docs/spec.md section 2)."""
 
 from __future__ import annotations
 

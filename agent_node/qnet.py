@@ -5,7 +5,7 @@ All tensors carry a leading batch-of-learners axis B: the sweep engine holds eve
 learner's numbers depend only on its own slice and on the per-slice shapes
 (``torch.bmm`` is batch-independent here, but not row-count independent), so both
 runtimes compute bitwise-identical results when they call these functions with the
-same per-slice shapes. No autograd: the update of SPEC section 2 (plain SGD on the
+same per-slice shapes. No autograd: the update of docs/spec.md section 2 (plain SGD on the
 batch mean of ``(y - Q(o, a))**2``) is written out, which is both cheaper and exact.
 """
 

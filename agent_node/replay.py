@@ -10,7 +10,7 @@ import torch
 
 @dataclass
 class Transitions:
-    """One transition per learner row: ``<o, a, r, o', next mask, terminal>`` (SPEC section 2)."""
+    """One transition per learner row: ``<o, a, r, o', next mask, terminal>`` (docs/spec.md section 2)."""
 
     obs: np.ndarray  # (B, D) float32
     action: np.ndarray  # (B,) int64

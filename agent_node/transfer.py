@@ -1,4 +1,4 @@
-"""The equations of the transfer rules (SPEC section 3), each once, on arrays over learners.
+"""The equations of the transfer rules (docs/spec.md section 3), each once, on arrays over learners.
 
 Nothing here knows how messages travel: the sweep engine calls these on whole
 batches, an agent node on batches of one.

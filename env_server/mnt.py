@@ -13,7 +13,7 @@ Seeds and episodes. The layout of an episode is the one
   alone, keeping the current seed) jumps to episode ``k``; the count goes on
   from there;
 * ``options={"layout": {"agents": [[x, y], ...], "target": [x, y], "mines": [[x, y], ...]}}``
-  places that layout instead of drawing one (first bearings as SPEC says); it
+  places that layout instead of drawing one (first bearings as docs/spec.md section 1 says); it
   still uses up an episode number, so a following ``reset()`` draws the next one;
 * a ``reset()`` before any seed was given picks a seed from OS entropy, as
   Gymnasium does; read it back from ``env.episode_seed``.

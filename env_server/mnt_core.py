@@ -1,6 +1,6 @@
 """Vectorised Minefield Navigation Task: R independent fields of n agents each.
 
-This is the one implementation of the MNT rules (SPEC section 1). The PettingZoo
+This is the one implementation of the MNT rules (docs/spec.md section 1). The PettingZoo
 env, the env-server node and the sweep engine all step this class; the hot path
 is numpy over the leading field axis, with no Python loop over fields.
 
@@ -24,7 +24,7 @@ the edge), a minimum over them, and two exact float operations. Nothing is preco
 per layout, so a reset costs little more than drawing the layout. Agents are held
 agent-major internally, (n, R), so that numpy always loops over the long field axis.
 Results are bit-for-bit those of the straightforward formulation (tests/test_mnt_core.py
-checks them against a plain Python reference of SPEC section 1).
+checks them against a plain Python reference of docs/spec.md section 1).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ DIRECTIONS = np.array(
 OUTCOME_NAMES = tuple(o.name.lower() for o in Outcome)
 
 REWARD_MODES = ("immediate", "sparse")
-#: What a collision is to the learner (docs/spec.md, "Collisions").
+#: What a collision is to the learner (docs/spec.md section 6, --collision).
 COLLISION_MODES = ("terminal", "reference")
 
 
@@ -90,7 +90,7 @@ class MNTConfig:
 
     @property
     def terminal_outcomes(self) -> tuple[int, ...]:
-        """Outcomes a learner does not bootstrap from: target, mine, and a collision unless ``collision`` is reference."""
+        """Outcomes a learner does not bootstrap from: target, mine, and a collision unless it is "reference"."""
         if self.collision == "terminal":
             return TERMINAL_OUTCOMES
         return tuple(o for o in TERMINAL_OUTCOMES if o != Outcome.COLLISION)

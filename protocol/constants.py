@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-#: Actions 0..4: turn (a - 2) * 45 degrees, then move one cell (docs/spec.md, "The task").
+#: Actions 0..4: turn (a - 2) * 45 degrees, then move one cell (docs/spec.md section 1).
 N_ACTIONS = 5
 
 
@@ -22,7 +22,7 @@ N_OUTCOMES = len(Outcome)
 #: Outcomes that end an agent's episode without a bootstrap (a time-out bootstraps).
 TERMINAL_OUTCOMES = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
 
-#: The three kinds of transfer message, in the order of every counter (docs/spec.md, "Counting messages").
+#: The three kinds of transfer message, in the order of every counter (docs/spec.md section 4).
 TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
 #: The wire type tag of each transfer message -> its kind.
 TRANSFER_KIND_OF = {"exp": "experience", "query": "advice_query", "reply": "advice_reply"}

@@ -3,7 +3,7 @@
 A draw is keyed by ``(seed, agent, episode, step, purpose)`` plus a counter for
 several numbers at one key. The same key gives the same bits in every process,
 whatever the scheduling, which is what lets the process runtime and the
-in-process engine produce the same episodes (SPEC section 4).
+in-process engine produce the same episodes (docs/spec.md section 4).
 
 The generator is a splitmix64 chain: each key field is folded in with the
 splitmix64 finaliser, and the counter selects an output of the final state.

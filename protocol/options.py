@@ -128,8 +128,8 @@ def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls, 
         if default is REQUIRED:
             kw["required"] = True
         else:
-            shown = meta["default_text"] or ("none" if default is None else
-                                              ",".join(map(str, default)) if isinstance(default, list) else _shown(default))
+            shown = meta["default_text"] or ("none" if default is None else ",".join(map(str, default))
+                                              if isinstance(default, list) else _shown(default))
             text = f"{text} (default: {shown})" if not meta["repeat"] else text
         if meta["choices"] is not None:  # shown here, checked by check(): a bad value is a one-line error
             kw["metavar"] = "{" + ",".join(map(str, meta["choices"])) + "}"
@@ -151,7 +151,7 @@ def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls, 
 
 
 def given(args: argparse.Namespace, cls) -> dict:
-    """The options of ``cls`` present in ``args`` (with :func:`add_options` ``suppress=True``: the ones the user set)."""
+    """The options of ``cls`` present in ``args`` (with ``add_options(suppress=True)``: the ones the user set)."""
     return {f.name: getattr(args, f.name) for f in options_of(cls) if hasattr(args, f.name)}
 
 

@@ -1,4 +1,4 @@
-"""Zenoh sessions of a run: one config helper for every node (facts in ``../shared/DESIGN.md``).
+"""Zenoh sessions of a run: one config helper for every node (the facts it relies on: protocol/README.md, "Sessions").
 
 * One process listens, the env server with ``--listen`` (``kth run`` starts it so, after a
   bind test): a ``peer`` on ``tcp/127.0.0.1:<port>`` by default. Every other node is a

@@ -1,4 +1,4 @@
-"""Counter-based keyed randomness (SPEC section 4), checked against an independent pure-Python splitmix64."""
+"""Counter-based keyed randomness (docs/spec.md section 4), checked against an independent pure-Python splitmix64."""
 
 from __future__ import annotations
 

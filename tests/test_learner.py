@@ -1,4 +1,4 @@
-"""The shared batched I-DQN learner and its transfer state (SPEC sections 2-4)."""
+"""The shared batched I-DQN learner and its transfer state (docs/spec.md sections 2-4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The six methods as phases of one learner, and KT-Hybrid's switch at episode E (SPEC section 3)."""
+"""The six methods as phases of one learner, and KT-Hybrid's switch at episode E (docs/spec.md section 3)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""The vectorised MNT core against SPEC section 1, on layouts whose readings are worked out by hand.
+"""The vectorised MNT core against docs/spec.md section 1, on layouts whose readings are worked out by hand.
 
-Conventions (SPEC): 16 x 16, x right, y down; bearing 0 = N (y - 1), clockwise, 2 = E, 4 = S,
+Conventions (docs/spec.md section 1): 16 x 16, x right, y down; bearing 0 = N (y - 1), clockwise, 2 = E, 4 = S,
 6 = W. Action a turns (a - 2) * 45 degrees, then moves. Sonar slots (left .. right) are the
 absolute directions (bearing + 6 + k) % 8 for k = 0..4; ``r`` counts cells from the agent to the
 first mine (agent) or off-field cell, the reading is 1 / r. Observation: 5 mine sonar,
@@ -398,7 +398,7 @@ def test_layout_invariants_over_many_seeds(scenario):
         assert ((cells >= 0) & (cells < 16)).all()
         flat = cells[..., 1] * 16 + cells[..., 0]
         assert all(len(set(row)) == n + 1 + m for row in flat.tolist())  # all distinct
-        # First bearing: target above (dy < 0) -> N, below -> S, level -> E or W (SPEC snap).
+        # First bearing: target above (dy < 0) -> N, below -> S, level -> E or W (docs/spec.md section 1).
         dx = b.target[:, None, 0] - b.x
         dy = b.target[:, None, 1] - b.y
         expected = np.where(dy < 0, N, np.where(dy > 0, S, np.where(dx > 0, E, W)))
@@ -409,7 +409,7 @@ def test_layout_invariants_over_many_seeds(scenario):
 
 
 def test_layout_is_the_keyed_random_permutation():
-    # SPEC section 4 / keyed_random: a layout is the first n + 1 + m cells (cell = y * 16 + x)
+    # docs/spec.md section 4 / keyed_random: a layout is the first n + 1 + m cells (cell = y * 16 + x)
     # of the permutation that sorts the 256 layout keys of (seed, episode).
     cfg = scenario_config("5a10m")
     b = MNTBatch(cfg, 3)
@@ -473,7 +473,7 @@ def _sign_bearing(dx, dy):
 
 
 class Reference:
-    """SPEC section 1, one agent at a time in plain Python: the oracle for random episodes."""
+    """docs/spec.md section 1, one agent at a time in plain Python: the oracle for random episodes."""
 
     def __init__(self, cfg, agents, target, mines):
         self.cfg, self.size = cfg, cfg.size

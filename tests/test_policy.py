@@ -1,4 +1,4 @@
-"""Epsilon schedule and action choice over feasible actions (SPEC section 2)."""
+"""Epsilon schedule and action choice over feasible actions (docs/spec.md section 2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The hand-written Q-network and its plain-SGD step (SPEC section 2)."""
+"""The hand-written Q-network and its plain-SGD step (docs/spec.md section 2)."""
 
 from __future__ import annotations
 

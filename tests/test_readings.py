@@ -1,4 +1,4 @@
-"""The paper's open readings as options (docs/spec.md, "Readings as options"): each option's effect by hand,
+"""The paper's open readings as options (docs/spec.md section 6): each option's effect by hand,
 KT-Hybrid with E = 0 and replay learning is eTL without mutation, bad input, and the records."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_learner import NEXT_MASK, check_update, const_q, end, make_learner, prepared, snapshot, transitions
+from test_learner import NEXT_MASK, check_update, end, make_learner, prepared, snapshot, transitions
 
 from agent_node.config import TransferConfig
 from agent_node.methods import Phase, check_transfer_options, make_method

@@ -1,4 +1,4 @@
-"""The equations of the transfer rules (SPEC section 3), with hand-computed numbers."""
+"""The equations of the transfer rules (docs/spec.md section 3), with hand-computed numbers."""
 
 from __future__ import annotations
 

@@ -101,7 +101,7 @@ def markdown_table(table: dict[str, dict[str, dict]], with_paper: bool = True) -
 
 
 def readings_text(dirs: list[Path]) -> str:
-    """One line per dir: the readings (docs/spec.md, "Readings as options") its results were made with; a reading
+    """One line per dir: the readings (docs/spec.md section 6) its results were made with; a reading
     off its default is in bold. Results of a version that did not record them made today's defaults."""
     from agent_node.config import LearnerConfig, TransferConfig, readings
     from env_server.mnt_core import scenario_config
