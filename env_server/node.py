@@ -13,30 +13,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from env_server.mnt_core import MNTBatch, scenario_config, scenario_option
 from protocol import messages as m
-from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED, EXIT_OK, TRANSFER_KINDS
-from protocol.counters import Traffic, cpu_s, node_logger, peak_rss_kib
+from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED, EXIT_OK
+from protocol.counters import Traffic, cpu_s, node_logger
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
 from protocol.node_cli import NodeOptions, node_parser, run_id_option, seed_option, stop_on_sigterm
 from protocol.options import REQUIRED, check, given, option
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
-from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due, node_file, prune, write_atomic, write_json
-from protocol.session import Inbox, Outlets, SessionError, node_session
+from env_server.control import Control, RunAborted
+from env_server.results import write_results
+from protocol.checkpoint import Checkpoints
+from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due
+from protocol.session import Inbox, Outlets, Sample, SessionError, TokenChange, node_session
 
-_RECORDED_RX = frozenset({"act", "ready", "report"})  # inbox tags that carry a message
-
-
-class RunAborted(RuntimeError):
-    """The run cannot go on (an agent left, did not answer in time, or has another configuration)."""
 
 
 @dataclass(kw_only=True)
@@ -72,8 +68,8 @@ class EnvServer:
         self.outcomes = np.zeros((e, n), dtype=np.int8)
         self.steps = np.zeros(e, dtype=np.int64)
         self.agent_steps = np.zeros(e, dtype=np.int64)
-        self.ready: dict[int, m.Ready] = {}
-        self.reports: dict[int, m.Report] = {}
+        self.control = Control(self.n, self.ctx, self.keys, self.traffic, self._put, cfg, self.mnt.name)
+        self.ready, self.reports = self.control.ready, self.control.reports
         self.alive: set[str] = set()
         self.episodes_done = 0
         self.t_start = time.perf_counter()
@@ -83,6 +79,7 @@ class EnvServer:
         self._outlets: Outlets | None = None
         self.rec = NullRecorder()
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
+        self.checkpoints = Checkpoints(cfg.checkpoint_dir, ENV_PROCESS, ENV_EXT, self.log)
         if cfg.resume_episode:
             self._load_checkpoint(cfg.resume_episode)
         if cfg.out is not None:
@@ -111,32 +108,34 @@ class EnvServer:
         self.traffic.rx[kind.TYPE] += 1
         return msg
 
-    def _handle(self, item, expect_actions: dict[int, m.Action] | None = None, step_key: tuple[int, int] | None = None,
-                active: np.ndarray | None = None) -> None:
+    def _handle(self, item: Sample | TokenChange, expect_actions: dict[int, m.Action] | None = None,
+                step_key: tuple[int, int] | None = None, active: np.ndarray | None = None) -> None:
         """Process one inbox item and record it (rx) if it carries a message, marked as dropped or not."""
-        if item[0] not in _RECORDED_RX:
-            self._dispatch(item, expect_actions, step_key, active)
+        if isinstance(item, TokenChange):
+            self._on_token(item)
             return
         rejected = self.traffic.rejected.total()
         try:
             self._dispatch(item, expect_actions, step_key, active)
         finally:
-            self.rec.rx(item[1], item[0], item[2], REJECTED if self.traffic.rejected.total() > rejected else OK)
+            self.rec.rx(item.key, item.tag, item.payload, REJECTED if self.traffic.rejected.total() > rejected else OK)
 
-    def _dispatch(self, item, expect_actions: dict[int, m.Action] | None = None, step_key: tuple[int, int] | None = None,
-                  active: np.ndarray | None = None) -> None:
-        """Process one inbox item; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
-        tag, key, payload, _ = item
-        if tag == "alive":
-            node = self.keys.last_chunk(key)
-            if payload == b"+":
-                self.alive.add(node)
-            else:
-                self.alive.discard(node)
-                i = node_index(node)
-                if 0 <= i < self.n and (self.episodes_done < self.cfg.episodes or i not in self.reports):
-                    raise RunAborted(f"{node} left the run (its session closed or its process died)")
-        elif tag == "act":
+    def _on_token(self, item: TokenChange) -> None:
+        """An agent whose liveliness token goes away before its report is in aborts the run."""
+        node = self.keys.last_chunk(item.key)
+        if item.alive:
+            self.alive.add(node)
+            return
+        self.alive.discard(node)
+        i = node_index(node)
+        if 0 <= i < self.n and (self.episodes_done < self.cfg.episodes or i not in self.reports):
+            raise RunAborted(f"{node} left the run (its session closed or its process died)")
+
+    def _dispatch(self, item: Sample, expect_actions: dict[int, m.Action] | None = None,
+                  step_key: tuple[int, int] | None = None, active: np.ndarray | None = None) -> None:
+        """Process one message; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
+        tag, key, payload = item
+        if tag == "act":
             msg = self._decode(m.Action, key, payload)
             if msg is None:
                 return
@@ -149,20 +148,8 @@ class EnvServer:
                 self.traffic.reject("act", f"second action of {agent_name(msg.agent)} for step {msg.step}")
             else:
                 expect_actions[msg.agent] = msg
-        elif tag == "ready":
-            msg = self._decode(m.Ready, key, payload)
-            if msg is not None and msg.agent not in self.ready:
-                self.ready[msg.agent] = msg
-        elif tag == "report":
-            msg = self._decode(m.Report, key, payload)
-            if msg is None:
-                return
-            if self.episodes_done < self.cfg.episodes:
-                self.traffic.reject("report", f"report of {agent_name(msg.agent)} before the last episode is over")
-            elif msg.agent in self.reports:
-                self.traffic.reject("report", f"second report of {agent_name(msg.agent)}")
-            else:
-                self.reports[msg.agent] = msg
+        elif tag in m.ANSWERED_CONTROL:
+            self.control.receive(tag, key, payload, self.episodes_done == self.cfg.episodes)
 
     # ------------------------------------------------------------------ run
     def run(self) -> int:
@@ -201,7 +188,7 @@ class EnvServer:
             finally:
                 if t_loop is not None and not self.loop_s:
                     self.loop_s = time.perf_counter() - t_loop
-                self._write_results(code)
+                write_results(self, code == EXIT_OK)
                 time.sleep(0.05)  # let the stop message leave before the session closes
                 token.undeclare()
                 for s in subs:
@@ -220,23 +207,9 @@ class EnvServer:
             item = self.inbox.get(min(left, 0.5))
             if item is not None:
                 self._handle(item)
-        self._check_configs()
+        self.control.started = True
         self.log.info("all %d agents ready after %.2f s; method %s", self.n, time.perf_counter() - self.t_start,
                       self.ready[0].method)
-
-    def _check_configs(self) -> None:
-        cfg, first = self.cfg, self.ready[0]
-        for i, r in sorted(self.ready.items()):
-            if r.start_episode != cfg.resume_episode:
-                raise RunAborted(f"{agent_name(i)} starts at episode {r.start_episode}, the env server at episode "
-                                 f"{cfg.resume_episode} (resumed from different checkpoints)")
-            if (r.scenario, r.episodes, r.seed) != (self.mnt.name, cfg.episodes, cfg.seed):
-                raise RunAborted(
-                    f"{agent_name(i)} runs scenario {r.scenario}, {r.episodes} episodes, seed {r.seed}; the env server "
-                    f"runs {self.mnt.name}, {cfg.episodes} episodes, seed {cfg.seed}")
-            if (r.method, r.switch_episode) != (first.method, first.switch_episode):
-                raise RunAborted(f"{agent_name(i)} runs method {r.method} (switch {r.switch_episode}), agent_0 runs "
-                                 f"{first.method} (switch {first.switch_episode})")
 
     def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool, shared: np.ndarray) -> None:
         """Every agent's observation of ``step`` (with ``shared``, the counts of step - 1 relayed), then the state."""
@@ -300,103 +273,25 @@ class EnvServer:
     # ----------------------------------------------------------- checkpoints
     def _save_checkpoint(self, episodes_done: int) -> None:
         """Outcomes, step counts and message counters of the episodes so far, as plain arrays (one .npz)."""
-        cfg, e = self.cfg, episodes_done
-        arrays = {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
-                  "agent_steps": self.agent_steps[:e], "counters": np.array(json.dumps(self.traffic.state()))}
-
-        def write(tmp: Path) -> None:
-            with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
-                np.savez(f, **arrays)
-
-        path = node_file(cfg.checkpoint_dir, e, ENV_PROCESS, ENV_EXT)
-        write_atomic(path, write)
-        prune(cfg.checkpoint_dir, ENV_PROCESS, ENV_EXT)
-        self.log.info("checkpoint after episode %d: %s", e - 1, path)
+        e = episodes_done
+        self.checkpoints.save(e, {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
+                                  "agent_steps": self.agent_steps[:e],
+                                  "counters": np.array(json.dumps(self.traffic.state()))})
 
     def _load_checkpoint(self, episodes_done: int) -> None:
-        cfg, e = self.cfg, episodes_done
-        path = node_file(cfg.checkpoint_dir, e, ENV_PROCESS, ENV_EXT)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if int(z["episodes_done"]) != e or z["outcomes"].shape != (e, self.n):
-                    raise ValueError(f"checkpoint {path} holds {int(z['episodes_done'])} episodes of "
-                                     f"{z['outcomes'].shape[1]} agents, expected {e} of {self.n}")
-                self.outcomes[:e], self.steps[:e], self.agent_steps[:e] = z["outcomes"], z["steps"], z["agent_steps"]
-                counters = json.loads(str(z["counters"]))
-        except (OSError, KeyError, ValueError) as exc:
-            raise ValueError(f"cannot resume from {path}: {exc}") from None
-        self.traffic.restore(counters)
+        e = episodes_done
+
+        def restore(state: dict) -> None:
+            if state["outcomes"].shape != (e, self.n):
+                raise ValueError(f"it holds outcomes of {state['outcomes'].shape[1]} agents, expected {self.n}")
+            self.outcomes[:e], self.steps[:e], self.agent_steps[:e] = state["outcomes"], state["steps"], state["agent_steps"]
+            self.traffic.restore(json.loads(str(state["counters"])))
+
+        self.checkpoints.load(e, {"episodes_done": e}, restore)
         self.episodes_done = e
-        self.log.info("resuming at episode %d from %s", e, path)
-
-    # -------------------------------------------------------------- results
-    def results(self, code: int) -> dict:
-        """What the launcher reads: outcomes, throughput, counters, and every agent's report."""
-        done = self.episodes_done
-        first = self.ready.get(0)
-        env_steps = int(self.steps[:done].sum())
-        return {
-            "ok": code == EXIT_OK,
-            "run_id": self.cfg.run_id,
-            "scenario": self.mnt.name,
-            "n_agents": self.n,
-            "episodes": self.cfg.episodes,
-            "episodes_done": done,
-            "seed": self.cfg.seed,
-            "method": first.method if first else None,
-            "switch_episode": first.switch_episode if first else None,
-            "env_steps": env_steps,
-            "agent_steps": int(self.agent_steps[:done].sum()),
-            "startup_s": self.startup_s,
-            "loop_s": self.loop_s,
-            "resumed_at_episode": self.cfg.resume_episode,
-            "env_steps_per_s": int(self.steps[self.cfg.resume_episode:done].sum()) / self.loop_s if self.loop_s > 0 else 0.0,
-            "env_messages": self.traffic.counts(),
-            "rejected_messages": dict(self.traffic.rejected),
-            "peak_rss_kib": peak_rss_kib(),
-            "cpu_s": self.loop_cpu_s,
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.cfg).items()},
-            "agents": {agent_name(i): report_dict(r) for i, r in sorted(self.reports.items())},
-        }
-
-    def _write_results(self, code: int) -> None:
-        if self.cfg.out is None:
-            return
-        out = Path(self.cfg.out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "env_results.json", self.results(code))
-        per_agent = np.zeros((self.n, self.cfg.episodes, len(TRANSFER_KINDS)), dtype=np.int64)
-        for i, r in self.reports.items():
-            per_agent[i, : r.episodes] = r.sent_per_episode
-        np.savez(out / "episodes.npz", outcomes=self.outcomes[: self.episodes_done],
-                 steps=self.steps[: self.episodes_done], agent_steps=self.agent_steps[: self.episodes_done],
-                 messages=per_agent.sum(0)[: self.episodes_done], messages_per_agent=per_agent[:, : self.episodes_done],
-                 reports_complete=np.array(len(self.reports) == self.n))
-
 
 def node_index(name: str) -> int:
     return parse_agent(name) if parse_agent(name) is not None else -1
-
-
-def report_dict(r: m.Report) -> dict:
-    """A report as JSON (without the per-episode array, which goes to ``episodes.npz``)."""
-    return {
-        "sent": dict(zip(TRANSFER_KINDS, map(int, r.sent))),
-        "received": dict(zip(TRANSFER_KINDS, map(int, r.received))),
-        "rejected": dict(r.rejected),
-        "advice_timeouts": r.advice_timeouts,
-        "late_replies": r.late_replies,
-        "env_messages": dict(r.env_messages),
-        "peak_rss_kib": r.peak_rss_kib,
-        "wall_s": r.wall_s,
-        "agent_steps": r.agent_steps,
-        "learner_s": r.learner_s,
-        "cpu_s": r.cpu_s,
-        "timings": dict(r.timings),
-        "episodes": r.episodes,
-    }
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -33,4 +33,5 @@ EXIT_FAILED = 1  # kth run: a process failed; kth replay: a partial record
 EXIT_CONFIG = 2  # bad input, reported in one line before any work starts
 EXIT_NODE_FAILED = 3  # an agent node that cannot go on; the env server aborting the run
 EXIT_STOPPED = 4  # an agent node stopped by the env server
+EXIT_REJECTED = 5  # an agent node whose ready or report the env server rejected (a fatal error answer)
 EXIT_INTERRUPTED = 130  # Ctrl-C or SIGTERM
