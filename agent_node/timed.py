@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-#: The calls of a step (SPEC section 4): timed. Anything else (state_dict, successes, ...) passes through.
+#: The calls of a step (docs/spec.md section 4): timed. Anything else (state_dict, successes, ...) passes through.
 TIMED_CALLS = frozenset({"start_episode", "decide", "ask", "answer", "adopt", "share", "end_step", "q_values"})
 
 

@@ -1,4 +1,4 @@
-"""The paper's open readings as options (docs/spec.md, "Readings as options"): each option's effect by hand,
+"""The paper's open readings as options (docs/spec.md section 6): each option's effect by hand,
 KT-Hybrid with E = 0 and replay learning is eTL without mutation, bad input, and the records."""
 
 from __future__ import annotations
