@@ -37,8 +37,8 @@ _MAX_SHARED = 1024
 N_BEARINGS = 8
 ADVICE_KINDS = ("kt", "adhoc-td", "adhoc-visit")
 #: The message types an agent sends and receives: the only ones its report may count.
-AGENT_SENDS = ("ready", "act", "exp", "query", "reply", "report")
-AGENT_RECEIVES = ("obs", "exp", "query", "reply", "stop", "error")
+AGENT_SENDS = ("ready", "act", "exp", "query", "reply", "report", "eval_act")
+AGENT_RECEIVES = ("obs", "exp", "query", "reply", "stop", "error", "eval_obs")
 #: ``env_messages`` keys of a report: ``<type>_tx`` of what an agent sends, ``<type>_rx`` of what it receives.
 REPORT_MESSAGE_KEYS = frozenset([f"{t}_tx" for t in AGENT_SENDS] + [f"{t}_rx" for t in AGENT_RECEIVES])
 #: ``timings`` keys of a report: ``<latency>_<statistic>``, in ms.
