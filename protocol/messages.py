@@ -37,8 +37,8 @@ _MAX_SHARED = 1024
 N_BEARINGS = 8
 ADVICE_KINDS = ("kt", "adhoc-td", "adhoc-visit")
 #: The message types an agent sends and receives: the only ones its report may count.
-AGENT_SENDS = ("ready", "act", "eval_act", "exp", "query", "reply", "report")
-AGENT_RECEIVES = ("obs", "eval_obs", "exp", "query", "reply", "stop", "error")
+AGENT_SENDS = ("ready", "act", "exp", "query", "reply", "report", "eval_act")
+AGENT_RECEIVES = ("obs", "exp", "query", "reply", "stop", "error", "eval_obs")
 #: ``env_messages`` keys of a report: ``<type>_tx`` of what an agent sends, ``<type>_rx`` of what it receives.
 REPORT_MESSAGE_KEYS = frozenset([f"{t}_tx" for t in AGENT_SENDS] + [f"{t}_rx" for t in AGENT_RECEIVES])
 #: ``timings`` keys of a report: ``<latency>_<statistic>``, in ms.
@@ -215,7 +215,7 @@ class Observation(Message):
     of ``obs`` (the next mask of that transition); at t = 0 they are 0, 0 (active) and the mask of ``obs``.
     ``mask`` = ``feasible`` and ``active``. ``final``: the field is done, no action is expected.
     ``shared[j]``: the experiences agent j broadcast for step t - 1, as its action said (0 for an agent
-    that did not act; all 0 at t = 0). It is every agent's announcement (docs/spec.md section 4), relayed.
+    that did not act; all 0 at t = 0). It is every agent's announcement of SPEC section 4, relayed.
     """
 
     TYPE: ClassVar[str] = "obs"
