@@ -1,8 +1,8 @@
-"""The step order of one agent node (SPEC section 4): observations in, learner calls, experiences and actions out.
+"""The step order of one agent node (docs/spec.md section 4): observations in, learner calls, experiences and actions out.
 
 It makes exactly the learner calls that :meth:`launch.sweep.engine.SweepEngine.run_episode` makes
 for its row, in the same order and with one-row arrays, so that both runtimes give the same
-episodes. Step t of episode e, for this agent i (SPEC section 4):
+episodes. Step t of episode e, for this agent i (docs/spec.md section 4):
 
 1. ``Observation(e, t)`` arrives. If t > 0 it ends step t - 1 first: it builds its own
    transition from the observation (reward, outcome, next observation and mask), publishes its

@@ -215,7 +215,7 @@ class Observation(Message):
     of ``obs`` (the next mask of that transition); at t = 0 they are 0, 0 (active) and the mask of ``obs``.
     ``mask`` = ``feasible`` and ``active``. ``final``: the field is done, no action is expected.
     ``shared[j]``: the experiences agent j broadcast for step t - 1, as its action said (0 for an agent
-    that did not act; all 0 at t = 0). It is every agent's announcement of SPEC section 4, relayed.
+    that did not act; all 0 at t = 0). It is every agent's announcement of docs/spec.md section 4, relayed.
     """
 
     TYPE: ClassVar[str] = "obs"
