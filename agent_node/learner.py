@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from agent_node import transfer
+from agent_node import kernel, transfer
 from agent_node.config import LearnerConfig
 from agent_node.methods import Phase
 from agent_node.policy import epsilon_greedy, greedy
@@ -120,7 +120,8 @@ class BatchedLearner:
         self.online: QNet = init_qnet(self.seeds, self.agents, obs_dim, cfg.hidden)
         self.target: QNet = self.online.clone()
         self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim)
-        self._all_rows = np.arange(b)
+        self._all_rows = np.arange(b, dtype=np.int64)
+        self._kernel = kernel.for_shape(cfg.hidden, cfg.batch_size, obs_dim)
         self.tau = np.zeros(b, dtype=np.int64)  # learning steps (updates made)
         self.successes = np.zeros(b, dtype=np.int64)  # l: episodes that reached the target
         self.max_q = np.zeros(b, dtype=np.float64)  # M: largest own chosen Q so far
@@ -199,6 +200,11 @@ class BatchedLearner:
 
         Every network sees one observation per call (the per-slice shape both runtimes use).
         """
+        if self._kernel is not None:
+            index = self._all_rows if rows is None else np.asarray(rows, dtype=np.int64)
+            q = np.empty((len(index), 5), dtype=np.float32)
+            self._kernel.forward(self.online.arrays(), index, np.ascontiguousarray(obs, dtype=np.float32), q)
+            return q
         net = self.online if rows is None else self.online.select(torch.from_numpy(np.asarray(rows, np.int64)))
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).unsqueeze(1)
         return forward(net, x).numpy()[:, 0]
@@ -338,6 +344,9 @@ class BatchedLearner:
         rows = learning.nonzero()[0]
         if rows.size == 0:
             return
+        if self._kernel is not None:
+            self._learn_compiled(replay, own, rows, episode, step)
+            return
         compact = 2 * rows.size <= len(learning)
         batch_rows = rows if compact else self._all_rows
         if replay:
@@ -362,3 +371,17 @@ class BatchedLearner:
         if sync.size:
             sync_index = torch.from_numpy(sync)
             self.target.put(sync_index, self.online.select(sync_index))
+
+    def _learn_compiled(self, replay: bool, own: Transitions, rows: np.ndarray, episode: int, step: int) -> None:
+        """:meth:`_learn` for ``rows`` (learning rows, int64) in one call of the compiled kernel (the same bits)."""
+        cfg = self.cfg
+        if replay:
+            data = self.buffer.rows
+            index = self.buffer.index(rows, self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)[rows])
+        else:
+            data = own.take(rows).pack()
+            index = np.arange(rows.size, dtype=np.int64)[:, None]
+        self.tau[rows] += 1
+        sync = self.tau[rows] % cfg.target_sync == 0
+        self._kernel.update(self.online.arrays(), self.target.arrays(), data, index, rows,
+                            np.full(rows.size, cfg.lr, dtype=np.float32), cfg.gamma, sync)

@@ -35,10 +35,17 @@ class QNet:
     w3: torch.Tensor  # (B, H, A)
     b3: torch.Tensor  # (B, 1, A)
     _work: dict[tuple[int, ...], "_Workspace"] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _arrays: tuple[np.ndarray, ...] | None = field(default=None, init=False, repr=False, compare=False)
 
     def tensors(self) -> tuple[torch.Tensor, ...]:
         """The parameters in a fixed order."""
         return (self.w1, self.b1, self.w2, self.b2, self.w3, self.b3)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """numpy views of :meth:`tensors` (the same memory; the compiled kernel's inputs)."""
+        if self._arrays is None:
+            self._arrays = tuple(t.numpy() for t in self.tensors())
+        return self._arrays
 
     def clone(self) -> "QNet":
         """An independent copy (used for the target network)."""

@@ -78,14 +78,22 @@ class ReplayBuffer:
         self.ptr[idx] = (pos + 1) % self.capacity
         self.size[idx] = np.minimum(self.size[idx] + 1, self.capacity)
 
+    @property
+    def rows(self) -> np.ndarray:
+        """The storage as a numpy array (B * capacity, 2D + 8), the same memory as :attr:`data`."""
+        return self._rows
+
+    def index(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(k, K) storage rows of minibatches with replacement for buffers ``rows`` (k,): entry ``floor(u * size)``."""
+        return rows[:, None] * self.capacity + np.floor(u * self.size[rows, None]).astype(np.int64)
+
     def sample(self, rows: np.ndarray, u: np.ndarray) -> Minibatch:
-        """Minibatches with replacement for buffers ``rows`` (k,): entry ``floor(u * size)``, u (k, K) in [0, 1).
+        """Minibatches for buffers ``rows`` (k,) at :meth:`index` ``(rows, u)``, u (k, K) in [0, 1).
 
         The rows are gathered into a fresh torch tensor, so the network inputs have the alignment
         and strides of the former ``index_select`` result.
         """
-        pos = np.floor(u * self.size[rows, None]).astype(np.int64)
-        flat = (rows[:, None] * self.capacity + pos).reshape(-1)
+        flat = self.index(rows, u).reshape(-1)
         packed = torch.empty((len(rows), u.shape[1], self._rows.shape[1]), dtype=torch.float32).numpy()
         np.take(self._rows, flat, axis=0, out=packed.reshape(flat.size, -1))
         return Minibatch.unpack(packed, self.obs_dim)

@@ -1,0 +1,347 @@
+/* agent_node._kernel: the compiled learner step (see agent_node/kernel.py for the interface
+ * and for the summation orders it reproduces).
+ *
+ * Plain C with the CPython C API; arrays arrive through the buffer protocol (numpy arrays,
+ * torch tensors' .numpy() views), so the build needs no numpy headers. The per-row work in
+ * _kernel_body.h is compiled once per instruction set (AVX-512, AVX2+FMA, baseline) and the
+ * fastest one the CPU has is picked at import; all give the same bits (IEEE operations and
+ * fmaf only, -ffp-contract=off). */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stddef.h>
+#include <stdint.h>
+#include <string.h>
+
+#include "_kernel_math.h"
+
+#define KTH_K 32   /* replay minibatch */
+#define KTH_H 36   /* hidden units */
+#define KTH_A 5    /* actions */
+#define KTH_MAXD 64
+
+typedef struct {
+    float *w1, *b1, *w2, *b2, *w3, *b3;
+} Net;
+
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#define KTH_X86 1
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512vl,avx512dq,avx2,fma")
+#define KTH_SUFFIX avx512
+#include "_kernel_body.h"
+#undef KTH_SUFFIX
+#pragma GCC pop_options
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+#define KTH_SUFFIX avx2
+#include "_kernel_body.h"
+#undef KTH_SUFFIX
+#pragma GCC pop_options
+#endif
+#define KTH_SUFFIX generic
+#include "_kernel_body.h"
+#undef KTH_SUFFIX
+
+typedef int (*update32_fn)(Net *, const Net *, int, const float *, int, const int64_t *, float, float);
+typedef int (*update1_fn)(Net *, const Net *, int, const float *, float, float);
+typedef void (*forward1_fn)(const Net *, int, const float *, float *, float *, float *);
+
+static update32_fn k_update32 = update32_generic;
+static update1_fn k_update1 = update1_generic;
+static forward1_fn k_forward1 = forward1_generic;
+static const char *k_isa = "generic";
+
+/* ---------------------------------------------------------------- buffers */
+
+typedef struct {
+    Py_buffer view;
+    int held;
+} Buf;
+
+static void release(Buf *bufs, int n) {
+    for (int i = 0; i < n; i++)
+        if (bufs[i].held) {
+            PyBuffer_Release(&bufs[i].view);
+            bufs[i].held = 0;
+        }
+}
+
+/* A C-contiguous buffer of items of `itemsize` bytes and numpy kind `kind` ('f' float, 'i' int, 'b' bool). */
+static int get(PyObject *obj, Buf *buf, Py_ssize_t itemsize, char kind, int writable, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &buf->view, flags) < 0) {
+        PyErr_Format(PyExc_TypeError, "%s: a C-contiguous%s array is needed", name, writable ? " writable" : "");
+        return -1;
+    }
+    buf->held = 1;
+    const char *f = buf->view.format ? buf->view.format : "B";
+    if (*f == '<' || *f == '=' || *f == '@') f++;
+    int ok = buf->view.itemsize == itemsize &&
+             ((kind == 'f' && *f == 'f') || (kind == 'i' && strchr("lqLQ", *f) != NULL) ||
+              (kind == 'b' && strchr("?bB", *f) != NULL));
+    if (!ok) {
+        PyErr_Format(PyExc_TypeError, "%s: expected %s items, got format '%s'", name,
+                     kind == 'f' ? "float32" : kind == 'i' ? "int64" : "bool", buf->view.format);
+        return -1;
+    }
+    return 0;
+}
+
+static Py_ssize_t count(const Buf *b) { return b->view.len / b->view.itemsize; }
+
+/* Six parameter buffers (w1, b1, w2, b2, w3, b3) of a batch of B networks; sets B and D. */
+static int get_net(PyObject *seq, Buf *bufs, int writable, const char *name, Py_ssize_t *batch, Py_ssize_t *dim) {
+    if (!PyTuple_Check(seq) || PyTuple_GET_SIZE(seq) != 6) {
+        PyErr_Format(PyExc_TypeError, "%s: a tuple of the 6 parameter arrays is needed", name);
+        return -1;
+    }
+    for (int i = 0; i < 6; i++)
+        if (get(PyTuple_GET_ITEM(seq, i), &bufs[i], 4, 'f', writable, name) < 0) return -1;
+    Py_ssize_t b = count(&bufs[1]) / KTH_H;
+    if (b < 1 || count(&bufs[1]) != b * KTH_H || count(&bufs[2]) != b * KTH_H * KTH_H ||
+        count(&bufs[3]) != b * KTH_H || count(&bufs[4]) != b * KTH_H * KTH_A || count(&bufs[5]) != b * KTH_A ||
+        count(&bufs[0]) % (b * KTH_H) != 0) {
+        PyErr_Format(PyExc_ValueError, "%s: parameter shapes are not those of a %d-%d-%d network batch", name,
+                     KTH_H, KTH_H, KTH_A);
+        return -1;
+    }
+    Py_ssize_t d = count(&bufs[0]) / (b * KTH_H);
+    if (d < 1 || d > KTH_MAXD) {
+        PyErr_Format(PyExc_ValueError, "%s: input size %zd outside 1..%d", name, d, KTH_MAXD);
+        return -1;
+    }
+    if ((*batch >= 0 && b != *batch) || (*dim >= 0 && d != *dim)) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd networks of input %zd, expected %zd of %zd", name, b, d, *batch, *dim);
+        return -1;
+    }
+    *batch = b;
+    *dim = d;
+    return 0;
+}
+
+static Net net_row(Buf *bufs, Py_ssize_t r, Py_ssize_t d) {
+    Net n;
+    n.w1 = (float *)bufs[0].view.buf + r * d * KTH_H;
+    n.b1 = (float *)bufs[1].view.buf + r * KTH_H;
+    n.w2 = (float *)bufs[2].view.buf + r * KTH_H * KTH_H;
+    n.b2 = (float *)bufs[3].view.buf + r * KTH_H;
+    n.w3 = (float *)bufs[4].view.buf + r * KTH_H * KTH_A;
+    n.b3 = (float *)bufs[5].view.buf + r * KTH_A;
+    return n;
+}
+
+static void copy_row(Buf *dst, Buf *src, Py_ssize_t r) {
+    for (int i = 0; i < 6; i++) {
+        Py_ssize_t per = count(&src[i]) / (count(&src[1]) / KTH_H);
+        memcpy((float *)dst[i].view.buf + r * per, (float *)src[i].view.buf + r * per, sizeof(float) * per);
+    }
+}
+
+/* ---------------------------------------------------------------- entry points */
+
+PyDoc_STRVAR(update_doc,
+"update(online, target, data, index, rows, lr, gamma, sync)\n\n"
+"One SGD step, in place, for each network rows[i] of `online` on the transitions\n"
+"data[index[i, :]] (K = index.shape[1] = 32 for a replay minibatch, 1 for an online step),\n"
+"with learning rate lr[i]; afterwards online row rows[i] is copied to target where sync[i].");
+
+static PyObject *py_update(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "update() takes 8 arguments");
+        return NULL;
+    }
+    Buf on[6] = {0}, tg[6] = {0}, other[4] = {0};
+    Buf *data = &other[0], *index = &other[1], *rows = &other[2], *lr = &other[3];
+    Buf sync = {0};
+    PyObject *result = NULL;
+    Py_ssize_t b = -1, d = -1;
+    double gamma = PyFloat_AsDouble(args[6]);
+    if (gamma == -1.0 && PyErr_Occurred()) goto done;
+    if (get_net(args[0], on, 1, "online", &b, &d) < 0 || get_net(args[1], tg, 1, "target", &b, &d) < 0) goto done;
+    if (get(args[2], data, 4, 'f', 0, "data") < 0 || get(args[3], index, 8, 'i', 0, "index") < 0 ||
+        get(args[4], rows, 8, 'i', 0, "rows") < 0 || get(args[5], lr, 4, 'f', 0, "lr") < 0 ||
+        get(args[7], &sync, 1, 'b', 0, "sync") < 0)
+        goto done;
+    Py_ssize_t n = count(rows), row_len = 2 * d + 8;
+    if (data->view.ndim != 2 || data->view.shape[1] != row_len) {
+        PyErr_Format(PyExc_ValueError, "data: rows of %zd floats expected", row_len);
+        goto done;
+    }
+    if (index->view.ndim != 2 || index->view.shape[0] != n || (index->view.shape[1] != KTH_K && index->view.shape[1] != 1)) {
+        PyErr_Format(PyExc_ValueError, "index: shape (%zd, %d) or (%zd, 1) expected", n, KTH_K, n);
+        goto done;
+    }
+    if (count(lr) != n || count(&sync) != n) {
+        PyErr_SetString(PyExc_ValueError, "lr and sync need one entry per row");
+        goto done;
+    }
+    const int k = (int)index->view.shape[1];
+    const int64_t *ix = (const int64_t *)index->view.buf, *rw = (const int64_t *)rows->view.buf;
+    const Py_ssize_t n_data = data->view.shape[0];
+    for (Py_ssize_t i = 0; i < n * k; i++)
+        if (ix[i] < 0 || ix[i] >= n_data) {
+            PyErr_SetString(PyExc_IndexError, "index: a transition index outside data");
+            goto done;
+        }
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (rw[i] < 0 || rw[i] >= b) {
+            PyErr_SetString(PyExc_IndexError, "rows: a network index outside the batch");
+            goto done;
+        }
+    const float *dp = (const float *)data->view.buf, *lp = (const float *)lr->view.buf;
+    const unsigned char *sp = (const unsigned char *)sync.view.buf;
+    int bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n && !bad; i++) {
+        Net o = net_row(on, rw[i], d), t = net_row(tg, rw[i], d);
+        if (k == KTH_K)
+            bad = k_update32(&o, &t, (int)d, dp, (int)row_len, ix + i * k, lp[i], (float)gamma);
+        else
+            bad = k_update1(&o, &t, (int)d, dp + ix[i] * row_len, lp[i], (float)gamma);
+        if (!bad && sp[i]) copy_row(tg, on, rw[i]);
+    }
+    Py_END_ALLOW_THREADS
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "data: an action outside 0..4");
+        goto done;
+    }
+    result = Py_NewRef(Py_None);
+done:
+    release(on, 6);
+    release(tg, 6);
+    release(other, 4);
+    release(&sync, 1);
+    return result;
+}
+
+PyDoc_STRVAR(forward_doc,
+"forward(net, rows, x, out)\n\n"
+"Q-values out[i] (5 floats) of observation x[i] by network rows[i] of `net` (one row each).");
+
+static PyObject *py_forward(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "forward() takes 4 arguments");
+        return NULL;
+    }
+    Buf net[6] = {0}, other[3] = {0};
+    PyObject *result = NULL;
+    Py_ssize_t b = -1, d = -1;
+    if (get_net(args[0], net, 0, "net", &b, &d) < 0 || get(args[1], &other[0], 8, 'i', 0, "rows") < 0 ||
+        get(args[2], &other[1], 4, 'f', 0, "x") < 0 || get(args[3], &other[2], 4, 'f', 1, "out") < 0)
+        goto done;
+    Py_ssize_t n = count(&other[0]);
+    if (count(&other[1]) != n * d || count(&other[2]) != n * KTH_A) {
+        PyErr_Format(PyExc_ValueError, "x and out: (%zd, %zd) and (%zd, %d) expected", n, d, n, KTH_A);
+        goto done;
+    }
+    const int64_t *rw = (const int64_t *)other[0].view.buf;
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (rw[i] < 0 || rw[i] >= b) {
+            PyErr_SetString(PyExc_IndexError, "rows: a network index outside the batch");
+            goto done;
+        }
+    const float *x = (const float *)other[1].view.buf;
+    float *q = (float *)other[2].view.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        float h1[KTH_H], h2[KTH_H];
+        Net r = net_row(net, rw[i], d);
+        k_forward1(&r, (int)d, x + i * d, h1, h2, q + i * KTH_A);
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_NewRef(Py_None);
+done:
+    release(net, 6);
+    release(other, 3);
+    return result;
+}
+
+PyDoc_STRVAR(exp_doc, "expf(x, out)\n\nnumpy's float32 exp of x into out (for the import-time check).");
+
+static PyObject *py_expf(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "expf() takes 2 arguments");
+        return NULL;
+    }
+    Buf bufs[2] = {0};
+    PyObject *result = NULL;
+    if (get(args[0], &bufs[0], 4, 'f', 0, "x") < 0 || get(args[1], &bufs[1], 4, 'f', 1, "out") < 0) goto done;
+    if (count(&bufs[0]) != count(&bufs[1])) {
+        PyErr_SetString(PyExc_ValueError, "x and out differ in size");
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < count(&bufs[0]); i++)
+        ((float *)bufs[1].view.buf)[i] = kth_expf(((const float *)bufs[0].view.buf)[i]);
+    result = Py_NewRef(Py_None);
+done:
+    release(bufs, 2);
+    return result;
+}
+
+PyDoc_STRVAR(isa_doc, "use_isa(name)\n\nRun the build for `name` ('avx512', 'avx2', 'generic'), for tests; the CPU must have it.");
+
+static PyObject *py_use_isa(PyObject *self, PyObject *arg) {
+    (void)self;
+    const char *name = PyUnicode_AsUTF8(arg);
+    if (name == NULL) return NULL;
+    if (strcmp(name, "generic") == 0) {
+        k_update32 = update32_generic;
+        k_update1 = update1_generic;
+        k_forward1 = forward1_generic;
+#ifdef KTH_X86
+    } else if (strcmp(name, "avx2") == 0 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+        k_update32 = update32_avx2;
+        k_update1 = update1_avx2;
+        k_forward1 = forward1_avx2;
+    } else if (strcmp(name, "avx512") == 0 && __builtin_cpu_supports("avx512f") &&
+               __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq")) {
+        k_update32 = update32_avx512;
+        k_update1 = update1_avx512;
+        k_forward1 = forward1_avx512;
+#endif
+    } else {
+        PyErr_Format(PyExc_ValueError, "instruction set %s is not available here", name);
+        return NULL;
+    }
+    k_isa = name;
+    return Py_NewRef(Py_None);
+}
+
+static PyMethodDef methods[] = {
+    {"use_isa", py_use_isa, METH_O, isa_doc},
+    {"update", (PyCFunction)(void (*)(void))py_update, METH_FASTCALL, update_doc},
+    {"forward", (PyCFunction)(void (*)(void))py_forward, METH_FASTCALL, forward_doc},
+    {"expf", (PyCFunction)(void (*)(void))py_expf, METH_FASTCALL, exp_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kernel", "The compiled learner step.", -1, methods};
+
+PyMODINIT_FUNC PyInit__kernel(void) {
+#ifdef KTH_X86
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+        __builtin_cpu_supports("avx512dq")) {
+        k_update32 = update32_avx512;
+        k_update1 = update1_avx512;
+        k_forward1 = forward1_avx512;
+        k_isa = "avx512";
+    } else if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+        k_update32 = update32_avx2;
+        k_update1 = update1_avx2;
+        k_forward1 = forward1_avx2;
+        k_isa = "avx2";
+    }
+#endif
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) return NULL;
+    if (PyModule_AddStringConstant(m, "BEST_ISA", k_isa) < 0 || PyModule_AddIntConstant(m, "HIDDEN", KTH_H) < 0 ||
+        PyModule_AddIntConstant(m, "BATCH", KTH_K) < 0 || PyModule_AddIntConstant(m, "MAX_INPUT", KTH_MAXD) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -1,0 +1,251 @@
+/* The learner kernel's per-row work, included once per instruction set by _kernel.c with
+ * KTH_SUFFIX set (the functions get names like update_row_avx512). Every sum is written in the
+ * order torch/MKL/numpy use on the reference machine (agent_node/kernel.py documents each), and
+ * the file is compiled with -ffp-contract=off, so the bits do not depend on the target. */
+
+#define KTH_CAT2(a, b) a##_##b
+#define KTH_CAT(a, b) KTH_CAT2(a, b)
+#define KTH_FN(name) KTH_CAT(name, KTH_SUFFIX)
+
+/* y[k][h] = sig(chain_d fma(x[k][d], w[d][h]) + b[h]): a K = 32 product (MKL batched gemm:
+ * one sequential fma per contraction index from +0, the bias added last). */
+static void KTH_FN(layer32)(const float *x, int xstride, int n_in, const float *w, const float *b,
+                            int n_out, float *y, int sigmoid) {
+    for (int k = 0; k < KTH_K; k++) {
+        float acc[KTH_H];
+        for (int h = 0; h < n_out; h++) acc[h] = 0.0f;
+        const float *xk = x + (ptrdiff_t)k * xstride;
+        for (int d = 0; d < n_in; d++) {
+            const float xd = xk[d], *wd = w + (ptrdiff_t)d * n_out;
+            for (int h = 0; h < n_out; h++) acc[h] = fmaf(xd, wd[h], acc[h]);
+        }
+        float *yk = y + (ptrdiff_t)k * n_out;
+        for (int h = 0; h < n_out; h++) yk[h] = acc[h] + b[h];
+        if (sigmoid)
+            for (int h = 0; h < n_out; h++) yk[h] = kth_sigmoid(yk[h]);
+    }
+}
+
+/* One-row product with bias, n_out = H = 36 (MKL's one-row gemm): columns 0-31 take the
+ * inputs in blocks of 8 with the running sum c (starting at the bias) as
+ * c = (fma(x4, fma(x6, c)) + fma(x5, p7)) + (fma(x0, p2) + fma(x1, p3)), then fma for the
+ * inputs past the last block; columns 32-35 are one fma chain starting at the bias. */
+static void KTH_FN(layer1_hidden)(const float *x, int n_in, const float *w, const float *b, float *y) {
+    float c[32];
+    const int nb = n_in / 8;
+    for (int h = 0; h < 32; h++) c[h] = b[h];
+    for (int blk = 0; blk < nb; blk++) {
+        const float *xb = x + 8 * blk, *wb = w + (ptrdiff_t)8 * blk * KTH_H;
+        for (int h = 0; h < 32; h++) {
+            float cc = fmaf(xb[6], wb[6 * KTH_H + h], c[h]);
+            cc = fmaf(xb[4], wb[4 * KTH_H + h], cc);
+            float d57 = fmaf(xb[5], wb[5 * KTH_H + h], xb[7] * wb[7 * KTH_H + h]);
+            float d02 = fmaf(xb[0], wb[0 * KTH_H + h], xb[2] * wb[2 * KTH_H + h]);
+            float d13 = fmaf(xb[1], wb[1 * KTH_H + h], xb[3] * wb[3 * KTH_H + h]);
+            c[h] = (cc + d57) + (d02 + d13);
+        }
+    }
+    for (int d = 8 * nb; d < n_in; d++)
+        for (int h = 0; h < 32; h++) c[h] = fmaf(x[d], w[(ptrdiff_t)d * KTH_H + h], c[h]);
+    for (int h = 0; h < 32; h++) y[h] = kth_sigmoid(c[h]);
+    for (int h = 32; h < KTH_H; h++) {
+        float t = b[h];
+        for (int d = 0; d < n_in; d++) t = fmaf(x[d], w[(ptrdiff_t)d * KTH_H + h], t);
+        y[h] = kth_sigmoid(t);
+    }
+}
+
+/* One-row output layer, H x 5 (fewer than 400 multiply-adds: torch's plain loop, unfused,
+ * from 0, then bias + sum). */
+static void KTH_FN(layer1_out)(const float *x, const float *w, const float *b, float *q) {
+    for (int a = 0; a < KTH_A; a++) {
+        float acc = 0.0f;
+        for (int j = 0; j < KTH_H; j++) acc = acc + x[j] * w[j * KTH_A + a];
+        q[a] = kth_sigmoid(b[a] + acc);
+    }
+}
+
+/* Q-values of one observation by one network (the one-row forward). */
+static void KTH_FN(forward1)(const Net *net, int n_in, const float *x, float *h1, float *h2, float *q) {
+    KTH_FN(layer1_hidden)(x, n_in, net->w1, net->b1, h1);
+    KTH_FN(layer1_hidden)(h1, KTH_H, net->w2, net->b2, h2);
+    KTH_FN(layer1_out)(h2, net->w3, net->b3, q);
+}
+
+/* torch.sum over the 32 samples of a (32, n) array into out (n,): columns below the last
+ * multiple of 16 (of 4 when n < 16) as rows 0-15 plus rows 16-31; the others as four
+ * interleaved partial sums (rows j, j+4, ...) added left to right. */
+static void KTH_FN(colsum32)(const float *g, int n, float *out) {
+    const int vec = n >= 16 ? 32 : 4;
+    for (int h = 0; h < n; h++) {
+        if (h < vec) {
+            float s0 = 0.0f, s1 = 0.0f;
+            for (int k = 0; k < 16; k++) s0 = s0 + g[k * n + h];
+            for (int k = 16; k < 32; k++) s1 = s1 + g[k * n + h];
+            out[h] = s0 + s1;
+        } else {
+            float s[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+            for (int k = 0; k < 32; k++) s[k % 4] = s[k % 4] + g[k * n + h];
+            out[h] = ((s[0] + s[1]) + s[2]) + s[3];
+        }
+    }
+}
+
+/* p -= g * lr elementwise (numpy: grad *= scale; param -= grad). */
+static inline void KTH_FN(sgd)(float *p, const float *g, int n, float lr) {
+    for (int i = 0; i < n; i++) p[i] = p[i] - g[i] * lr;
+}
+
+/* w -= lr * chain_k fma(a[k][i], dz[k][j]) for w (n_a, n_z): a K = 32 gradient product. */
+static void KTH_FN(grad32)(const float *a, int astride, int n_a, const float *dz, int n_z, float *w,
+                           float lr, float *g) {
+    for (int i = 0; i < n_a * n_z; i++) g[i] = 0.0f;
+    for (int k = 0; k < KTH_K; k++) {
+        const float *ak = a + (ptrdiff_t)k * astride, *dk = dz + (ptrdiff_t)k * n_z;
+        for (int i = 0; i < n_a; i++) {
+            const float ai = ak[i];
+            float *gi = g + (ptrdiff_t)i * n_z;
+            for (int j = 0; j < n_z; j++) gi[j] = fmaf(ai, dk[j], gi[j]);
+        }
+    }
+    KTH_FN(sgd)(w, g, n_a * n_z, lr);
+}
+
+/* max over the feasible next actions of the target Q (np.max semantics: NaN propagates),
+ * 0 when none is feasible or the transition is terminal; then y = r + gamma * q_next. */
+static inline float KTH_FN(target_y)(const float *row, int n_in, const float *qt, float gamma) {
+    const float *mask = row + 2 * n_in + 2;
+    float best = -INFINITY;
+    int any = 0;
+    for (int a = 0; a < KTH_A; a++) {
+        if (mask[a] > 0.5f) {
+            any = 1;
+            if (qt[a] > best || qt[a] != qt[a]) best = (best != best) ? best : qt[a];
+        }
+    }
+    const float q_next = (any && !(row[2 * n_in + 7] > 0.5f)) ? best : 0.0f;
+    return row[2 * n_in + 1] + gamma * q_next;
+}
+
+/* One learner's SGD step on its K = 32 samples (replay minibatch). Returns -1 on a bad action. */
+static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data, int row_len,
+                            const int64_t *index, float lr, float gamma) {
+    float h1t[KTH_K * KTH_H], h2t[KTH_K * KTH_H], qt[KTH_K * KTH_A];
+    float x[KTH_K * KTH_MAXD], nx[KTH_K * KTH_MAXD];
+    float h1[KTH_K * KTH_H], h2[KTH_K * KTH_H], dz3[KTH_K * KTH_A];
+    float dz2[KTH_K * KTH_H], dz1[KTH_K * KTH_H], y[KTH_K];
+    float w2t[KTH_H * KTH_H], w3t[KTH_A * KTH_H], g[KTH_MAXD * KTH_H], gb[KTH_H];
+    int act[KTH_K];
+    for (int k = 0; k < KTH_K; k++) {
+        const float *row = data + index[k] * (ptrdiff_t)row_len;
+        memcpy(x + k * n_in, row, sizeof(float) * n_in);
+        memcpy(nx + k * n_in, row + n_in, sizeof(float) * n_in);
+        const float a = row[2 * n_in];
+        if (!(a >= 0.0f && a < (float)KTH_A)) return -1;
+        act[k] = (int)a;
+    }
+    KTH_FN(layer32)(nx, n_in, n_in, tg->w1, tg->b1, KTH_H, h1t, 1);
+    KTH_FN(layer32)(h1t, KTH_H, KTH_H, tg->w2, tg->b2, KTH_H, h2t, 1);
+    KTH_FN(layer32)(h2t, KTH_H, KTH_H, tg->w3, tg->b3, KTH_A, qt, 1);
+    for (int k = 0; k < KTH_K; k++)
+        y[k] = KTH_FN(target_y)(data + index[k] * (ptrdiff_t)row_len, n_in, qt + k * KTH_A, gamma);
+    KTH_FN(layer32)(x, n_in, n_in, on->w1, on->b1, KTH_H, h1, 1);
+    KTH_FN(layer32)(h1, KTH_H, KTH_H, on->w2, on->b2, KTH_H, h2, 1);
+    KTH_FN(layer32)(h2, KTH_H, KTH_H, on->w3, on->b3, KTH_A, dz3, 1); /* q, then dL/dz3 */
+    const float c = (float)(-2.0 / KTH_K);
+    for (int k = 0; k < KTH_K; k++) {
+        float *qk = dz3 + k * KTH_A;
+        const float qa = qk[act[k]], err = y[k] - qa;
+        const float d = ((c * err) * qa) * (1.0f - qa);
+        for (int a = 0; a < KTH_A; a++) qk[a] = 0.0f;
+        qk[act[k]] = d;
+    }
+    for (int j = 0; j < KTH_H; j++)
+        for (int a = 0; a < KTH_A; a++) w3t[a * KTH_H + j] = on->w3[j * KTH_A + a];
+    for (int i = 0; i < KTH_H; i++)
+        for (int j = 0; j < KTH_H; j++) w2t[j * KTH_H + i] = on->w2[i * KTH_H + j];
+    /* dz2 = (dz3 @ w3^T) * h2 * (1 - h2); dz1 = (dz2 @ w2^T) * h1 * (1 - h1) */
+    for (int k = 0; k < KTH_K; k++) {
+        float acc[KTH_H];
+        for (int h = 0; h < KTH_H; h++) acc[h] = 0.0f;
+        for (int a = 0; a < KTH_A; a++)
+            for (int h = 0; h < KTH_H; h++) acc[h] = fmaf(dz3[k * KTH_A + a], w3t[a * KTH_H + h], acc[h]);
+        for (int h = 0; h < KTH_H; h++) {
+            const float hv = h2[k * KTH_H + h];
+            dz2[k * KTH_H + h] = (acc[h] * hv) * (1.0f - hv);
+        }
+    }
+    for (int k = 0; k < KTH_K; k++) {
+        float acc[KTH_H];
+        for (int h = 0; h < KTH_H; h++) acc[h] = 0.0f;
+        for (int j = 0; j < KTH_H; j++)
+            for (int h = 0; h < KTH_H; h++) acc[h] = fmaf(dz2[k * KTH_H + j], w2t[j * KTH_H + h], acc[h]);
+        for (int h = 0; h < KTH_H; h++) {
+            const float hv = h1[k * KTH_H + h];
+            dz1[k * KTH_H + h] = (acc[h] * hv) * (1.0f - hv);
+        }
+    }
+    KTH_FN(grad32)(x, n_in, n_in, dz1, KTH_H, on->w1, lr, g);
+    KTH_FN(colsum32)(dz1, KTH_H, gb);
+    KTH_FN(sgd)(on->b1, gb, KTH_H, lr);
+    KTH_FN(grad32)(h1, KTH_H, KTH_H, dz2, KTH_H, on->w2, lr, g);
+    KTH_FN(colsum32)(dz2, KTH_H, gb);
+    KTH_FN(sgd)(on->b2, gb, KTH_H, lr);
+    KTH_FN(grad32)(h2, KTH_H, KTH_H, dz3, KTH_A, on->w3, lr, g);
+    KTH_FN(colsum32)(dz3, KTH_A, gb);
+    KTH_FN(sgd)(on->b3, gb, KTH_A, lr);
+    return 0;
+}
+
+/* dz1[h] = sum_j dz2[j] * w2[h][j] for one row (MKL's one-row transposed gemv, H = 36): 16
+ * lanes, lane l = fma(x[l+17], p[l+1]) (lane 0 first adds p0 by fma(x1, p0)), a halving
+ * reduction, then fma for index 33 and unfused adds of the products 35 and 34. */
+static void KTH_FN(back1_hidden)(const float *dz2, const float *w2, float *out) {
+    for (int h = 0; h < KTH_H; h++) {
+        const float *w = w2 + h * KTH_H;
+        float v[16];
+        v[0] = fmaf(dz2[17], w[17], fmaf(dz2[1], w[1], dz2[0] * w[0]));
+        for (int l = 1; l < 16; l++) v[l] = fmaf(dz2[l + 17], w[l + 17], dz2[l + 1] * w[l + 1]);
+        for (int s = 8; s >= 1; s /= 2)
+            for (int l = 0; l < s; l++) v[l] = v[l] + v[l + s];
+        float r = fmaf(dz2[33], w[33], v[0]);
+        r = r + dz2[35] * w[35];
+        out[h] = r + dz2[34] * w[34];
+    }
+}
+
+/* One learner's SGD step on one transition (online learning; K = 1 shapes throughout). */
+static int KTH_FN(update1)(Net *on, const Net *tg, int n_in, const float *row, float lr, float gamma) {
+    float h1[KTH_H], h2[KTH_H], q[KTH_A], dz2[KTH_H], dz1[KTH_H];
+    const float a = row[2 * n_in];
+    if (!(a >= 0.0f && a < (float)KTH_A)) return -1;
+    const int act = (int)a;
+    KTH_FN(forward1)(tg, n_in, row + n_in, h1, h2, q);
+    const float yv = KTH_FN(target_y)(row, n_in, q, gamma);
+    KTH_FN(forward1)(on, n_in, row, h1, h2, q);
+    const float qa = q[act], err = yv - qa;
+    const float d = ((-2.0f * err) * qa) * (1.0f - qa);
+    for (int h = 0; h < KTH_H; h++) {
+        /* dz3 @ w3^T: a plain loop (under 400 multiply-adds), unfused from 0 */
+        float acc = 0.0f;
+        for (int b = 0; b < KTH_A; b++) acc = acc + (b == act ? d : 0.0f) * on->w3[h * KTH_A + b];
+        dz2[h] = (acc * h2[h]) * (1.0f - h2[h]);
+    }
+    KTH_FN(back1_hidden)(dz2, on->w2, dz1);
+    for (int h = 0; h < KTH_H; h++) dz1[h] = (dz1[h] * h1[h]) * (1.0f - h1[h]);
+    const float *x = row;
+    for (int d0 = 0; d0 < n_in; d0++)
+        for (int h = 0; h < KTH_H; h++) on->w1[d0 * KTH_H + h] = on->w1[d0 * KTH_H + h] - (x[d0] * dz1[h]) * lr;
+    for (int h = 0; h < KTH_H; h++) on->b1[h] = on->b1[h] - dz1[h] * lr;
+    for (int i = 0; i < KTH_H; i++)
+        for (int j = 0; j < KTH_H; j++) on->w2[i * KTH_H + j] = on->w2[i * KTH_H + j] - (h1[i] * dz2[j]) * lr;
+    for (int h = 0; h < KTH_H; h++) on->b2[h] = on->b2[h] - dz2[h] * lr;
+    for (int i = 0; i < KTH_H; i++)
+        on->w3[i * KTH_A + act] = on->w3[i * KTH_A + act] - (h2[i] * d) * lr;
+    on->b3[act] = on->b3[act] - d * lr;
+    return 0;
+}
+
+#undef KTH_FN
+#undef KTH_CAT
+#undef KTH_CAT2

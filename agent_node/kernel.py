@@ -1,0 +1,110 @@
+"""Which learner step runs: the compiled kernel (``agent_node._kernel``) or the torch path of qnet.py.
+
+The kernel does a learner's whole SGD step in one C call per engine or node step (gather its
+minibatch from the buffer, target forward, online forward, loss, backward, SGD, target copy)
+over the learning rows only, and the one-row forwards of decide/answer. It reproduces the
+torch path bit for bit by computing every sum in the order torch, MKL and numpy compute it on
+the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found by probing:
+
+- K = 32 products (``torch.bmm``/``baddbmm`` on 32 samples, MKL's batched gemm): one
+  sequential fma per contraction index from +0, the bias added last.
+- One-row products of at least 400 multiply-adds (MKL): a blocked order for the first 32 output
+  columns and a plain fma chain from the bias for the rest (``_kernel_body.h``
+  ``layer1_hidden``); the transposed 36 x 36 backward product a 16-lane order
+  (``back1_hidden``). Under 400 multiply-adds torch's own loop: unfused, from 0, bias last.
+- ``torch.sum`` over 32 samples: rows 0-15 plus rows 16-31 for the vectorised columns (0-31
+  of 36, 0-3 of 5), four interleaved partial sums added left to right for the others.
+- numpy's float32 ``exp``: its AVX512F/AVX2 Cody-Waite + P5/Q2 routine (checked equal over all
+  2**32 float32 inputs); the elementwise steps in the order qnet.py writes them.
+
+The kernel uses IEEE operations and ``fmaf`` only and is compiled with ``-ffp-contract=off``,
+so its bits are the same on every CPU and for each of its builds (AVX-512, AVX2, baseline).
+Whether torch's are the same depends on the CPU: hence the choice below.
+
+``KTH_KERNEL`` (environment, read at import) picks the path: ``auto`` (default) the kernel when
+it is built, this CPU has AVX-512 (where the orders above were verified) and the kernel's exp
+equals numpy's here, else torch; ``c`` the kernel wherever it is built; ``torch`` the torch path.
+The kernel serves learners of 36 hidden units and minibatches of 32 (the orders were probed for
+those shapes); others take the torch path. :data:`PATH` says what is in use; every result's
+``versions`` records it.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from contextlib import contextmanager
+from typing import Iterator
+
+import numpy as np
+
+_CHOICES = ("auto", "c", "torch")
+
+
+def _exp_matches(kernel) -> bool:
+    """The kernel's float32 exp equals numpy's on this machine over a spread of inputs (incl. subnormal results)."""
+    x = np.concatenate([np.linspace(-110, 95, 20011, dtype=np.float32),
+                        np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 88.72283935546875, -103.97208404541015625,
+                                  -87.33654, -87.33655, 1e-30, -1e-30], dtype=np.float32)])
+    out = np.empty_like(x)
+    kernel.expf(x, out)
+    with np.errstate(all="ignore"):
+        ref = np.exp(x)
+    return bool(np.all((out.view(np.uint32) == ref.view(np.uint32)) | (np.isnan(out) & np.isnan(ref))))
+
+
+def _choose() -> tuple[object | None, str]:
+    """(kernel module or None, description of the path in use)."""
+    want = os.environ.get("KTH_KERNEL", "auto")
+    if want not in _CHOICES:
+        print(f"kth: KTH_KERNEL must be one of {', '.join(_CHOICES)}, got {want!r}", file=sys.stderr)
+        raise SystemExit(2)
+    if want == "torch":
+        return None, "torch (KTH_KERNEL=torch)"
+    try:
+        from agent_node import _kernel
+    except ImportError:
+        if want == "c":
+            print("kth: KTH_KERNEL=c but agent_node._kernel is not built (pip install -e . with a C compiler)",
+                  file=sys.stderr)
+            raise SystemExit(2)
+        return None, "torch (agent_node._kernel not built)"
+    name = f"c-{_kernel.BEST_ISA} (hidden {_kernel.HIDDEN}, minibatch {_kernel.BATCH}; other shapes torch)"
+    if want == "c":
+        return _kernel, name + " (KTH_KERNEL=c)"
+    if _kernel.BEST_ISA != "avx512":
+        return None, "torch (no AVX-512: torch's summation orders on this CPU are not the kernel's verified ones)"
+    if not _exp_matches(_kernel):
+        return None, "torch (numpy's float32 exp on this machine differs from the kernel's)"
+    return _kernel, name
+
+
+KERNEL, PATH = _choose()
+_active = KERNEL
+
+
+def for_shape(hidden: int, batch_size: int, obs_dim: int):
+    """The kernel module when learners of this shape, made now, take the compiled path, else None.
+
+    (Its one-row orders hold for layers of at least 400 multiply-adds: obs_dim >= 12.)
+    """
+    k = _active
+    ok = k is not None and hidden == k.HIDDEN and batch_size == k.BATCH and 12 <= obs_dim <= k.MAX_INPUT
+    return k if ok else None
+
+
+@contextmanager
+def use(path: str) -> Iterator[None]:
+    """Learners made inside take ``path`` (``"c"``: needs the built kernel, ``"torch"``); for tests and benchmarks."""
+    global _active
+    if path not in ("c", "torch"):
+        raise ValueError(f"path must be 'c' or 'torch', got {path!r}")
+    if path == "c":
+        from agent_node import _kernel as chosen
+    else:
+        chosen = None
+    before, _active = _active, chosen
+    try:
+        yield
+    finally:
+        _active = before
