@@ -28,7 +28,10 @@ typedef struct {
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512vl,avx512dq,avx2,fma")
 #define KTH_SUFFIX avx512
+#define KTH_AVX512 1
+#include "_kernel_avx512.h"
 #include "_kernel_body.h"
+#undef KTH_AVX512
 #undef KTH_SUFFIX
 #pragma GCC pop_options
 #pragma GCC push_options

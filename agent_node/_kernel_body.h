@@ -7,24 +7,70 @@
 #define KTH_CAT(a, b) KTH_CAT2(a, b)
 #define KTH_FN(name) KTH_CAT(name, KTH_SUFFIX)
 
-/* y[k][h] = sig(chain_d fma(x[k][d], w[d][h]) + b[h]): a K = 32 product (MKL batched gemm:
- * one sequential fma per contraction index from +0, the bias added last). */
-static void KTH_FN(layer32)(const float *x, int xstride, int n_in, const float *w, const float *b,
-                            int n_out, float *y, int sigmoid) {
+#ifdef KTH_AVX512
+#define KTH_MM36 kth_layer36
+#define KTH_MM5 kth_layer5
+#define KTH_SIG_N kth_sigmoid_n
+#define KTH_GRAD36 kth_grad36
+#define KTH_GRAD5 kth_grad5
+#else
+/* y[k] = chain_d fma(x[k][d], w[d]) (+ b) for 32 samples, 36 outputs: a K = 32 product (MKL's
+ * batched gemm: one sequential fma per contraction index from +0, the bias added last). */
+static void KTH_FN(mm36)(const float *x, int xstride, int n_in, const float *w, const float *b, float *y) {
     for (int k = 0; k < KTH_K; k++) {
         float acc[KTH_H];
-        for (int h = 0; h < n_out; h++) acc[h] = 0.0f;
+        for (int h = 0; h < KTH_H; h++) acc[h] = 0.0f;
         const float *xk = x + (ptrdiff_t)k * xstride;
         for (int d = 0; d < n_in; d++) {
-            const float xd = xk[d], *wd = w + (ptrdiff_t)d * n_out;
-            for (int h = 0; h < n_out; h++) acc[h] = fmaf(xd, wd[h], acc[h]);
+            const float xd = xk[d], *wd = w + (ptrdiff_t)d * KTH_H;
+            for (int h = 0; h < KTH_H; h++) acc[h] = fmaf(xd, wd[h], acc[h]);
         }
-        float *yk = y + (ptrdiff_t)k * n_out;
-        for (int h = 0; h < n_out; h++) yk[h] = acc[h] + b[h];
-        if (sigmoid)
-            for (int h = 0; h < n_out; h++) yk[h] = kth_sigmoid(yk[h]);
+        float *yk = y + (ptrdiff_t)k * KTH_H;
+        for (int h = 0; h < KTH_H; h++) yk[h] = b ? acc[h] + b[h] : acc[h];
     }
 }
+
+/* The same for 5 outputs of 36 inputs (the output layer). */
+static void KTH_FN(mm5)(const float *x, const float *w, const float *b, float *y) {
+    for (int k = 0; k < KTH_K; k++)
+        for (int a = 0; a < KTH_A; a++) {
+            float acc = 0.0f;
+            for (int j = 0; j < KTH_H; j++) acc = fmaf(x[k * KTH_H + j], w[j * KTH_A + a], acc);
+            y[k * KTH_A + a] = acc + b[a];
+        }
+}
+
+static void KTH_FN(sig_n)(float *a, int n) {
+    for (int i = 0; i < n; i++) a[i] = kth_sigmoid(a[i]);
+}
+
+/* p -= lr * chain_k fma(a[k][i], dz[k][j]) for p (n_a, n_z): a K = 32 gradient product, then SGD. */
+static void KTH_FN(grad)(const float *a, int astride, int n_a, const float *dz, int n_z, float *p, float lr) {
+    for (int i = 0; i < n_a; i++) {
+        float g[KTH_H];
+        for (int j = 0; j < n_z; j++) g[j] = 0.0f;
+        for (int k = 0; k < KTH_K; k++) {
+            const float ai = a[(ptrdiff_t)k * astride + i], *dk = dz + (ptrdiff_t)k * n_z;
+            for (int j = 0; j < n_z; j++) g[j] = fmaf(ai, dk[j], g[j]);
+        }
+        float *pi = p + (ptrdiff_t)i * n_z;
+        for (int j = 0; j < n_z; j++) pi[j] = pi[j] - g[j] * lr;
+    }
+}
+
+static void KTH_FN(grad36)(const float *a, int astride, int n_a, const float *dz, float *p, float lr) {
+    KTH_FN(grad)(a, astride, n_a, dz, KTH_H, p, lr);
+}
+
+static void KTH_FN(grad5)(const float *h, const float *dz3, float *p, float lr) {
+    KTH_FN(grad)(h, KTH_H, KTH_H, dz3, KTH_A, p, lr);
+}
+#define KTH_MM36 KTH_FN(mm36)
+#define KTH_MM5 KTH_FN(mm5)
+#define KTH_SIG_N KTH_FN(sig_n)
+#define KTH_GRAD36 KTH_FN(grad36)
+#define KTH_GRAD5 KTH_FN(grad5)
+#endif
 
 /* One-row product with bias, n_out = H = 36 (MKL's one-row gemm): columns 0-31 take the
  * inputs in blocks of 8 with the running sum c (starting at the bias) as
@@ -96,21 +142,6 @@ static inline void KTH_FN(sgd)(float *p, const float *g, int n, float lr) {
     for (int i = 0; i < n; i++) p[i] = p[i] - g[i] * lr;
 }
 
-/* w -= lr * chain_k fma(a[k][i], dz[k][j]) for w (n_a, n_z): a K = 32 gradient product. */
-static void KTH_FN(grad32)(const float *a, int astride, int n_a, const float *dz, int n_z, float *w,
-                           float lr, float *g) {
-    for (int i = 0; i < n_a * n_z; i++) g[i] = 0.0f;
-    for (int k = 0; k < KTH_K; k++) {
-        const float *ak = a + (ptrdiff_t)k * astride, *dk = dz + (ptrdiff_t)k * n_z;
-        for (int i = 0; i < n_a; i++) {
-            const float ai = ak[i];
-            float *gi = g + (ptrdiff_t)i * n_z;
-            for (int j = 0; j < n_z; j++) gi[j] = fmaf(ai, dk[j], gi[j]);
-        }
-    }
-    KTH_FN(sgd)(w, g, n_a * n_z, lr);
-}
-
 /* max over the feasible next actions of the target Q (np.max semantics: NaN propagates),
  * 0 when none is feasible or the transition is terminal; then y = r + gamma * q_next. */
 static inline float KTH_FN(target_y)(const float *row, int n_in, const float *qt, float gamma) {
@@ -134,7 +165,7 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     float x[KTH_K * KTH_MAXD], nx[KTH_K * KTH_MAXD];
     float h1[KTH_K * KTH_H], h2[KTH_K * KTH_H], dz3[KTH_K * KTH_A];
     float dz2[KTH_K * KTH_H], dz1[KTH_K * KTH_H], y[KTH_K];
-    float w2t[KTH_H * KTH_H], w3t[KTH_A * KTH_H], g[KTH_MAXD * KTH_H], gb[KTH_H];
+    float w2t[KTH_H * KTH_H], w3t[KTH_A * KTH_H], gb[KTH_H];
     int act[KTH_K];
     for (int k = 0; k < KTH_K; k++) {
         const float *row = data + index[k] * (ptrdiff_t)row_len;
@@ -144,14 +175,20 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
         if (!(a >= 0.0f && a < (float)KTH_A)) return -1;
         act[k] = (int)a;
     }
-    KTH_FN(layer32)(nx, n_in, n_in, tg->w1, tg->b1, KTH_H, h1t, 1);
-    KTH_FN(layer32)(h1t, KTH_H, KTH_H, tg->w2, tg->b2, KTH_H, h2t, 1);
-    KTH_FN(layer32)(h2t, KTH_H, KTH_H, tg->w3, tg->b3, KTH_A, qt, 1);
+    KTH_MM36(nx, n_in, n_in, tg->w1, tg->b1, h1t);
+    KTH_SIG_N(h1t, KTH_K * KTH_H);
+    KTH_MM36(h1t, KTH_H, KTH_H, tg->w2, tg->b2, h2t);
+    KTH_SIG_N(h2t, KTH_K * KTH_H);
+    KTH_MM5(h2t, tg->w3, tg->b3, qt);
+    KTH_SIG_N(qt, KTH_K * KTH_A);
     for (int k = 0; k < KTH_K; k++)
         y[k] = KTH_FN(target_y)(data + index[k] * (ptrdiff_t)row_len, n_in, qt + k * KTH_A, gamma);
-    KTH_FN(layer32)(x, n_in, n_in, on->w1, on->b1, KTH_H, h1, 1);
-    KTH_FN(layer32)(h1, KTH_H, KTH_H, on->w2, on->b2, KTH_H, h2, 1);
-    KTH_FN(layer32)(h2, KTH_H, KTH_H, on->w3, on->b3, KTH_A, dz3, 1); /* q, then dL/dz3 */
+    KTH_MM36(x, n_in, n_in, on->w1, on->b1, h1);
+    KTH_SIG_N(h1, KTH_K * KTH_H);
+    KTH_MM36(h1, KTH_H, KTH_H, on->w2, on->b2, h2);
+    KTH_SIG_N(h2, KTH_K * KTH_H);
+    KTH_MM5(h2, on->w3, on->b3, dz3); /* q, then dL/dz3 */
+    KTH_SIG_N(dz3, KTH_K * KTH_A);
     const float c = (float)(-2.0 / KTH_K);
     for (int k = 0; k < KTH_K; k++) {
         float *qk = dz3 + k * KTH_A;
@@ -165,33 +202,17 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     for (int i = 0; i < KTH_H; i++)
         for (int j = 0; j < KTH_H; j++) w2t[j * KTH_H + i] = on->w2[i * KTH_H + j];
     /* dz2 = (dz3 @ w3^T) * h2 * (1 - h2); dz1 = (dz2 @ w2^T) * h1 * (1 - h1) */
-    for (int k = 0; k < KTH_K; k++) {
-        float acc[KTH_H];
-        for (int h = 0; h < KTH_H; h++) acc[h] = 0.0f;
-        for (int a = 0; a < KTH_A; a++)
-            for (int h = 0; h < KTH_H; h++) acc[h] = fmaf(dz3[k * KTH_A + a], w3t[a * KTH_H + h], acc[h]);
-        for (int h = 0; h < KTH_H; h++) {
-            const float hv = h2[k * KTH_H + h];
-            dz2[k * KTH_H + h] = (acc[h] * hv) * (1.0f - hv);
-        }
-    }
-    for (int k = 0; k < KTH_K; k++) {
-        float acc[KTH_H];
-        for (int h = 0; h < KTH_H; h++) acc[h] = 0.0f;
-        for (int j = 0; j < KTH_H; j++)
-            for (int h = 0; h < KTH_H; h++) acc[h] = fmaf(dz2[k * KTH_H + j], w2t[j * KTH_H + h], acc[h]);
-        for (int h = 0; h < KTH_H; h++) {
-            const float hv = h1[k * KTH_H + h];
-            dz1[k * KTH_H + h] = (acc[h] * hv) * (1.0f - hv);
-        }
-    }
-    KTH_FN(grad32)(x, n_in, n_in, dz1, KTH_H, on->w1, lr, g);
+    KTH_MM36(dz3, KTH_A, KTH_A, w3t, NULL, dz2);
+    for (int i = 0; i < KTH_K * KTH_H; i++) dz2[i] = (dz2[i] * h2[i]) * (1.0f - h2[i]);
+    KTH_MM36(dz2, KTH_H, KTH_H, w2t, NULL, dz1);
+    for (int i = 0; i < KTH_K * KTH_H; i++) dz1[i] = (dz1[i] * h1[i]) * (1.0f - h1[i]);
+    KTH_GRAD36(x, n_in, n_in, dz1, on->w1, lr);
     KTH_FN(colsum32)(dz1, KTH_H, gb);
     KTH_FN(sgd)(on->b1, gb, KTH_H, lr);
-    KTH_FN(grad32)(h1, KTH_H, KTH_H, dz2, KTH_H, on->w2, lr, g);
+    KTH_GRAD36(h1, KTH_H, KTH_H, dz2, on->w2, lr);
     KTH_FN(colsum32)(dz2, KTH_H, gb);
     KTH_FN(sgd)(on->b2, gb, KTH_H, lr);
-    KTH_FN(grad32)(h2, KTH_H, KTH_H, dz3, KTH_A, on->w3, lr, g);
+    KTH_GRAD5(h2, dz3, on->w3, lr);
     KTH_FN(colsum32)(dz3, KTH_A, gb);
     KTH_FN(sgd)(on->b3, gb, KTH_A, lr);
     return 0;
@@ -246,6 +267,11 @@ static int KTH_FN(update1)(Net *on, const Net *tg, int n_in, const float *row, f
     return 0;
 }
 
+#undef KTH_MM36
+#undef KTH_MM5
+#undef KTH_SIG_N
+#undef KTH_GRAD36
+#undef KTH_GRAD5
 #undef KTH_FN
 #undef KTH_CAT
 #undef KTH_CAT2
