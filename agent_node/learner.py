@@ -152,7 +152,14 @@ class BatchedLearner:
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore a :meth:`state_dict` of a learner built with the same configuration."""
+        """Restore a :meth:`state_dict` of a learner built with the same configuration.
+
+        Raises ValueError for a non-finite weight or stored float (a corrupted checkpoint): the
+        learner (either path) assumes finite inputs and would otherwise spread NaN/inf silently.
+        """
+        for key in ("buffer.data", "max_q", "q_slots", *(f"{p}.{i}" for p in ("online", "target") for i in range(6))):
+            if not bool(torch.isfinite(state[key]).all()):
+                raise ValueError(f"non-finite values in {key}")
         for net, prefix in ((self.online, "online"), (self.target, "target")):
             for i, t in enumerate(net.tensors()):
                 t.copy_(state[f"{prefix}.{i}"])

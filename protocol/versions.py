@@ -10,8 +10,14 @@ _PACKAGES = ("kth", "numpy", "torch", "eclipse-zenoh", "msgpack", "mcap", "petti
 
 
 def versions() -> dict[str, str]:
-    """Python, platform and package versions, as strings (MCAP metadata values must be)."""
-    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    """Python, platform and package versions, as strings (MCAP metadata values must be).
+
+    ``learner_kernel`` is the learner step in use (the compiled kernel or the torch path, see
+    agent_node/kernel.py).
+    """
+    from agent_node.kernel import PATH
+
+    out = {"python": sys.version.split()[0], "platform": platform.platform(), "learner_kernel": PATH}
     for name in _PACKAGES:
         try:
             out[name] = metadata.version(name)

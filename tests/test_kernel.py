@@ -1,0 +1,177 @@
+"""The compiled learner step (agent_node._kernel) against the torch path, bit for bit.
+
+Skipped where the extension is not built (the torch path is then the only one, and the rest of
+the suite tests it). The comparisons run on any CPU: where they fail, the kernel's summation
+orders are not torch's there, and ``KTH_KERNEL=auto`` must not pick the kernel on such a CPU.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from agent_node import kernel
+from agent_node.methods import make_method
+from agent_node.qnet import init_qnet
+
+_kernel = pytest.importorskip("agent_node._kernel", reason="the compiled kernel is not built here")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _states_equal(a: dict, b: dict) -> list[str]:
+    """Keys whose tensors differ in any bit."""
+    return [k for k in a if a[k].numpy().tobytes() != b[k].numpy().tobytes()]
+
+
+def _run_both(name: str, scenario: str, n_episodes: int, seeds: list[int], switch: int | None = None) -> None:
+    from env_server.mnt_core import scenario_config
+    from launch.engine import SweepEngine
+
+    env_cfg = scenario_config(scenario)
+    method = make_method(name, n_episodes, switch)
+    engines = {}
+    for path in ("torch", "c"):
+        with kernel.use(path):
+            engines[path] = SweepEngine(env_cfg, method, n_episodes, seeds)
+        assert (engines[path].learner._kernel is not None) == (path == "c")
+    for episode in range(n_episodes):
+        rt, rc = (engines[p].run_episode(episode) for p in ("torch", "c"))
+        assert rt.outcomes.tolist() == rc.outcomes.tolist(), f"episode {episode}"
+        assert rt.messages.tolist() == rc.messages.tolist(), f"episode {episode}"
+        differ = _states_equal(engines["torch"].state_dict(), engines["c"].state_dict())
+        assert not differ, f"episode {episode}: {differ} differ"
+    tau = engines["c"].learner.tau
+    assert tau.min() > 0  # every learner did learn
+    if switch is not None:
+        assert method.phase(n_episodes - 1).learning == "online"  # the runs crossed the switch
+
+
+@pytest.mark.parametrize("name", ["idqn", "metl-es", "etl", "adhoc-td"])
+def test_replay_methods_equal_state_by_state(name):
+    _run_both(name, "3a5m", 8, [0, 1])
+
+
+def test_kt_hybrid_equal_across_its_switch():
+    # Igniting (replay, sharing) for episodes 0-3, Boosting (online, KT advice) from 4 on
+    _run_both("kt-hybrid", "3a5m", 8, [0, 1], switch=4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,scenario,episodes,switch", [("idqn", "3a5m", 30, None), ("kt-hybrid", "3a5m", 30, 15),
+                                                            ("kt-hybrid", "15a3m", 8, 4)])
+def test_many_episodes_equal_state_by_state(name, scenario, episodes, switch):
+    _run_both(name, scenario, episodes, [0, 1, 2], switch)
+
+
+def _random_problem(obs_dim: int = 28, b: int = 6, k: int = 32):
+    rng = np.random.default_rng(11)
+    online = init_qnet(np.arange(b), np.zeros(b, np.int64), obs_dim, 36)
+    target = init_qnet(np.arange(b) + 100, np.zeros(b, np.int64), obs_dim, 36)
+    data = (rng.random((200, 2 * obs_dim + 8)) < 0.4).astype(np.float32)
+    data[:, 2 * obs_dim] = rng.integers(0, 5, 200)
+    data[:, 2 * obs_dim + 1] = rng.choice([-1.0, 0.0, 1.0], 200)
+    index = rng.integers(0, 200, (b, k))
+    return online, target, data, index
+
+
+@pytest.mark.parametrize("obs_dim", [18, 28])
+def test_every_build_gives_the_same_bits(obs_dim):
+    """The AVX-512, AVX2 and baseline builds (those this CPU can run) agree on updates and forwards."""
+    results = {}
+    best = _kernel.BEST_ISA
+    isas = {"avx512": ["avx512", "avx2", "generic"], "avx2": ["avx2", "generic"]}.get(best, ["generic"])
+    try:
+        for isa in isas:
+            _kernel.use_isa(isa)
+            online, target, data, index = _random_problem(obs_dim)
+            rows = np.array([0, 2, 3, 5])
+            lr, sync = np.full(4, 0.5, np.float32), np.array([False, True, False, False])
+            for _ in range(5):
+                _kernel.update(online.arrays(), target.arrays(), data, index[rows], rows, lr, 0.5, sync)
+                _kernel.update(online.arrays(), target.arrays(), data, np.ascontiguousarray(index[rows, :1]), rows,
+                               lr, 0.5, sync)
+            q = np.empty((6, 5), np.float32)
+            _kernel.forward(online.arrays(), np.arange(6), data[:6, :obs_dim].copy(), q)
+            results[isa] = b"".join(a.tobytes() for a in online.arrays() + target.arrays()) + q.tobytes()
+    finally:
+        _kernel.use_isa(best)
+    assert len(set(results.values())) == 1, f"builds differ: {list(results)}"
+
+
+def test_exp_equals_numpy_over_a_spread_of_inputs():
+    x = np.concatenate([np.linspace(-120, 100, 200_001, dtype=np.float32),
+                        np.array([0.0, -0.0, np.inf, -np.inf, 88.72283935546875, -103.97208404541015625],
+                                 dtype=np.float32)])
+    out = np.empty_like(x)
+    _kernel.expf(x, out)
+    with np.errstate(all="ignore"):
+        assert out.tobytes() == np.exp(x).tobytes()
+
+
+def test_bad_input_is_an_error_not_memory_corruption():
+    online, target, data, index = _random_problem()
+    rows, lr, sync = np.array([0, 1]), np.full(2, 0.5, np.float32), np.zeros(2, bool)
+    args = (online.arrays(), target.arrays())
+    bad_action = data.copy()
+    bad_action[index[1, 3], 2 * 28] = 7.0
+    before = online.w1.clone()
+    with pytest.raises(ValueError, match="action outside"):
+        _kernel.update(*args, bad_action, index[:2], rows, lr, 0.5, sync)
+    assert torch.equal(online.w1[1], before[1])  # the row with the bad sample was not changed
+    with pytest.raises(IndexError, match="transition index"):
+        _kernel.update(*args, data, index[:2] + 1000, rows, lr, 0.5, sync)
+    with pytest.raises(IndexError, match="network index"):
+        _kernel.update(*args, data, index[:2], np.array([0, 6]), lr, 0.5, sync)
+    with pytest.raises(TypeError, match="int64"):
+        _kernel.update(*args, data, index[:2].astype(np.int32), rows, lr, 0.5, sync)
+    with pytest.raises(ValueError, match="shape"):
+        _kernel.update(*args, data, index[:2, :5].copy(), rows, lr, 0.5, sync)
+    with pytest.raises(ValueError, match="rows of"):
+        _kernel.update(*args, data[:, :-1].copy(), index[:2], rows, lr, 0.5, sync)
+
+
+def test_unsupported_shapes_take_the_torch_path():
+    with kernel.use("c"):
+        assert kernel.for_shape(36, 32, 28) is not None
+        assert kernel.for_shape(32, 32, 28) is None  # hidden 32: orders not probed
+        assert kernel.for_shape(36, 16, 28) is None
+        assert kernel.for_shape(36, 32, 8) is None  # one-row layers under 400 multiply-adds
+    with kernel.use("torch"):
+        assert kernel.for_shape(36, 32, 28) is None
+
+
+def _path_in_subprocess(value: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, KTH_KERNEL=value)
+    code = "from agent_node import kernel; from protocol.versions import versions; print(versions()['learner_kernel'])"
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_env_var_forces_the_path_and_versions_record_it():
+    torch_run, c_run, bad = (_path_in_subprocess(v) for v in ("torch", "c", "fast"))
+    assert torch_run.returncode == 0 and torch_run.stdout.strip() == "torch (KTH_KERNEL=torch)"
+    assert c_run.returncode == 0 and c_run.stdout.startswith(f"c-{_kernel.BEST_ISA} ")
+    assert bad.returncode == 2 and "KTH_KERNEL must be one of auto, c, torch" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_checkpoint_with_nan_weights_is_refused():
+    from agent_node.learner import BatchedLearner, LearnerConfig
+    from agent_node.transfer import TransferConfig
+
+    lr = BatchedLearner(LearnerConfig(), TransferConfig(), 28, np.array([0]), np.array([0]), 3)
+    state = {k: v.clone() for k, v in lr.state_dict().items()}
+    state["online.2"][0, 3, 4] = float("nan")
+    with pytest.raises(ValueError, match="non-finite values in online.2"):
+        lr.load_state_dict(state)
