@@ -37,7 +37,7 @@ def _states_equal(a: dict, b: dict) -> list[str]:
 
 def _run_both(name: str, scenario: str, n_episodes: int, seeds: list[int], switch: int | None = None) -> None:
     from env_server.mnt_core import scenario_config
-    from launch.engine import SweepEngine
+    from launch.sweep.engine import SweepEngine
 
     env_cfg = scenario_config(scenario)
     method = make_method(name, n_episodes, switch)
@@ -167,8 +167,8 @@ def test_env_var_forces_the_path_and_versions_record_it():
 
 
 def test_checkpoint_with_nan_weights_is_refused():
-    from agent_node.learner import BatchedLearner, LearnerConfig
-    from agent_node.transfer import TransferConfig
+    from agent_node.config import LearnerConfig, TransferConfig
+    from agent_node.learner import BatchedLearner
 
     lr = BatchedLearner(LearnerConfig(), TransferConfig(), 28, np.array([0]), np.array([0]), 3)
     state = {k: v.clone() for k, v in lr.state_dict().items()}
