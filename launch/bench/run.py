@@ -213,6 +213,9 @@ def run(args: argparse.Namespace) -> int:
         if meth not in METHOD_NAMES:
             print(f"kth bench run: unknown method {meth!r}", file=sys.stderr)
             return 2
+    from agent_node.kernel import PATH
+
+    print(f"learner step: {PATH}", flush=True)
     print("Zenoh floor (two processes, both clients of a router) ...", flush=True)
     floor = zenoh_floor(args.rounds)
     print(f"  get/reply round trip {floor['get_reply_roundtrip_us']:.0f} us, pub/sub round trip "
@@ -231,6 +234,7 @@ def run(args: argparse.Namespace) -> int:
                 r["other_per_two_hop_floor"] = r["other_ms_per_step"] * 1000.0 / floor["two_hop_one_way_us"]
                 print(f"  n={n:2d} {meth:11s} {tag} {r['env_steps_per_s']:7.1f} env-steps/s  step {r['step_ms']:6.2f} ms"
                       f" = learners {r['learner_ms_per_step']:5.2f} + other {r['other_ms_per_step']:6.2f} ms"
+                      f" (learners' CPU {1000.0 * r['learner_ms_per_step_sum'] / n:.0f} us per agent per env-step)"
                       f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); CPU {r['cpu_ms_per_env_step']['total']:.2f} ms/step;"
                       f" timeouts {r['advice_timeouts']};"
                       f" agent RSS {r['max_agent_rss_mib']:.0f} MiB; host steal {100 * r['host_steal_share']:.0f} %", flush=True)
@@ -248,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{c['pairs']} pairs: {', '.join(f'{x:.2f}' for x in c['throughput_ratios'])}); CPU per env step "
                   f"ratio {c['cpu_ratio']:.3f}; the recorders' own CPU "
                   + ("-" if share is None else f"{100 * share:.1f} %") + " of the loop CPU", flush=True)
-    result = {"bench": "run", "zenoh_floor": floor, "runs": rows, "recording": recording, "lockstep_floor": lockstep,
+    result = {"bench": "run", "learner_kernel": PATH, "zenoh_floor": floor, "runs": rows, "recording": recording, "lockstep_floor": lockstep,
               "episodes": args.episodes, "seed": args.seed,
               "command": "kth bench run " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["bench", "run"] else [])}
     if args.json:

@@ -24,6 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "one worker is measured too")
     p.add_argument("--threads", type=int, default=1, help="torch threads for both")
     p.add_argument("--no-memory", action="store_true", help="skip the 15a3m, 30-seed peak-RSS child")
+    p.add_argument("--no-15a3m", action="store_true",
+                   help="skip the one-worker engine rate at 15a3m (the same seeds and episodes)")
     p.add_argument("--json", type=Path, help="write the figures here")
     p.set_defaults(func=main)
 
@@ -37,8 +39,10 @@ def main(args: argparse.Namespace) -> int:
     from launch.bench.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
 
     from launch.commands.sweep import resolve_workers
+    from agent_node.kernel import PATH
 
     torch.set_num_threads(args.threads)
+    print(f"learner step: {PATH}")
     try:
         workers = resolve_workers(args.workers, args.seeds)
     except ValueError as err:
@@ -49,6 +53,13 @@ def main(args: argparse.Namespace) -> int:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps'] / e['cpu_s']:.0f} per CPU-s; "
               f"host steal {100 * e['host_steal_share']:.0f} %)")
+    if not args.no_15a3m and args.scenario != "15a3m":
+        big = engine_rate("15a3m", args.method, args.seeds, args.episodes, workers=1)
+        print(f"engine     15a3m {args.method} x{args.seeds} seeds, 1 worker(s): {big['agent_steps_per_s']:9.0f} "
+              f"agent-steps/s ({big['agent_steps'] / big['cpu_s']:.0f} per CPU-s; "
+              f"host steal {100 * big['host_steal_share']:.0f} %)")
+    else:
+        big = None
     engine = engines[-1]
     plain = plain_loop_rate(args.scenario, args.plain_seeds, args.plain_episodes)
     print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
@@ -58,7 +69,8 @@ def main(args: argparse.Namespace) -> int:
     cpu_ratio = (engine["agent_steps"] / engine["cpu_s"]) / (plain["agent_steps"] / plain["cpu_s"])
     print(f"ratio engine ({engine['workers']} worker(s)) / plain loop: {ratio:.1f}x wall-clock, "
           f"{cpu_ratio:.1f}x per CPU-second")
-    out = {"engine": engine, "engine_by_workers": engines, "plain_loop": plain, "ratio": ratio,
+    out = {"learner_kernel": PATH, "engine": engine, "engine_by_workers": engines, "engine_15a3m": big,
+           "plain_loop": plain, "ratio": ratio,
            "ratio_per_cpu_s": cpu_ratio,
            "engine_agent_steps_per_s": engine["agent_steps_per_s"],
            "plain_loop_agent_steps_per_s": plain["agent_steps_per_s"],
