@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from agent_node import transfer
+from agent_node import kernel, transfer
 from agent_node.config import LearnerConfig, check_together
 from agent_node.methods import Phase
 from agent_node.policy import epsilon_greedy, greedy
@@ -124,7 +124,8 @@ class BatchedLearner:
         #: The Boosting window (--boost-learning window): own transitions from the switch episode on.
         self.window = ReplayBuffer(b, transfer_cfg.boost_window, obs_dim) if transfer_cfg.boost_learning == "window" \
             else None
-        self._all_rows = np.arange(b)
+        self._all_rows = np.arange(b, dtype=np.int64)
+        self._kernel = kernel.for_shape(cfg.hidden, cfg.batch_size, obs_dim)
         self.tau = np.zeros(b, dtype=np.int64)  # learning steps (updates made)
         self.successes = np.zeros(b, dtype=np.int64)  # l: episodes that reached the target
         self.max_q = np.zeros(b, dtype=np.float64)  # M: largest own chosen Q so far
@@ -156,7 +157,14 @@ class BatchedLearner:
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore a :meth:`state_dict` of a learner built with the same configuration."""
+        """Restore a :meth:`state_dict` of a learner built with the same configuration.
+
+        Raises ValueError for a non-finite weight or stored float (a corrupted checkpoint): the
+        learner (either path) assumes finite inputs and would otherwise spread NaN/inf silently.
+        """
+        for key in ("buffer.data", "max_q", "q_slots", *(f"{p}.{i}" for p in ("online", "target") for i in range(6))):
+            if not bool(torch.isfinite(state[key]).all()):
+                raise ValueError(f"non-finite values in {key}")
         for net, prefix in ((self.online, "online"), (self.target, "target")):
             for i, t in enumerate(net.tensors()):
                 t.copy_(state[f"{prefix}.{i}"])
@@ -208,6 +216,11 @@ class BatchedLearner:
 
         Every network sees one observation per call (the per-slice shape both runtimes use).
         """
+        if self._kernel is not None:
+            index = self._all_rows if rows is None else np.asarray(rows, dtype=np.int64)
+            q = np.empty((len(index), 5), dtype=np.float32)
+            self._kernel.forward(self.online.arrays(), index, np.ascontiguousarray(obs, dtype=np.float32), q)
+            return q
         net = self.online if rows is None else self.online.select(torch.from_numpy(np.asarray(rows, np.int64)))
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).unsqueeze(1)
         return forward(net, x).numpy()[:, 0]
@@ -358,6 +371,10 @@ class BatchedLearner:
         rows = learning.nonzero()[0]
         if rows.size == 0:
             return
+        lr = cfg.lr if phase.lr is None else phase.lr
+        if self._kernel is not None:
+            self._learn_compiled(store, own, rows, lr, episode, step)
+            return
         compact = 2 * rows.size <= len(learning)
         batch_rows = rows if compact else self._all_rows
         if replay:
@@ -374,7 +391,6 @@ class BatchedLearner:
         q_next = np.where(batch.next_mask.any(2) & ~batch.terminal, q_next, np.float32(0.0))
         y = batch.reward + cfg.gamma * q_next
         every = rows.size == len(learning)
-        lr = cfg.lr if phase.lr is None else phase.lr
         sgd_step(online, batch.obs, batch.action, y, lr, None if compact or every else learning)
         if compact:
             self.online.put(index, online)
@@ -383,3 +399,19 @@ class BatchedLearner:
         if sync.size:
             sync_index = torch.from_numpy(sync)
             self.target.put(sync_index, self.online.select(sync_index))
+
+    def _learn_compiled(self, store: ReplayBuffer | None, own: Transitions, rows: np.ndarray, lr: float, episode: int,
+                        step: int) -> None:
+        """:meth:`_learn` for ``rows`` (learning rows, int64) in one call of the compiled kernel (the same bits):
+        a minibatch of ``store`` (the replay buffer or the Boosting window), or the latest transition without one."""
+        cfg = self.cfg
+        if store is not None:
+            data = store.rows
+            index = store.index(rows, self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)[rows])
+        else:
+            data = own.take(rows).pack()
+            index = np.arange(rows.size, dtype=np.int64)[:, None]
+        self.tau[rows] += 1
+        sync = self.tau[rows] % cfg.target_sync == 0
+        self._kernel.update(self.online.arrays(), self.target.arrays(), data, index, rows,
+                            np.full(rows.size, lr, dtype=np.float32), cfg.gamma, sync)
