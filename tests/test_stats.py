@@ -124,3 +124,21 @@ def test_report_bad_baseline_is_one_line_exit_2(tmp_path, capsys):
     assert "etl against idqn: the seeds differ" in err and err.count("\n") == 1
     assert kth(["report", a, "--baseline", "metl-es"]) == 2
     assert "--baseline metl-es is not among the methods of 3a5m" in capsys.readouterr().err
+
+
+def test_report_against_a_reference_dir_pairs_the_same_method(tmp_path, capsys):
+    """A readings study: each dir's method against the same method of the defaults' dir, paired by seed."""
+    ref = _summary_dir(tmp_path / "ref", "3a5m", {"kt-hybrid": ([0, 1, 2], [0.4, 0.5, 0.6]),
+                                                  "etl": ([0, 1, 2], [0.5, 0.5, 0.5])})
+    reading = _summary_dir(tmp_path / "replay", "3a5m", {"kt-hybrid": ([2, 0, 1], [0.5, 0.6, 0.6])})
+    assert kth(["report", reading, "--against", ref, "--json"]) == 0
+    p = json.loads(capsys.readouterr().out)["against"]["dirs"][reading]["kt-hybrid"]["success"]
+    # by seed: 0 -> 0.6 - 0.4, 1 -> 0.6 - 0.5, 2 -> 0.5 - 0.6: differences 0.2, 0.1, -0.1
+    assert p["mean_diff"] == pytest.approx(0.2 / 3) and (p["wins"], p["losses"]) == (2, 1)
+    assert p["diff_ci95"] == pytest.approx(stats.mean_ci95([0.2, 0.1, -0.1]))
+    assert kth(["report", reading, "--against", ref]) == 0
+    assert f"| {reading} | kt-hybrid | +6.67 [" in capsys.readouterr().out
+    other = _summary_dir(tmp_path / "other", "3a5m", {"idqn": ([0, 1, 2], [0.5, 0.5, 0.5])})
+    assert kth(["report", other, "--against", ref]) == 2
+    err = capsys.readouterr().err
+    assert "holds no 3a5m/idqn to pair" in err and err.count("\n") == 1

@@ -158,7 +158,6 @@ def paired_figures(table: dict[str, dict[str, dict]], baseline: str) -> dict[str
 
     ValueError when the baseline is missing from a scenario or its seeds do not match a method's.
     """
-    from launch.sweep import stats
 
     out: dict[str, dict[str, dict]] = {}
     for scenario, methods in table.items():
@@ -167,22 +166,62 @@ def paired_figures(table: dict[str, dict[str, dict]], baseline: str) -> dict[str
             raise ValueError(f"--baseline {baseline} is not among the methods of {scenario} ({', '.join(methods)})")
         if "per_seed" not in base:
             raise ValueError(f"{scenario}/{baseline}: no per-seed results (a summary without metrics.parquet)")
-        out[scenario] = {}
-        for method, e in methods.items():
-            if method == baseline:
-                continue
-            if "per_seed" not in e:
-                raise ValueError(f"{scenario}/{method}: no per-seed results (a summary without metrics.parquet)")
-            figures = {}
-            for _, key, _ in FIGURES:
-                if key in e["per_seed"] and key in base["per_seed"]:
-                    try:
-                        figures[key] = stats.paired(e["per_seed"][key], e["per_seed"]["seed"],
-                                                    base["per_seed"][key], base["per_seed"]["seed"])
-                    except stats.PairingError as err:
-                        raise ValueError(f"{scenario}: {method} against {baseline}: {err}") from None
-            out[scenario][method] = figures
+        out[scenario] = {method: _paired_entry(e, base, f"{scenario}: {method} against {baseline}")
+                         for method, e in methods.items() if method != baseline}
     return out
+
+
+def _paired_entry(e: dict, base: dict, what: str) -> dict[str, dict]:
+    """figure -> :func:`launch.sweep.stats.paired` of summary entry ``e`` against ``base``, for the figures both have."""
+    from launch.sweep import stats
+
+    if "per_seed" not in e:
+        raise ValueError(f"{what}: no per-seed results (a summary without metrics.parquet)")
+    figures = {}
+    for _, key, _ in FIGURES:
+        if key in e["per_seed"] and key in base["per_seed"]:
+            try:
+                figures[key] = stats.paired(e["per_seed"][key], e["per_seed"]["seed"],
+                                            base["per_seed"][key], base["per_seed"]["seed"])
+            except stats.PairingError as err:
+                raise ValueError(f"{what}: {err}") from None
+    return figures
+
+
+def against_figures(dirs: list[Path], reference: Path) -> dict[str, dict[str, dict]]:
+    """dir -> method -> figure -> paired figures of the method in dir against the same method in ``reference``
+    (a readings study: each dir one reading off the defaults of ``reference``, on the same seeds)."""
+    ref = load_summaries([reference])
+    out: dict[str, dict[str, dict]] = {}
+    for d in dirs:
+        for scenario, methods in load_summaries([d]).items():
+            base = ref.get(scenario, {})
+            for method, e in methods.items():
+                if method not in base:
+                    raise ValueError(f"--against {reference}: it holds no {scenario}/{method} to pair {d} with")
+                if "per_seed" not in base[method]:
+                    raise ValueError(f"--against {reference}: no per-seed results for {method}")
+                out.setdefault(str(d), {})[method] = _paired_entry(e, base[method], f"{d}: {method} against {reference}")
+    return out
+
+
+def against_markdown(against: dict[str, dict[str, dict]], reference: Path) -> str:
+    """One row per (dir, method): the paired difference of each figure against the same method in ``reference``."""
+    keys = [f for f in FIGURES if any(f[1] in p for ms in against.values() for p in ms.values())]
+    rows = ["", f"### Against the same method in {reference}, paired by seed", "",
+            "| dir | method | " + " | ".join(f"{t} difference, points [95 % CI] | wins | P(improvement)"
+                                           for _, _, t in keys) + " |",
+            "|---|---|" + "---|---|---|" * len(keys)]
+    for d, methods in against.items():
+        for method, p in methods.items():
+            cells = []
+            for _, key, _ in keys:
+                f = p.get(key)
+                cells += ["-", "-", "-"] if f is None else [
+                    _pct(f["mean_diff"], f["diff_ci95"], sign=True), f"{f['wins']}/{f['seeds']}",
+                    f"{f['prob_improvement']:.2f}"]
+            rows.append(f"| {d} | {method} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
 
 
 def across_scenarios(table: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]]:
@@ -290,6 +329,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--baseline", metavar="METHOD", default=None,
                    help="also compare every method with METHOD, paired by seed (difference, 95 %% CI, wins, "
                         "probability of improvement)")
+    p.add_argument("--against", type=Path, metavar="REF_DIR", default=None,
+                   help="also compare every method of each DIR with the same method in REF_DIR, paired by seed "
+                        "(a readings study: each DIR one reading off REF_DIR's defaults, on the same seeds)")
     p.add_argument("--json", action="store_true",
                    help="print (and --out write) the figures as JSON instead of Markdown")
     p.set_defaults(func=main)
@@ -305,6 +347,7 @@ def main(args: argparse.Namespace) -> int:
             table = load_summaries(args.dirs)
         paired = paired_figures(table, args.baseline) if args.baseline is not None else None
         across = across_scenarios(table)
+        against = against_figures(args.dirs, args.against) if args.against is not None else None
     except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"kth report: error: {err}", file=sys.stderr)
         return 2
@@ -312,10 +355,14 @@ def main(args: argparse.Namespace) -> int:
         doc = report_json(table, paired, args.baseline, across)
         if partial is not None:
             doc["partial_episodes"] = episodes
+        if against is not None:
+            doc["against"] = {"reference": str(args.against), "dirs": against}
         text = json.dumps(doc, indent=2)
     else:
         text = markdown_table(table, with_paper=not args.no_paper) + "\n\n" + readings_text(args.dirs)
         text += "\n" + statistics_markdown(table, paired, args.baseline, across)
+        if against is not None:
+            text += "\n" + against_markdown(against, args.against)
         if partial is not None:
             finished = all((Path(d) / "summary.json").exists() for d in args.dirs)
             why = "every sweep has finished" if finished else "the sweeps had not finished"
