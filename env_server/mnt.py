@@ -24,7 +24,11 @@ Per step: observations are float32 views into one array made for that step;
 ``infos[agent]`` holds ``action_mask`` (int8, 5) and ``outcome`` (``active``,
 ``target``, ``mine``, ``collision``, ``timeout``). Target, mine and collision
 are terminations, a time-out a truncation; an agent that ended leaves
-``env.agents`` after the step that reports it. Actions must be Python or numpy
+``env.agents`` after the step that reports it. A done agent's ``action_mask``
+is all zero (PettingZoo's convention); a truncated (timed-out) agent's info
+also holds ``feasible`` (int8, 5): the actions feasible from its final cell and
+bearing, what a learner bootstraps a time-out over (``r + gamma * max`` over
+them; the engine uses the same mask, ``MNTBatch.feasible_mask()``). Actions must be Python or numpy
 integers in 0..4, one for every agent in ``env.agents`` and no other; an
 infeasible action (masked out) is legal and turns the agent in place.
 """
@@ -38,12 +42,13 @@ import numpy as np
 from gymnasium import logger, spaces
 from pettingzoo import ParallelEnv
 
-from env_server.mnt_core import N_ACTIONS, OUTCOME_NAMES, MNTBatch, MNTConfig, scenario_config
+from env_server.mnt_core import N_ACTIONS, OUTCOME_NAMES, MNTBatch, MNTConfig, Outcome, scenario_config
 
 __all__ = ["MNTParallelEnv", "parallel_env"]
 
 _ENDS = (False, True, True, True, False)  # terminated, by status: target, mine, collision
 _CUTS = (False, False, False, False, True)  # truncated: timeout
+_TIMEOUT = int(Outcome.TIMEOUT)
 
 
 def parallel_env(scenario: str = "3a5m", render_mode: str | None = None, **overrides) -> "MNTParallelEnv":
@@ -164,6 +169,7 @@ class MNTParallelEnv(ParallelEnv):
         obs = batch.observe()[0]
         mask = batch.action_mask()[0].view(np.int8)
         status = batch.status[0].tolist()
+        feasible = batch.feasible_mask()[0].view(np.int8) if _TIMEOUT in status else None
         observations, rew, terminated, truncated, infos = {}, {}, {}, {}, {}
         still = []
         for name in agents:
@@ -174,6 +180,8 @@ class MNTParallelEnv(ParallelEnv):
             terminated[name] = _ENDS[st]
             truncated[name] = _CUTS[st]
             infos[name] = {"action_mask": mask[i], "outcome": OUTCOME_NAMES[st]}
+            if st == _TIMEOUT:
+                infos[name]["feasible"] = feasible[i]
             if st:
                 live[i] = False
             else:

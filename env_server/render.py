@@ -79,9 +79,12 @@ def text(batch: MNTBatch, field: int = 0, title: str | None = None, ascii_only: 
     return "\n".join(lines)
 
 
-_PALETTE = [
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (140, 86, 75),
-    (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (57, 59, 121),
+TARGET_FILL = (60, 170, 80)  # the target cell's green
+#: Agent colours: tab10 without its green (which the target's is close to) and red (the mines' outline),
+#: and two distinct from them; each at least 80 apart from the target's fill in RGB (tests/test_mnt_parallel_env.py).
+PALETTE = [
+    (31, 119, 180), (255, 127, 14), (148, 103, 189), (140, 86, 75), (227, 119, 194),
+    (127, 127, 127), (188, 189, 34), (23, 190, 207), (57, 59, 121), (190, 0, 120),
 ]
 
 
@@ -123,7 +126,7 @@ def _image(batch: MNTBatch, field: int, title: str | None, cell: int):
             draw.rectangle(box(x, y), fill=shade, outline=(215, 215, 215))
 
     tx, ty = f["target"]
-    draw.rectangle(box(tx, ty, cell // 8), fill=(60, 170, 80), outline=(20, 100, 40), width=2)
+    draw.rectangle(box(tx, ty, cell // 8), fill=TARGET_FILL, outline=(20, 100, 40), width=2)
     draw.text(((box(tx, ty)[0] + box(tx, ty)[2]) // 2, (box(tx, ty)[1] + box(tx, ty)[3]) // 2), "T",
               fill=(255, 255, 255), font=big, anchor="mm")
     for mx, my in f["mines"]:
@@ -133,7 +136,7 @@ def _image(batch: MNTBatch, field: int, title: str | None, cell: int):
     for i, (x, y, b, st) in enumerate(zip(f["x"], f["y"], f["bearing"], f["status"])):
         if st == Outcome.TARGET:
             continue
-        color = _PALETTE[i % len(_PALETTE)]
+        color = PALETTE[i % len(PALETTE)]
         x0, y0, x1, y1 = box(x, y)
         cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         if st == Outcome.MINE:
@@ -156,7 +159,7 @@ def _image(batch: MNTBatch, field: int, title: str | None, cell: int):
         row, col = divmod(i, 3)
         pos = (margin + col * col_w, top + row * (cell * 2 // 3))
         label = f"{agent_label(i)}: ({x},{y}) {BEARING_NAMES[b]} {OUTCOME_NAMES[st]}"
-        draw.text(pos, label, fill=_PALETTE[i % len(_PALETTE)], font=small)
+        draw.text(pos, label, fill=PALETTE[i % len(PALETTE)], font=small)
     return img
 
 

@@ -11,12 +11,32 @@ COMMANDS = ("launch.commands.show", "launch.commands.bench", "launch.commands.sw
             "launch.commands.replay", "launch.commands.scale")
 
 
+def version_text() -> str:
+    """``kth <version>`` and the versions a result depends on most (what ``kth --version`` prints)."""
+    from protocol.versions import versions
+
+    v = versions()
+    return f"kth {v['kth']} (python {v['python']}, torch {v['torch']}, eclipse-zenoh {v['eclipse-zenoh']})"
+
+
+class _Version(argparse.Action):
+    """``--version``: print :func:`version_text` and exit (read only when asked)."""
+
+    def __init__(self, option_strings, dest, **kw) -> None:
+        super().__init__(option_strings, dest, nargs=0, help="print the version of kth and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(version_text())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full ``kth`` parser with every subcommand."""
     parser = argparse.ArgumentParser(
         prog="kth",
         description="Knowledge transfer for multi-agent RL on the Minefield Navigation Task.",
     )
+    parser.add_argument("--version", action=_Version)
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(name).register(subparsers)

@@ -321,3 +321,92 @@ def test_a_refused_reset_changes_nothing():
     assert (env.episode_seed, env.episode, env.batch.pos.tolist(), list(env.agents)) == before
     env.reset()
     assert (env.episode_seed, env.episode) == (5, 2)
+
+
+# ----------------------------------------------------------------- time-outs: feasible actions for bootstrapping
+_STEP = [(0, -1), (1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1)]  # N, NE, ... NW as (dx, dy), y down
+
+
+def _feasible_by_hand(x: int, y: int, bearing: int, size: int) -> list[int]:
+    """Turn by -90, -45, 0, 45, 90 degrees, then the move stays on the field (SPEC's feasibility, restated)."""
+    out = []
+    for a in range(5):
+        dx, dy = _STEP[(bearing + a - 2) % 8]
+        out.append(int(0 <= x + dx < size and 0 <= y + dy < size))
+    return out
+
+
+def test_a_timed_out_agent_carries_its_final_cells_feasible_actions():
+    env = parallel_env("3a5m", max_steps=2)
+    seen = 0
+    for episode in range(40):
+        obs, infos = env.reset(seed=5, options={"episode": episode})
+        while env.agents:
+            acts = {a: int(infos[a]["action_mask"].argmax()) for a in env.agents}
+            obs, rew, term, trunc, infos = env.step(acts)
+            b = env.batch
+            for a in trunc:
+                i = env.agent_name_mapping[a]
+                if trunc[a]:
+                    seen += 1
+                    assert infos[a]["outcome"] == "timeout" and not infos[a]["action_mask"].any()  # PettingZoo's way
+                    f = infos[a]["feasible"]
+                    assert f.dtype == np.int8 and f.shape == (5,)
+                    hand = _feasible_by_hand(int(b.x[0, i]), int(b.y[0, i]), int(b.bearing[0, i]), 16)
+                    assert f.tolist() == hand and any(hand)
+                    assert f.tolist() == b.feasible_mask()[0, i].astype(int).tolist()  # what the engine bootstraps over
+                else:
+                    assert "feasible" not in infos[a]
+    assert seen > 20
+
+
+def test_a_plain_learner_bootstraps_a_time_out_over_feasible():
+    """A user's I-DQN on the env: the time-out target r + gamma * max over infos["feasible"] is finite and
+    the update keeps the network finite; over the all-zero action_mask it would be -inf."""
+    import torch
+
+    torch.manual_seed(0)
+    env = parallel_env("3a5m", max_steps=3)
+    net = torch.nn.Sequential(torch.nn.Linear(28, 16), torch.nn.Sigmoid(), torch.nn.Linear(16, 5))
+    opt = torch.optim.SGD(net.parameters(), lr=0.5)
+    gamma, timeouts = 0.5, 0
+    for episode in range(20):
+        obs, infos = env.reset(seed=1, options={"episode": episode})
+        while env.agents:
+            acts = {a: int(infos[a]["action_mask"].argmax()) for a in env.agents}
+            last = {a: obs[a] for a in env.agents}
+            obs, rew, term, trunc, infos = env.step(acts)
+            for a, act in acts.items():
+                with torch.no_grad():
+                    q_next = net(torch.as_tensor(obs[a]))
+                if term[a]:
+                    target = torch.tensor(rew[a])
+                else:
+                    mask = torch.as_tensor(infos[a]["feasible"] if trunc[a] else infos[a]["action_mask"]).bool()
+                    if trunc[a]:
+                        timeouts += 1
+                        zero = torch.as_tensor(infos[a]["action_mask"]).bool()
+                        assert torch.isinf(torch.where(zero, q_next, -torch.inf).max())  # the trap
+                    best = torch.where(mask, q_next, -torch.inf).max()
+                    assert torch.isfinite(best) and best == q_next[mask].max()
+                    target = rew[a] + gamma * best
+                loss = (net(torch.as_tensor(last[a]))[act] - target) ** 2
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+    assert timeouts > 10
+    assert all(torch.isfinite(p).all() for p in net.parameters())
+
+
+def test_agent_colours_stand_apart_from_the_target_and_each_other():
+    """In a render, no agent's colour is close to the target's green (agent 2's tab10 green was, 41 apart)."""
+    from env_server.render import PALETTE, TARGET_FILL
+
+    colours = np.array(PALETTE, float)
+    assert (np.linalg.norm(colours - np.array(TARGET_FILL, float), axis=1) >= 80).all()
+    pairs = [np.linalg.norm(a - b) for i, a in enumerate(colours) for b in colours[i + 1:]]
+    assert min(pairs) >= 60
+    picture = parallel_env("3a5m", render_mode="rgb_array")
+    picture.reset(seed=0)
+    image = picture.render().reshape(-1, 3)
+    assert (image == TARGET_FILL).all(-1).any() and (image == PALETTE[2]).all(-1).any()  # both are drawn as declared

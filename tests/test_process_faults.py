@@ -112,9 +112,11 @@ def test_resume_errors_fail_before_any_child_starts(tmp_path):
     r = kth_run(tmp_path / "nothing", "idqn", 2, 0, cli=False)  # a finished run without checkpoints
     assert r.returncode == 0, r.stderr
     cases = {
-        tmp_path / "missing": "no readable run_config.json",
+        tmp_path / "missing": "no such directory",
+        tmp_path / "bare": "not a kth run directory (no run_config.json",
         tmp_path / "nothing": "the run is complete",
     }
+    (tmp_path / "bare").mkdir()
     done = json.loads((tmp_path / "nothing" / "summary.json").read_text())
     (tmp_path / "unchecked").mkdir()
     (tmp_path / "unchecked" / "run_config.json").write_text(json.dumps(done["config"]))
@@ -126,6 +128,7 @@ def test_resume_errors_fail_before_any_child_starts(tmp_path):
         r = subprocess.run([sys.executable, "-m", "launch.run", "--resume", str(path)], cwd=ROOT,
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and needle in r.stderr, (path, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and "Errno" not in r.stderr, r.stderr  # one clear line
         assert not (path / "logs").exists() or path.name == "nothing"
 
 

@@ -76,21 +76,26 @@ def _print_text(res: dict, out=None) -> None:
             for r in tl["rows"]:
                 e = "-" if r["episode"] is None else r["episode"]
                 p(f"  {e:>7} {r['messages']:>9} {r['bytes']:>9} {r['transfer_messages']:>9}")
-    if "episode" in res:
-        ep = res["episode"]
-        p("")
-        p(f"episode {ep['episode']}: {ep['steps']} steps, outcomes {ep['outcome_names']}; transfer messages "
-          + _fmt({k: v for k, v in ep["transfer_messages"].items() if k != "episode"}))
-        p("  re-played on a fresh MNT at the recorded layout with the recorded actions: "
-          + ("every step equals the recorded state" if ep["match"] else "DIFFERS: " + "; ".join(ep["mismatches"][:5])))
-        if ep.get("render"):
-            p(f"  drawn to {ep['render']} ({ep['frames']} frames)")
+
+
+def _print_episode(ep: dict, out=None) -> None:
+    """The lines about one re-played episode (all that ``--episode K`` prints)."""
+    p = lambda *a: print(*a, file=out or sys.stdout)  # noqa: E731
+    p(f"episode {ep['episode']}: {ep['steps']} steps, outcomes {', '.join(ep['outcome_names'])}; transfer messages "
+      + _fmt({k: v for k, v in ep["transfer_messages"].items() if k != "episode"}))
+    p("  re-played on a fresh MNT at the recorded layout with the recorded actions: "
+      + ("every step equals the recorded state" if ep["match"] else "DIFFERS: " + "; ".join(ep["mismatches"][:5])))
+    if ep.get("render"):
+        p(f"  drawn to {ep['render']} ({ep['frames']} frames)")
 
 
 def main(args: argparse.Namespace) -> int:
     from launch.record import analysis as replay
     from protocol.recording import RecordError, open_record
 
+    if args.render is not None and args.episode is None:
+        print("kth replay: error: --render needs --episode K (the episode to draw)", file=sys.stderr)
+        return EXIT_UNREADABLE
     path = Path(args.path)
     try:
         rec = open_record(path)
@@ -121,9 +126,6 @@ def main(args: argparse.Namespace) -> int:
         res["episode"] = info
         if not drive["match"]:
             code = max(code, EXIT_PARTIAL)
-    elif args.render:
-        print("kth replay: error: --render needs --episode K", file=sys.stderr)
-        return EXIT_UNREADABLE
     if args.json:
         text = json.dumps(res, indent=2) + "\n"
         if args.json == "-":
@@ -132,6 +134,8 @@ def main(args: argparse.Namespace) -> int:
             Path(args.json).write_text(text)
             _print_text(res)
             print(f"written {args.json}")
+    elif "episode" in res:
+        _print_episode(res["episode"])
     else:
         _print_text(res)
     if not rec.complete:

@@ -25,11 +25,25 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
         if not path.exists():
             raise FileNotFoundError(f"{d}: no summary.json (is the sweep complete? `kth sweep --resume {d}`)")
         summary = json.loads(path.read_text())
-        for method, entry in summary["methods"].items():
+        for method, entry in _methods(Path(d), summary).items():
             if method in table.setdefault(summary["scenario"], {}):
                 raise ValueError(f"{d}: {summary['scenario']}/{method} appears in two dirs")
             table[summary["scenario"]][method] = entry
     return table
+
+
+def _methods(d: Path, summary: dict) -> dict[str, dict]:
+    """method -> summary entry of a sweep dir's summary.json, or of a ``kth run`` dir (one method, one
+    seed, from its metrics.parquet, as a sweep summarises it)."""
+    if summary.get("runtime") != "kth run":
+        return summary["methods"]
+    if not summary.get("ok"):
+        raise ValueError(f"{d}: the run did not finish ({summary.get('failure')}); its summary.json has no results")
+    import pyarrow.parquet as pq
+
+    from launch.sweep import metrics
+
+    return metrics.summarize(pq.read_table(d / "metrics.parquet"), summary["episodes"])
 
 
 def load_partial(dirs: list[Path]):
@@ -96,8 +110,13 @@ def markdown_table(table: dict[str, dict[str, dict]], with_paper: bool = True) -
     episodes = sorted({e["episodes"] for s in scenarios for e in table[s].values()})
     rows.append("")
     rows.append(f"Mean ± sample std over seeds of each run's success rate over the whole training; in brackets "
-                f"the mean over the last 10 % of episodes. Seeds: {seeds}; episodes: {episodes}.")
+                f"the mean over the last 10 % of episodes. Seeds: {_join(seeds)}; episodes: {_join(episodes)}.")
     return "\n".join(rows)
+
+
+def _join(values: list[int]) -> str:
+    """``2``, ``10 or 30``: the distinct values of a column, for the footer."""
+    return " or ".join(f"{v:,}" for v in values)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -94,6 +94,9 @@ class RunConfig:
                 (out / f).exists() for f in ("summary.json", "env_results.json", "processes.json", RUN_CONFIG)):
             raise ConfigError(f"--out {out} holds a previous run; use --force to overwrite it or --resume {out} "
                               "to go on from its last checkpoint")
+        if not (self.force or self.resume_episode) and out.is_dir() and any(out.iterdir()):
+            raise ConfigError(f"--out {out} is not empty and holds no run; use another --out, or --force to write "
+                              "into it")
 
     def to_json(self) -> dict:
         """The configuration as JSON (what ``run_config.json`` holds and ``--resume`` reads)."""
@@ -103,10 +106,15 @@ class RunConfig:
     def resume(cls, out: Path) -> "RunConfig":
         """The configuration of the run in ``out``, set to start at its last complete checkpoint."""
         out = Path(out)
+        if not out.is_dir():
+            raise ConfigError(f"--resume {out}: no such directory")
+        if not (out / RUN_CONFIG).is_file():
+            raise ConfigError(f"--resume {out}: not a kth run directory (no {RUN_CONFIG}; "
+                              f"kth run --out {out} starts a new run)")
         try:
             saved = json.loads((out / RUN_CONFIG).read_text())
         except (OSError, ValueError) as exc:
-            raise ConfigError(f"--resume {out}: no readable {RUN_CONFIG} ({exc})") from None
+            raise ConfigError(f"--resume {out}: {RUN_CONFIG} is unreadable ({type(exc).__name__}: {exc})") from None
         try:
             done = json.loads((out / "summary.json").read_text()).get("ok")
         except (OSError, ValueError):

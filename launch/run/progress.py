@@ -10,15 +10,23 @@ from env_server.mnt_core import Outcome
 from protocol import messages as m
 
 
+def line_mark(k: int, total: int) -> int:
+    """The episode count at the k-th tenth of ``total`` (ceil(k * total / 10), in integers: no drift)."""
+    return -(-k * total // 10)
+
+
 class Progress:
-    """A tqdm bar on a terminal, a line per 10 % of the episodes otherwise."""
+    """A tqdm bar on a terminal, a line at each 10 % of the episodes otherwise (at episode
+    ceil(k * total / 10), k = 1 .. 10; fewer lines when ``total`` < 10, one per episode)."""
 
     def __init__(self, total: int, enabled: bool, initial: int = 0) -> None:
         self.total, self.enabled = total, enabled
         self.bar = None
         self.done = initial
         self.success: list[float] = []
-        self._next_line = (initial * 10 // total + 1) / 10
+        self._k = 1  # the next line is at line_mark(self._k, total)
+        while self._k <= 10 and line_mark(self._k, total) <= initial:
+            self._k += 1
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
@@ -31,12 +39,11 @@ class Progress:
         if self.bar is not None:
             self.bar.update(self.done - self.bar.n)
             self.bar.set_postfix(success=f"{recent:.2f}", steps_s=f"{p.env_steps / max(p.elapsed_s, 1e-9):.0f}")
-        elif self.enabled and self.done >= self._next_line * self.total:
+        elif self.enabled and self._k <= 10 and self.done >= line_mark(self._k, self.total):
             print(f"kth run: episode {self.done}/{self.total}, success (last 100) {recent:.2f}", file=sys.stderr)
-            while self._next_line * self.total <= self.done:
-                self._next_line += 0.1
+            while self._k <= 10 and line_mark(self._k, self.total) <= self.done:
+                self._k += 1
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-
