@@ -327,6 +327,82 @@ def test_a_recorded_episode_replays_on_a_fresh_mnt(recorded_run, episode, tmp_pa
 
 
 @pytest.mark.slow
+def test_replay_episode_prints_only_the_episode(recorded_run, capsys):
+    code, text, _ = _replay(capsys, recorded_run, "--episode", 3)
+    assert code == 0 and text.splitlines()[0].startswith("episode 3: ") and len(text.splitlines()) == 2
+    assert "sent (tx" not in text and "timeline" not in text and "[" not in text  # no report, no Python lists
+
+
+def test_render_without_episode_fails_before_reading(tmp_path, capsys):
+    code, _, err = _replay(capsys, tmp_path / "no-such-run", "--render", tmp_path / "x.gif")
+    assert code == 2 and "--render needs --episode K" in err  # said before the (missing) record is looked at
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("episode", [None, 7])
+def test_export_foxglove_is_valid_json_under_its_schemas(recorded_run, episode, tmp_path, capsys):
+    """The export read back with the mcap reader: every message validates against its channel's JSON Schema,
+    the scenes are the recorded states, the per-step counts add up to the record's counts per episode."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    from env_server.mnt_core import OUTCOME_NAMES
+    from launch.record import analysis as replay
+    from launch.record.foxglove import MESSAGES_TOPIC, SCENE_TOPIC
+
+    out = tmp_path / "run.mcap"
+    code, text, _ = _replay(capsys, recorded_run, "--export-foxglove", out, *(["--episode", episode] if episode else []))
+    assert code == 0 and f"written {out}" in text
+    ep = np.load(recorded_run / "episodes.npz")
+    per_ep = {k: np.zeros(len(ep["steps"]), int) for k in TRANSFER}
+    scenes = []
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert {c.topic: c.message_encoding for c in summary.channels.values()} == {SCENE_TOPIC: "json",
+                                                                                     MESSAGES_TOPIC: "json"}
+        assert {s.name: s.encoding for s in summary.schemas.values()} == {"foxglove.SceneUpdate": "jsonschema",
+                                                                          "kth.StepMessages": "jsonschema"}
+        docs = {s.name: json.loads(s.data) for s in summary.schemas.values()}
+        for doc in docs.values():
+            jsonschema.Draft202012Validator.check_schema(doc)
+        validators = {name: jsonschema.Draft202012Validator(doc) for name, doc in docs.items()}
+        for schema, channel, message in reader.iter_messages():
+            body = json.loads(message.data)
+            validators[schema.name].validate(body)  # raises on any message outside its schema
+            if channel.topic == SCENE_TOPIC:
+                scenes.append(body)
+            else:
+                for k in TRANSFER:
+                    per_ep[k][body["episode"]] += body[k]
+                assert body["total"] == sum(body[k] for k in TRANSFER)
+    episodes = [episode] if episode is not None else range(len(ep["steps"]))
+    assert len(scenes) == sum(int(ep["steps"][e]) + 1 for e in episodes)  # every step's state, 0 .. T
+    for e in episodes:
+        assert [per_ep[k][e] for k in TRANSFER] == ep["messages"][e].tolist()
+    # the last scene is the last step of the last episode exported: its agents' outcomes as recorded
+    last = replay.load_episode(open_record(recorded_run), episodes[-1]).states[-1]
+    agents = {x["id"]: {kv["key"]: kv["value"] for kv in x["metadata"]} for x in scenes[-1]["entities"]
+              if x["id"].startswith("agent_")}
+    assert [agents[f"agent_{i}"]["outcome"] for i in range(3)] == [OUTCOME_NAMES[s] for s in last.status]
+    mines = next(x for x in scenes[-1]["entities"] if x["id"] == "mines")["spheres"]
+    assert sorted((s["pose"]["position"]["x"] - 0.5, 16 - s["pose"]["position"]["y"] - 0.5) for s in mines) == \
+        sorted(map(tuple, last.mines.astype(float).tolist()))
+    for i, b in enumerate(last.bearings.tolist()):  # heading: yaw atan2(-dy, dx) of the bearing (y up in the scene)
+        q = next(x for x in scenes[-1]["entities"] if x["id"] == f"agent_{i}")["arrows"][0]["pose"]["orientation"]
+        dx, dy = [(0, -1), (1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1)][b]
+        yaw = 2 * np.arctan2(q["z"], q["w"])
+        assert np.allclose([np.cos(yaw), np.sin(yaw)], np.array([dx, -dy]) / np.hypot(dx, dy))
+    bad = json.loads(json.dumps(scenes[-1]))
+    bad["entities"][0]["cubes"][0]["color"]["r"] = 2.0  # a colour outside 0..1 is caught: the schema is not empty
+    with pytest.raises(jsonschema.ValidationError):
+        validators["foxglove.SceneUpdate"].validate(bad)
+    del bad["entities"][0]["cubes"][0]["color"]
+    with pytest.raises(jsonschema.ValidationError):
+        validators["foxglove.SceneUpdate"].validate(bad)
+
+
+@pytest.mark.slow
 def test_no_record(tmp_path, capsys):
     proc = subprocess.run([sys.executable, "-m", "launch.run", "--scenario", "3a5m", "--method", "idqn",
                            "--episodes", "1", "--out", str(tmp_path), "--no-progress", "--no-record"],

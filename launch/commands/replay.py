@@ -102,6 +102,8 @@ def main(args: argparse.Namespace) -> int:
     except RecordError as exc:
         print(f"kth replay: error: {exc}", file=sys.stderr)
         return EXIT_UNREADABLE
+    if args.export_foxglove is not None:
+        return _export(rec, args.export_foxglove, args.episode, code=0 if rec.complete else EXIT_PARTIAL)
     res = replay.analyse(rec, args.timeline, args.bin)
     if path.is_dir():  # a run dir: set the record beside the launcher's counters
         check = replay.compare_summary(res, path.parent if path.name == "record" else path)
@@ -144,6 +146,26 @@ def main(args: argparse.Namespace) -> int:
     return code
 
 
+def _export(rec, out: Path, episode: int | None, code: int) -> int:
+    """``--export-foxglove``: write the file and say what it holds (and where to look in Foxglove)."""
+    from launch.record import foxglove
+    from protocol.recording import RecordError
+
+    try:
+        w = foxglove.export(rec, out, episode)
+    except (RecordError, OSError) as exc:
+        print(f"kth replay: error: {exc}", file=sys.stderr)
+        return EXIT_UNREADABLE
+    eps = w["episodes"]
+    span = f"episode {eps[0]}" if len(eps) == 1 else f"episodes {eps[0]}..{eps[-1]}"
+    print(f"written {out}: {w['scene_updates']} steps of {span}; open it in Foxglove: a 3D panel on "
+          f"{foxglove.SCENE_TOPIC} (frame {foxglove.FRAME}), a Plot panel on {foxglove.MESSAGES_TOPIC}.experience, "
+          f".advice_query, .advice_reply")
+    if code:
+        print("kth replay: the record is partial; the export holds what the readable files hold", file=sys.stderr)
+    return code
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth replay``."""
     p = subparsers.add_parser(
@@ -158,4 +180,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episode", type=int, default=None, metavar="K", help="re-play and check episode K")
     p.add_argument("--render", type=Path, default=None, metavar="FILE.gif|png",
                    help="draw episode K from the recorded env/state messages")
+    p.add_argument("--export-foxglove", type=Path, default=None, metavar="OUT.mcap",
+                   help="write the field per step (foxglove.SceneUpdate on /mnt/scene) and the transfer messages per "
+                        "step by kind (/kth/messages) as JSON channels with JSON Schemas, for Foxglove; every "
+                        "episode, or episode K with --episode K")
     p.set_defaults(func=main)
