@@ -21,7 +21,7 @@ from pathlib import Path
 from env_server.mnt_core import scenario_config
 from launch.run.config import EXIT_FAILED, EXIT_INTERRUPTED, RUN_CONFIG, RunConfig
 from launch.run.progress import Progress
-from launch.run.results import summarize, write_failure
+from launch.run.results import closing_lines, summarize, write_failure
 from launch.run.supervise import Child, failure_text, first_failed, stop_all, tail, wait_agents
 from protocol import messages as m
 from protocol.counters import cpu_s
@@ -135,6 +135,7 @@ class Launcher:
               f"{s['env_steps_per_s']:.0f} env-steps/s, transfer messages "
               + ", ".join(f"{k} {v}" for k, v in s["transfer_messages"].items())
               + f"; advice timeouts {s['advice_timeouts']}; {self.out / 'summary.json'}", file=sys.stderr)
+        print("\n".join(closing_lines(self.cfg)), file=sys.stderr)
         return 0
 
     def _connect(self, timeout: float = 60.0):

@@ -1,4 +1,4 @@
-"""The results of a run: ``summary.json`` (finished or failed) and ``metrics.parquet``."""
+"""The results of a run: ``summary.json`` (finished or failed), ``metrics.parquet``, the plots, the closing lines."""
 
 from __future__ import annotations
 
@@ -89,8 +89,48 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "versions": versions(),
     }
     write_json(out / "summary.json", summary)
-    write_metrics(cfg, outcomes, messages, ep["agent_steps"])
+    table = write_metrics(cfg, outcomes, messages, ep["agent_steps"])
+    from launch.sweep import plots
+
+    plots.plot_sweep(table, out, title=f"{res['scenario']}, seed {cfg.seed} (kth run)")
     return summary
+
+
+def _flags(cfg: RunConfig) -> list[str]:
+    """The command-line options of the run's overrides (``--size 10``, ``--lr 0.1``, ``--no-agent-sonar``)."""
+    out = []
+    for key, value in {**cfg.env_overrides, **cfg.learner, **cfg.transfer}.items():
+        if key == "agent_sonar":
+            out += [] if value else ["--no-agent-sonar"]
+        else:
+            out += [f"--{key.replace('_', '-')}", str(value)]
+    return out
+
+
+def closing_lines(cfg: RunConfig) -> list[str]:
+    """What a finished run says last: the first and last block's success, the plots, and what to run next."""
+    import pyarrow.parquet as pq
+
+    out = Path(cfg.out)
+    t = pq.read_table(out / "metrics.parquet", columns=["episode_start", "episodes", "success"]).to_pydict()
+    last = len(t["success"]) - 1
+    span = lambda i: f"{t['episode_start'][i]}-{t['episode_start'][i] + t['episodes'][i] - 1}"  # noqa: E731
+    same = shlex.join(["--scenario", cfg.scenario, "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
+                       *(["--switch-episode", str(cfg.switch_episode)] if cfg.switch_episode is not None else []),
+                       *_flags(cfg)])
+    sweep_out = f"runs/sweep-{cfg.scenario}-{cfg.episodes}"
+    return [
+        f"kth run: success per block of {cfg.block} episodes: first (episodes {span(0)}) {t['success'][0]:.3f}, "
+        f"last (episodes {span(last)}) {t['success'][last]:.3f}",
+        f"kth run: plots {out / 'success.png'}, {out / 'messages.png'}; table: kth report {out}",
+        "next:",
+        f"  kth replay {out}                # the MCAP record: messages by kind, per episode, a timeline",
+        f"  kth replay {out} --episode {cfg.episodes - 1} --render last.gif   # re-play and draw the last episode",
+        f"  kth replay {out} --export-foxglove run.mcap   # the run for the Foxglove viewer",
+        f"  kth scale --method {cfg.method} --n 3,5,10 --episodes 20 --out runs/scale   # messages vs agents, real runs",
+        f"  kth sweep --methods idqn,metl-es,etl,kt-hybrid --seeds 3 {same} --out {sweep_out}"
+        "   # the same config in the batched engine, 4 methods x 3 seeds",
+    ]
 
 def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict:
     """CPU milliseconds per env step during the episodes: every node's (the env server's includes the
@@ -103,8 +143,8 @@ def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict
     out["total"] = sum(out.values())
     return out
 
-def write_metrics(cfg: RunConfig, outcomes: np.ndarray, messages: np.ndarray, agent_steps: np.ndarray) -> None:
-    """``metrics.parquet`` with the columns of ``kth sweep`` (one seed)."""
+def write_metrics(cfg: RunConfig, outcomes: np.ndarray, messages: np.ndarray, agent_steps: np.ndarray):
+    """``metrics.parquet`` with the columns of ``kth sweep`` (one seed); returns the table."""
     n = cfg.n_agents
     tables = []
     for block, e0 in enumerate(range(0, len(outcomes), cfg.block)):
@@ -113,7 +153,7 @@ def write_metrics(cfg: RunConfig, outcomes: np.ndarray, messages: np.ndarray, ag
         deliveries = (msg * np.array([receivers(k, n) for k in TRANSFER_KINDS])).sum(-1)
         tables.append(metrics.block_table(cfg.method, np.array([cfg.seed]), block, e0, outcomes[e0:e1][None],
                                           msg, deliveries, agent_steps[e0:e1][None]))
-    metrics.write_parquet(tables, Path(cfg.out) / "metrics.parquet")
+    return metrics.write_parquet(tables, Path(cfg.out) / "metrics.parquet")
 
 
 def write_failure(cfg: RunConfig, children: list[Child], progress: list[m.Progress], reason: str,
