@@ -124,7 +124,7 @@ def test_report_footer_has_no_python_lists(tiny_sweep, capsys):
 def small_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("small-run") / "run"
     r = subprocess.run([sys.executable, "-m", "launch", "run", "--method", "metl-es", "--episodes", "4", "--block",
-                        "2", "--out", str(out), "--no-progress", "--no-record"],
+                        "2", "--out", str(out), "--no-progress"],
                        cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     return out, r.stderr

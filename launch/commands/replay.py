@@ -5,7 +5,9 @@ Counts per kind (what was sent: one ``experience`` per broadcast, one ``advice_q
 (deliveries), rejected and late; transfer messages per episode; a timeline of messages and bytes
 per second (or per episode). ``--episode K`` re-plays episode K's recorded actions on a fresh MNT
 at its recorded layout and checks every recorded step; ``--render FILE.gif|png`` draws it from the
-recorded ``env/state`` messages.
+recorded ``env/state`` messages. ``--export-foxglove OUT.mcap`` writes the field per step and the
+transfer messages per step by kind as JSON channels with JSON Schemas, for the Foxglove viewer
+(launch/record/foxglove.py).
 
 Exit status: 0 when the record is complete; 1 when it is partial (a file missing, cut or unreadable:
 what is shown is what the readable files hold, and the output says what is missing); 2 when nothing

@@ -107,7 +107,7 @@ class RunConfig:
         """The configuration of the run in ``out``, set to start at its last complete checkpoint."""
         out = Path(out)
         if not out.is_dir():
-            raise ConfigError(f"--resume {out}: no such directory")
+            raise ConfigError(f"--resume {out}: " + ("not a directory" if out.exists() else "no such directory"))
         if not (out / RUN_CONFIG).is_file():
             raise ConfigError(f"--resume {out}: not a kth run directory (no {RUN_CONFIG}; "
                               f"kth run --out {out} starts a new run)")

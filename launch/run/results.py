@@ -119,14 +119,17 @@ def closing_lines(cfg: RunConfig) -> list[str]:
                        *(["--switch-episode", str(cfg.switch_episode)] if cfg.switch_episode is not None else []),
                        *_flags(cfg)])
     sweep_out = f"runs/sweep-{cfg.scenario}-{cfg.episodes}"
+    replay = [
+        f"  kth replay {out}                # the MCAP record: messages by kind, per episode, a timeline",
+        f"  kth replay {out} --episode {cfg.episodes - 1} --render last.gif   # re-play and draw the last episode",
+        f"  kth replay {out} --export-foxglove run.mcap   # the run for the Foxglove viewer",
+    ] if cfg.record else ["  (kth replay needs a record: this run had --no-record)"]
     return [
         f"kth run: success per block of {cfg.block} episodes: first (episodes {span(0)}) {t['success'][0]:.3f}, "
         f"last (episodes {span(last)}) {t['success'][last]:.3f}",
         f"kth run: plots {out / 'success.png'}, {out / 'messages.png'}; table: kth report {out}",
         "next:",
-        f"  kth replay {out}                # the MCAP record: messages by kind, per episode, a timeline",
-        f"  kth replay {out} --episode {cfg.episodes - 1} --render last.gif   # re-play and draw the last episode",
-        f"  kth replay {out} --export-foxglove run.mcap   # the run for the Foxglove viewer",
+        *replay,
         f"  kth scale --method {cfg.method} --n 3,5,10 --episodes 20 --out runs/scale   # messages vs agents, real runs",
         f"  kth sweep --methods idqn,metl-es,etl,kt-hybrid --seeds 3 {same} --out {sweep_out}"
         "   # the same config in the batched engine, 4 methods x 3 seeds",
