@@ -40,14 +40,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "run's Zenoh router on --listen, the agents its clients. Writes summary.json, episodes.npz, "
                     "metrics.parquet, success.png and messages.png to --out. Stops everything and exits non-zero "
                     "when any process dies. The defaults are the main job: 3a5m (3 agents, 5 mines, 16 x 16), "
-                    "metl-es, 1,500 episodes, seed 0: about 2 minutes on 2 cores, success rising from ~0.09 in the "
-                    "first block of 100 episodes to ~0.5 in the last (KT-Hybrid does not learn visibly in that "
+                    "metl-es, 1,200 episodes, seed 0: 2-3 minutes on 2 cores, the success rate rising from 0.13 in "
+                    "the first block of 100 episodes to 0.33 in the last (KT-Hybrid does not learn visibly in that "
                     "time: see the README).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--scenario", default="3a5m", help=f"one of {', '.join(SCENARIOS)}")
     p.add_argument("--method", default="metl-es", help=f"one of {', '.join(METHOD_NAMES)}")
-    p.add_argument("--episodes", type=int, default=1500)
+    p.add_argument("--episodes", type=int, default=1200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--switch-episode", type=int, default=None,
                    help="KT-Hybrid's E, the first Boosting episode (default: 10%% of --episodes)")
