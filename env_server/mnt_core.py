@@ -1,6 +1,6 @@
 """Vectorised Minefield Navigation Task: R independent fields of n agents each.
 
-This is the one implementation of the MNT rules (SPEC section 1). The PettingZoo
+This is the one implementation of the MNT rules (docs/spec.md section 1). The PettingZoo
 env, the env-server node and the sweep engine all step this class; the hot path
 is numpy over the leading field axis, with no Python loop over fields.
 
@@ -24,7 +24,7 @@ the edge), a minimum over them, and two exact float operations. Nothing is preco
 per layout, so a reset costs little more than drawing the layout. Agents are held
 agent-major internally, (n, R), so that numpy always loops over the long field axis.
 Results are bit-for-bit those of the straightforward formulation (tests/test_mnt_core.py
-checks them against a plain Python reference of SPEC section 1).
+checks them against a plain Python reference of docs/spec.md section 1).
 """
 
 from __future__ import annotations
@@ -32,33 +32,24 @@ from __future__ import annotations
 import functools
 import numbers
 from dataclasses import dataclass, field, replace
-from enum import IntEnum
 
 import numpy as np
 
+from protocol.constants import N_ACTIONS, TERMINAL_OUTCOMES, Outcome
 from protocol.keyed_random import FIELD, Purpose, random_bits
+from protocol.options import check, option, options_of
 
-N_ACTIONS = 5
 N_DIRECTIONS = 8
 #: (dx, dy) of each bearing: N, NE, E, SE, S, SW, W, NW.
 DIRECTIONS = np.array(
     [(0, -1), (1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1)], dtype=np.int64
 )
 
-
-class Outcome(IntEnum):
-    """An agent's status; every value but ACTIVE ends its episode."""
-
-    ACTIVE = 0
-    TARGET = 1
-    MINE = 2
-    COLLISION = 3
-    TIMEOUT = 4
-
-
 OUTCOME_NAMES = tuple(o.name.lower() for o in Outcome)
 
 REWARD_MODES = ("immediate", "sparse")
+#: What a collision is to the learner (docs/spec.md section 6, --collision).
+COLLISION_MODES = ("terminal", "reference")
 
 
 def _is_int(value) -> bool:
@@ -67,14 +58,18 @@ def _is_int(value) -> bool:
 
 @dataclass(frozen=True)
 class MNTConfig:
-    """Everything that fixes the task; named scenarios are presets of it."""
+    """Everything that fixes the task; named scenarios are presets of it. Every field but ``name`` is an option."""
 
-    n_agents: int = 3
-    n_mines: int = 5
-    size: int = 16
-    max_steps: int = 30
-    agent_sonar: bool = True
-    reward_mode: str = "immediate"
+    n_agents: int = option(3, "agents in the field (mines and size unchanged)", min=1, default_text="the scenario's")
+    n_mines: int = option(5, "mines in the field", min=0, default_text="the scenario's")
+    size: int = option(16, "the field is size x size cells", min=2)
+    max_steps: int = option(30, "steps per episode", min=1)
+    agent_sonar: bool = option(True, "give 18-float observations without the agent sonar")
+    reward_mode: str = option("immediate", "'immediate' pays 1/(1+distance) every step, 'sparse' only the target",
+                              choices=REWARD_MODES)
+    collision: str = option("terminal", "'terminal': a collision ends the agent's episode with reward 0, not "
+                            "bootstrapped; 'reference' (the Java simulator): the move pays its ordinary reward and is "
+                            "learnt bootstrapped from o', then the agent stops", choices=COLLISION_MODES)
     name: str = field(default="custom", compare=False)
 
     def __post_init__(self) -> None:
@@ -86,21 +81,19 @@ class MNTConfig:
         if not isinstance(self.agent_sonar, (bool, np.bool_)):
             raise TypeError(f"agent_sonar must be True or False, got {self.agent_sonar!r}")
         object.__setattr__(self, "agent_sonar", bool(self.agent_sonar))
-        if self.n_agents < 1:
-            raise ValueError(f"n_agents must be >= 1, got {self.n_agents}")
-        if self.n_mines < 0:
-            raise ValueError(f"n_mines must be >= 0, got {self.n_mines}")
-        if self.size < 2:
-            raise ValueError(f"size must be >= 2, got {self.size}")
+        check(self)
         if self.n_agents + 1 + self.n_mines > self.size * self.size:
             raise ValueError(
                 f"{self.n_agents} agents, a target and {self.n_mines} mines do not fit "
                 f"in a {self.size}x{self.size} field"
             )
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if self.reward_mode not in REWARD_MODES:
-            raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {self.reward_mode!r}")
+
+    @property
+    def terminal_outcomes(self) -> tuple[int, ...]:
+        """Outcomes a learner does not bootstrap from: target, mine, and a collision unless it is "reference"."""
+        if self.collision == "terminal":
+            return TERMINAL_OUTCOMES
+        return tuple(o for o in TERMINAL_OUTCOMES if o != Outcome.COLLISION)
 
     @property
     def obs_dim(self) -> int:
@@ -119,11 +112,17 @@ SCENARIOS: dict[str, MNTConfig] = {
 #: about 1 MB at 16, 22 MB at 64, 55 MB at 100).
 MAX_SIZE = 253
 
-OVERRIDABLE = ("size", "n_mines", "max_steps", "agent_sonar", "reward_mode")
+#: The fields a run may set over its scenario's: every option of :class:`MNTConfig`.
+OVERRIDABLE = tuple(f.name for f in options_of(MNTConfig))
+
+
+def scenario_option():
+    """The ``--scenario`` option (checked by :func:`scenario_config`, so that a bad name reads "unknown scenario")."""
+    return option("3a5m", f"the MNT scenario: {', '.join(SCENARIOS)}")
 
 
 def scenario_config(scenario: str = "3a5m", **overrides) -> MNTConfig:
-    """The named scenario with ``size``, ``n_mines``, ``max_steps``, ``agent_sonar``, ``reward_mode`` overridden."""
+    """The named scenario with any of :data:`OVERRIDABLE` overridden."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     unknown = set(overrides) - set(OVERRIDABLE)
@@ -303,7 +302,7 @@ _OBSERVE_LANES = 1 << 20
 _BITS_CHUNK = 128
 
 
-def _layout_cells(seeds: np.ndarray, episode, size: int, k: int) -> np.ndarray:
+def _layout_cells(seeds: np.ndarray, episode, size: int, k: int, purpose: Purpose = Purpose.LAYOUT) -> np.ndarray:
     """(R, k) the first k cells of each field's keyed random permutation: the k smallest keys, in order.
 
     Equal to ``argsort(bits)[:, :k]`` on distinct keys. The k smallest are found
@@ -315,7 +314,7 @@ def _layout_cells(seeds: np.ndarray, episode, size: int, k: int) -> np.ndarray:
     cells = np.empty((r, k), dtype=np.int64)
     for lo in range(0, r, _BITS_CHUNK):
         hi_ = min(r, lo + _BITS_CHUNK)
-        bits = random_bits(seeds[lo:hi_], FIELD, episode[lo:hi_], 0, Purpose.LAYOUT, size * size)
+        bits = random_bits(seeds[lo:hi_], FIELD, episode[lo:hi_], 0, purpose, size * size)
         top = (bits >> np.uint64(32)).astype(np.uint32)
         threshold = np.partition(top, k - 1, axis=1)[:, k - 1 : k]
         flat = np.flatnonzero(top <= threshold)
@@ -354,6 +353,7 @@ class MNTBatch:
         self.t = np.zeros(r, dtype=np.int64)
         tab = self._tab = _tables(config.size, config.agent_sonar)
         self._reward = tab.reward[config.reward_mode]
+        self._collision_pays = config.collision == "reference"
         ss = config.size * config.size
         self._s = np.zeros((n, r), dtype=np.int64)  # agent states (cell * 8 + bearing), agent-major
         self._status = np.zeros((n, r), dtype=np.int8)  # ``status``, agent-major
@@ -408,15 +408,16 @@ class MNTBatch:
         return np.stack([self.x, self.y], axis=-1)
 
     # ----------------------------------------------------------------- reset
-    def reset(self, seeds, episode) -> None:
-        """Draw each field's layout from the keyed generator at (seed, episode)."""
+    def reset(self, seeds, episode, purpose: Purpose = Purpose.LAYOUT) -> None:
+        """Draw each field's layout from the keyed generator at (seed, episode) (``purpose``: a training
+        layout, or ``Purpose.EVAL_LAYOUT`` for greedy evaluation's own stream)."""
         cfg = self.config
         n, size = cfg.n_agents, cfg.size
         seeds = np.asarray(seeds, dtype=np.int64)
         if seeds.size not in (1, self.n_fields) or seeds.ndim > 1:
             raise ValueError(f"seeds must be one integer or one per field ({self.n_fields}), got shape {seeds.shape}")
         seeds = np.broadcast_to(seeds.reshape(-1), (self.n_fields,))
-        cells = _layout_cells(seeds, episode, size, n + 1 + cfg.n_mines)
+        cells = _layout_cells(seeds, episode, size, n + 1 + cfg.n_mines, purpose)
         self._place_cells(cells[:, :n], cells[:, n], cells[:, n + 1 :])
 
     def reset_layout(self, agents, target, mines) -> None:
@@ -593,7 +594,8 @@ class MNTBatch:
         collide = np.logical_or.reduce(same & self._not_self, 1)
         np.copyto(status, np.where(collide, _COLLISION, kind), where=active)
         np.copyto(self._stopped, where, where=collide)
-        reward *= active > collide  # paid: active and not colliding (0 on a mine already)
+        # Paid: active and not colliding (0 on a mine already); with collision "reference" a collided move pays too.
+        reward *= active if self._collision_pays else active > collide
 
         # An agent with no feasible action turns 180 degrees before it is observed: an active one,
         # and one that times out now (its next observation is what a learner bootstraps from).

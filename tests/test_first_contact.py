@@ -61,10 +61,10 @@ def test_run_out_into_a_non_empty_dir_without_a_run_is_refused(tmp_path, capsys)
     code = kth(["run", "--method", "idqn", "--episodes", "2", "--out", str(out), "--no-progress"])
     assert code == 2 and "is not empty and holds no run" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]  # nothing written, no process started
-    RunConfig("3a5m", "idqn", 2, 0, out, force=True).validate()  # --force lets it through
+    RunConfig(method="idqn", episodes=2, out=out, force=True).validate()  # --force lets it through
     with pytest.raises(ConfigError, match="not empty"):
-        RunConfig("3a5m", "idqn", 2, 0, out).validate()
-    RunConfig("3a5m", "idqn", 2, 0, tmp_path / "new").validate()  # a new or empty dir is fine
+        RunConfig(method="idqn", episodes=2, out=out).validate()
+    RunConfig(method="idqn", episodes=2, out=tmp_path / "new").validate()  # a new or empty dir is fine
 
 
 # ----------------------------------------------------------------------------- a tiny sweep: README recipe, plots
@@ -115,7 +115,7 @@ def test_messages_png_keeps_a_method_that_sends_nothing(tiny_sweep, tmp_path):
 @pytest.mark.slow
 def test_report_footer_has_no_python_lists(tiny_sweep, capsys):
     assert kth(["report", str(tiny_sweep), "--no-paper"]) == 0
-    footer = capsys.readouterr().out.strip().splitlines()[-1]
+    footer = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("Mean ± sample std"))
     assert footer.endswith("Seeds: 2; episodes: 8.") and "[" not in footer
 
 
@@ -154,7 +154,7 @@ def test_report_reads_a_run_dir(small_run, capsys):
     ep = np.load(out / "episodes.npz")["outcomes"]
     row = next(x for x in text.splitlines() if x.startswith("| metl-es |"))
     assert f"{100 * (ep == Outcome.TARGET).mean():.2f} % ± 0.00" in row and "77.09 %" in row  # the paper's beside it
-    assert text.strip().endswith("Seeds: 1; episodes: 4.")
+    assert next(x for x in text.splitlines() if x.startswith("Mean ± sample std")).endswith("Seeds: 1; episodes: 4.")
     summary = json.loads((out / "summary.json").read_text())
     failed = out.parent / "failed"
     failed.mkdir()

@@ -17,6 +17,7 @@ from env_server.mnt_core import Outcome
 from launch.run.config import RunConfig
 from launch.run.supervise import Child
 from launch.sweep import metrics
+from protocol import evaluation
 from protocol import messages as m
 from protocol.counters import peak_rss_kib
 from protocol.keys import agent_name
@@ -84,15 +85,22 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "peak_rss_mib": {"launcher": peak_rss_kib() / 1024, "env_server": res["peak_rss_kib"] / 1024}
         | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
+        "readings": cfg.readings(),
         "processes": [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd)} for c in children],
         "record": str(out / "record") if cfg.record else None,
         "versions": versions(),
     }
+    if cfg.eval_every is not None:
+        summary |= write_evals(cfg, ep["eval_after"], ep["eval_outcomes"])
     write_json(out / "summary.json", summary)
     table = write_metrics(cfg, outcomes, messages, ep["agent_steps"])
+    import pyarrow.parquet as pq
+
     from launch.sweep import plots
 
-    plots.plot_sweep(table, out, title=f"{res['scenario']}, seed {cfg.seed} (kth run)")
+    evals = pq.read_table(out / "eval.parquet") if (out / "eval.parquet").exists() else None
+    plots.plot_sweep(table, out, title=f"{res['scenario']}, seed {cfg.seed} (kth run)",
+                     switch_episode=cfg.switch_episode, evals=evals)
     return summary
 
 
@@ -100,10 +108,11 @@ def _flags(cfg: RunConfig) -> list[str]:
     """The command-line options of the run's overrides (``--size 10``, ``--lr 0.1``, ``--no-agent-sonar``)."""
     out = []
     for key, value in {**cfg.env_overrides, **cfg.learner, **cfg.transfer}.items():
-        if key == "agent_sonar":
-            out += [] if value else ["--no-agent-sonar"]
+        name = key.replace("_", "-")
+        if isinstance(value, bool):  # a bool option is a flag that flips its default (protocol/options.py)
+            out.append(f"--{name}" if value else f"--no-{name}")
         else:
-            out += [f"--{key.replace('_', '-')}", str(value)]
+            out += [f"--{name}", ",".join(map(str, value)) if isinstance(value, list) else str(value)]
     return out
 
 
@@ -157,6 +166,20 @@ def write_metrics(cfg: RunConfig, outcomes: np.ndarray, messages: np.ndarray, ag
         tables.append(metrics.block_table(cfg.method, np.array([cfg.seed]), block, e0, outcomes[e0:e1][None],
                                           msg, deliveries, agent_steps[e0:e1][None]))
     return metrics.write_parquet(tables, Path(cfg.out) / "metrics.parquet")
+
+
+def write_evals(cfg: RunConfig, after: np.ndarray, outcomes: np.ndarray) -> dict:
+    """``eval.parquet`` (the rows of ``kth sweep``, one seed) and the summary's greedy evaluation keys."""
+    if len(after) != len(evaluation.points(cfg.episodes, cfg.eval_every)):
+        raise ValueError(f"{len(after)} of {len(evaluation.points(cfg.episodes, cfg.eval_every))} evaluations")
+    seed = np.array([cfg.seed])
+    table = metrics.write_parquet(
+        [metrics.eval_table(cfg.method, seed, (int(a) - 1) // cfg.block, int(a), o[None]) for a, o in zip(after, outcomes)],
+        Path(cfg.out) / "eval.parquet", metrics.EVAL_SCHEMA)
+    rates = {c: np.asarray(table[c]).tolist() for c in metrics.EVAL_COLUMNS}
+    final = {"eval_success_final": rates["eval_success"][-1]} if len(after) else {}
+    return final | {"eval": {"every": cfg.eval_every, "episodes": cfg.eval_episodes,
+                             "after_episodes": after.tolist()} | rates}
 
 
 def write_failure(cfg: RunConfig, children: list[Child], progress: list[m.Progress], reason: str,

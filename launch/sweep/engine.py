@@ -16,12 +16,13 @@ import numpy as np
 from agent_node.accounting import TRANSFER_KINDS, receivers
 from agent_node.learner import Answers, BatchedLearner, Incoming, LearnerConfig
 from agent_node.methods import Method
-from agent_node.policy import epsilon
+from agent_node.policy import epsilon, greedy
 from agent_node.replay import Transitions
 from agent_node.transfer import TransferConfig
-from env_server.mnt_core import MNTBatch, MNTConfig, Outcome
+from env_server.mnt_core import MNTBatch, MNTConfig
+from protocol.constants import N_ACTIONS, Outcome
+from protocol.evaluation import LAYOUT_PURPOSE
 
-TERMINAL_OUTCOMES = (int(Outcome.TARGET), int(Outcome.MINE), int(Outcome.COLLISION))
 _TARGET = int(Outcome.TARGET)
 
 
@@ -53,6 +54,7 @@ class SweepEngine:
         #: _peer[j][b]: the row of agent j in row b's seed.
         self._peer = [(rows // n) * n + j for j in range(n)]
         self._receivers = np.array([receivers(k, n) for k in TRANSFER_KINDS], dtype=np.int64)
+        self._terminal = env_cfg.terminal_outcomes  # outcomes not bootstrapped from (--collision)
 
     def state_dict(self) -> dict:
         """The learners' state (see :meth:`BatchedLearner.state_dict`)."""
@@ -90,35 +92,55 @@ class SweepEngine:
         agent_steps = np.zeros(s, dtype=np.int64)
         rows = np.arange(b)
         step = 0
-        obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, 5)
+        obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
         while not env.field_done.all():
             active = env.active.reshape(b)
             mask = feasible & active[:, None]
             agent_steps += active.reshape(s, n).sum(1)
-            decision = learner.decide(obs, mask, active, episode, step, eps)
+            decision = learner.decide(obs=obs, mask=mask, active=active, episode=episode, step=step, eps=eps)
             executed = decision.action
             if phase.advice is not None:
-                asking = learner.ask(phase.advice, obs, active, episode, step)
+                asking = learner.ask(kind=phase.advice, obs=obs, active=active, episode=episode, step=step)
                 answers = self._answers(phase.advice, obs, mask, asking, decision.significance, episode, step)
-                executed = learner.adopt(phase.advice, decision, obs, mask, answers, phase.mutate, episode, step)
+                executed = learner.adopt(kind=phase.advice, decision=decision, obs=obs, mask=mask, answers=answers,
+                                         mutate=phase.mutate, episode=episode, step=step)
                 messages[:, 1] += asking.reshape(s, n).sum(1)
                 messages[:, 2] += answers.gives.reshape(s, n * n).sum(1)
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
-            next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, 5)
-            own = Transitions(obs, executed, reward, next_obs, feasible, np.isin(status, TERMINAL_OUTCOMES))
+            next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
+            own = Transitions(obs, executed, reward, next_obs, feasible, np.isin(status, self._terminal))
             incoming: list[Incoming] = []
             if phase.share:
                 q_exec = decision.q[rows, executed].astype(np.float64)
-                shared = learner.share(q_exec, active)
+                shared = learner.share(q_executed=q_exec, acted=active, episode=episode)
                 messages[:, 0] += shared.reshape(s, n).sum(1)
                 for j, src in enumerate(self._peer):
                     valid = shared[src] & (learner.agents != j)
                     incoming.append(Incoming(np.full(b, j), valid, own.take(src), q_exec[src]))
-            learner.end_step(phase, own, active, incoming, active & (status == _TARGET), obs, episode, step)
+            learner.end_step(phase=phase, own=own, acted=active, incoming=incoming,
+                             reached_target=active & (status == _TARGET), obs=obs, episode=episode, step=step)
             obs = next_obs  # the state does not change between the end of a step and the next observation
             step += 1
         return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps)
+
+    def evaluate(self, n_episodes: int) -> np.ndarray:
+        """(S, M, n) int8 outcomes of M greedy episodes on the evaluation layouts 0 .. M - 1.
+
+        Epsilon 0 over the feasible actions, by the online networks only: no learning, no transfer,
+        no learner state touched (``q_values`` is a pure forward pass). The field is reset by the next
+        training episode.
+        """
+        env, learner = self.env, self.learner
+        s, n, dim = len(self.seeds), self.env_cfg.n_agents, self.env_cfg.obs_dim
+        out = np.empty((s, n_episodes, n), dtype=np.int8)
+        for j in range(n_episodes):
+            env.reset(self.seeds, j, LAYOUT_PURPOSE)
+            while not env.field_done.all():
+                mask = env.feasible_mask().reshape(s * n, N_ACTIONS) & env.active.reshape(s * n)[:, None]
+                env.step(greedy(learner.q_values(env.observe().reshape(s * n, dim)), mask).reshape(s, n))
+            out[:, j] = env.status
+        return out
 
     def _answers(self, kind: str, obs: np.ndarray, mask: np.ndarray, asking: np.ndarray,
                  significance: np.ndarray, episode: int, step: int) -> Answers:
@@ -139,8 +161,9 @@ class SweepEngine:
         pairs_advisor = (seed_base[:, None] + np.arange(n)).reshape(-1)
         keep = pairs_advisor != pairs_advisee
         pi, pj = pairs_advisee[keep], pairs_advisor[keep]
-        ans = learner.answer(kind, obs[pi], mask[pi], learner.successes[pi], significance[pi],
-                             learner.agents[pi], np.ones(pi.size, bool), episode, step, rows=pj)
+        ans = learner.answer(kind=kind, obs=obs[pi], mask=mask[pi], successes=learner.successes[pi],
+                             significance=significance[pi], advisee=learner.agents[pi], valid=np.ones(pi.size, bool),
+                             episode=episode, step=step, rows=pj)
         col = learner.agents[pj]
         for field in ("gives", "action", "successes", "significance"):
             getattr(out, field)[pi, col] = getattr(ans, field)
