@@ -195,6 +195,8 @@ def one_thread():
 def test_bad_readings_fail_in_one_line_before_any_work(tmp_path, capsys, command, argv, needle):
     if command == "run" and "--methods" in argv:
         argv = ["--method", argv[1].split(",")[0]] + argv[2:]
+    elif command == "run":  # kth run's default (metl-es, the main job) has no Boosting phase; the sweep's include one
+        argv = ["--method", "kt-hybrid", *argv]
     out = tmp_path / "out"
     assert kth([command, "--out", str(out), "--episodes", "10", "--no-progress", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
