@@ -5,7 +5,9 @@ Counts per kind (what was sent: one ``experience`` per broadcast, one ``advice_q
 (deliveries), rejected and late; transfer messages per episode; a timeline of messages and bytes
 per second (or per episode). ``--episode K`` re-plays episode K's recorded actions on a fresh MNT
 at its recorded layout and checks every recorded step; ``--render FILE.gif|png`` draws it from the
-recorded ``env/state`` messages.
+recorded ``env/state`` messages. ``--export-foxglove OUT.mcap`` writes the field per step and the
+transfer messages per step by kind as JSON channels with JSON Schemas, for the Foxglove viewer
+(launch/record/foxglove.py).
 
 Exit status: 0 when the record is complete; 1 when it is partial (a file missing, cut or unreadable:
 what is shown is what the readable files hold, and the output says what is missing); 2 when nothing
@@ -76,27 +78,34 @@ def _print_text(res: dict, out=None) -> None:
             for r in tl["rows"]:
                 e = "-" if r["episode"] is None else r["episode"]
                 p(f"  {e:>7} {r['messages']:>9} {r['bytes']:>9} {r['transfer_messages']:>9}")
-    if "episode" in res:
-        ep = res["episode"]
-        p("")
-        p(f"episode {ep['episode']}: {ep['steps']} steps, outcomes {ep['outcome_names']}; transfer messages "
-          + _fmt({k: v for k, v in ep["transfer_messages"].items() if k != "episode"}))
-        p("  re-played on a fresh MNT at the recorded layout with the recorded actions: "
-          + ("every step equals the recorded state" if ep["match"] else "DIFFERS: " + "; ".join(ep["mismatches"][:5])))
-        if ep.get("render"):
-            p(f"  drawn to {ep['render']} ({ep['frames']} frames)")
+
+
+def _print_episode(ep: dict, out=None) -> None:
+    """The lines about one re-played episode (all that ``--episode K`` prints)."""
+    p = lambda *a: print(*a, file=out or sys.stdout)  # noqa: E731
+    p(f"episode {ep['episode']}: {ep['steps']} steps, outcomes {', '.join(ep['outcome_names'])}; transfer messages "
+      + _fmt({k: v for k, v in ep["transfer_messages"].items() if k != "episode"}))
+    p("  re-played on a fresh MNT at the recorded layout with the recorded actions: "
+      + ("every step equals the recorded state" if ep["match"] else "DIFFERS: " + "; ".join(ep["mismatches"][:5])))
+    if ep.get("render"):
+        p(f"  drawn to {ep['render']} ({ep['frames']} frames)")
 
 
 def main(args: argparse.Namespace) -> int:
     from launch.record import analysis as replay
     from protocol.recording import RecordError, open_record
 
+    if args.render is not None and args.episode is None:
+        print("kth replay: error: --render needs --episode K (the episode to draw)", file=sys.stderr)
+        return EXIT_UNREADABLE
     path = Path(args.path)
     try:
         rec = open_record(path)
     except RecordError as exc:
         print(f"kth replay: error: {exc}", file=sys.stderr)
         return EXIT_UNREADABLE
+    if args.export_foxglove is not None:
+        return _export(rec, args.export_foxglove, args.episode, code=0 if rec.complete else EXIT_PARTIAL)
     res = replay.analyse(rec, args.timeline, args.bin)
     if path.is_dir():  # a run dir: set the record beside the launcher's counters
         check = replay.compare_summary(res, path.parent if path.name == "record" else path)
@@ -121,9 +130,6 @@ def main(args: argparse.Namespace) -> int:
         res["episode"] = info
         if not drive["match"]:
             code = max(code, EXIT_PARTIAL)
-    elif args.render:
-        print("kth replay: error: --render needs --episode K", file=sys.stderr)
-        return EXIT_UNREADABLE
     if args.json:
         text = json.dumps(res, indent=2) + "\n"
         if args.json == "-":
@@ -132,11 +138,33 @@ def main(args: argparse.Namespace) -> int:
             Path(args.json).write_text(text)
             _print_text(res)
             print(f"written {args.json}")
+    elif "episode" in res:
+        _print_episode(res["episode"])
     else:
         _print_text(res)
     if not rec.complete:
         print("kth replay: the record is partial (see above); counts are those of the readable files, up to any cut",
               file=sys.stderr)
+    return code
+
+
+def _export(rec, out: Path, episode: int | None, code: int) -> int:
+    """``--export-foxglove``: write the file and say what it holds (and where to look in Foxglove)."""
+    from launch.record import foxglove
+    from protocol.recording import RecordError
+
+    try:
+        w = foxglove.export(rec, out, episode)
+    except (RecordError, OSError) as exc:
+        print(f"kth replay: error: {exc}", file=sys.stderr)
+        return EXIT_UNREADABLE
+    eps = w["episodes"]
+    span = f"episode {eps[0]}" if len(eps) == 1 else f"episodes {eps[0]}..{eps[-1]}"
+    print(f"written {out}: {w['scene_updates']} steps of {span}; open it in Foxglove: a 3D panel on "
+          f"{foxglove.SCENE_TOPIC} (frame {foxglove.FRAME}), a Plot panel on {foxglove.MESSAGES_TOPIC}.experience, "
+          f".advice_query, .advice_reply")
+    if code:
+        print("kth replay: the record is partial; the export holds what the readable files hold", file=sys.stderr)
     return code
 
 
@@ -154,4 +182,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--episode", type=int, default=None, metavar="K", help="re-play and check episode K")
     p.add_argument("--render", type=Path, default=None, metavar="FILE.gif|png",
                    help="draw episode K from the recorded env/state messages")
+    p.add_argument("--export-foxglove", type=Path, default=None, metavar="OUT.mcap",
+                   help="write the field per step (foxglove.SceneUpdate on /mnt/scene) and the transfer messages per "
+                        "step by kind (/kth/messages) as JSON channels with JSON Schemas, for Foxglove; every "
+                        "episode, or episode K with --episode K")
     p.set_defaults(func=main)

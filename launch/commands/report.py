@@ -31,9 +31,7 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
         if not path.exists():
             raise FileNotFoundError(f"{d}: no summary.json (is the sweep complete? `kth sweep --resume {d}`)")
         summary = json.loads(path.read_text())
-        if "methods" not in summary:
-            raise ValueError(f"{d}: summary.json holds no per-method results (not a kth sweep dir)")
-        methods = summary["methods"]
+        methods = _methods(Path(d), summary)
         if any("per_seed" not in e for e in methods.values()) and (Path(d) / "metrics.parquet").exists():
             methods = _resummarize(Path(d), methods)
         for method, entry in methods.items():
@@ -41,6 +39,23 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
                 raise ValueError(f"{d}: {summary['scenario']}/{method} appears in two dirs")
             table[summary["scenario"]][method] = entry
     return table
+
+
+def _methods(d: Path, summary: dict) -> dict[str, dict]:
+    """method -> summary entry of a sweep dir's summary.json, or of a ``kth run`` dir (one method, one
+    seed, from its metrics.parquet and eval.parquet, as a sweep summarises them)."""
+    if summary.get("runtime") != "kth run":
+        if "methods" not in summary:
+            raise ValueError(f"{d}: summary.json holds no per-method results (not a kth sweep or run dir)")
+        return summary["methods"]
+    if not summary.get("ok"):
+        raise ValueError(f"{d}: the run did not finish ({summary.get('failure')}); its summary.json has no results")
+    import pyarrow.parquet as pq
+
+    from launch.sweep import metrics
+
+    evals = pq.read_table(d / "eval.parquet") if (d / "eval.parquet").exists() else None
+    return metrics.summarize(pq.read_table(d / "metrics.parquet"), summary["episodes"], evals=evals)
 
 
 def _resummarize(d: Path, methods: dict[str, dict]) -> dict[str, dict]:
@@ -122,8 +137,13 @@ def markdown_table(table: dict[str, dict[str, dict]], with_paper: bool = True) -
     episodes = sorted({e["episodes"] for s in scenarios for e in table[s].values()})
     rows.append("")
     rows.append(f"Mean ± sample std over seeds of each run's success rate over the whole training; in brackets "
-                f"the mean over the last 10 % of episodes. Seeds: {seeds}; episodes: {episodes}.")
+                f"the mean over the last 10 % of episodes. Seeds: {_join(seeds)}; episodes: {_join(episodes)}.")
     return "\n".join(rows)
+
+
+def _join(values: list[int]) -> str:
+    """``2``, ``10 or 30``: the distinct values of a column, for the footer."""
+    return " or ".join(f"{v:,}" for v in values)
 
 
 def readings_text(dirs: list[Path]) -> str:
