@@ -23,7 +23,7 @@ import torch
 from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.sweep.engine import SweepEngine
-from launch.sweep.shards import open_engine
+from launch.sweep.backends.processes import open_engine
 from protocol.counters import cpu_s_of, host_cpu_ticks, steal_share
 
 

@@ -75,7 +75,7 @@ class SweepEngine:
         return []
 
     def close(self) -> None:
-        """Nothing to release (the interface of :class:`launch.sweep.shards.ShardedEngine`)."""
+        """Nothing to release (the interface of :class:`launch.sweep.backends.processes.ShardedEngine`)."""
 
     def run_episode(self, episode: int) -> EpisodeResult:
         """Play and learn one episode (0-based) in every seed's field."""

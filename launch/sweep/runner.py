@@ -27,7 +27,7 @@ from agent_node.methods import METHOD_NAMES, make_method
 from agent_node.transfer import TransferConfig
 from env_server.mnt_core import SCENARIOS, scenario_config
 from launch.sweep import metrics
-from launch.sweep.shards import open_engine
+from launch.sweep.backends.processes import open_engine
 from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
 
@@ -165,7 +165,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
               workers: int = 1, threads: int = 1) -> SweepResult:
     """Run (or continue) the sweep in ``out``; returns whether every method finished.
 
-    ``workers`` > 1 splits the seeds over that many processes (the same results; see :mod:`launch.sweep.shards`).
+    ``workers`` > 1 splits the seeds over that many processes (the same results; see :mod:`launch.sweep.backends`).
     """
     out = Path(out)
     progress_file = out / "progress.json"

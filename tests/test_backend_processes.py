@@ -10,7 +10,7 @@ from agent_node.learner import BatchedLearner
 from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.sweep.engine import SweepEngine
-from launch.sweep.shards import ShardedEngine
+from launch.sweep.backends.processes import ShardedEngine
 
 
 def _assert_same(a, b) -> None:
