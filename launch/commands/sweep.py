@@ -46,13 +46,24 @@ def collect_overrides(args: argparse.Namespace) -> tuple[dict, dict, dict]:
             pick(("scale_form", "etl_mutation")))
 
 
-def resolve_workers(workers: int | None, seeds: int) -> int:
-    """``workers``, or by default one per usable core and at most one per seed; ValueError outside 1 .. seeds."""
+def resolve_workers(workers: int | None, seeds: int, cpus: int | None = None) -> int:
+    """``workers``, or by default one per CPU (default: usable core) and at most one per seed; ValueError outside 1 .. seeds."""
     if workers is None:
-        return max(1, min(len(os.sched_getaffinity(0)), seeds))
+        return max(1, min(cpus or len(os.sched_getaffinity(0)), seeds))
     if not 1 <= workers <= seeds:
         raise ValueError(f"--workers must be in 1 .. {seeds} (the number of seeds), got {workers}")
     return workers
+
+
+def config_from_args(args: argparse.Namespace):
+    """The :class:`SweepConfig` of parsed ``kth sweep`` options (also each cell of ``kth grid``)."""
+    from launch.sweep.runner import SweepConfig
+
+    env, learner, transfer = collect_overrides(args)
+    return SweepConfig(
+        scenario=args.scenario, methods=[m.strip() for m in args.methods.split(",") if m.strip()],
+        seeds=args.seeds, seed=args.seed, episodes=args.episodes, switch_episode=args.switch_episode,
+        block=args.block, env_overrides=env, learner=learner, transfer=transfer)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -81,6 +92,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="processes the seeds are split over (same results for any number; "
                         "default: the usable cores, at most --seeds)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per worker")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the seed slices as Ray actors (the ray extra): alone, on a Ray started on this "
+                        "machine; with HOST:PORT, on the running cluster whose head is there "
+                        "(--workers then defaults to the cluster's CPUs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_learner_options(p)
     p.set_defaults(func=main)
@@ -90,8 +105,10 @@ def main(args: argparse.Namespace) -> int:
     """Run ``kth sweep``."""
     import torch  # heavy imports here, so that `kth --help` and other commands start fast
 
-    from launch.sweep.runner import SweepConfig, SweepDirError, load_config, prepare_dir, run_sweep
+    from launch.sweep.backends import BackendError, open_backend
+    from launch.sweep.runner import SweepDirError, load_config, prepare_dir, run_sweep
 
+    backend = None
     try:
         if args.resume is not None:
             out = args.resume
@@ -99,24 +116,32 @@ def main(args: argparse.Namespace) -> int:
         else:
             if args.out is None:
                 raise SweepDirError("--out DIR is required (or --resume DIR)")
-            env, learner, transfer = collect_overrides(args)
-            cfg = SweepConfig(
-                scenario=args.scenario, methods=[m.strip() for m in args.methods.split(",") if m.strip()],
-                seeds=args.seeds, seed=args.seed, episodes=args.episodes, switch_episode=args.switch_episode,
-                block=args.block, env_overrides=env, learner=learner, transfer=transfer)
-            out = args.out
+            cfg, out = config_from_args(args), args.out
         cfg.validate()
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
-        workers = resolve_workers(args.workers, cfg.seeds)
+        resolve_workers(args.workers, cfg.seeds)
+        backend = open_backend(args.ray)
+        workers = resolve_workers(args.workers, cfg.seeds, backend.cpus)
+        if workers > backend.cpus and args.ray:
+            raise ValueError(f"--workers {workers} needs {workers} CPUs; the Ray cluster has {backend.cpus}")
         if args.resume is None:
             prepare_dir(out, cfg, args.force)
-    except (ValueError, TypeError, SweepDirError) as err:
+    except (ValueError, TypeError, SweepDirError, BackendError) as err:
+        if backend is not None:
+            backend.close()
         print(f"kth sweep: error: {err}", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
-    result = run_sweep(out, cfg, args.checkpoint_minutes, progress=not args.no_progress,
-                       workers=workers, threads=args.threads)
+    try:
+        result = run_sweep(out, cfg, args.checkpoint_minutes, progress=not args.no_progress,
+                           workers=workers, threads=args.threads, backend=backend)
+    except BackendError as err:
+        print(f"kth sweep: error: {err}\nevery checkpointed block is on disk; continue with: "
+              f"kth sweep --resume {out}", file=sys.stderr)
+        return 1
+    finally:
+        backend.close()
     if not result.complete:
         print(f"stopped; every finished block is on disk. Continue with: kth sweep --resume {out}", file=sys.stderr)
         return 130

@@ -12,6 +12,7 @@ Layout of a sweep directory::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import time
@@ -27,7 +28,7 @@ from agent_node.methods import METHOD_NAMES, make_method
 from agent_node.transfer import TransferConfig
 from env_server.mnt_core import SCENARIOS, scenario_config
 from launch.sweep import metrics
-from launch.sweep.backends.processes import open_engine
+from launch.sweep.backends import Backend, LocalBackend
 from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
 
@@ -162,11 +163,15 @@ class SweepResult:
 
 
 def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True,
-              workers: int = 1, threads: int = 1) -> SweepResult:
+              workers: int = 1, threads: int = 1, backend: Backend | None = None,
+              interrupt: "_Interrupt | None" = None, bar_options: dict | None = None) -> SweepResult:
     """Run (or continue) the sweep in ``out``; returns whether every method finished.
 
-    ``workers`` > 1 splits the seeds over that many processes (the same results; see :mod:`launch.sweep.backends`).
+    ``workers`` > 1 splits the seeds over that many slices, run by ``backend`` (default: local
+    processes; the same results on any, see :mod:`launch.sweep.backends`). ``interrupt`` and
+    ``bar_options`` (extra tqdm arguments) are for sweeps run side by side (``kth grid``).
     """
+    backend = backend or LocalBackend()
     out = Path(out)
     progress_file = out / "progress.json"
     state = json.loads(progress_file.read_text()) if progress_file.exists() else {}
@@ -175,15 +180,16 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     total = len(cfg.methods) * cfg.episodes
     done_eps = sum(min(state.get(m, {}).get("checkpoint_block", 0) * cfg.block, cfg.episodes) for m in cfg.methods)
     bar = tqdm(total=total, initial=done_eps, unit="ep", disable=not progress, dynamic_ncols=True,
-               desc=f"{cfg.scenario} x{cfg.seeds} seeds")
+               **{"desc": f"{cfg.scenario} x{cfg.seeds} seeds", **(bar_options or {})})
     agent_steps, t0 = 0, time.perf_counter()
-    with _Interrupt() as interrupt:
+    with contextlib.nullcontext(interrupt) if interrupt else _Interrupt() as interrupt:
         for name in cfg.methods:
             entry = state.setdefault(name, {"checkpoint_block": 0, "complete": False})
             if entry["complete"]:
                 continue
-            engine = open_engine(env_cfg, cfg.method(name), cfg.episodes, cfg.seed_list,
-                                 LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer), workers, threads)
+            engine = backend.open(env_cfg, cfg.method(name), cfg.episodes, cfg.seed_list,
+                                  LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer), workers, threads)
+            entry["backend"] = backend.describe(engine)
             start_block = entry["checkpoint_block"]
             ckpt = out / "checkpoints" / f"{name}.pt"
             if start_block:
@@ -225,7 +231,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     complete = all(state.get(m, {}).get("complete") for m in cfg.methods)
     wall = time.perf_counter() - t0
     if complete:
-        finish(out, cfg, agent_steps, wall)
+        finish(out, cfg, agent_steps, wall, {m: state[m].get("backend") for m in cfg.methods})
     return SweepResult(complete, agent_steps, wall)
 
 
@@ -240,8 +246,11 @@ def _save_checkpoint(path: Path, engine) -> None:
     write_atomic(path, lambda tmp: torch.save(state, tmp))
 
 
-def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict:
-    """Write metrics.parquet, summary.json and the plots of a complete sweep."""
+def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float, backends: dict | None = None) -> dict:
+    """Write metrics.parquet, summary.json and the plots of a complete sweep.
+
+    ``backends``: per method, where its slices ran last (:meth:`Backend.describe`).
+    """
     from launch.sweep import plots
 
     tables = [metrics.read_stream(out / "metrics" / f"{m}.arrows") for m in cfg.methods]
@@ -253,6 +262,7 @@ def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float) -> dict
         "wall_s": wall_s,
         "agent_steps_per_s": agent_steps / wall_s if wall_s > 0 else None,
         "agent_steps_this_session": agent_steps,
+        "backend": backends or {},
         "config": cfg.to_json(),
         "versions": versions(),
     }

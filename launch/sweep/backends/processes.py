@@ -21,6 +21,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from launch.sweep.backends.base import BackendError, join_states, seed_slices, split_state
 from launch.sweep.engine import EpisodeResult, SweepEngine
 
 _RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps")
@@ -71,11 +72,8 @@ class ShardedEngine:
 
     def __init__(self, env_cfg, method, n_episodes: int, seeds, learner_cfg=None, transfer_cfg=None,
                  workers: int = 2, threads: int = 1) -> None:
-        seeds = np.asarray(seeds, dtype=np.int64)
-        if not 1 <= workers <= len(seeds):
-            raise ValueError(f"workers must be in 1 .. {len(seeds)} (the number of seeds), got {workers}")
         self.n_agents = env_cfg.n_agents
-        self.slices = list(np.array_split(seeds, workers))
+        self.slices = seed_slices(seeds, workers)
         ctx = mp.get_context("spawn")
         self._conns, self._procs = [], []
         for part in self.slices:
@@ -114,7 +112,7 @@ class ShardedEngine:
     @staticmethod
     def _died(proc) -> None:
         proc.join(timeout=5)
-        raise RuntimeError(f"sweep worker {proc.name} died (exit code {proc.exitcode})") from None
+        raise BackendError(f"sweep worker {proc.name} died (exit code {proc.exitcode})") from None
 
     def run_block(self, first: int, stop: int, on_episode: Callable[[], None] = lambda: None) -> list[EpisodeResult]:
         """Play and learn episodes ``first .. stop - 1``; each worker goes through them at its own pace.
@@ -146,22 +144,11 @@ class ShardedEngine:
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The learner state of all rows, as one :class:`SweepEngine` of every seed would give it."""
-        from agent_node.learner import BatchedLearner
-
-        parts = [_unpack(r) for r in self._ask_all([b"state"] * len(self._conns))]
-        return BatchedLearner.concat_states([{k: torch.from_numpy(v) for k, v in p.items()} for p in parts])
+        return join_states([_unpack(r) for r in self._ask_all([b"state"] * len(self._conns))])
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Restore a :meth:`state_dict` (of any number of workers) into the workers' slices."""
-        from agent_node.learner import BatchedLearner
-
-        requests, start = [], 0
-        for part in self.slices:
-            stop = start + len(part) * self.n_agents
-            piece = BatchedLearner.slice_state(state, start, stop)
-            requests.append(b"load " + _pack({k: v.numpy() for k, v in piece.items()}))
-            start = stop
-        self._ask_all(requests)
+        self._ask_all([b"load " + _pack(piece) for piece in split_state(state, self.slices, self.n_agents)])
 
     def worker_pids(self) -> list[int]:
         """The worker processes' ids."""
