@@ -7,7 +7,7 @@ import importlib
 import sys
 
 #: Subcommand modules; each has ``register(subparsers)`` that adds its parser and sets ``func``.
-COMMANDS = ("launch.commands.show", "launch.commands.bench", "launch.commands.sweep", "launch.commands.report", "launch.commands.run",
+COMMANDS = ("launch.commands.show", "launch.commands.bench", "launch.commands.sweep", "launch.commands.grid", "launch.commands.report", "launch.commands.run",
             "launch.commands.replay", "launch.commands.scale")
 
 

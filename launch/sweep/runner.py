@@ -132,14 +132,14 @@ def load_config(out: Path) -> SweepConfig:
     return SweepConfig.from_json(json.loads(cfg_file.read_text())["config"])
 
 
-class _Interrupt:
+class Interrupt:
     """First Ctrl-C: finish the current block, checkpoint, stop. Second: stop at once."""
 
     def __init__(self) -> None:
         self.requested = False
         self._old = None
 
-    def __enter__(self) -> "_Interrupt":
+    def __enter__(self) -> "Interrupt":
         self._old = signal.signal(signal.SIGINT, self._handle)
         return self
 
@@ -164,7 +164,7 @@ class SweepResult:
 
 def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True,
               workers: int = 1, threads: int = 1, backend: Backend | None = None,
-              interrupt: "_Interrupt | None" = None, bar_options: dict | None = None) -> SweepResult:
+              interrupt: "Interrupt | None" = None, bar_options: dict | None = None) -> SweepResult:
     """Run (or continue) the sweep in ``out``; returns whether every method finished.
 
     ``workers`` > 1 splits the seeds over that many slices, run by ``backend`` (default: local
@@ -182,7 +182,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     bar = tqdm(total=total, initial=done_eps, unit="ep", disable=not progress, dynamic_ncols=True,
                **{"desc": f"{cfg.scenario} x{cfg.seeds} seeds", **(bar_options or {})})
     agent_steps, t0 = 0, time.perf_counter()
-    with contextlib.nullcontext(interrupt) if interrupt else _Interrupt() as interrupt:
+    with contextlib.nullcontext(interrupt) if interrupt else Interrupt() as interrupt:
         for name in cfg.methods:
             entry = state.setdefault(name, {"checkpoint_block": 0, "complete": False})
             if entry["complete"]:

@@ -1,0 +1,99 @@
+"""``kth grid``: cells are normal sweep dirs, any sweep option is a grid key, bad grids stop before any work."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from launch.cli import main as kth
+from launch.commands.grid import load_cells
+
+ROOT = Path(__file__).resolve().parents[1]
+
+GRID = """
+scenarios = ["3a5m"]
+methods = ["idqn", "etl"]
+seed-ranges = ["3-4", "5-5"]
+[options]
+episodes = 6
+block = 3
+[readings.base]
+[readings.fast]
+lr = 0.1
+no-agent-sonar = true
+target_sync = 7
+"""
+
+
+def _grid(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "grid.toml"
+    path.write_text(text)
+    return path
+
+
+def test_every_cell_is_the_sweep_its_options_say(tmp_path):
+    cells = load_cells(_grid(tmp_path, GRID), tmp_path / "out")
+    assert [c.name for c in cells] == [f"3a5m/{r}/{m}/seeds-{s}" for r in ("base", "fast") for m in ("idqn", "etl")
+                                       for s in ("3-4", "5-5")]
+    fast = cells[4].cfg
+    assert (fast.methods, fast.seed, fast.seeds, fast.episodes, fast.block) == (["idqn"], 3, 2, 6, 3)
+    assert fast.learner == {"lr": 0.1, "target_sync": 7} and fast.env_overrides == {"agent_sonar": False}
+    assert cells[0].cfg.learner == {} and cells[0].cfg.env_overrides == {}
+
+
+@pytest.mark.parametrize("text, message", [
+    ("colour = 1\n" + GRID, "unknown key 'colour'"),
+    (GRID + "colour = 1\n", "readings.fast: unknown option 'colour'"),
+    (GRID.replace("lr = 0.1", "learning-rate = 0.1"), "readings.fast: unknown option 'learning-rate'"),
+    (GRID.replace("lr = 0.1", "workers = 2"), "readings.fast: unknown option 'workers'"),
+    (GRID.replace('"etl"]', '"etl", "qmix"]'), "unknown method 'qmix'"),
+    (GRID.replace('["3a5m"]', '["3a5m", "4a4m"]'), "unknown scenario '4a4m'"),
+    (GRID.replace('"5-5"]', '"4-6"]'), "seed-ranges 3-4 and 4-6 overlap"),
+    (GRID.replace("lr = 0.1", "lr = 'fast'"), "argument --lr: invalid float value: 'fast'"),
+    (GRID.replace("[options]", 'dir = "{scenario}/{methods}"\n[options]'), "would both write"),
+])
+def test_a_bad_grid_is_a_one_line_error_before_any_work(tmp_path, capsys, text, message):
+    out = tmp_path / "out"
+    assert kth(["grid", str(_grid(tmp_path, text)), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("kth grid: error:") and message in err, err
+    assert not out.exists()
+
+
+def test_a_ray_address_that_does_not_answer_stops_the_grid_before_any_work(tmp_path):
+    pytest.importorskip("ray")
+    from ray_cluster import free_port
+
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "launch", "grid", str(_grid(tmp_path, GRID)), "--out", str(out),
+                        "--ray", f"127.0.0.1:{free_port()}"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no Ray cluster answers" in r.stderr, r.stderr
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_grid_cells_equal_their_sweeps_the_report_merges_seed_ranges_and_a_rerun_skips(tmp_path, capsys):
+    grid = _grid(tmp_path, GRID.replace('methods = ["idqn", "etl"]', 'methods = ["etl"]')
+                 .replace("[readings.base]\n", ""))
+    out = tmp_path / "out"
+    assert kth(["grid", str(grid), "--out", str(out), "--no-progress"]) == 0
+    report = capsys.readouterr().out
+    assert "## fast" in report and "Seeds: [3]" in report  # the two seed ranges of the cell, merged
+    assert (out / "report.md").read_text().strip() == report.strip()
+    alone = tmp_path / "alone"
+    assert kth(["sweep", "--scenario", "3a5m", "--methods", "etl", "--seed", "5", "--seeds", "1", "--episodes", "6",
+                "--block", "3", "--lr", "0.1", "--no-agent-sonar", "--target-sync", "7", "--workers", "1",
+                "--no-progress", "--out", str(alone)]) == 0
+    cell = out / "3a5m" / "fast" / "etl" / "seeds-5-5"
+    np.testing.assert_array_equal(np.load(cell / "outcomes" / "etl.npy"), np.load(alone / "outcomes" / "etl.npy"))
+    assert json.loads((cell / "config.json").read_text())["config"] == \
+        json.loads((alone / "config.json").read_text())["config"]
+    assert json.loads((cell / "summary.json").read_text())["backend"]["etl"]["backend"] == "processes"
+    capsys.readouterr()
+    assert kth(["grid", str(grid), "--out", str(out), "--no-progress"]) == 0
+    assert "2 sweeps (2 complete)" in capsys.readouterr().err
