@@ -15,7 +15,7 @@ import torch
 
 pytest.importorskip("ray")
 
-from ray_cluster import TwoNodeCluster, free_port  # noqa: E402
+from launch.bench.ray_cluster import TwoNodeCluster, free_port  # noqa: E402
 
 from launch.sweep.runner import SweepConfig, prepare_dir, run_sweep  # noqa: E402
 

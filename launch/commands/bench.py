@@ -6,7 +6,7 @@ import argparse
 import importlib
 
 #: Benchmark modules; each has ``register(subparsers)`` adding one ``kth bench NAME`` parser.
-BENCHES = ("launch.bench.env", "launch.bench.sweep", "launch.bench.run")
+BENCHES = ("launch.bench.env", "launch.bench.sweep", "launch.bench.run", "launch.bench.grid")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

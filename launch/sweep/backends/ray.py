@@ -159,6 +159,7 @@ class RayBackend:
         self.address = address or "local"
         if address is None:
             os.environ.setdefault("RAY_AUTH_MODE", "token")
+            os.environ.setdefault("RAY_worker_niceness", "0")  # Ray's default 15 would yield to any other process
             if not (os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH")):
                 os.environ["RAY_AUTH_TOKEN"] = secrets.token_hex(32)  # this session's, not written to ~/.ray
             ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False, log_to_driver=False,

@@ -1,4 +1,4 @@
-"""A real two-node Ray cluster on this machine for tests: a head and a second node, each `ray start --block`.
+"""A real two-node Ray cluster on this machine (tests, ``kth bench grid``): a head and a second node, each `ray start --block`.
 
 Each node runs in its own session (``start_new_session``), so its raylet, workers and helpers are
 found by session id and ended without touching any other Ray of the user (``ray stop`` would end
@@ -20,6 +20,7 @@ RAY = str(Path(sys.executable).with_name("ray"))
 
 
 def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -61,14 +62,16 @@ class TwoNodeCluster:
         token = self.tmp / "token"
         token.write_text(secrets.token_hex(32))
         token.chmod(0o600)
+        # Ray runs its workers at niceness 15 by default; 0 puts the actors on a par with local worker processes.
         self.env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token",
-                    "RAY_AUTH_TOKEN_PATH": str(token)}
+                    "RAY_AUTH_TOKEN_PATH": str(token), "RAY_worker_niceness": "0"}
         self.env.pop("RAY_AUTH_TOKEN", None)
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
         self.nodes: dict[str, subprocess.Popen] = {}
 
     def start(self, timeout: float = 120.0) -> "TwoNodeCluster":
+        """Start the head, then node2; returns when both have started (RuntimeError with the log if not)."""
         self._start("head", ["--head", "--port", str(self.port), "--include-dashboard=false"], timeout)
         self._start("node2", ["--address", self.address], timeout)
         return self
