@@ -28,7 +28,8 @@ def _kth(*args: str, env=None, **kw) -> subprocess.CompletedProcess:
 
 
 def _reference(tmp: Path, **cfg) -> Path:
-    """The sweep in this process, one engine over every seed (``--workers 1``)."""
+    """The sweep in this process, one engine over every seed (``--workers 1``, one torch thread as kth sweep)."""
+    torch.set_num_threads(1)  # two OpenMP threads on a loaded 2-core machine run 20x slower
     out = tmp / "reference"
     config = SweepConfig(**cfg)
     prepare_dir(out, config, force=False)

@@ -53,6 +53,10 @@ def main(args: argparse.Namespace) -> int:
     from protocol.run_files import write_json
     from protocol.versions import versions
 
+    import torch
+
+    torch.set_num_threads(1)  # as kth sweep and every worker and actor
+
     def cfg(seed: int) -> SweepConfig:
         return SweepConfig(scenario=args.scenario, methods=[args.method], seeds=args.seeds, seed=seed,
                            episodes=args.episodes, block=max(1, args.episodes // 10))
@@ -99,7 +103,7 @@ def main(args: argparse.Namespace) -> int:
                 sampler.join()
                 backend.close()
             after = {n: rss_mib(cluster.pids(n)) for n in cluster.nodes}
-            nodes = {c.name: {s["node_ip"] + " " + s["node_id"][:8] for s in _slices(c.out, args.method)}
+            nodes = {c.name: sorted({s["node_ip"] + " " + s["node_id"][:8] for s in _slices(c.out, args.method)})
                      for c in cells}
         finally:
             cluster.stop()
