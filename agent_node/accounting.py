@@ -1,8 +1,8 @@
-"""How transfer messages are counted (SPEC section 4), shared by both runtimes."""
+"""How transfer messages are counted (docs/spec.md section 4), shared by both runtimes."""
 
 from __future__ import annotations
 
-TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
+from protocol.constants import TRANSFER_KINDS
 
 
 def receivers(kind: str, n_agents: int) -> int:

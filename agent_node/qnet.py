@@ -5,7 +5,7 @@ All tensors carry a leading batch-of-learners axis B: the sweep engine holds eve
 learner's numbers depend only on its own slice and on the per-slice shapes
 (``torch.bmm`` is batch-independent here, but not row-count independent), so both
 runtimes compute bitwise-identical results when they call these functions with the
-same per-slice shapes. No autograd: the update of SPEC section 2 (plain SGD on the
+same per-slice shapes. No autograd: the update of docs/spec.md section 2 (plain SGD on the
 batch mean of ``(y - Q(o, a))**2``) is written out, which is both cheaper and exact.
 """
 
@@ -16,9 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from protocol.constants import N_ACTIONS
 from protocol.keyed_random import Purpose, uniforms
-
-N_ACTIONS = 5
 
 
 @dataclass
@@ -36,10 +35,17 @@ class QNet:
     w3: torch.Tensor  # (B, H, A)
     b3: torch.Tensor  # (B, 1, A)
     _work: dict[tuple[int, ...], "_Workspace"] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _arrays: tuple[np.ndarray, ...] | None = field(default=None, init=False, repr=False, compare=False)
 
     def tensors(self) -> tuple[torch.Tensor, ...]:
         """The parameters in a fixed order."""
         return (self.w1, self.b1, self.w2, self.b2, self.w3, self.b3)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """numpy views of :meth:`tensors` (the same memory; the compiled kernel's inputs)."""
+        if self._arrays is None:
+            self._arrays = tuple(t.numpy() for t in self.tensors())
+        return self._arrays
 
     def clone(self) -> "QNet":
         """An independent copy (used for the target network)."""

@@ -60,6 +60,14 @@ class Keys:
         """Agent -> env server: the agent's action of a step."""
         return f"{self.root}/env/act/{_who(agent)}"
 
+    def eval_obs(self, agent: int | str = "*") -> str:
+        """Env server -> agent: the observation of each step of a greedy evaluation episode."""
+        return f"{self.root}/env/eval_obs/{_who(agent)}"
+
+    def eval_act(self, agent: int | str = "*") -> str:
+        """Agent -> env server: the agent's greedy action in an evaluation step."""
+        return f"{self.root}/env/eval_act/{_who(agent)}"
+
     @property
     def state(self) -> str:
         """Env server -> viewers: the field after every step."""
@@ -86,6 +94,10 @@ class Keys:
     def report(self, agent: int | str = "*") -> str:
         """Agent -> env server: the agent's counters at the end of the run."""
         return f"{self.root}/ctl/report/{_who(agent)}"
+
+    def error(self, agent: int | str = "*") -> str:
+        """Env server -> agent: a ``ready`` or ``report`` on that agent's key was rejected, and why."""
+        return f"{self.root}/ctl/error/{_who(agent)}"
 
     @property
     def progress(self) -> str:

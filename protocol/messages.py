@@ -25,17 +25,27 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from protocol.constants import N_ACTIONS, N_OUTCOMES, TRANSFER_KINDS
+
 #: 2: an agent's count of experiences per step rides in its ``act`` and is relayed by the env server in
 #: every ``obs`` of the next step (``shared``), instead of a ``step`` announcement from every agent to
-#: every other (version 1).
+#: every other (version 1). The greedy evaluation's ``eval_obs`` and ``eval_act`` are two more types of
+#: version 2, on keys of their own: the other types are unchanged, so a node that never evaluates
+#: never sees them.
 SCHEMA_VERSION = 2
 _MAX_SHARED = 1024
-N_ACTIONS = 5
-N_OUTCOMES = 5  # active, target, mine, collision, timeout
 N_BEARINGS = 8
 ADVICE_KINDS = ("kt", "adhoc-td", "adhoc-visit")
-#: Counter names in reports, in this order (agent_node.accounting.TRANSFER_KINDS).
-TRANSFER_KINDS = ("experience", "advice_query", "advice_reply")
+#: The message types an agent sends and receives: the only ones its report may count.
+AGENT_SENDS = ("ready", "act", "exp", "query", "reply", "report", "eval_act")
+AGENT_RECEIVES = ("obs", "exp", "query", "reply", "stop", "error", "eval_obs")
+#: ``env_messages`` keys of a report: ``<type>_tx`` of what an agent sends, ``<type>_rx`` of what it receives.
+REPORT_MESSAGE_KEYS = frozenset([f"{t}_tx" for t in AGENT_SENDS] + [f"{t}_rx" for t in AGENT_RECEIVES])
+#: ``timings`` keys of a report: ``<latency>_<statistic>``, in ms.
+REPORT_TIMING_KEYS = frozenset(f"{lat}_{stat}" for lat in ("get_rtt_ms", "answer_ms") for stat in ("p50", "p90", "max"))
+#: The control messages of an agent that the env server answers with an :class:`Error` when it rejects them.
+ANSWERED_CONTROL = ("ready", "report")
+_MAX_REASON = 512  # characters of a rejection reason that an Error carries
 _MAX_INT = 2**63 - 1
 _MAX_STEP = 2**31 - 1
 _MAX_STR = 4096
@@ -136,16 +146,24 @@ def _cells(v: Any, name: str, n: int, size: int) -> np.ndarray:
     return np.array([_intvec(c, name + "[]", 2, 0, size - 1) for c in v], dtype=np.int64).reshape(n, 2)
 
 
-def _counter_map(v: Any, name: str) -> dict[str, int]:
-    if type(v) is not dict or len(v) > 64:
-        raise MessageError(f"{name} must be a map of at most 64 string -> integer entries")
-    return {_str(k, name + " key"): _int(x, f"{name}[{k}]") for k, x in v.items()}
+def _keyed_map(v: Any, name: str, keys: frozenset[str] | tuple[str, ...], value, what: str) -> dict:
+    """A map whose keys are among ``keys`` and whose values pass ``value(x, name)``."""
+    if type(v) is not dict or len(v) > len(keys):
+        raise MessageError(f"{name} must be a map of string -> {what}, keys among {', '.join(sorted(keys))}")
+    out = {}
+    for k, x in v.items():
+        if type(k) is not str or k not in keys:
+            shown = repr(k)[:40]
+            raise MessageError(f"{name} key {shown} is not one of {', '.join(sorted(keys))}")
+        out[k] = value(x, f"{name}[{k}]")
+    return out
 
 
-def _float_map(v: Any, name: str) -> dict[str, float]:
-    if type(v) is not dict or len(v) > 64:
-        raise MessageError(f"{name} must be a map of at most 64 string -> float entries")
-    return {_str(k, name + " key"): _f64(x, f"{name}[{k}]") for k, x in v.items()}
+def _nonneg_f64(v: Any, name: str) -> float:
+    x = _f64(v, name)
+    if x < 0:
+        raise MessageError(f"{name} = {x} is negative")
+    return x
 
 
 def _f32bytes(a: np.ndarray) -> bytes:
@@ -197,7 +215,7 @@ class Observation(Message):
     of ``obs`` (the next mask of that transition); at t = 0 they are 0, 0 (active) and the mask of ``obs``.
     ``mask`` = ``feasible`` and ``active``. ``final``: the field is done, no action is expected.
     ``shared[j]``: the experiences agent j broadcast for step t - 1, as its action said (0 for an agent
-    that did not act; all 0 at t = 0). It is every agent's announcement of SPEC section 4, relayed.
+    that did not act; all 0 at t = 0). It is every agent's announcement of docs/spec.md section 4, relayed.
     """
 
     TYPE: ClassVar[str] = "obs"
@@ -262,6 +280,58 @@ class Action(Message):
         return cls(_int(d["episode"], "episode", 0, _MAX_STEP), _int(d["step"], "step", 0, _MAX_STEP),
                    _agent(d["agent"], "agent", ctx), _int(d["action"], "action", 0, N_ACTIONS - 1),
                    _int(d["shared"], "shared", 0, _MAX_SHARED))
+
+
+@dataclass(eq=False)
+class EvalObservation(Message):
+    """Env server -> agent, in every step of a greedy evaluation episode in which the agent is active.
+
+    ``after``: the training episodes played before this evaluation (the agent answers with its learner as
+    it stood after training episode ``after - 1``); ``episode``: the evaluation episode, 0 .. M - 1;
+    ``step``: the step about to be played. The agent answers with an :class:`EvalAction`: its greedy
+    action (epsilon 0) over ``mask``; it learns nothing and sends no transfer message. An agent that is
+    done gets no message (it has nothing to learn from the episode), so every one sent is answered.
+    """
+
+    TYPE: ClassVar[str] = "eval_obs"
+    after: int
+    episode: int
+    step: int
+    agent: int
+    obs: np.ndarray  # (D,) float32
+    mask: np.ndarray  # (5,) bool: the feasible actions of obs
+
+    def wire(self):
+        return {"after": int(self.after), "episode": int(self.episode), "step": int(self.step),
+                "agent": int(self.agent), "obs": _f32bytes(self.obs), "mask": _bools(self.mask)}
+
+    @classmethod
+    def parse(cls, d, ctx):
+        return cls(_int(d["after"], "after", 1, _MAX_STEP), _int(d["episode"], "episode", 0, _MAX_STEP),
+                   _int(d["step"], "step", 0, _MAX_STEP), _agent(d["agent"], "agent", ctx),
+                   _f32vec(d["obs"], "obs", ctx.obs_dim), _boolvec(d["mask"], "mask", N_ACTIONS))
+
+
+@dataclass(eq=False)
+class EvalAction(Message):
+    """Agent -> env server: its greedy action in step ``step`` of evaluation episode ``episode`` after ``after``."""
+
+    TYPE: ClassVar[str] = "eval_act"
+    after: int
+    episode: int
+    step: int
+    agent: int
+    action: int
+
+    def wire(self):
+        return {"after": int(self.after), "episode": int(self.episode), "step": int(self.step),
+                "agent": int(self.agent), "action": int(self.action)}
+
+    @classmethod
+    def parse(cls, d, ctx):
+        return cls(_int(d["after"], "after", 1, _MAX_STEP), _int(d["episode"], "episode", 0, _MAX_STEP),
+                   _int(d["step"], "step", 0, _MAX_STEP), _agent(d["agent"], "agent", ctx),
+                   _int(d["action"], "action", 0, N_ACTIONS - 1))
 
 
 @dataclass(eq=False)
@@ -478,12 +548,18 @@ class Report(Message):
         per_ep = np.frombuffer(per, dtype="<i8").astype(np.int64).reshape(episodes, k)
         if (per_ep < 0).any():
             raise MessageError("sent_per_episode holds a negative count")
-        return cls(_agent(d["agent"], "agent", ctx), episodes, _intvec(d["sent"], "sent", k, 0, _MAX_INT), per_ep,
-                   _intvec(d["received"], "received", k, 0, _MAX_INT), _counter_map(d["rejected"], "rejected"),
+        sent = _intvec(d["sent"], "sent", k, 0, _MAX_INT)
+        if not np.array_equal(sent, per_ep.sum(0)):
+            raise MessageError(f"sent {sent.tolist()} is not the sum of sent_per_episode {per_ep.sum(0).tolist()}")
+        return cls(_agent(d["agent"], "agent", ctx), episodes, sent, per_ep,
+                   _intvec(d["received"], "received", k, 0, _MAX_INT),
+                   _keyed_map(d["rejected"], "rejected", AGENT_RECEIVES, _int, "integer"),
                    _int(d["advice_timeouts"], "advice_timeouts"), _int(d["late_replies"], "late_replies"),
-                   _counter_map(d["env_messages"], "env_messages"), _int(d["peak_rss_kib"], "peak_rss_kib"),
-                   _f64(d["wall_s"], "wall_s"), _int(d["agent_steps"], "agent_steps"), _f64(d["learner_s"], "learner_s"),
-                   _f64(d["cpu_s"], "cpu_s"), _float_map(d["timings"], "timings"))
+                   _keyed_map(d["env_messages"], "env_messages", REPORT_MESSAGE_KEYS, _int, "integer"),
+                   _int(d["peak_rss_kib"], "peak_rss_kib"), _nonneg_f64(d["wall_s"], "wall_s"),
+                   _int(d["agent_steps"], "agent_steps"), _nonneg_f64(d["learner_s"], "learner_s"),
+                   _nonneg_f64(d["cpu_s"], "cpu_s"),
+                   _keyed_map(d["timings"], "timings", REPORT_TIMING_KEYS, _nonneg_f64, "float (ms)"))
 
 
 @dataclass(eq=False)
@@ -502,12 +578,34 @@ class Stop(Message):
         return cls(_bool(d["ok"], "ok"), _str(d["reason"], "reason"))
 
 
+@dataclass(eq=False)
+class Error(Message):
+    """Env server -> agent ``agent``: a control message on that agent's key (``about``: its type) was rejected.
+
+    ``fatal``: the env server aborts the run because of it (a ``stop`` with ``ok`` false follows);
+    the agent then exits. Otherwise the run goes on (the message was out of place, e.g. not the agent's own).
+    """
+
+    TYPE: ClassVar[str] = "error"
+    agent: int
+    about: str
+    reason: str
+    fatal: bool
+
+    def wire(self):
+        return {"agent": int(self.agent), "about": self.about, "reason": self.reason[:_MAX_REASON],
+                "fatal": bool(self.fatal)}
+
+    @classmethod
+    def parse(cls, d, ctx):
+        return cls(_agent(d["agent"], "agent", ctx), _str(d["about"], "about", ANSWERED_CONTROL),
+                   _str(d["reason"], "reason"), _bool(d["fatal"], "fatal"))
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    m.TYPE: m for m in (Observation, Action, EnvState, Experience, AdviceQuery, AdviceReply,
-                        Ready, Progress, Report, Stop)
+    m.TYPE: m for m in (Observation, Action, EvalObservation, EvalAction, EnvState, Experience, AdviceQuery,
+                        AdviceReply, Ready, Progress, Report, Stop, Error)
 }
-#: The transfer kind (SPEC section 4) of the message types that are transfer traffic.
-TRANSFER_KIND_OF = {"exp": "experience", "query": "advice_query", "reply": "advice_reply"}
 _FIELDS = {t: frozenset(f.name for f in fields(m)) for t, m in MESSAGE_TYPES.items()}
 
 

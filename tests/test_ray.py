@@ -17,7 +17,8 @@ pytest.importorskip("ray")
 
 from launch.bench.ray_cluster import TwoNodeCluster, free_port  # noqa: E402
 
-from launch.sweep.runner import SweepConfig, prepare_dir, run_sweep  # noqa: E402
+from launch.sweep.config import SweepConfig  # noqa: E402
+from launch.sweep.runner import prepare_dir, run_sweep  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,7 +41,9 @@ def _reference(tmp: Path, **cfg) -> Path:
 def _assert_same_sweep(a: Path, b: Path, methods: list[str]) -> None:
     for m in methods:
         np.testing.assert_array_equal(np.load(a / "outcomes" / f"{m}.npy"), np.load(b / "outcomes" / f"{m}.npy"))
-    assert pq.read_table(a / "metrics.parquet").equals(pq.read_table(b / "metrics.parquet"))
+    for table in ("metrics.parquet", "eval.parquet"):
+        if (a / table).exists() or (b / table).exists():
+            assert pq.read_table(a / table).equals(pq.read_table(b / table)), table
 
 
 @pytest.fixture(scope="module")
@@ -61,14 +64,16 @@ def test_an_address_that_does_not_answer_is_a_one_line_error(tmp_path):
 
 @pytest.mark.slow
 def test_slices_on_both_nodes_give_the_episodes_of_one_process(cluster, tmp_path):
-    cfg = dict(scenario="3a5m", methods=["kt-hybrid"], seeds=3, seed=4, episodes=12, switch_episode=5, block=4)
+    cfg = dict(scenario="3a5m", methods=["kt-hybrid"], seeds=3, seed=4, episodes=12, switch_episode=5, block=4,
+               eval_every=6, eval_episodes=2)
     ref = _reference(tmp_path, **cfg)
     out = tmp_path / "ray"
     r = _kth("sweep", "--ray", cluster.address, "--workers", "2", "--scenario", "3a5m", "--methods", "kt-hybrid",
              "--seeds", "3", "--seed", "4", "--episodes", "12", "--switch-episode", "5", "--block", "4",
-             "--no-progress", "--out", str(out), env=cluster.env)
+             "--eval-every", "6", "--eval-episodes", "2", "--no-progress", "--out", str(out), env=cluster.env)
     assert r.returncode == 0, r.stderr
     _assert_same_sweep(ref, out, cfg["methods"])
+    assert (out / "eval.parquet").exists()  # the greedy evaluations ran on the actors too
     placed = json.loads((out / "summary.json").read_text())["backend"]["kt-hybrid"]
     assert placed["backend"] == "ray" and placed["address"] == cluster.address
     assert [s["seeds"] for s in placed["slices"]] == [[4, 5], [6, 6]]
@@ -84,7 +89,7 @@ def test_a_lost_node_is_named_checkpoints_survive_and_resume_ends_with_the_same_
     node2 = set(cluster.pids("node2"))
     proc = subprocess.Popen(
         [sys.executable, "-m", "launch", "sweep", "--ray", cluster.address, "--workers", "2", "--scenario", "3a5m",
-         "--methods", "metl-es", "--seeds", "2", "--episodes", "90", "--block", "3", "--checkpoint-minutes", "0",
+         "--methods", "metl-es", "--seeds", "2", "--episodes", "90", "--block", "3", "--checkpoint-minutes", "0.0001",
          "--no-progress", "--out", str(out)],
         cwd=ROOT, env=cluster.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -49,7 +49,8 @@ def main(args: argparse.Namespace) -> int:
     from launch.bench.ray_cluster import TwoNodeCluster, rss_mib
     from launch.sweep.backends.ray import RayBackend
     from launch.sweep.grid import Cell, check_dirs, run_grid
-    from launch.sweep.runner import SweepConfig, prepare_dir, run_sweep
+    from launch.sweep.config import SweepConfig
+    from launch.sweep.runner import prepare_dir, run_sweep
     from protocol.run_files import write_json
     from protocol.versions import versions
 

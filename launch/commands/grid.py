@@ -23,15 +23,17 @@ from __future__ import annotations
 import argparse
 import sys
 import tomllib
+from dataclasses import fields
 from pathlib import Path
 
 from launch.commands import sweep as sweep_command
+from launch.commands.sweep import SweepCommand
 
 _TOP_KEYS = {"scenarios", "methods", "seed-ranges", "dir", "options", "readings"}
 DEFAULT_DIR = "{scenario}/{reading}/{methods}/seeds-{first}-{last}"
-#: `kth sweep` options that are the grid's axes or run controls, not a reading.
-_NOT_OPTIONS = {"scenario", "methods", "seed", "seeds", "out", "resume", "force", "workers", "threads",
-                "ray", "no-progress", "checkpoint-minutes", "help"}
+#: Destinations of `kth sweep` options that are not a reading: the grid's axes, and the run controls
+#: (SweepCommand's fields and --ray), which the grid sets itself.
+_NOT_OPTIONS = {"scenario", "methods", "seed", "seeds", "ray", "help"} | {f.name for f in fields(SweepCommand)}
 
 
 class _Raising(argparse.ArgumentParser):
@@ -53,9 +55,9 @@ def _argv(parser: argparse.ArgumentParser, options: dict, where: str) -> list[st
     argv = []
     for key, value in options.items():
         name = key.replace("_", "-")
-        if name not in by_name or name in _NOT_OPTIONS:
-            raise ValueError(f"{where}: unknown option {key!r} (any `kth sweep` option but "
-                             f"{', '.join(sorted(_NOT_OPTIONS - {'help'}))})")
+        if name not in by_name or by_name[name].dest in _NOT_OPTIONS:
+            raise ValueError(f"{where}: unknown option {key!r} (any `kth sweep` option but the grid's axes "
+                             f"and run controls: {', '.join(sorted(_NOT_OPTIONS - {'help'}))})")
         if by_name[name].nargs == 0:  # a flag
             if not isinstance(value, bool):
                 raise ValueError(f"{where}: {key} is a flag: true or false, got {value!r}")

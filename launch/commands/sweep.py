@@ -6,44 +6,13 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from agent_node.methods import METHOD_NAMES
-from env_server.mnt_core import SCENARIOS
-
-
-def add_learner_options(parser: argparse.ArgumentParser) -> None:
-    """Options of the shared learner, transfer rules and environment; the defaults are SPEC's and the scenario's.
-
-    Options not given are left out of the namespace (``argparse.SUPPRESS``), so that only what the
-    user set becomes an override.
-    """
-    opt = dict(default=argparse.SUPPRESS)
-    g = parser.add_argument_group("shared learner (the same for every method)")
-    g.add_argument("--lr", type=float, help="SGD learning rate (default 0.5)", **opt)
-    g.add_argument("--gamma", type=float, help="discount (default 0.5)", **opt)
-    g.add_argument("--buffer-size", type=int, help="replay capacity per agent (default 10000)", **opt)
-    g.add_argument("--batch-size", type=int, help="replay minibatch (default 32)", **opt)
-    g.add_argument("--target-sync", type=int, help="learning steps between target copies (default 100)", **opt)
-    g = parser.add_argument_group("transfer rules")
-    g.add_argument("--scale-form", choices=("text", "printed"),
-                   help="Eq. 13: 'text' Q*(1+exp(a-b*tau)) (default) or 'printed' Q/(1+exp(a-b*tau))", **opt)
-    g.add_argument("--etl-mutation", type=float, help="eTL mutation probability (default 0.1)", **opt)
-    g = parser.add_argument_group("environment overrides")
-    g.add_argument("--size", type=int, help="field size (default 16)", **opt)
-    g.add_argument("--n-mines", type=int, help="mines (default: the scenario's)", **opt)
-    g.add_argument("--max-steps", type=int, help="steps per episode (default 30)", **opt)
-    g.add_argument("--no-agent-sonar", action="store_const", const=False, dest="agent_sonar",
-                   help="18-float observations without agent sonar", **opt)
-    g.add_argument("--reward-mode", choices=("immediate", "sparse"), help="default immediate", **opt)
-
-
-def collect_overrides(args: argparse.Namespace) -> tuple[dict, dict, dict]:
-    """(env overrides, learner fields, transfer fields) given on the command line."""
-    pick = lambda names: {k: getattr(args, k) for k in names if hasattr(args, k)}  # noqa: E731
-    return (pick(("size", "n_mines", "max_steps", "agent_sonar", "reward_mode")),
-            pick(("lr", "gamma", "buffer_size", "batch_size", "target_sync")),
-            pick(("scale_form", "etl_mutation")))
+from launch.commands.options import add_override_options, collect_overrides
+from launch.sweep.config import SweepConfig
+from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED
+from protocol.options import add_options, check, given, option
 
 
 def resolve_workers(workers: int | None, seeds: int, cpus: int | None = None) -> int:
@@ -55,15 +24,36 @@ def resolve_workers(workers: int | None, seeds: int, cpus: int | None = None) ->
     return workers
 
 
-def config_from_args(args: argparse.Namespace):
-    """The :class:`SweepConfig` of parsed ``kth sweep`` options (also each cell of ``kth grid``)."""
-    from launch.sweep.runner import SweepConfig
+@dataclass(kw_only=True)
+class SweepCommand:
+    """The options of one ``kth sweep`` invocation that do not change its results."""
 
+    out: Path | None = option(None, "output directory (required unless --resume)", default_text="none")
+    force: bool = option(False, "overwrite an existing sweep in --out")
+    resume: Path | None = option(None, "continue the sweep in DIR with its own config", metavar="DIR",
+                                 default_text="a new sweep")
+    checkpoint_minutes: float = option(10.0, "checkpoint at least this often, in minutes", above=0)
+    workers: int | None = option(None, "processes (or with --ray actors) the seeds are split over (same results "
+                                 "for any number)", default_text="the usable cores or the Ray cluster's CPUs, "
+                                 "at most --seeds")
+    threads: int = option(1, "torch intra-op threads per worker", min=1)
+    progress: bool = option(True, "no progress bar")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+def config_from_args(args: argparse.Namespace) -> SweepConfig:
+    """The :class:`SweepConfig` of parsed ``kth sweep`` options (also each cell of ``kth grid``)."""
     env, learner, transfer = collect_overrides(args)
-    return SweepConfig(
-        scenario=args.scenario, methods=[m.strip() for m in args.methods.split(",") if m.strip()],
-        seeds=args.seeds, seed=args.seed, episodes=args.episodes, switch_episode=args.switch_episode,
-        block=args.block, env_overrides=env, learner=learner, transfer=transfer)
+    return replace(SweepConfig(**given(args, SweepConfig)), env_overrides=env, learner=learner, transfer=transfer)
+
+
+def add_ray_option(p: argparse.ArgumentParser) -> None:
+    """``--ray [ADDRESS]`` of ``kth sweep`` and ``kth grid`` (where the work runs, not what it gives)."""
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the seed slices as Ray actors (the ray extra): alone, on a Ray started on this "
+                        "machine; with HOST:PORT, on the running cluster whose head is there")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -73,31 +63,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train every (seed, agent) learner of each method in one process, batched, with the "
                     "same transfer code as the agent nodes. Writes per-block metrics, outcomes, summary.json "
                     "and plots to --out. Ctrl-C finishes the current block and checkpoints; --resume goes on.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--scenario", default="3a5m", help=f"one of {', '.join(SCENARIOS)}")
-    p.add_argument("--methods", default="idqn,metl-es,etl,kt-hybrid",
-                   help=f"comma-separated, from {', '.join(METHOD_NAMES)}")
-    p.add_argument("--seeds", type=int, default=30, help="number of independent runs")
-    p.add_argument("--seed", type=int, default=0, help="first seed; runs use seeds S .. S+seeds-1")
-    p.add_argument("--episodes", type=int, default=100_000, help="training episodes per run")
-    p.add_argument("--switch-episode", type=int, default=None,
-                   help="KT-Hybrid's E, the first Boosting episode (default: 10%% of --episodes)")
-    p.add_argument("--block", type=int, default=100, help="episodes per metrics block")
-    p.add_argument("--out", type=Path, help="output directory (required unless --resume)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing sweep in --out")
-    p.add_argument("--resume", type=Path, metavar="DIR", help="continue the sweep in DIR with its own config")
-    p.add_argument("--checkpoint-minutes", type=float, default=10.0, help="checkpoint at least this often")
-    p.add_argument("--workers", type=int, default=None,
-                   help="processes the seeds are split over (same results for any number; "
-                        "default: the usable cores, at most --seeds)")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads per worker")
-    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-                   help="run the seed slices as Ray actors (the ray extra): alone, on a Ray started on this "
-                        "machine; with HOST:PORT, on the running cluster whose head is there "
-                        "(--workers then defaults to the cluster's CPUs)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_learner_options(p)
+    add_options(p, SweepConfig)
+    add_options(p, SweepCommand)
+    add_ray_option(p)
+    add_override_options(p)
     p.set_defaults(func=main)
 
 
@@ -110,32 +80,31 @@ def main(args: argparse.Namespace) -> int:
 
     backend = None
     try:
-        if args.resume is not None:
-            out = args.resume
+        cmd = SweepCommand(**given(args, SweepCommand))
+        if cmd.resume is not None:
+            out = cmd.resume
             cfg = load_config(out)
         else:
-            if args.out is None:
+            if cmd.out is None:
                 raise SweepDirError("--out DIR is required (or --resume DIR)")
-            cfg, out = config_from_args(args), args.out
+            cfg, out = config_from_args(args), cmd.out
         cfg.validate()
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {args.threads}")
-        resolve_workers(args.workers, cfg.seeds)
+        resolve_workers(cmd.workers, cfg.seeds)  # a bad --workers fails before Ray starts
         backend = open_backend(args.ray)
-        workers = resolve_workers(args.workers, cfg.seeds, backend.cpus)
+        workers = resolve_workers(cmd.workers, cfg.seeds, backend.cpus)
         if workers > backend.cpus and args.ray:
             raise ValueError(f"--workers {workers} needs {workers} CPUs; the Ray cluster has {backend.cpus}")
-        if args.resume is None:
-            prepare_dir(out, cfg, args.force)
+        if cmd.resume is None:
+            prepare_dir(out, cfg, cmd.force)
     except (ValueError, TypeError, SweepDirError, BackendError) as err:
         if backend is not None:
             backend.close()
         print(f"kth sweep: error: {err}", file=sys.stderr)
-        return 2
-    torch.set_num_threads(args.threads)
+        return EXIT_CONFIG
+    torch.set_num_threads(cmd.threads)
     try:
-        result = run_sweep(out, cfg, args.checkpoint_minutes, progress=not args.no_progress,
-                           workers=workers, threads=args.threads, backend=backend)
+        result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers,
+                           threads=cmd.threads, backend=backend)
     except BackendError as err:
         print(f"kth sweep: error: {err}\nevery checkpointed block is on disk; continue with: "
               f"kth sweep --resume {out}", file=sys.stderr)
@@ -144,12 +113,13 @@ def main(args: argparse.Namespace) -> int:
         backend.close()
     if not result.complete:
         print(f"stopped; every finished block is on disk. Continue with: kth sweep --resume {out}", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     summary = json.loads((Path(out) / "summary.json").read_text())
     for name, m in summary["methods"].items():
         msgs = m["transfer_messages_per_episode"]
         print(f"{name:12s} success {100 * m['success_mean']:6.2f}% +- {100 * m['success_std']:5.2f}  "
               f"final {100 * m['final_success_mean']:6.2f}%  messages/episode "
-              f"exp {msgs['experience']:.2f} query {msgs['advice_query']:.2f} reply {msgs['advice_reply']:.2f}")
+              f"exp {msgs['experience']:.2f} query {msgs['advice_query']:.2f} reply {msgs['advice_reply']:.2f}"
+              + (f"  greedy final {100 * m['eval_success_final']:6.2f}%" if "eval_success_final" in m else ""))
     print(f"{summary['agent_steps_per_s']:.0f} agent-steps/s; results in {out}")
     return 0

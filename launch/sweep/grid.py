@@ -21,7 +21,8 @@ from tqdm import tqdm
 
 from launch.sweep import metrics
 from launch.sweep.backends import Backend
-from launch.sweep.runner import Interrupt, SweepConfig, SweepDirError, prepare_dir, run_sweep
+from launch.sweep.config import SweepConfig
+from launch.sweep.runner import Interrupt, SweepDirError, prepare_dir, run_sweep
 
 
 @dataclass

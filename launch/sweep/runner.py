@@ -4,10 +4,12 @@ Layout of a sweep directory::
 
     config.json           the full configuration, seeds and versions
     metrics/<m>.arrows    per-block rows of method m, appended as blocks finish
+    metrics/<m>.eval.arrows  greedy evaluation rows of method m (with --eval-every), likewise
     outcomes/<m>.npy      (seeds, episodes, agents) int8 outcome of every agent-episode
     checkpoints/<m>.pt    learner state at the last checkpointed block (tensors only)
     progress.json         blocks finished and checkpointed per method
     metrics.parquet, summary.json, success.png, messages.png   when the sweep is complete
+    eval.parquet, eval.png                                     too, with --eval-every
 """
 
 from __future__ import annotations
@@ -16,85 +18,21 @@ import contextlib
 import json
 import signal
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from agent_node.learner import LearnerConfig
-from agent_node.methods import METHOD_NAMES, make_method
-from agent_node.transfer import TransferConfig
-from env_server.mnt_core import SCENARIOS, scenario_config
-from launch.sweep import metrics
+from agent_node.config import LearnerConfig, TransferConfig
+from env_server.mnt_core import scenario_config
+from launch.sweep import metrics, stats
 from launch.sweep.backends import Backend, LocalBackend
+from launch.sweep.config import SweepConfig
+from protocol import evaluation
 from protocol.run_files import write_atomic, write_json
 from protocol.versions import versions
-
-
-@dataclass
-class SweepConfig:
-    """Everything that determines a sweep's results."""
-
-    scenario: str = "3a5m"
-    methods: list[str] = field(default_factory=lambda: ["idqn", "metl-es", "etl", "kt-hybrid"])
-    seeds: int = 30
-    seed: int = 0
-    episodes: int = 100_000
-    switch_episode: int | None = None
-    block: int = 100
-    env_overrides: dict = field(default_factory=dict)
-    learner: dict = field(default_factory=dict)
-    transfer: dict = field(default_factory=dict)
-
-    def validate(self) -> None:
-        """Raise ValueError naming the first problem; builds every object once to check it."""
-        if self.scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {self.scenario!r}; known: {', '.join(SCENARIOS)}")
-        if not self.methods:
-            raise ValueError("no method given")
-        for m in self.methods:
-            if m not in METHOD_NAMES:
-                raise ValueError(f"unknown method {m!r}; known: {', '.join(METHOD_NAMES)}")
-        if len(set(self.methods)) != len(self.methods):
-            raise ValueError(f"a method is listed twice: {self.methods}")
-        if self.seeds < 1:
-            raise ValueError(f"--seeds must be >= 1, got {self.seeds}")
-        if self.seed < 0:
-            raise ValueError(f"--seed must be >= 0, got {self.seed}")
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.block < 1:
-            raise ValueError(f"--block must be >= 1, got {self.block}")
-        if self.switch_episode is not None and "kt-hybrid" not in self.methods:
-            raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
-        scenario_config(self.scenario, **self.env_overrides)
-        LearnerConfig(**self.learner)
-        TransferConfig(**self.transfer)
-        for m in self.methods:
-            self.method(m)
-
-    def method(self, name: str):
-        """The method object, with KT-Hybrid's E defaulted to 10 % of the episodes."""
-        return make_method(name, self.episodes, self.switch_episode if name == "kt-hybrid" else None)
-
-    @property
-    def seed_list(self) -> np.ndarray:
-        """Seeds S .. S + seeds - 1."""
-        return np.arange(self.seed, self.seed + self.seeds)
-
-    def to_json(self) -> dict:
-        """Plain data, with the resolved switch episode."""
-        d = asdict(self)
-        if "kt-hybrid" in self.methods:
-            d["switch_episode"] = self.method("kt-hybrid").switch_episode
-        return d
-
-    @staticmethod
-    def from_json(d: dict) -> "SweepConfig":
-        """Inverse of :meth:`to_json`."""
-        return SweepConfig(**d)
 
 
 class SweepDirError(RuntimeError):
@@ -119,9 +57,10 @@ def prepare_dir(out: Path, cfg: SweepConfig, force: bool) -> None:
             for f in d.iterdir():
                 f.unlink()
         d.mkdir(parents=True, exist_ok=True)
-    for f in ("progress.json", "summary.json", "metrics.parquet", "success.png", "messages.png"):
+    for f in ("progress.json", "summary.json", "metrics.parquet", "success.png", "messages.png", "eval.parquet",
+              "eval.png"):
         (out / f).unlink(missing_ok=True)
-    write_json(cfg_file, {"config": cfg.to_json(), "versions": versions()})
+    write_json(cfg_file, {"config": cfg.to_json(), "readings": cfg.readings(), "versions": versions()})
 
 
 def load_config(out: Path) -> SweepConfig:
@@ -196,11 +135,18 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
                 engine.load_state_dict(torch.load(ckpt, weights_only=True))
             outcomes = _outcomes_file(out / "outcomes" / f"{name}.npy", (cfg.seeds, cfg.episodes, env_cfg.n_agents))
             stream = metrics.BlockStream(out / "metrics" / f"{name}.arrows", keep_blocks=start_block)
+            eval_stream = metrics.BlockStream(out / "metrics" / f"{name}.eval.arrows", keep_blocks=start_block,
+                                              schema=metrics.EVAL_SCHEMA)
             last_ckpt = time.monotonic()
             try:
                 for block in range(start_block, n_blocks):
                     e0, e1 = block * cfg.block, min((block + 1) * cfg.block, cfg.episodes)
-                    results = engine.run_block(e0, e1, lambda: bar.update(1))
+                    results = []
+                    for a, b in _segments(e0, e1, cfg.eval_every):
+                        results += engine.run_block(a, b, lambda: bar.update(1))
+                        if evaluation.follows(b, cfg.eval_every):
+                            eval_stream.write(metrics.eval_table(name, cfg.seed_list, block, b,
+                                                                 engine.evaluate(cfg.eval_episodes)))
                     outcomes[:, e0:e1] = np.stack([r.outcomes for r in results], axis=1)
                     stream.write(metrics.block_table(
                         name, cfg.seed_list, block, e0, outcomes[:, e0:e1],
@@ -223,6 +169,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
             finally:
                 engine.close()
                 stream.close()
+                eval_stream.close()
                 del outcomes
             if interrupt.requested:
                 break
@@ -233,6 +180,13 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     if complete:
         finish(out, cfg, agent_steps, wall, {m: state[m].get("backend") for m in cfg.methods})
     return SweepResult(complete, agent_steps, wall)
+
+
+def _segments(first: int, stop: int, every: int | None) -> list[tuple[int, int]]:
+    """Episodes ``first .. stop - 1`` cut after every evaluation point, as (start, stop) pairs."""
+    cuts = [p for p in evaluation.points(stop, every) if first < p < stop]
+    bounds = [first, *cuts, stop]
+    return list(zip(bounds[:-1], bounds[1:]))
 
 
 def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
@@ -255,17 +209,25 @@ def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float, backend
 
     tables = [metrics.read_stream(out / "metrics" / f"{m}.arrows") for m in cfg.methods]
     table = metrics.write_parquet(tables, out / "metrics.parquet")
+    evals = None
+    if cfg.eval_every is not None:
+        evals = metrics.write_parquet(
+            [metrics.read_stream(out / "metrics" / f"{m}.eval.arrows", metrics.EVAL_SCHEMA) for m in cfg.methods],
+            out / "eval.parquet", metrics.EVAL_SCHEMA)
     summary = {
         "scenario": cfg.scenario,
-        "methods": metrics.summarize(table, cfg.episodes),
+        "methods": metrics.summarize(table, cfg.episodes, evals=evals),
         "agent_steps": int(np.asarray(table["agent_steps"]).sum()),
         "wall_s": wall_s,
         "agent_steps_per_s": agent_steps / wall_s if wall_s > 0 else None,
         "agent_steps_this_session": agent_steps,
         "backend": backends or {},
+        "statistics": stats.DESCRIPTION,
         "config": cfg.to_json(),
+        "readings": cfg.readings(),
         "versions": versions(),
     }
     write_json(out / "summary.json", summary)
-    plots.plot_sweep(table, out, title=f"{cfg.scenario}, {cfg.seeds} seeds")
+    plots.plot_sweep(table, out, title=f"{cfg.scenario}, {cfg.seeds} seeds",
+                     switch_episode=cfg.to_json().get("switch_episode"), evals=evals)
     return summary

@@ -1,8 +1,8 @@
 """Where a sweep's seed slices run: this process, local worker processes, or Ray actors.
 
 A backend opens one engine per method. Every engine has the interface of
-:class:`launch.sweep.engine.SweepEngine` (``run_block``, ``state_dict``, ``load_state_dict``,
-``close``) and gives the same episodes: seeds are independent, each slice is a ``SweepEngine`` over
+:class:`launch.sweep.engine.SweepEngine` (``run_block``, ``evaluate``, ``state_dict``,
+``load_state_dict``, ``close``) and gives the same episodes: seeds are independent, each slice is a ``SweepEngine`` over
 a contiguous run of the seeds, and the driver (:mod:`launch.sweep.runner`) keeps the block barrier,
 the metrics files and the checkpoints whatever the backend. So a sweep may continue on another
 backend, or with another number of slices.

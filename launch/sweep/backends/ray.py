@@ -20,7 +20,7 @@ import logging
 import os
 import secrets
 import socket
-from dataclasses import asdict
+from dataclasses import MISSING, asdict, fields, is_dataclass
 from typing import Callable
 
 import numpy as np
@@ -28,9 +28,8 @@ import ray
 import ray.exceptions
 import torch
 
-from agent_node.learner import LearnerConfig
+from agent_node.config import LearnerConfig, TransferConfig
 from agent_node.methods import Method
-from agent_node.transfer import TransferConfig
 from env_server.mnt_core import MNTConfig
 from launch.sweep.backends.base import BackendError, join_states, seed_slices, split_state
 from launch.sweep.engine import EpisodeResult, SweepEngine
@@ -49,8 +48,8 @@ class _Slice:
     def __init__(self, env: dict, method: dict, n_episodes: int, seeds: np.ndarray, learner: dict,
                  transfer: dict, threads: int) -> None:
         torch.set_num_threads(threads)
-        self.engine = SweepEngine(MNTConfig(**env), Method(**method), n_episodes, seeds,
-                                  LearnerConfig(**learner), TransferConfig(**transfer))
+        self.engine = SweepEngine(_from_plain(MNTConfig, env), _from_plain(Method, method), n_episodes, seeds,
+                                  _from_plain(LearnerConfig, learner), _from_plain(TransferConfig, transfer))
 
     def where(self) -> dict:
         """The node and process this actor runs in."""
@@ -61,6 +60,10 @@ class _Slice:
         """Play and learn one episode of the slice's seeds."""
         r = self.engine.run_episode(episode)
         return {f: getattr(r, f) for f in _RESULT_FIELDS}
+
+    def evaluate(self, n_episodes: int) -> np.ndarray:
+        """(S, M, n) outcomes of M greedy episodes of the slice's seeds (see :meth:`SweepEngine.evaluate`)."""
+        return self.engine.evaluate(n_episodes)
 
     def state(self) -> dict[str, np.ndarray]:
         """The slice's learner state as arrays."""
@@ -120,6 +123,11 @@ class RayEngine:
             results.append(EpisodeResult(*(np.concatenate([p[f] for p in parts]) for f in _RESULT_FIELDS)))
             on_episode()
         return results
+
+    def evaluate(self, n_episodes: int) -> np.ndarray:
+        """(S, M, n) outcomes of M greedy episodes in every actor, in seed order."""
+        refs = [a.evaluate.remote(n_episodes) for a in self._actors]
+        return np.concatenate([self._get(i, r) for i, r in enumerate(refs)])
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The learner state of all rows, as one :class:`SweepEngine` of every seed would give it."""
@@ -200,6 +208,19 @@ def _check_answers(address: str) -> None:
         socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
     except OSError as err:
         raise BackendError(f"no Ray cluster answers at {address}: {err.strerror or err}") from None
+
+
+def _from_plain(cls, data: dict):
+    """A dataclass from its :func:`dataclasses.asdict`, fields whose default is a dataclass rebuilt as that type."""
+    kwargs = {}
+    for f in fields(cls):
+        if not f.init or f.name not in data:
+            continue
+        value = data[f.name]
+        if isinstance(value, dict) and f.default is not MISSING and is_dataclass(f.default):
+            value = _from_plain(type(f.default), value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
 
 
 def _first_line(err: BaseException) -> str:
