@@ -15,10 +15,10 @@ from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED
 from protocol.options import add_options, check, given, option
 
 
-def resolve_workers(workers: int | None, seeds: int) -> int:
-    """``workers``, or by default one per usable core and at most one per seed; ValueError outside 1 .. seeds."""
+def resolve_workers(workers: int | None, seeds: int, cpus: int | None = None) -> int:
+    """``workers``, or by default one per CPU (default: usable core) and at most one per seed; ValueError outside 1 .. seeds."""
     if workers is None:
-        return max(1, min(len(os.sched_getaffinity(0)), seeds))
+        return max(1, min(cpus or len(os.sched_getaffinity(0)), seeds))
     if not 1 <= workers <= seeds:
         raise ValueError(f"--workers must be in 1 .. {seeds} (the number of seeds), got {workers}")
     return workers
@@ -33,13 +33,27 @@ class SweepCommand:
     resume: Path | None = option(None, "continue the sweep in DIR with its own config", metavar="DIR",
                                  default_text="a new sweep")
     checkpoint_minutes: float = option(10.0, "checkpoint at least this often, in minutes", above=0)
-    workers: int | None = option(None, "processes the seeds are split over (same results for any number)",
-                                 default_text="the usable cores, at most --seeds")
+    workers: int | None = option(None, "processes (or with --ray actors) the seeds are split over (same results "
+                                 "for any number)", default_text="the usable cores or the Ray cluster's CPUs, "
+                                 "at most --seeds")
     threads: int = option(1, "torch intra-op threads per worker", min=1)
     progress: bool = option(True, "no progress bar")
 
     def __post_init__(self) -> None:
         check(self)
+
+
+def config_from_args(args: argparse.Namespace) -> SweepConfig:
+    """The :class:`SweepConfig` of parsed ``kth sweep`` options (also each cell of ``kth grid``)."""
+    env, learner, transfer = collect_overrides(args)
+    return replace(SweepConfig(**given(args, SweepConfig)), env_overrides=env, learner=learner, transfer=transfer)
+
+
+def add_ray_option(p: argparse.ArgumentParser) -> None:
+    """``--ray [ADDRESS]`` of ``kth sweep`` and ``kth grid`` (where the work runs, not what it gives)."""
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the seed slices as Ray actors (the ray extra): alone, on a Ray started on this "
+                        "machine; with HOST:PORT, on the running cluster whose head is there")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -52,6 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_options(p, SweepConfig)
     add_options(p, SweepCommand)
+    add_ray_option(p)
     add_override_options(p)
     p.set_defaults(func=main)
 
@@ -60,8 +75,10 @@ def main(args: argparse.Namespace) -> int:
     """Run ``kth sweep``."""
     import torch  # heavy imports here, so that `kth --help` and other commands start fast
 
+    from launch.sweep.backends import BackendError, open_backend
     from launch.sweep.runner import SweepDirError, load_config, prepare_dir, run_sweep
 
+    backend = None
     try:
         cmd = SweepCommand(**given(args, SweepCommand))
         if cmd.resume is not None:
@@ -70,19 +87,30 @@ def main(args: argparse.Namespace) -> int:
         else:
             if cmd.out is None:
                 raise SweepDirError("--out DIR is required (or --resume DIR)")
-            env, learner, transfer = collect_overrides(args)
-            cfg = replace(SweepConfig(**given(args, SweepConfig)), env_overrides=env, learner=learner,
-                          transfer=transfer)
-            out = cmd.out
+            cfg, out = config_from_args(args), cmd.out
         cfg.validate()
-        workers = resolve_workers(cmd.workers, cfg.seeds)
+        resolve_workers(cmd.workers, cfg.seeds)  # a bad --workers fails before Ray starts
+        backend = open_backend(args.ray)
+        workers = resolve_workers(cmd.workers, cfg.seeds, backend.cpus)
+        if workers > backend.cpus and args.ray:
+            raise ValueError(f"--workers {workers} needs {workers} CPUs; the Ray cluster has {backend.cpus}")
         if cmd.resume is None:
             prepare_dir(out, cfg, cmd.force)
-    except (ValueError, TypeError, SweepDirError) as err:
+    except (ValueError, TypeError, SweepDirError, BackendError) as err:
+        if backend is not None:
+            backend.close()
         print(f"kth sweep: error: {err}", file=sys.stderr)
         return EXIT_CONFIG
     torch.set_num_threads(cmd.threads)
-    result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers, threads=cmd.threads)
+    try:
+        result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers,
+                           threads=cmd.threads, backend=backend)
+    except BackendError as err:
+        print(f"kth sweep: error: {err}\nevery checkpointed block is on disk; continue with: "
+              f"kth sweep --resume {out}", file=sys.stderr)
+        return 1
+    finally:
+        backend.close()
     if not result.complete:
         print(f"stopped; every finished block is on disk. Continue with: kth sweep --resume {out}", file=sys.stderr)
         return EXIT_INTERRUPTED
