@@ -38,6 +38,7 @@ from protocol.options import REQUIRED, check, given, option
 from protocol.recording import LATE, OK, REJECTED, field_of
 from protocol.run_files import AGENT_EXT, checkpoint_due, write_json
 from protocol.session import QueryItem, Sample, SessionError, TokenChange, node_session
+from protocol.socket_bytes import SocketBytes
 
 
 
@@ -108,6 +109,7 @@ class AgentNode:
                            cfg.episodes, self.learner_cfg, self.mnt.terminal_outcomes, self._episode_ended)
         self.evaluator = Evaluator(self.wire, self.steps, self.learner)
         self.finished = False  # final report sent
+        self.sockets = SocketBytes()
         self.stop: m.Stop | None = None
         self._env_gone_at: float | None = None
         self._warned: set[str] = set()  # kinds of non-fatal errors logged
@@ -125,6 +127,7 @@ class AgentNode:
                 return self._loop()
             finally:
                 self.wire.close()
+                self.sockets.write(cfg.out, self.name)  # the kernel's byte counts of this session's sockets
 
     # ============================================================= main loop
     def _loop(self) -> int:
@@ -145,7 +148,8 @@ class AgentNode:
                 self.wire.put(self.wire.keys.ready(self.i), m.Ready(
                     agent=self.i, scenario=self.mnt.name, method=self.method.name,
                     switch_episode=self.method.switch_episode, episodes=self.cfg.episodes, seed=self.cfg.seed,
-                    pid=os.getpid(), host=socket.gethostname(), start_episode=self.cfg.resume_episode))
+                    pid=os.getpid(), host=socket.gethostname(), start_episode=self.cfg.resume_episode,
+                    stop_episode=self.cfg.stop_episode))
                 last_ready = now
             self._check_timeout(now)
             item = self.wire.inbox.get(0.25 if not self.steps.started else 0.5)
@@ -272,9 +276,10 @@ class AgentNode:
 
     # ================================================================= end
     def _episode_ended(self, episodes_done: int) -> None:
-        if episodes_done == self.cfg.episodes:
+        self.sockets.sample()
+        if episodes_done == self.cfg.end:
             self._finish()
-        elif checkpoint_due(self.cfg.checkpoint_every, episodes_done, self.cfg.episodes):
+        elif checkpoint_due(self.cfg.checkpoint_every, episodes_done, self.cfg.end):
             self._save_checkpoint(episodes_done)
 
     def report(self) -> m.Report:

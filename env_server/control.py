@@ -49,13 +49,17 @@ class Control:
 
     def _on_ready(self, msg: m.Ready) -> None:
         """Keep the first ready of each agent; :class:`~protocol.messages.MessageError` if its configuration
-        is not the run's (the env server's scenario, episodes, seed and start episode; the first ready's method)."""
+        is not the run's (the env server's scenario, episodes, seed, start and stop episode; the first ready's
+        method)."""
         i, cfg = msg.agent, self.cfg
         if self.started or i in self.ready:
             return  # repeats of a ready that was already accepted, still on their way
         if msg.start_episode != cfg.resume_episode:
             raise m.MessageError(f"{agent_name(i)} starts at episode {msg.start_episode}, the env server at episode "
                                  f"{cfg.resume_episode} (resumed from different checkpoints)")
+        if (msg.stop_episode or msg.episodes) != cfg.end:
+            raise m.MessageError(f"{agent_name(i)} stops before episode {msg.stop_episode or msg.episodes}, the env "
+                                 f"server before episode {cfg.end}")
         if (msg.scenario, msg.episodes, msg.seed) != (self.scenario, cfg.episodes, cfg.seed):
             raise m.MessageError(
                 f"{agent_name(i)} runs scenario {msg.scenario}, {msg.episodes} episodes, seed {msg.seed}; the env "

@@ -36,6 +36,7 @@ from env_server.results import write_results
 from protocol.checkpoint import Checkpoints
 from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due
 from protocol.session import Inbox, Outlets, Sample, SessionError, TokenChange, node_session
+from protocol.socket_bytes import SocketBytes
 
 
 
@@ -86,6 +87,7 @@ class EnvServer:
         self.startup_s = 0.0
         self._outlets: Outlets | None = None
         self.rec = NullRecorder()
+        self.sockets = SocketBytes()  # sampled after every episode: the agents may leave before the end
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
         self.checkpoints = Checkpoints(cfg.checkpoint_dir, ENV_PROCESS, ENV_EXT, self.log)
         if cfg.resume_episode:
@@ -136,7 +138,7 @@ class EnvServer:
             return
         self.alive.discard(node)
         i = node_index(node)
-        if 0 <= i < self.n and (self.episodes_done < self.cfg.episodes or i not in self.reports):
+        if 0 <= i < self.n and (self.episodes_done < self.cfg.end or i not in self.reports):
             raise RunAborted(f"{node} left the run (its session closed or its process died)")
 
     def _dispatch(self, item: Sample, expect_actions: dict[int, m.Action] | None = None,
@@ -158,7 +160,7 @@ class EnvServer:
             else:
                 expect_actions[msg.agent] = msg
         elif tag in m.ANSWERED_CONTROL:
-            self.control.receive(tag, key, payload, self.episodes_done == self.cfg.episodes)
+            self.control.receive(tag, key, payload, self.episodes_done == self.cfg.end)
 
     # ------------------------------------------------------------------ run
     def run(self) -> int:
@@ -180,15 +182,17 @@ class EnvServer:
                 self._wait_ready()
                 self.startup_s = time.perf_counter() - self.t_start
                 t_loop, cpu0 = time.perf_counter(), cpu_s()
-                for episode in range(cfg.resume_episode, cfg.episodes):
+                for episode in range(cfg.resume_episode, cfg.end):
                     self._play(episode)
+                    self.sockets.sample()
                     if self.evals.follows(episode + 1):
                         self.evals.play(self.env, cfg.seed, episode + 1, self._put, self._wait_actions)
-                    if checkpoint_due(cfg.checkpoint_every, episode + 1, cfg.episodes):
+                    if checkpoint_due(cfg.checkpoint_every, episode + 1, cfg.end):
                         self._save_checkpoint(episode + 1)
                 self.loop_s = time.perf_counter() - t_loop
                 self.loop_cpu_s = cpu_s() - cpu0
                 self._gather_reports()
+                self.sockets.sample()
                 self._put(self.keys.stop, m.Stop(True, "finished"))
                 code = EXIT_OK
             except RunAborted as exc:
@@ -206,6 +210,7 @@ class EnvServer:
                 for s in subs:
                     s.undeclare()
                 self.rec.close()
+                self.sockets.write(cfg.out, ENV_PROCESS)  # the kernel's byte counts of this session's sockets
         return code
 
     def _wait_ready(self) -> None:

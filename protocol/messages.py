@@ -468,12 +468,16 @@ class Ready(Message):
     pid: int
     host: str
     start_episode: int = 0  # > 0 when the node resumed from the checkpoint taken after episode start_episode - 1
+    stop_episode: int | None = None  # the node stops before this episode (None: ``episodes``); optional on the wire
 
     def wire(self):
-        return {"agent": int(self.agent), "scenario": self.scenario, "method": self.method,
-                "switch_episode": None if self.switch_episode is None else int(self.switch_episode),
-                "episodes": int(self.episodes), "seed": int(self.seed), "pid": int(self.pid), "host": self.host,
-                "start_episode": int(self.start_episode)}
+        d = {"agent": int(self.agent), "scenario": self.scenario, "method": self.method,
+             "switch_episode": None if self.switch_episode is None else int(self.switch_episode),
+             "episodes": int(self.episodes), "seed": int(self.seed), "pid": int(self.pid), "host": self.host,
+             "start_episode": int(self.start_episode)}
+        if self.stop_episode is not None:
+            d["stop_episode"] = int(self.stop_episode)
+        return d
 
     @classmethod
     def parse(cls, d, ctx):
@@ -482,7 +486,8 @@ class Ready(Message):
                    None if sw is None else _int(sw, "switch_episode", 0, _MAX_STEP),
                    _int(d["episodes"], "episodes", 1, _MAX_STEP), _int(d["seed"], "seed", -(2**63), _MAX_INT),
                    _int(d["pid"], "pid"), _str(d["host"], "host"),
-                   _int(d["start_episode"], "start_episode", 0, _MAX_STEP))
+                   _int(d["start_episode"], "start_episode", 0, _MAX_STEP),
+                   None if d.get("stop_episode") is None else _int(d["stop_episode"], "stop_episode", 1, _MAX_STEP))
 
 
 @dataclass(eq=False)
@@ -607,6 +612,8 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
                         AdviceReply, Ready, Progress, Report, Stop, Error)
 }
 _FIELDS = {t: frozenset(f.name for f in fields(m)) for t, m in MESSAGE_TYPES.items()}
+#: Fields a sender may leave out (later additions: an older or outside implementation does not send them).
+_OPTIONAL = {"ready": frozenset({"stop_episode"})}
 
 
 def encode(msg: Message) -> bytes:
@@ -633,8 +640,8 @@ def decode(payload: bytes, ctx: Context, expect: type[Message] | None = None) ->
         raise MessageError(f"message type {tag!r} where {expect.TYPE!r} was expected")
     got = set(d) - {"v", "t"}
     want = _FIELDS[tag]
-    if got != want:
-        missing, extra = sorted(want - got), sorted(got - want)
+    if got != want and not (got <= want and want - got <= _OPTIONAL.get(tag, frozenset())):
+        missing, extra = sorted(want - got - _OPTIONAL.get(tag, frozenset())), sorted(got - want)
         raise MessageError(f"{tag}: " + "; ".join(
             ([f"missing field(s) {', '.join(missing)}"] if missing else [])
             + ([f"unknown field(s) {', '.join(map(str, extra))}"] if extra else [])))

@@ -72,11 +72,21 @@ class NodeOptions:
     checkpoint_dir: Path | None = option(None, "where checkpoints go (and are resumed from)")
     resume_episode: int = option(0, "start at episode E from the checkpoint written after episode E - 1 in "
                                  "--checkpoint-dir", min=0, metavar="E")
+    stop_episode: int | None = option(None, "end the run after episode E - 1 (the schedules still span --episodes: "
+                                      "a piece of a longer run, e.g. kth run --from-sweep)", min=1, metavar="E",
+                                      default_text="--episodes")
     env_overrides: dict = option(help="MNT fields over the scenario's, e.g. '{\"max_steps\": 20}' (as kth sweep "
                                  "--max-steps)", factory=dict)
 
     def __post_init__(self) -> None:
-        check_checkpoint_config(self.checkpoint_every, self.checkpoint_dir, self.resume_episode, self.episodes)
+        check_checkpoint_config(self.checkpoint_every, self.checkpoint_dir, self.resume_episode, self.end)
+        if self.end > self.episodes:
+            raise ValueError(f"--stop-episode must be <= --episodes ({self.episodes}), got {self.end}")
+
+    @property
+    def end(self) -> int:
+        """The episode this node stops before: ``stop_episode``, by default ``episodes``."""
+        return self.episodes if self.stop_episode is None else self.stop_episode
 
 
 def node_parser(cls, prog: str, description: str) -> argparse.ArgumentParser:

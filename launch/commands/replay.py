@@ -2,7 +2,9 @@
 
 Counts per kind (what was sent: one ``experience`` per broadcast, one ``advice_query`` per get, one
 ``advice_reply`` per reply; and the environment and control kinds), what was received
-(deliveries), rejected and late; transfer messages per episode; a timeline of messages and bytes
+(deliveries), rejected and late; payload bytes by kind, sent and received, and for a run dir the bytes
+each process's TCP sockets carried (``sockets/<process>.json``, the kernel's counts: Zenoh's framing,
+batching and the environment's traffic included); transfer messages per episode; a timeline of messages and bytes
 per second (or per episode). ``--episode K`` re-plays episode K's recorded actions on a fresh MNT
 at its recorded layout and checks every recorded step; ``--render FILE.gif|png`` draws it from the
 recorded ``env/state`` messages.
@@ -46,6 +48,12 @@ def _print_text(res: dict, out=None) -> None:
     tm = res["transfer_messages"]
     p(f"transfer messages: {_fmt(tm)}; total {res['transfer_messages_total']}; "
       f"deliveries {res['deliveries_total']} ({_fmt(res['deliveries'])})")
+    p("payload bytes sent (tx):             " + _fmt(res["bytes"]))
+    p("payload bytes received (rx, ok):     " + _fmt(res["bytes_received"]))
+    if res.get("socket_bytes"):
+        p("TCP bytes by process (kernel TCP_INFO, Zenoh framing and all; sent / received):")
+        for name, b in res["socket_bytes"].items():
+            p(f"  {name:>12}: {b['sent']} / {b['received']} over {b['connections']} connection(s)")
     if res.get("summary_check"):
         sc = res["summary_check"]
         p("summary.json: " + ("the record's transfer counts (sent and received) equal its counters"
@@ -98,10 +106,14 @@ def main(args: argparse.Namespace) -> int:
         print(f"kth replay: error: {exc}", file=sys.stderr)
         return EXIT_UNREADABLE
     res = replay.analyse(rec, args.timeline, args.bin)
-    if path.is_dir():  # a run dir: set the record beside the launcher's counters
-        check = replay.compare_summary(res, path.parent if path.name == "record" else path)
+    if path.is_dir():  # a run dir: set the record beside the launcher's counters and the sockets' byte counts
+        from protocol.socket_bytes import read_tcp_bytes
+
+        run_dir = path.parent if path.name == "record" else path
+        check = replay.compare_summary(res, run_dir)
         if check is not None:
             res["summary_check"] = check
+        res["socket_bytes"] = read_tcp_bytes(run_dir)
     code = 0 if rec.complete else EXIT_PARTIAL
     if args.episode is not None:
         from env_server.mnt_core import OUTCOME_NAMES

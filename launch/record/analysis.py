@@ -59,15 +59,14 @@ def analyse(rec: Record, timeline: str = "second", bin_s: float | None = None) -
     out["deliveries"] = {k: received.get(k, 0) for k in TRANSFER_KINDS}
     out["deliveries_total"] = sum(out["deliveries"].values())
 
-    # one scan: bytes, the episode of every sent message, the time line
+    out |= payload_bytes(rec)
+    # one scan of the sent messages: the episode of every one, the time line
     per_ep: dict[int, Counter] = defaultdict(Counter)
     ep_msgs: dict[int | None, list[int]] = defaultdict(lambda: [0, 0])
-    sent_bytes: Counter = Counter()
     stamps: list[tuple[int, int, bool]] = []
     for msg in rec.messages(direction=TX):
         kind = msg.channel.kind
         size = len(msg.data)
-        sent_bytes[kind] += size
         ep = _episode_of(msg.data)
         transfer = msg.channel.type in TRANSFER_KIND_OF
         if transfer and ep is not None:
@@ -76,7 +75,6 @@ def analyse(rec: Record, timeline: str = "second", bin_s: float | None = None) -
         slot[0] += 1
         slot[1] += size
         stamps.append((msg.log_time, size, transfer))
-    out["bytes"] = _ordered(dict(sent_bytes))
     n_ep = (max(per_ep) + 1) if per_ep else 0
     eps = [e for e in ep_msgs if e is not None]
     n_ep = max(n_ep, (max(eps) + 1) if eps else 0)
@@ -99,6 +97,20 @@ def analyse(rec: Record, timeline: str = "second", bin_s: float | None = None) -
     else:
         out["timeline"] = _per_time(stamps, bin_s)
     return out
+
+
+def payload_bytes(rec: Record) -> dict[str, dict[str, int]]:
+    """Payload bytes by kind, one scan: ``bytes`` as sent (tx) and ``bytes_received`` as accepted (rx, ok).
+    Payloads only: the Zenoh framing and the TCP/IP headers are not in the record (see protocol/socket_bytes.py
+    for what the sockets carried)."""
+    sent: Counter = Counter()
+    got: Counter = Counter()
+    for msg in rec.messages():
+        if msg.channel.direction == TX:
+            sent[msg.channel.kind] += len(msg.data)
+        elif msg.channel.status == OK:
+            got[msg.channel.kind] += len(msg.data)
+    return {"bytes": _ordered(dict(sent)), "bytes_received": _ordered(dict(got))}
 
 
 def _per_time(stamps: list[tuple[int, int, bool]], bin_s: float | None) -> dict:

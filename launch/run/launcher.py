@@ -32,6 +32,7 @@ from protocol.keys import Keys, agent_name
 from protocol.run_files import ENV_PROCESS, write_json
 from protocol.options import to_argv
 from protocol.session import Inbox, SessionError, open_session
+from protocol.socket_bytes import SOCKETS_DIR, SocketBytes
 from protocol.versions import versions
 
 _ROOT = Path(__file__).resolve().parents[2]
@@ -50,6 +51,7 @@ class Launcher:
         self.rejected: Counter[str] = Counter()  # malformed ctl/progress messages
         self._detected_at: float | None = None
         self.t0 = time.perf_counter()
+        self.sockets = SocketBytes()  # sampled at every progress message: the router leaves first
 
     def _node_options(self, name: str) -> dict:
         """The options every child takes, from the run's config (:class:`protocol.node_cli.NodeOptions` fields)."""
@@ -117,6 +119,7 @@ class Launcher:
                         failure = self._watch(inbox, ctx=m.Context.of(mnt))
                     finally:
                         sub.undeclare()
+                        self.sockets.write(self.out, "launcher")
         except KeyboardInterrupt:
             self._detected_at = time.time()
             stop_all(self.children)
@@ -174,7 +177,7 @@ class Launcher:
             while (out / f"record.part{k}").exists():
                 k += 1
             record.rename(out / f"record.part{k}")
-        for stale in record.glob("*.mcap"):
+        for stale in [*record.glob("*.mcap"), *(out / SOCKETS_DIR).glob("*.json")]:
             stale.unlink()
         if cfg.record:
             record.mkdir(exist_ok=True)
@@ -201,6 +204,7 @@ class Launcher:
                         msg = m.decode(item[2], ctx, m.Progress)
                         last_progress = time.monotonic()
                         self.progress.append(msg)
+                        self.sockets.sample()
                         self._progress_cpu.append(cpu_s())
                         bar.update(msg)
                     except m.MessageError:

@@ -22,6 +22,7 @@ from protocol import messages as m
 from protocol.counters import peak_rss_kib
 from protocol.keys import agent_name
 from protocol.run_files import checkpoint_files, latest_complete, write_json
+from protocol.socket_bytes import read_tcp_bytes
 from protocol.versions import versions
 
 
@@ -88,6 +89,8 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "readings": cfg.readings(),
         "processes": [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd)} for c in children],
         "record": str(out / "record") if cfg.record else None,
+        "payload_bytes": record_bytes(out) if cfg.record else None,
+        "socket_bytes": read_tcp_bytes(out),
         "versions": versions(),
     }
     if cfg.eval_every is not None:
@@ -95,6 +98,17 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
     write_json(out / "summary.json", summary)
     write_metrics(cfg, outcomes, messages, ep["agent_steps"])
     return summary
+
+def record_bytes(out: Path) -> dict | None:
+    """Payload bytes by kind from the run's record, sent and received (None if it cannot be read)."""
+    from launch.record.analysis import payload_bytes
+    from protocol.recording import RecordError, open_record
+
+    try:
+        b = payload_bytes(open_record(out / "record"))
+    except RecordError:
+        return None
+    return {"sent": b["bytes"], "received": b["bytes_received"]}
 
 
 def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict:
