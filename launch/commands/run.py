@@ -42,10 +42,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "run's Zenoh router on --listen, the agents its clients. Writes summary.json, episodes.npz and "
                     "metrics.parquet to --out. Stops everything and exits non-zero when any process dies.",
     )
-    add_options(p, RunConfig)
+    add_options(p, RunConfig, suppress=True)  # only what the user set is in args (--from-sweep checks it)
     p.add_argument("--resume", type=Path, default=None, metavar="DIR",
                    help="go on with the run in DIR from its last complete checkpoint, with its own config "
                         "(the other options but --no-progress are ignored)")
+    p.add_argument("--from-sweep", type=Path, default=None, metavar="DIR",
+                   help="start from the state a kth sweep in DIR kept before --at-episode K (kth sweep "
+                        "--keep-checkpoints-at) for --seed S and play --episodes M: episodes K .. K+M-1, equal to "
+                        "the sweep's; the run takes the sweep's configuration (options that would change the "
+                        "numbers must equal it)")
+    p.add_argument("--at-episode", type=int, default=None, metavar="K", help="with --from-sweep: the first episode")
     add_override_options(p)
     p.set_defaults(func=main)
 
@@ -53,17 +59,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def main(args: argparse.Namespace) -> int:
     """Run ``kth run``."""
     try:
+        if (args.from_sweep is None) != (args.at_episode is None):
+            raise ConfigError("--from-sweep DIR and --at-episode K go together")
         if args.resume is not None:
+            if args.from_sweep is not None:
+                raise ConfigError("--resume and --from-sweep exclude each other")
             cfg = RunConfig.resume(args.resume)
-            cfg.progress = args.progress
+            cfg.progress = getattr(args, "progress", True)
+        elif args.from_sweep is not None:
+            from launch.run.from_sweep import from_sweep_config
+
+            if args.at_episode < 0:
+                raise ConfigError(f"--at-episode must be >= 0, got {args.at_episode}")
+            cfg = from_sweep_config(args.from_sweep, args.at_episode, given(args, RunConfig), *collect_overrides(args))
         else:
             env, learner, transfer = collect_overrides(args)
             cfg = RunConfig(**given(args, RunConfig), env_overrides=env, learner=learner, transfer=transfer)
         cfg.validate()
-    except ConfigError as exc:
+    except (ConfigError, ValueError, TypeError) as exc:
         print(f"kth run: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     from launch.run.launcher import Launcher
+
+    if cfg.from_sweep is not None and args.resume is None:
+        from launch.run.from_sweep import write_node_checkpoints
+
+        write_node_checkpoints(cfg)
 
     return Launcher(cfg).run()
 

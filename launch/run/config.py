@@ -52,6 +52,10 @@ class RunConfig:
     zenoh_config: str | None = zenoh_config_option()
     listen_auto: bool = option(False, "--listen was not given: a resumed run takes a new free port", cli=False)
     resume_episode: int = option(0, "this invocation starts here, from checkpoints/ (kth run --resume)", cli=False)
+    start_episode: int = option(0, "the run's first episode (K of kth run --from-sweep; its results count from here)",
+                                cli=False)
+    stop_episode: int | None = option(None, "the run stops before this episode (None: episodes)", cli=False)
+    from_sweep: str | None = option(None, "the sweep directory the run started from (kth run --from-sweep)", cli=False)
     env_overrides: dict = option(help="MNTConfig fields over the scenario's", cli=False, factory=dict)
     learner: dict = option(help="LearnerConfig fields", cli=False, factory=dict)
     transfer: dict = option(help="TransferConfig fields", cli=False, factory=dict)
@@ -90,7 +94,11 @@ class RunConfig:
         out = Path(self.out)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} exists and is not a directory")
-        if not (self.force or self.resume_episode) and any(
+        resuming = self.resume_episode > self.start_episode or (self.resume_episode and not self.from_sweep)
+        if self.end <= self.resume_episode:
+            raise ConfigError(f"nothing to play: the run stops before episode {self.end}, it starts at "
+                              f"{self.resume_episode}")
+        if not (self.force or resuming) and any(
                 (out / f).exists() for f in ("summary.json", "env_results.json", "processes.json", RUN_CONFIG)):
             raise ConfigError(f"--out {out} holds a previous run; use --force to overwrite it or --resume {out} "
                               "to go on from its last checkpoint")
@@ -142,6 +150,11 @@ class RunConfig:
         if host in ("0.0.0.0", "[::]"):
             host = "127.0.0.1"
         return f"{proto}/{host}:{port}"
+
+    @property
+    def end(self) -> int:
+        """The episode the run stops before."""
+        return self.episodes if self.stop_episode is None else self.stop_episode
 
     @property
     def n_agents(self) -> int:

@@ -56,8 +56,9 @@ class Launcher:
     def _node_options(self, name: str) -> dict:
         """The options every child takes, from the run's config (:class:`protocol.node_cli.NodeOptions` fields)."""
         cfg = self.cfg
-        checkpoints = cfg.checkpoint_every is not None
-        return dict(scenario=cfg.scenario, episodes=cfg.episodes, seed=cfg.seed, run_id=cfg.run_id, out=self.out,
+        checkpoints = cfg.checkpoint_every is not None or cfg.resume_episode > 0
+        return dict(scenario=cfg.scenario, episodes=cfg.episodes, stop_episode=cfg.stop_episode, seed=cfg.seed,
+                    run_id=cfg.run_id, out=self.out,
                     env_overrides=cfg.env_overrides, zenoh_config=cfg.zenoh_config,
                     checkpoint_every=cfg.checkpoint_every,
                     checkpoint_dir=self.out / "checkpoints" if checkpoints else None,
@@ -108,6 +109,9 @@ class Launcher:
                 [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
                  for c in self.children], indent=2) + "\n")
             start = f", resumed at episode {cfg.resume_episode}" if cfg.resume_episode else ""
+            if cfg.from_sweep:
+                start = (f", episodes {cfg.start_episode} .. {cfg.end - 1} from the sweep {cfg.from_sweep} (resumed at "
+                         f"{cfg.resume_episode})")
             print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}{start}; "
                   f"the env server is the router on {cfg.listen}; {len(self.children)} processes; logs in "
                   f"{self.out / 'logs'}", file=sys.stderr)
@@ -189,7 +193,7 @@ class Launcher:
     def _watch(self, inbox: Inbox, ctx: m.Context) -> tuple[str, str | None] | None:
         """Wait for the env server to finish; if any child dies first, why and which one (None: a stall)."""
         cfg = self.cfg
-        bar = Progress(cfg.episodes, cfg.progress, cfg.resume_episode)
+        bar = Progress(cfg.end, cfg.progress, cfg.resume_episode)
         env_child = self.children[0]
         last_progress = time.monotonic()
         try:

@@ -32,10 +32,11 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
     out = Path(cfg.out)
     res = json.loads((out / "env_results.json").read_text())
     ep = np.load(out / "episodes.npz")
-    outcomes, messages = ep["outcomes"], ep["messages"]
-    n, n_ep = cfg.n_agents, len(outcomes)
-    if n_ep != cfg.episodes or len(res["agents"]) != n:
-        raise ValueError(f"{n_ep} of {cfg.episodes} episodes, {len(res['agents'])} of {n} agent reports")
+    window = slice(cfg.start_episode, cfg.end)  # the run's episodes (a from-sweep run's start at K)
+    outcomes, messages = ep["outcomes"][window], ep["messages"][window]
+    n, n_ep = cfg.n_agents, cfg.end - cfg.start_episode
+    if len(ep["outcomes"]) != cfg.end or len(res["agents"]) != n:
+        raise ValueError(f"{len(ep['outcomes'])} of {cfg.end} episodes, {len(res['agents'])} of {n} agent reports")
     agents = res["agents"]
     sent = {k: int(messages[:, i].sum()) for i, k in enumerate(TRANSFER_KINDS)}
     final = max(1, int(round(n_ep * 0.1)))
@@ -53,6 +54,9 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "switch_episode": cfg.switch_episode,
         "n_agents": n,
         "episodes": n_ep,
+        "first_episode": cfg.start_episode,
+        "schedule_episodes": cfg.episodes,
+        "from_sweep": cfg.from_sweep,
         "resumed_at_episode": cfg.resume_episode,
         "seed": cfg.seed,
         "success_rate": rate(Outcome.TARGET),
@@ -96,7 +100,7 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
     if cfg.eval_every is not None:
         summary |= write_evals(cfg, ep["eval_after"], ep["eval_outcomes"])
     write_json(out / "summary.json", summary)
-    write_metrics(cfg, outcomes, messages, ep["agent_steps"])
+    write_metrics(cfg, outcomes, messages, ep["agent_steps"][window])
     return summary
 
 def record_bytes(out: Path) -> dict | None:
@@ -123,15 +127,16 @@ def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict
     return out
 
 def write_metrics(cfg: RunConfig, outcomes: np.ndarray, messages: np.ndarray, agent_steps: np.ndarray) -> None:
-    """``metrics.parquet`` with the columns of ``kth sweep`` (one seed)."""
-    n = cfg.n_agents
+    """``metrics.parquet`` with the columns of ``kth sweep`` (one seed), of the run's episodes from
+    ``cfg.start_episode`` on (blocks numbered from there)."""
+    n, first = cfg.n_agents, cfg.start_episode
     tables = []
     for block, e0 in enumerate(range(0, len(outcomes), cfg.block)):
         e1 = min(e0 + cfg.block, len(outcomes))
         msg = messages[e0:e1][None]
         deliveries = (msg * np.array([receivers(k, n) for k in TRANSFER_KINDS])).sum(-1)
-        tables.append(metrics.block_table(cfg.method, np.array([cfg.seed]), block, e0, outcomes[e0:e1][None],
-                                          msg, deliveries, agent_steps[e0:e1][None]))
+        tables.append(metrics.block_table(cfg.method, np.array([cfg.seed]), block, first + e0,
+                                          outcomes[e0:e1][None], msg, deliveries, agent_steps[e0:e1][None]))
     metrics.write_parquet(tables, Path(cfg.out) / "metrics.parquet")
 
 
@@ -165,7 +170,7 @@ def write_failure(cfg: RunConfig, children: list[Child], progress: list[m.Progre
         "detected_at": detected_at,  # Unix time the launcher saw the failure (before stopping the others)
         "stopped_at": time.time(),
         "exit_codes": {c.name: c.code for c in children},
-        "episodes": cfg.episodes,
+        "episodes": cfg.end,
         "episodes_done": done,
         "resumed_at_episode": cfg.resume_episode,
         "checkpoint_episodes": ckpt,
@@ -178,4 +183,4 @@ def write_failure(cfg: RunConfig, children: list[Child], progress: list[m.Progre
     }
     write_json(out / "summary.json", summary)
     hint = f"; go on with: kth run --resume {out}" if ckpt else ""
-    print(f"kth run: {done} of {cfg.episodes} episodes done; {out / 'summary.json'}{hint}", file=sys.stderr)
+    print(f"kth run: {done} of {cfg.end} episodes done; {out / 'summary.json'}{hint}", file=sys.stderr)

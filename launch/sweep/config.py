@@ -20,6 +20,16 @@ def method_list(text: str) -> list[str]:
     return [m.strip() for m in text.split(",") if m.strip()]
 
 
+def episode_list(text: str) -> list[int]:
+    """``--keep-checkpoints-at 0,1250,4500`` as a sorted list of distinct ints (argparse type)."""
+    import argparse
+
+    try:
+        return sorted({int(x) for x in text.split(",") if x.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated episode numbers, got {text!r}") from None
+
+
 @dataclass
 class SweepConfig:
     """Everything that determines a sweep's results (``config.json`` holds it)."""
@@ -34,6 +44,10 @@ class SweepConfig:
     block: int = option(100, "episodes per metrics block", min=1)
     eval_every: int | None = evaluation.every_option()
     eval_episodes: int | None = evaluation.episodes_option()
+    keep_checkpoints_at: list[int] = option(
+        help="keep the learners' state before episode K (a multiple of --block, below --episodes) as "
+             "checkpoints/<method>.ep<K>.pt, for kth run --from-sweep", parse=episode_list, factory=list,
+        metavar="K1,K2,...", default_text="none")
     env_overrides: dict = option(help="MNT fields over the scenario's", cli=False, factory=dict)
     learner: dict = option(help="LearnerConfig fields", cli=False, factory=dict)
     transfer: dict = option(help="TransferConfig fields", cli=False, factory=dict)
@@ -50,6 +64,10 @@ class SweepConfig:
             raise ValueError(f"a method is listed twice: {self.methods}")
         check(self)
         evaluation.check_options(self.eval_every, self.eval_episodes)
+        for k in self.keep_checkpoints_at:
+            if not 0 <= k < self.episodes or k % self.block:
+                raise ValueError(f"--keep-checkpoints-at {k}: not a block start (a multiple of --block {self.block} "
+                                 f"in 0 .. {self.episodes - 1})")
         if self.switch_episode is not None and "kt-hybrid" not in self.methods:
             raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
         check_together(LearnerConfig(**self.learner), TransferConfig(**self.transfer))

@@ -7,6 +7,7 @@ Layout of a sweep directory::
     metrics/<m>.eval.arrows  greedy evaluation rows of method m (with --eval-every), likewise
     outcomes/<m>.npy      (seeds, episodes, agents) int8 outcome of every agent-episode
     checkpoints/<m>.pt    learner state at the last checkpointed block (tensors only)
+    checkpoints/<m>.ep<K>.pt   learner state before episode K, kept (--keep-checkpoints-at; kth run --from-sweep)
     progress.json         blocks finished and checkpointed per method
     metrics.parquet, summary.json, success.png, messages.png   when the sweep is complete
     eval.parquet, eval.png                                     too, with --eval-every
@@ -135,6 +136,8 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
             try:
                 for block in range(start_block, n_blocks):
                     e0, e1 = block * cfg.block, min((block + 1) * cfg.block, cfg.episodes)
+                    if e0 in cfg.keep_checkpoints_at and not kept_checkpoint(out, name, e0).exists():
+                        _save_checkpoint(kept_checkpoint(out, name, e0), engine)
                     results = []
                     for a, b in _segments(e0, e1, cfg.eval_every):
                         results += engine.run_block(a, b, lambda: bar.update(1))
@@ -181,6 +184,11 @@ def _segments(first: int, stop: int, every: int | None) -> list[tuple[int, int]]
     cuts = [p for p in evaluation.points(stop, every) if first < p < stop]
     bounds = [first, *cuts, stop]
     return list(zip(bounds[:-1], bounds[1:]))
+
+
+def kept_checkpoint(out: Path, method: str, episode: int) -> Path:
+    """The learners' state of ``method`` before ``episode``, kept by ``--keep-checkpoints-at``."""
+    return Path(out) / "checkpoints" / f"{method}.ep{episode}.pt"
 
 
 def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
