@@ -36,6 +36,9 @@ class SweepCommand:
     workers: int | None = option(None, "processes the seeds are split over (same results for any number)",
                                  default_text="the usable cores, at most --seeds")
     threads: int = option(1, "torch intra-op threads per worker", min=1)
+    until_episode: int | None = option(None, "stop each method (checkpointed; --resume goes on) before the block "
+                                       "that starts at or after episode E, e.g. past the last --keep-checkpoints-at",
+                                       min=0, metavar="E", default_text="the end")
     progress: bool = option(True, "no progress bar")
 
     def __post_init__(self) -> None:
@@ -82,7 +85,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"kth sweep: error: {err}", file=sys.stderr)
         return EXIT_CONFIG
     torch.set_num_threads(cmd.threads)
-    result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers, threads=cmd.threads)
+    result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers, threads=cmd.threads,
+                       until=cmd.until_episode)
+    if not result.complete and not result.interrupted:
+        print(f"stopped before episode {cmd.until_episode} as asked (--until-episode); go on with: "
+              f"kth sweep --resume {out}", file=sys.stderr)
+        return 0
     if not result.complete:
         print(f"stopped; every finished block is on disk. Continue with: kth sweep --resume {out}", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -99,13 +99,15 @@ class SweepResult:
     complete: bool
     agent_steps: int
     wall_s: float
+    interrupted: bool = False  # stopped by Ctrl-C (else, when not complete, by ``until``)
 
 
 def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True,
-              workers: int = 1, threads: int = 1) -> SweepResult:
+              workers: int = 1, threads: int = 1, until: int | None = None) -> SweepResult:
     """Run (or continue) the sweep in ``out``; returns whether every method finished.
 
     ``workers`` > 1 splits the seeds over that many processes (the same results; see :mod:`launch.sweep.shards`).
+    ``until``: stop each method, checkpointed and resumable, before the block that starts at or after this episode.
     """
     out = Path(out)
     progress_file = out / "progress.json"
@@ -117,6 +119,7 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     bar = tqdm(total=total, initial=done_eps, unit="ep", disable=not progress, dynamic_ncols=True,
                desc=f"{cfg.scenario} x{cfg.seeds} seeds")
     agent_steps, t0 = 0, time.perf_counter()
+    interrupted = False
     with _Interrupt() as interrupt:
         for name in cfg.methods:
             entry = state.setdefault(name, {"checkpoint_block": 0, "complete": False})
@@ -138,6 +141,13 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
                     e0, e1 = block * cfg.block, min((block + 1) * cfg.block, cfg.episodes)
                     if e0 in cfg.keep_checkpoints_at and not kept_checkpoint(out, name, e0).exists():
                         _save_checkpoint(kept_checkpoint(out, name, e0), engine)
+                    if until is not None and e0 >= until:
+                        if block > entry["checkpoint_block"]:
+                            outcomes.flush()
+                            _save_checkpoint(ckpt, engine)
+                            entry.update(checkpoint_block=block)
+                            write_json(progress_file, state)
+                        break
                     results = []
                     for a, b in _segments(e0, e1, cfg.eval_every):
                         results += engine.run_block(a, b, lambda: bar.update(1))
@@ -170,13 +180,15 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
                 del outcomes
             if interrupt.requested:
                 break
-            ckpt.unlink(missing_ok=True)
+            if entry["complete"]:
+                ckpt.unlink(missing_ok=True)
+        interrupted = interrupt.requested
     bar.close()
     complete = all(state.get(m, {}).get("complete") for m in cfg.methods)
     wall = time.perf_counter() - t0
     if complete:
         finish(out, cfg, agent_steps, wall)
-    return SweepResult(complete, agent_steps, wall)
+    return SweepResult(complete, agent_steps, wall, interrupted)
 
 
 def _segments(first: int, stop: int, every: int | None) -> list[tuple[int, int]]:
