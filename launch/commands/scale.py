@@ -1,305 +1,245 @@
-"""``kth scale``: transfer messages against the number of agents, counted from real runs' MCAP records.
+"""``kth scale``: transfer messages, deliveries and bytes against the number of agents, at stages of training.
 
-For each method and n it makes a real ``kth run`` (one process per learner, Zenoh, recording on)
-of the paper's scenario with n agents — 3a5m, 5a10m, 10a5m, 15a3m: the scenarios fix the mine
-count with n, and n cannot be overridden on its own (``scenario_config`` overrides size, mines,
-steps, sonar and rewards, not the agent count) — then reads the counts back from the run's
-record (``protocol/recording.py``), not from the launcher's counters (it checks that the two
-agree). It writes ``scale.json``, a Markdown table ``scale.md`` and a log-log plot ``scale.png``
-of transfer messages per episode against n, with the slopes fitted per method beside the paper's
-predictions.
+One field and mine count for every n (``--scenario`` with its agent count overridden). Per (n, method) a
+sweep of ``--seeds`` seeds batched over a ``--schedule``-episode schedule keeps the learners' state at
+each ``--stages`` percent; from each state and seed a real ``kth run --from-sweep`` plays ``--episodes``
+episodes (one process per learner, Zenoh, recorded), counted from its MCAP record and the kernel's TCP
+counters; the engine counts the same windows (and, for ``--engine-n``, more agents than real runs reach).
+It writes ``scale.json``, ``scale.md`` and ``scale.png`` with log-log slopes per kind, a 95 % interval
+over the seeds, beside the paper's Eq. 16-19.
 
-The paper (Eq. 16-19) counts per step: experience sharing costs n broadcasts (Eq. 17: linear),
-action advising adds ``p_ask * n * p_ans * (n - 1)`` answers (Eq. 18: quadratic). Here a query is
-one message whatever the number of advisors (one Zenoh get), so advice queries are predicted
-linear and replies quadratic; every broadcast and query is delivered to n - 1 agents, so
-deliveries are predicted quadratic for both families.
+Every piece (a sweep, a run, an engine window) is kept in ``--out`` and skipped once complete: the study
+goes on where it stopped, ``--steps`` picks which pieces to work on now and ``--max-minutes`` stops
+starting new ones after that long. The tables say what is complete and what is not.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
-
-SCENARIO_OF_N = {3: "3a5m", 5: "5a10m", 10: "10a5m", 15: "15a3m"}
-KINDS = ("experience", "advice_query", "advice_reply")
-_ROOT = Path(__file__).resolve().parent.parent
-#: Paper's predicted log-log slope (messages against n) per kind, and of the total per method family.
-PREDICTED_KIND = {"experience": 1.0, "advice_query": 1.0, "advice_reply": 2.0}
-PREDICTED_TOTAL = {"idqn": None, "metl-es": 1.0, "etl": 2.0, "adhoc-td": 2.0, "adhoc-visit": 2.0, "kt-hybrid": 2.0}
-PREDICTED_DELIVERIES = 2.0
-_EQ = {"metl-es": "Eq. 17 (n broadcasts per step)", "etl": "Eq. 18 (p_ask n p_ans (n-1) replies)",
-       "adhoc-td": "Eq. 18", "adhoc-visit": "Eq. 18", "kt-hybrid": "Eq. 19 (linear before E, quadratic after)",
-       "idqn": "no transfer"}
+STEPS = ("sweeps", "runs", "engine", "report")
 
 
-def run_dir(out: Path, n: int, method: str) -> Path:
-    return out / "runs" / f"{SCENARIO_OF_N[n]}-{method}"
-
-
-def _recorded(d: Path, want: dict) -> bool:
-    """``d`` holds a finished run of this configuration with a complete record."""
-    from protocol.recording import RecordError, open_record
-
+def _ints(text: str) -> tuple[int, ...]:
     try:
-        cfg = json.loads((d / "summary.json").read_text())["config"]
-    except (OSError, ValueError, KeyError):
-        return False
-    if any(cfg.get(k) != v for k, v in want.items()):
-        return False
-    try:
-        return open_record(d).complete
-    except RecordError:
-        return False
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
-def make_run(out: Path, n: int, method: str, episodes: int, seed: int, switch: int | None, reuse: bool) -> dict:
-    """One real ``kth run`` (or the one already in its directory, with ``reuse``)."""
-    d = run_dir(out, n, method)
-    want = {"scenario": SCENARIO_OF_N[n], "method": method, "episodes": episodes, "seed": seed}
-    if switch is not None and method == "kt-hybrid":
-        want["switch_episode"] = switch
-    if reuse and _recorded(d, want):
-        return {"ok": True, "reused": True}
-    cmd = [sys.executable, "-m", "launch.run", "--scenario", SCENARIO_OF_N[n], "--method", method, "--episodes",
-           str(episodes), "--seed", str(seed), "--out", str(d), "--force", "--no-progress"]
-    if switch is not None and method == "kt-hybrid":
-        cmd += ["--switch-episode", str(switch)]
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=str(_ROOT), capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        return {"ok": False, "error": proc.stderr.strip()[-2000:], "wall_s": wall}
-    return {"ok": True, "reused": False, "wall_s": wall}
+def _study(args: argparse.Namespace):
+    """The study of the command line; ValueError naming the first bad option."""
+    from agent_node.methods import METHOD_NAMES
+    from env_server.mnt_core import scenario_config
+    from launch.scale.study import Study
+
+    methods = tuple(m for m in args.methods.split(",") if m)
+    unknown = [m for m in methods if m not in METHOD_NAMES]
+    if unknown or not methods:
+        raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none)'}; known: {', '.join(METHOD_NAMES)}")
+    for name, values in (("--n", args.n), ("--engine-n", args.engine_n)):
+        if any(n < 2 for n in values):
+            raise ValueError(f"{name}: every n must be >= 2 (transfer needs a peer), got {list(values)}")
+    if len(args.n) < 2:
+        raise ValueError(f"--n needs two agent counts or more to fit a slope, got {list(args.n)}")
+    for n in (*args.n, *args.engine_n):
+        scenario_config(args.scenario, n_agents=n)
+    if not args.stages or any(not 0 <= p < 100 for p in args.stages):
+        raise ValueError(f"--stages: percents of the schedule in 0 .. 99, got {list(args.stages)}")
+    for name in ("schedule", "seeds", "episodes", "block"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    study = Study(args.scenario, tuple(sorted(set(args.n))), tuple(sorted(set(args.engine_n) - set(args.n))), methods,
+                  tuple(sorted(set(args.stages))), args.schedule, args.seeds, args.seed, args.episodes, args.block)
+    if max(study.starts.values()) + study.episodes > study.schedule:
+        raise ValueError(f"the last stage's window ends beyond the schedule's {study.schedule} episodes")
+    steps = [s for s in args.steps.split(",") if s]
+    if not steps or any(s not in STEPS for s in steps):
+        raise ValueError(f"--steps: among {', '.join(STEPS)}, got {args.steps!r}")
+    return study
 
 
-def measure(out: Path, n: int, method: str) -> dict:
-    """Counts of one run read back from its MCAP record, per episode and per env step."""
-    from launch.record.analysis import mnt_config
-    from protocol.recording import RX, TX, open_record
-
-    d = run_dir(out, n, method)
-    rec = open_record(d)
-    env = next(f for f in rec.files if f.node == "env_server")
-    episodes = int(env.config["episodes"])
-    sent, got = rec.counts(TX), rec.counts(RX)
-    env_steps = sent.get("state", 0) - episodes  # one state per step, plus each episode's first
-    agent_steps = rec.counts(RX, node="env_server").get("act", 0)  # one accepted action per active agent and step
-    row = {"n": n, "method": method, "scenario": SCENARIO_OF_N[n], "n_mines": mnt_config(rec).n_mines,
-           "episodes": episodes, "env_steps": env_steps, "agent_steps": agent_steps,
-           "record_complete": rec.complete,
-           "sent": {k: sent.get(k, 0) for k in KINDS}, "received": {k: got.get(k, 0) for k in KINDS}}
-    row["total"] = sum(row["sent"].values())
-    row["deliveries"] = sum(row["received"].values())
-    row["per_episode"] = {k: v / episodes for k, v in row["sent"].items()} | {
-        "total": row["total"] / episodes, "deliveries": row["deliveries"] / episodes}
-    row["per_env_step"] = {k: v / max(env_steps, 1) for k, v in row["sent"].items()} | {
-        "total": row["total"] / max(env_steps, 1), "deliveries": row["deliveries"] / max(env_steps, 1)}
-    # per step with all n agents acting (per agent step, times n): the paper's per-step load, free of how long
-    # episodes last and how many agents are still on the field (mines and collisions end agents early)
-    full = n / max(agent_steps, 1)
-    row["per_full_step"] = {k: v * full for k, v in row["sent"].items()} | {
-        "total": row["total"] * full, "deliveries": row["deliveries"] * full}
-    try:
-        s = json.loads((d / "summary.json").read_text())
-        row["matches_summary"] = (s["transfer_messages"] == row["sent"] and s["received_messages"] == row["received"])
-        row["success_rate"] = s["success_rate"]
-        row["env_steps_per_s"] = s["env_steps_per_s"]
-    except (OSError, ValueError, KeyError):
-        row["matches_summary"] = None
-    return row
+def _log(text: str) -> None:
+    print(f"kth scale: {text}", file=sys.stderr, flush=True)
 
 
-def slope(ns: list[int], ys: list[float]) -> float | None:
-    """Least-squares slope of log y against log n over the points with y > 0 (None with fewer than two)."""
-    pts = [(math.log(n), math.log(y)) for n, y in zip(ns, ys) if y > 0]
-    if len(pts) < 2:
-        return None
-    x, y = np.array(pts).T
-    return float(np.polyfit(x, y, 1)[0])
+class _Clock:
+    def __init__(self, minutes: float | None) -> None:
+        self.deadline = None if minutes is None else time.monotonic() + 60 * minutes
+
+    def up(self) -> bool:
+        return self.deadline is not None and time.monotonic() > self.deadline
 
 
-def fit(rows: list[dict]) -> dict:
-    """Per method: fitted slopes per kind, of the total and of deliveries, per episode and per env step."""
-    out = {}
-    for method in dict.fromkeys(r["method"] for r in rows):
-        rs = sorted((r for r in rows if r["method"] == method), key=lambda r: r["n"])
-        ns = [r["n"] for r in rs]
-        out[method] = {unit: {k: slope(ns, [r[unit][k] for r in rs]) for k in (*KINDS, "total", "deliveries")}
-                       for unit in ("per_episode", "per_env_step", "per_full_step")}
-    return out
+def do_sweeps(study, out: Path, clock: _Clock) -> None:
+    from launch.scale.study import root, sweep_command, sweep_done
 
-
-def _f(x, nd=2) -> str:
-    return "-" if x is None else f"{x:.{nd}f}"
-
-
-def markdown(rows: list[dict], slopes: dict, command: str) -> str:
-    lines = ["# Transfer messages against the number of agents", "",
-             f"Command: `{command}`", "",
-             "Counts read back from each run's MCAP record (`kth replay` counts); `=summary` says whether they "
-             "equal the launcher's counters in `summary.json` (sent and received, kind by kind).", "",
-             "Per full step = per agent step times n: the paper's per-step load with all n agents acting "
-             "(episodes end early and agents leave the field at different rates for different n).", "",
-             "| method | n | scenario | episodes | env steps / ep | agent steps / ep | experience / ep | query / ep "
-             "| reply / ep | total / ep | deliveries / ep | total / full step | =summary |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: (r["method"], r["n"])):
-        pe = r["per_episode"]
-        lines.append(f"| {r['method']} | {r['n']} | {r['scenario']} | {r['episodes']} | "
-                     f"{r['env_steps'] / r['episodes']:.1f} | {r['agent_steps'] / r['episodes']:.1f} | "
-                     f"{pe['experience']:.1f} | {pe['advice_query']:.1f} | "
-                     f"{pe['advice_reply']:.1f} | {pe['total']:.1f} | {pe['deliveries']:.1f} | "
-                     f"{r['per_full_step']['total']:.2f} | {'yes' if r['matches_summary'] else 'NO'} |")
-    lines += ["", "Fitted log-log slopes (least squares over n; '-' where a count is 0) beside the paper's "
-              "prediction (Eq. 16-19):", "",
-              "| method | quantity | slope per episode | per env step | per full step | predicted | from |",
-              "|---|---|---|---|---|---|---|"]
-    for method, s in slopes.items():
-        for k in (*KINDS, "total", "deliveries"):
-            pe, ps, pf = s["per_episode"][k], s["per_env_step"][k], s["per_full_step"][k]
-            if pe is None and ps is None and pf is None:
+    for n in (*study.ns, *study.engine_ns):
+        for method in study.methods:
+            if sweep_done(study, out, n, method) or clock.up():
                 continue
-            pred = (PREDICTED_KIND.get(k) if k in KINDS else PREDICTED_TOTAL.get(method) if k == "total"
-                    else PREDICTED_DELIVERIES)
-            src = _EQ.get(method, "") if k == "total" else ("n - 1 receivers per broadcast or query"
-                                                            if k == "deliveries" else "one message per " + {
-                                                                "experience": "broadcast", "advice_query": "get",
-                                                                "advice_reply": "answer"}[k])
-            lines.append(f"| {method} | {k} | {_f(pe)} | {_f(ps)} | {_f(pf)} | {_f(pred, 0)} | {src} |")
-    return "\n".join(lines) + "\n"
+            _log(f"sweep n={n} {method} ...")
+            code = subprocess.run(sweep_command(study, out, n, method), cwd=root()).returncode
+            if code != 0:
+                _log(f"sweep n={n} {method} exited {code}")
 
 
-def plot(rows: list[dict], slopes: dict, path: Path) -> None:
-    import matplotlib
+def do_runs(study, out: Path, clock: _Clock) -> None:
+    from launch.scale.study import root, run_command, run_done, stage_ready
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    for stage, k in study.starts.items():
+        for n in study.ns:
+            for method in study.methods:
+                for seed in study.seed_list:
+                    if clock.up() or not stage_ready(out, n, method, k) or run_done(
+                            out, n, method, k, seed, study.episodes):
+                        continue
+                    _log(f"run n={n} {method} stage {stage} % (episodes {k}..{k + study.episodes - 1}) seed {seed} ...")
+                    t0 = time.perf_counter()
+                    proc = subprocess.run(run_command(study, out, n, method, k, seed), cwd=root(), capture_output=True,
+                                          text=True)
+                    tail = proc.stderr.strip().splitlines()[-1:] or [""]
+                    _log(f"  exit {proc.returncode} in {time.perf_counter() - t0:.0f} s: {tail[0][:300]}")
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
-    methods = list(slopes)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, unit, title in ((axes[0], "per_episode", "transfer messages per episode"),
-                            (axes[1], "per_full_step", "per step with all n agents acting")):
-        key = "total"
-        for c, method in zip(colors, methods):
-            rs = sorted((r for r in rows if r["method"] == method), key=lambda r: r["n"])
-            ns = [r["n"] for r in rs]
-            ys = [r[unit][key] or math.nan for r in rs]  # a zero count has no place on a log axis
-            s = slopes[method][unit][key]
-            ax.plot(ns, ys, "o-", color=c, label=f"{method} (slope {_f(s)})")
-            if key == "total":
-                for k, mk in zip(KINDS, ("^", "s", "v")):
-                    yk = [r[unit][k] or math.nan for r in rs]
-                    if sum(1 for v in yk if v > 0) > 1 and yk != ys:
-                        ax.plot(ns, yk, mk + ":", color=c, alpha=0.6, ms=4, label=f"  {method} {k}")
-        ref = [y for r in rows for y in [r[unit][key]] if y > 0]
-        if ref:
-            n0, y0 = min(r["n"] for r in rows), float(np.median(ref))
-            xs = np.array([n0, max(r["n"] for r in rows)])
-            for p, ls in ((1, "--"), (2, "-.")):
-                ax.plot(xs, y0 * (xs / n0) ** p, ls, color="gray", lw=1, label=f"slope {p}")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xticks(sorted({r["n"] for r in rows}))
-        plain = matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}")
-        ax.xaxis.set_major_formatter(plain)
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.yaxis.set_major_formatter(plain)
-        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.set_xlabel("agents n")
-        ax.set_title(title)
-        ax.set_ylabel("transfer messages (all kinds; dotted: by kind)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle("kth run, counted from the MCAP records")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+
+def do_engine(study, out: Path, clock: _Clock) -> None:
+    from launch.scale.measure import engine_window
+    from launch.scale.study import engine_file, stage_ready
+    from protocol.run_files import write_json
+
+    for n in (*study.ns, *study.engine_ns):
+        for method in study.methods:
+            for stage, k in study.starts.items():
+                f = engine_file(out, n, method, k)
+                if f.is_file() or clock.up() or not (k == 0 or stage_ready(out, n, method, k)):
+                    continue
+                _log(f"engine n={n} {method} stage {stage} % ...")
+                f.parent.mkdir(parents=True, exist_ok=True)
+                write_json(f, {"n": n, "method": method, "k": k, "rows": engine_window(study, out, n, method, k)})
+
+
+def collect(study, out: Path) -> tuple[list[dict], list[dict], list[str]]:
+    """Every measured point (real, engine) and what the study still lacks."""
+    from launch.scale.measure import measure_run
+    from launch.scale.study import engine_file, run_dir, run_done, sweep_done
+
+    stage_of = {k: p for p, k in study.starts.items()}
+    real, engine, todo = [], [], []
+    for n in (*study.ns, *study.engine_ns):
+        for method in study.methods:
+            if not sweep_done(study, out, n, method) and (n in study.ns or len(study.stages) > 1):
+                todo.append(f"sweep n={n} {method}")
+            for k in study.starts.values():
+                f = engine_file(out, n, method, k)
+                if f.is_file():
+                    for r in json.loads(f.read_text())["rows"]:
+                        engine.append({"n": n, "method": method, "k": k, "stage": stage_of[k], **r})
+                elif k == 0 or n in study.ns:
+                    todo.append(f"engine n={n} {method} ep{k}")
+                if n not in study.ns:
+                    continue
+                for seed in study.seed_list:
+                    if run_done(out, n, method, k, seed, study.episodes):
+                        m = measure_run(run_dir(out, n, method, k, seed))
+                        real.append({"n": n, "method": method, "k": k, "stage": stage_of[k], "seed": seed, **m})
+                    else:
+                        todo.append(f"run n={n} {method} ep{k} s{seed}")
+    return real, engine, todo
+
+
+def report(study, out: Path, command: str) -> dict:
+    from agent_node.methods import make_method
+    from launch.scale import report as rep
+    from protocol.run_files import write_json
+
+    real, engine, todo = collect(study, out)
+    rep.engine_equals_real(real, engine)
+
+    def phase_share(method: str, k: int) -> bool | None:
+        phase = make_method(method, study.schedule, None).phase(k)
+        return None if method != "kt-hybrid" else phase.share
+
+    n_runs = len(study.ns) * len(study.methods) * len(study.starts) * study.seeds
+    status = [f"real runs: {len(real)} of {n_runs} complete ({study.episodes} episodes each)",
+              f"engine windows: {len({(e['n'], e['method'], e['k']) for e in engine})} counted",
+              ("complete" if not todo else f"NOT COMPLETE: {len(todo)} pieces missing, e.g. " + ", ".join(todo[:8])
+               + (" ..." if len(todo) > 8 else "") + f"; go on with: {command}")]
+    res = {"command": command, "study": asdict(study) | {"starts": {str(p): k for p, k in study.starts.items()}},
+           "status": status, "todo": todo, "real": real, "engine": engine,
+           "fits": rep.fits(real, engine, study, phase_share)}
+    write_json(out / "scale.json", res)
+    (out / "scale.md").write_text(rep.markdown(res))
+    if real or engine:
+        rep.plot(res, out / "scale.png")
+    return res
 
 
 def main(args: argparse.Namespace) -> int:
-    from agent_node.methods import METHOD_NAMES
+    from protocol.run_files import write_json
 
     try:
-        ns = [int(x) for x in str(args.n).split(",") if x]
-    except ValueError:
-        print(f"kth scale: error: --n must be a comma-separated list of integers, got {args.n!r}", file=sys.stderr)
-        return 2
-    methods = [x for x in args.method.split(",") if x]
-    bad = [n for n in ns if n not in SCENARIO_OF_N]
-    if bad or not ns:
-        print(f"kth scale: error: n must be among {sorted(SCENARIO_OF_N)} (scenarios "
-              f"{', '.join(SCENARIO_OF_N.values())}), got {bad or args.n}", file=sys.stderr)
-        return 2
-    unknown = [x for x in methods if x not in METHOD_NAMES]
-    if unknown or not methods:
-        print(f"kth scale: error: unknown method(s) {', '.join(unknown) or '(none)'}; known: {', '.join(METHOD_NAMES)}",
-              file=sys.stderr)
-        return 2
-    if args.episodes < 1:
-        print("kth scale: error: --episodes must be >= 1", file=sys.stderr)
+        study = _study(args)
+    except ValueError as exc:
+        print(f"kth scale: error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         print(f"kth scale: error: --out {out} is not a directory", file=sys.stderr)
         return 2
+    saved = out / "study.json"
+    if saved.is_file() and json.loads(saved.read_text()) != json.loads(json.dumps(study.to_json())):
+        print(f"kth scale: error: {out} holds another study ({saved}); use another --out", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
-    command = "kth scale " + " ".join(
-        [f"--method {','.join(methods)}", f"--n {','.join(map(str, ns))}", f"--episodes {args.episodes}",
-         f"--seed {args.seed}"] + ([f"--switch-episode {args.switch_episode}"] if args.switch_episode is not None else [])
-        + [f"--out {args.out}"])
-    rows, failed = [], []
-    for method in methods:
-        for n in ns:
-            print(f"kth scale: {method} n={n} ({SCENARIO_OF_N[n]}, {args.episodes} episodes) ...", file=sys.stderr,
-                  flush=True)
-            r = make_run(out, n, method, args.episodes, args.seed, args.switch_episode, reuse=not args.force)
-            if not r["ok"]:
-                print(f"kth scale: {method} n={n} FAILED:\n{r['error']}", file=sys.stderr)
-                failed.append((method, n))
-                continue
-            row = measure(out, n, method) | {"wall_s": r.get("wall_s"), "reused": r["reused"]}
-            rows.append(row)
-            pe = row["per_episode"]
-            print(f"  {'(reused) ' if r['reused'] else ''}per episode: " + ", ".join(f"{k} {pe[k]:.1f}" for k in KINDS)
-                  + f"; total {pe['total']:.1f}, deliveries {pe['deliveries']:.1f}; record = summary: "
-                  f"{row['matches_summary']}", file=sys.stderr, flush=True)
-    if not rows:
-        return 1
-    slopes = fit(rows)
-    (out / "scale.json").write_text(json.dumps({"command": command, "rows": rows, "slopes": slopes,
-                                                "predicted": {"kind": PREDICTED_KIND, "total": PREDICTED_TOTAL,
-                                                              "deliveries": PREDICTED_DELIVERIES}}, indent=2) + "\n")
-    md = markdown(rows, slopes, command)
-    (out / "scale.md").write_text(md)
-    plot(rows, slopes, out / "scale.png")
-    print(md)
-    print(f"written {out / 'scale.md'}, {out / 'scale.json'}, {out / 'scale.png'}", file=sys.stderr)
-    mismatch = [(r["method"], r["n"]) for r in rows if r["matches_summary"] is False or not r["record_complete"]]
-    if mismatch:
-        print(f"kth scale: the record and summary.json disagree (or a record is partial) for {mismatch}", file=sys.stderr)
-    return 1 if failed or mismatch else 0
+    write_json(saved, study.to_json())
+    command = ("kth scale --scenario {scenario} --methods {m} --n {ns} --engine-n {ens} --stages {st} --schedule "
+               "{schedule} --seeds {seeds} --seed {seed} --episodes {episodes} --block {block} --out {out}").format(
+        m=",".join(study.methods), ns=",".join(map(str, study.ns)), ens=",".join(map(str, study.engine_ns)),
+        st=",".join(map(str, study.stages)), out=out, **{k: v for k, v in study.to_json().items()
+                                                          if k in ("scenario", "schedule", "seeds", "seed",
+                                                                   "episodes", "block")})
+    clock = _Clock(args.max_minutes)
+    steps = args.steps.split(",")
+    for name, step in (("sweeps", do_sweeps), ("runs", do_runs), ("engine", do_engine)):
+        if name in steps:
+            step(study, out, clock)
+    if "report" in steps:
+        res = report(study, out, command)
+        for line in res["status"]:
+            _log(line)
+        _log(f"written {out / 'scale.md'}, {out / 'scale.json'}" + (f", {out / 'scale.png'}" if res["real"] or
+                                                                     res["engine"] else ""))
+        bad = [(r["method"], r["n"], r["k"], r["seed"]) for r in res["real"]
+               if not r["record_equals_summary"] or r.get("equals_engine") is False]
+        if bad:
+            _log(f"the record, summary.json and the engine disagree for {bad}")
+            return 1
+    return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``kth scale``."""
     p = subparsers.add_parser(
-        "scale", help="transfer messages vs the number of agents, counted from real runs' MCAP records",
+        "scale", help="messages, deliveries and bytes vs the number of agents, at stages of training (real runs)",
         description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--method", required=True, help="method(s), comma-separated (e.g. metl-es,etl)")
-    p.add_argument("--n", default="3,5,10,15", help="agent counts among 3,5,10,15 (scenarios 3a5m, 5a10m, 10a5m, 15a3m)")
-    p.add_argument("--episodes", type=int, required=True, help="episodes per run")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--switch-episode", type=int, default=None, help="KT-Hybrid's E (default 10%% of the episodes)")
-    p.add_argument("--out", type=Path, required=True, help="directory: runs/<scenario>-<method>/, scale.{md,json,png}")
-    p.add_argument("--force", action="store_true",
-                   help="re-run runs whose directory already holds this configuration's run with a complete record")
+    p.add_argument("--methods", default="metl-es,etl,kt-hybrid,adhoc-td,adhoc-visit", help="comma-separated")
+    p.add_argument("--scenario", default="3a5m", help="the field and mine count of every n (its n_agents overridden)")
+    p.add_argument("--n", type=_ints, default=(2, 3, 5, 8, 10, 15, 20), help="agent counts of the real runs")
+    p.add_argument("--engine-n", type=_ints, default=(30, 40, 50),
+                   help="more agent counts, counted by the engine only")
+    p.add_argument("--stages", type=_ints, default=(0, 25, 90), help="percents of the schedule where windows start")
+    p.add_argument("--schedule", type=int, default=5000, help="the sweeps' episodes (the exploration schedule)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds, batched in one sweep per n and method")
+    p.add_argument("--seed", type=int, default=0, help="the first seed")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per real run and engine window")
+    p.add_argument("--block", type=int, default=10, help="the sweeps' metrics block (stage starts are rounded to it)")
+    p.add_argument("--steps", default=",".join(STEPS), help=f"pieces to work on now, among {','.join(STEPS)}")
+    p.add_argument("--max-minutes", type=float, default=None, help="start no new piece after this many minutes")
+    p.add_argument("--out", type=Path, required=True, help="the study's directory (sweeps/, runs/, engine/, results)")
     p.set_defaults(func=main)

@@ -1,0 +1,55 @@
+"""Log-log slopes of a quantity against n, one per seed, with a confidence interval over the seeds.
+
+The paper (Eq. 16-19) counts per step: experience sharing costs n broadcasts (Eq. 17: linear), action
+advising adds ``p_ask n p_ans (n - 1)`` answers (Eq. 18: quadratic), KT-Hybrid is the first before its
+switch and the second after (Eq. 19). Here a query is one message whatever the number of advisors (one
+Zenoh get), so queries are predicted linear and replies quadratic; every broadcast and query reaches
+n - 1 agents, so deliveries are predicted quadratic for both families.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Predicted slope per quantity, and the equation it comes from (None: no prediction).
+PREDICTED = {
+    "sent_experience": (1.0, "Eq. 17: n broadcasts per step"),
+    "sent_advice_query": (1.0, "one get per asking agent"),
+    "sent_advice_reply": (2.0, "Eq. 18: p_ask n p_ans (n-1)"),
+    "delivered_total": (2.0, "n - 1 receivers per broadcast or get"),
+}
+PREDICTED_TOTAL = {"metl-es": (1.0, "Eq. 17"), "etl": (2.0, "Eq. 18"), "adhoc-td": (2.0, "Eq. 18"),
+                   "adhoc-visit": (2.0, "Eq. 18"), "kt-hybrid": (None, "Eq. 19: Eq. 17 before E, Eq. 18 after")}
+#: Two-sided 95 % quantiles of Student's t by degrees of freedom (beyond: the normal's 1.96).
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+
+
+def predicted(quantity: str, method: str, phase_share: bool | None = None) -> tuple[float | None, str]:
+    """The paper's slope for ``quantity`` of ``method`` (KT-Hybrid: by the phase of the window)."""
+    if quantity == "sent_total":
+        if method == "kt-hybrid" and phase_share is not None:
+            return (1.0, "Eq. 19, before E (Eq. 17)") if phase_share else (2.0, "Eq. 19, after E (Eq. 18)")
+        return PREDICTED_TOTAL.get(method, (None, ""))
+    return PREDICTED.get(quantity, (None, ""))
+
+
+def slope(ns, ys) -> float | None:
+    """Least-squares slope of log y against log n over the points with y > 0 (None with fewer than two)."""
+    pts = [(math.log(n), math.log(y)) for n, y in zip(ns, ys) if y is not None and y > 0]
+    if len(pts) < 2 or len({p[0] for p in pts}) < 2:
+        return None
+    x, y = np.array(pts).T
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def slope_ci(per_seed: dict[int, dict[int, float | None]]) -> dict:
+    """``per_seed[seed][n]`` -> the slope of every seed, their mean and a 95 % t-interval over the seeds."""
+    slopes = {s: slope(sorted(v), [v[n] for n in sorted(v)]) for s, v in per_seed.items()}
+    got = [x for x in slopes.values() if x is not None]
+    out = {"per_seed": slopes, "mean": float(np.mean(got)) if got else None, "ci95": None, "seeds": len(got)}
+    if len(got) >= 2:
+        half = _T95.get(len(got) - 1, 1.96) * float(np.std(got, ddof=1)) / math.sqrt(len(got))
+        out["ci95"] = [out["mean"] - half, out["mean"] + half]
+    return out
