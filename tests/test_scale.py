@@ -1,54 +1,83 @@
-"""``kth scale``: slopes, bad input, and one small real sweep over n counted from the MCAP records."""
+"""``kth scale``: slopes and their interval, bad input, and one small study of real runs against the engine."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 
 import pytest
 
-from launch.commands import scale as cmd_scale
+from launch.scale.fit import slope, slope_ci
 
 
 def test_slope_of_power_laws():
-    ns = [3, 5, 10, 15]
-    assert cmd_scale.slope(ns, [4.0 * n for n in ns]) == pytest.approx(1.0)
-    assert cmd_scale.slope(ns, [0.5 * n * (n - 1) for n in ns]) == pytest.approx(2.0, abs=0.35)
-    assert cmd_scale.slope(ns, [0.0, 0.0, 0.0, 7.0]) is None  # zero counts have no logarithm
-    assert cmd_scale.slope([3], [1.0]) is None
+    ns = [2, 3, 5, 10]
+    assert slope(ns, [4.0 * n for n in ns]) == pytest.approx(1.0)
+    assert slope(ns, [0.5 * n * n for n in ns]) == pytest.approx(2.0)
+    assert slope(ns, [0.0, 0.0, 0.0, 7.0]) is None  # zero counts have no logarithm
+    assert slope([3], [1.0]) is None
+
+
+def test_slope_interval_over_seeds_by_hand():
+    ns = [2, 4, 8]
+    per_seed = {s: {n: 3.0 * n ** p for n in ns} for s, p in ((0, 1.0), (1, 1.2), (2, 1.4))}
+    f = slope_ci(per_seed)
+    assert f["mean"] == pytest.approx(1.2) and f["seeds"] == 3
+    half = 4.303 * 0.2 / math.sqrt(3)  # t(0.975, 2 df) * sd / sqrt(3)
+    assert f["ci95"] == pytest.approx([1.2 - half, 1.2 + half])
+    assert slope_ci({0: {2: 1.0, 4: 2.0}})["ci95"] is None  # one seed: no interval
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["--method", "metl-es", "--n", "3,4", "--episodes", "1"], "n must be among"),
-    (["--method", "qmix", "--n", "3", "--episodes", "1"], "unknown method"),
-    (["--method", "etl", "--n", "3", "--episodes", "0"], "--episodes"),
-    (["--method", "etl", "--n", "three", "--episodes", "1"], "comma-separated"),
+    (["--methods", "qmix"], "unknown method"),
+    (["--n", "1,3"], "every n must be >= 2"),
+    (["--n", "3"], "two agent counts"),
+    (["--n", "three"], "comma-separated integers"),
+    (["--stages", "0,100"], "--stages"),
+    (["--steps", "sweeps,plots"], "--steps"),
+    (["--n", "2,300"], "do not fit"),
 ])
-def test_bad_input_fails_before_any_run(tmp_path, capsys, argv, needle):
+def test_bad_input_fails_before_any_work(tmp_path, capsys, argv, needle):
     from launch.cli import main
 
-    assert main(["scale", *argv, "--out", str(tmp_path / "s")]) == 2
+    with pytest.raises(SystemExit) if needle == "comma-separated integers" else contextlib.nullcontext():
+        assert main(["scale", *argv, "--out", str(tmp_path / "s")]) == 2
     assert needle in capsys.readouterr().err
-    assert not (tmp_path / "s" / "runs").exists()
+    assert not (tmp_path / "s").exists()
+
+
+def test_another_study_in_the_same_directory_is_refused(tmp_path, capsys):
+    from launch.cli import main
+
+    out = tmp_path / "s"
+    assert main(["scale", "--methods", "metl-es", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 0
+    assert "NOT COMPLETE" in (out / "scale.md").read_text()
+    assert main(["scale", "--methods", "etl", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 2
+    assert "holds another study" in capsys.readouterr().err
 
 
 @pytest.mark.slow
-def test_a_small_scale_sweep_counts_from_the_records(tmp_path, capsys):
+def test_a_small_study_counts_real_runs_equal_to_the_engine(tmp_path, capsys):
     from launch.cli import main
 
-    out = tmp_path / "scale"
-    assert main(["scale", "--method", "metl-es", "--n", "3,5", "--episodes", "1", "--out", str(out)]) == 0
+    out = tmp_path / "study"
+    argv = ["scale", "--methods", "metl-es", "--n", "2,3", "--engine-n", "4", "--stages", "0", "--schedule", "20",
+            "--seeds", "2", "--episodes", "2", "--block", "5", "--out", str(out)]
+    assert main(argv) == 0
     res = json.loads((out / "scale.json").read_text())
-    assert [(r["method"], r["n"], r["scenario"]) for r in res["rows"]] == [("metl-es", 3, "3a5m"), ("metl-es", 5, "5a10m")]
-    for r in res["rows"]:
-        assert r["record_complete"] and r["matches_summary"]
-        summary = json.loads((out / "runs" / f"{r['scenario']}-metl-es" / "summary.json").read_text())
-        assert r["sent"] == summary["transfer_messages"] and r["env_steps"] == summary["env_steps"]
-        assert r["agent_steps"] == summary["agent_steps"]
-    assert res["slopes"]["metl-es"]["per_episode"]["experience"] is not None
-    md = (out / "scale.md").read_text()
-    assert "| metl-es | 5 | 5a10m |" in md and "predicted" in md
+    assert res["todo"] == [] and len(res["real"]) == 4
+    assert {(e["n"], e["seed"]) for e in res["engine"]} == {(n, s) for n in (2, 3, 4) for s in (0, 1)}
+    for r in res["real"]:
+        assert r["record_equals_summary"] and r["equals_engine"]
+        pe = r["per_episode"]
+        assert pe["sent_advice_query"] == 0 and pe["sent_experience"] > 0
+        assert pe["delivered_total"] == pytest.approx(pe["sent_experience"] * (r["n"] - 1))  # n - 1 receivers each
+        assert pe["tcp_bytes"] > pe["transfer_bytes"] > 0
+    fit = next(f for f in res["fits"] if f["quantity"] == "sent_experience")
+    assert fit["real"]["seeds"] == 2 and fit["engine_all_n"]["seeds"] == 2 and fit["predicted"] == 1.0
+    assert "| metl-es | 0 % | 3 | 2 |" in (out / "scale.md").read_text()
     assert (out / "scale.png").stat().st_size > 0
-    # a second call reuses the complete runs
     capsys.readouterr()
-    assert main(["scale", "--method", "metl-es", "--n", "3,5", "--episodes", "1", "--out", str(out)]) == 0
-    assert "(reused)" in capsys.readouterr().err
+    assert main(argv) == 0  # every piece is done: nothing runs again
+    assert "run n=" not in capsys.readouterr().err
