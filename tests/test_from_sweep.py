@@ -106,7 +106,7 @@ def _block_rows(sweep_dir, method, seed, blocks):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method,seed,at,m", [("metl-es", 1, 15, 5), ("kt-hybrid", 0, 5, 10)])
-def test_from_sweep_plays_the_sweeps_episodes(sweep, tmp_path, method, seed, at, m):
+def test_from_sweep_plays_the_sweeps_episodes(sweep, tmp_path, capsys, method, seed, at, m):
     """Sharing (MeTL-ES) and advice (KT-Hybrid across its switch at 10: sharing 5..9, advice 10..14)."""
     from launch.cli import main
 
@@ -136,3 +136,9 @@ def test_from_sweep_plays_the_sweeps_episodes(sweep, tmp_path, method, seed, at,
     assert sockets["env_server"]["sent"] > agent_payload_rx  # the router carried every delivery, framed
     assert sum(sockets[f"agent_{i}"]["sent"] for i in range(3)) > sum(
         payload["sent"][k] for k in ("experience", "act") if k in payload["sent"])
+
+    capsys.readouterr()
+    assert main(["replay", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"payload bytes sent (tx):             experience {payload['sent']['experience']}" in text
+    assert f"env_server: {sockets['env_server']['sent']} / {sockets['env_server']['received']}" in text

@@ -78,8 +78,16 @@ class _Clock:
 
 
 def do_sweeps(study, out: Path, clock: _Clock) -> None:
-    from launch.scale.study import root, sweep_command, sweep_done
+    """First every sweep's directory and initial state (seconds each: stage-0 runs can start at once), then
+    the sweeps one after another, smallest n first."""
+    from launch.scale.study import root, sweep_command, sweep_dir, sweep_done
 
+    for n in (*study.ns, *study.engine_ns):
+        for method in study.methods:
+            if not (sweep_dir(out, n, method) / "config.json").is_file():
+                cmd = sweep_command(study, out, n, method)
+                cmd[cmd.index("--until-episode") + 1] = "0"
+                subprocess.run(cmd, cwd=root(), capture_output=True)
     for n in (*study.ns, *study.engine_ns):
         for method in study.methods:
             if sweep_done(study, out, n, method) or clock.up():
