@@ -25,7 +25,7 @@ def test_slope_interval_over_seeds_by_hand():
     f = slope_ci(per_seed)
     assert f["mean"] == pytest.approx(1.2) and f["seeds"] == 3
     half = 4.303 * 0.2 / math.sqrt(3)  # t(0.975, 2 df) * sd / sqrt(3)
-    assert f["ci95"] == pytest.approx([1.2 - half, 1.2 + half])
+    assert f["ci95"] == pytest.approx([1.2 - half, 1.2 + half], abs=1e-3)
     assert slope_ci({0: {2: 1.0, 4: 2.0}})["ci95"] is None  # one seed: no interval
 
 

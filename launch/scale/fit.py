@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from launch.sweep.stats import mean_ci95
+
 #: Predicted slope per quantity, and the equation it comes from (None: no prediction).
 PREDICTED = {
     "sent_experience": (1.0, "Eq. 17: n broadcasts per step"),
@@ -22,8 +24,6 @@ PREDICTED = {
 }
 PREDICTED_TOTAL = {"metl-es": (1.0, "Eq. 17"), "etl": (2.0, "Eq. 18"), "adhoc-td": (2.0, "Eq. 18"),
                    "adhoc-visit": (2.0, "Eq. 18"), "kt-hybrid": (None, "Eq. 19: Eq. 17 before E, Eq. 18 after")}
-#: Two-sided 95 % quantiles of Student's t by degrees of freedom (beyond: the normal's 1.96).
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
 
 
 def predicted(quantity: str, method: str, phase_share: bool | None = None) -> tuple[float | None, str]:
@@ -45,11 +45,8 @@ def slope(ns, ys) -> float | None:
 
 
 def slope_ci(per_seed: dict[int, dict[int, float | None]]) -> dict:
-    """``per_seed[seed][n]`` -> the slope of every seed, their mean and a 95 % t-interval over the seeds."""
+    """``per_seed[seed][n]`` -> the slope of every seed, their mean and its 95 % t-interval over the seeds."""
     slopes = {s: slope(sorted(v), [v[n] for n in sorted(v)]) for s, v in per_seed.items()}
     got = [x for x in slopes.values() if x is not None]
-    out = {"per_seed": slopes, "mean": float(np.mean(got)) if got else None, "ci95": None, "seeds": len(got)}
-    if len(got) >= 2:
-        half = _T95.get(len(got) - 1, 1.96) * float(np.std(got, ddof=1)) / math.sqrt(len(got))
-        out["ci95"] = [out["mean"] - half, out["mean"] + half]
-    return out
+    return {"per_seed": slopes, "mean": float(np.mean(got)) if got else None, "ci95": mean_ci95(got),
+            "seeds": len(got)}
