@@ -103,19 +103,19 @@ def from_sweep_config(sweep_dir: Path, at_episode: int, given: dict, env: dict, 
 
 def write_node_checkpoints(cfg: RunConfig) -> None:
     """The nodes' checkpoint files of episode ``cfg.start_episode`` in ``<out>/checkpoints/`` (emptied first), from
-    the sweep. Nothing at episode 0: fresh nodes hold the sweep's initial state (both draw it keyed by seed and
-    agent)."""
+    the sweep, written by the nodes' own checkpoint code: each child's node is built here (no session) from the
+    config the launcher gives it, its learner row set to the sweep's, and asked to save. Nothing at episode 0:
+    fresh nodes hold the sweep's initial state (both draw it keyed by seed and agent)."""
     import shutil
+    from dataclasses import replace
 
     import torch
 
-    from agent_node.counters import Counters
     from agent_node.learner import BatchedLearner
+    from agent_node.node import AgentNode, AgentNodeConfig
+    from env_server.node import EnvServer
+    from launch.run.launcher import Launcher
     from launch.sweep.runner import kept_checkpoint
-    from protocol.checkpoint import Checkpoints
-    from protocol.counters import Traffic
-    from protocol.keys import agent_name
-    from protocol.run_files import AGENT_EXT, ENV_EXT, ENV_PROCESS
 
     sweep_dir, k, n = Path(cfg.from_sweep), cfg.start_episode, cfg.n_agents
     shutil.rmtree(Path(cfg.out) / "checkpoints", ignore_errors=True)
@@ -124,17 +124,15 @@ def write_node_checkpoints(cfg: RunConfig) -> None:
     sweep = _sweep(sweep_dir)
     state = torch.load(kept_checkpoint(sweep_dir, cfg.method, k), weights_only=True)
     s = int(cfg.seed - sweep.seed)  # the seed's index: rows s*n .. s*n + n - 1
-    root, log = Path(cfg.out) / "checkpoints", logging.getLogger("kth.from_sweep")
-    fresh = Traffic(log).state()
-    counters = Counters(cfg.episodes).state(k)
-    for j in range(n):
-        row = BatchedLearner.slice_state(state, s * n + j, s * n + j + 1)
-        Checkpoints(root, agent_name(j), AGENT_EXT, log).save(k, {
-            "episodes_done": k, "agent": j, "method": cfg.method, "seed": cfg.seed, "learner": row,
-            "traffic": fresh} | counters | {"sent": torch.from_numpy(counters["sent"]),
-                                            "received": torch.from_numpy(counters["received"])})
-    outcomes = np.load(sweep_dir / "outcomes" / f"{cfg.method}.npy", mmap_mode="r")[s, :k]
-    Checkpoints(root, ENV_PROCESS, ENV_EXT, log).save(k, {
-        "episodes_done": np.array(k), "outcomes": np.asarray(outcomes, dtype=np.int8),
-        "steps": np.zeros(k, np.int64), "agent_steps": np.zeros(k, np.int64),
-        "counters": np.array(json.dumps(fresh))})
+    for name, node_cfg in Launcher(cfg).node_configs():
+        node_cfg = replace(node_cfg, resume_episode=0, out=None, record=None)  # built to save, not to run
+        if isinstance(node_cfg, AgentNodeConfig):
+            node = AgentNode(node_cfg)
+            row = s * n + node_cfg.agent
+            node.learner.load_state_dict(BatchedLearner.slice_state(state, row, row + 1))
+        else:
+            node = EnvServer(node_cfg)
+            node.outcomes[:k] = np.load(sweep_dir / "outcomes" / f"{cfg.method}.npy", mmap_mode="r")[s, :k]
+            node.evals.done = int((node.evals.after <= k).sum())  # evaluations before K: not played (zeros)
+        node.log.setLevel(logging.WARNING)  # its "checkpoint after episode" line is not this process's
+        node._save_checkpoint(k)

@@ -65,22 +65,26 @@ class Launcher:
                     resume_episode=cfg.resume_episode,
                     record=self.out / "record" / f"{name}.mcap" if cfg.record else None)
 
+    def node_configs(self) -> list[tuple[str, EnvServerConfig | AgentNodeConfig]]:
+        """(name, config) of every child: the env server first, then agent 0 .. n-1."""
+        cfg = self.cfg
+        out: list[tuple[str, EnvServerConfig | AgentNodeConfig]] = [(ENV_PROCESS, EnvServerConfig(
+            listen=[cfg.listen], eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes,
+            **self._node_options(ENV_PROCESS)))]
+        for i in range(cfg.n_agents):
+            name = agent_name(i)
+            out.append((name, AgentNodeConfig(agent=i, method=cfg.method, connect=[cfg.connect], learner=cfg.learner,
+                                              transfer=cfg.transfer, switch_episode=cfg.switch_episode,
+                                              query_timeout=cfg.query_timeout, step_timeout=cfg.step_timeout,
+                                              **self._node_options(name))))
+        return out
+
     def _commands(self) -> list[Child]:
         """Every child's command line, written from its config dataclass (the one its parser is generated from)."""
         cfg, py, logs = self.cfg, [sys.executable, "-m"], self.out / "logs"
-        env_cfg = EnvServerConfig(listen=[cfg.listen], eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes,
-                                  **self._node_options(ENV_PROCESS))
-        children = [Child(ENV_PROCESS, py + ["env_server"] + to_argv(env_cfg) + cfg.extra_args.get(ENV_PROCESS, []),
-                          logs / f"{ENV_PROCESS}.log")]
-        for i in range(cfg.n_agents):
-            name = agent_name(i)
-            agent_cfg = AgentNodeConfig(agent=i, method=cfg.method, connect=[cfg.connect], learner=cfg.learner,
-                                        transfer=cfg.transfer, switch_episode=cfg.switch_episode,
-                                        query_timeout=cfg.query_timeout, step_timeout=cfg.step_timeout,
-                                        **self._node_options(name))
-            children.append(Child(name, py + ["agent_node"] + to_argv(agent_cfg) + cfg.extra_args.get(name, []),
-                                  logs / f"{name}.log"))
-        return children
+        module = {ENV_PROCESS: "env_server"}
+        return [Child(name, py + [module.get(name, "agent_node")] + to_argv(c) + cfg.extra_args.get(name, []),
+                      logs / f"{name}.log") for name, c in self.node_configs()]
 
     def _child_env(self) -> dict[str, str]:
         env = dict(os.environ)
