@@ -35,8 +35,8 @@ def fits(real: list[dict], engine: list[dict], study, phase_share) -> list[dict]
             pick = lambda rows: [r for r in rows if r["method"] == method and r["k"] == k]  # noqa: E731
             rr, er = pick(real), pick(engine)
             for q in QUANTITIES:
-                if q.startswith("sent_advice") and method == "metl-es" or q == "sent_experience" and method in (
-                        "etl", "adhoc-td", "adhoc-visit"):
+                if (q.startswith("sent_advice") and method == "metl-es") or (
+                        q == "sent_experience" and method in ("etl", "adhoc-td", "adhoc-visit")):
                     continue  # a kind the method never sends
                 pred, src = predicted(q, method, phase_share(method, k))
                 row = {"method": method, "stage": stage, "k": k, "quantity": q, "real": slope_ci(_by_seed(rr, q)),
