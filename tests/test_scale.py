@@ -19,6 +19,15 @@ def test_slope_of_power_laws():
     assert slope([3], [1.0]) is None
 
 
+def test_the_papers_forms_over_small_n():
+    from launch.scale.fit import form_slope
+
+    assert form_slope(1.0, [2, 3, 5]) == pytest.approx(1.0)
+    # n (n - 1) from 2 to 5: 2, 6, 20 -> a least-squares slope above 2
+    assert form_slope(2.0, [2, 5]) == pytest.approx(math.log(20 / 2) / math.log(5 / 2))
+    assert form_slope(None, [2, 5]) is None
+
+
 def test_slope_interval_over_seeds_by_hand():
     ns = [2, 4, 8]
     per_seed = {s: {n: 3.0 * n ** p for n in ns} for s, p in ((0, 1.0), (1, 1.2), (2, 1.4))}

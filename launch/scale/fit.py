@@ -35,6 +35,14 @@ def predicted(quantity: str, method: str, phase_share: bool | None = None) -> tu
     return PREDICTED.get(quantity, (None, ""))
 
 
+def form_slope(power: float | None, ns) -> float | None:
+    """The log-log slope the paper's form has over these ``ns``: ``n`` (power 1) or ``n (n - 1)`` (power 2, the
+    pairs of Eq. 18 and the n - 1 receivers of a broadcast), whose slope over small n is above 2."""
+    if power is None:
+        return None
+    return slope(ns, [n if power == 1 else n * (n - 1) for n in ns])
+
+
 def slope(ns, ys) -> float | None:
     """Least-squares slope of log y against log n over the points with y > 0 (None with fewer than two)."""
     pts = [(math.log(n), math.log(y)) for n, y in zip(ns, ys) if y is not None and y > 0]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from launch.scale.fit import predicted, slope_ci
+from launch.scale.fit import form_slope, predicted, slope_ci
 
 #: The quantities fitted against n, and their labels.
 QUANTITIES = {"sent_experience": "experience sent", "sent_advice_query": "queries sent",
@@ -39,8 +39,9 @@ def fits(real: list[dict], engine: list[dict], study, phase_share) -> list[dict]
                         q == "sent_experience" and method in ("etl", "adhoc-td", "adhoc-visit")):
                     continue  # a kind the method never sends
                 pred, src = predicted(q, method, phase_share(method, k))
+                real_ns = sorted({r["n"] for r in rr if r["per_episode"].get(q)})
                 row = {"method": method, "stage": stage, "k": k, "quantity": q, "real": slope_ci(_by_seed(rr, q)),
-                       "predicted": pred, "from": src}
+                       "predicted": pred, "form_over_n": form_slope(pred, real_ns), "from": src}
                 if q in ENGINE_QUANTITIES:
                     row["engine"] = slope_ci(_by_seed(er, q, max_real))
                     row["engine_all_n"] = slope_ci(_by_seed(er, q))
@@ -77,14 +78,18 @@ def markdown(res: dict) -> str:
               "(seeds with a slope in parentheses). *real*: `kth run` processes over Zenoh, counted from the MCAP "
               "records and the kernel's TCP counters; *engine*: counted by the sweep engine over the same windows "
               "from the same state, over the real runs' n and over every n it counted.", "",
-              "| method | stage | quantity | real | engine (same n) | engine (all n) | paper | from |",
-              "|---|---|---|---|---|---|---|---|"]
+              "*paper over these n*: the slope the paper's form (n, or n (n - 1)) has over the n of the real runs "
+              "(a power law fitted to n (n - 1) has a slope above 2 at small n).", "",
+              "| method | stage | quantity | real | engine (same n) | engine (all n) | paper | paper over these n "
+              "| from |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for f in res["fits"]:
         if f["real"]["mean"] is None and (not f.get("engine_all_n") or f["engine_all_n"]["mean"] is None):
             continue
         pred = "-" if f["predicted"] is None else f"{f['predicted']:g}"
+        form = "-" if f["form_over_n"] is None else f"{f['form_over_n']:.2f}"
         lines.append(f"| {f['method']} | {f['stage']} % | {QUANTITIES[f['quantity']]} | {_ci(f['real'])} | "
-                     f"{_ci(f.get('engine'))} | {_ci(f.get('engine_all_n'))} | {pred} | {f['from']} |")
+                     f"{_ci(f.get('engine'))} | {_ci(f.get('engine_all_n'))} | {pred} | {form} | {f['from']} |")
     lines += ["", "## Every point (real runs; means over seeds)", "",
               "Per episode. *per target*: per agent-episode that reached the target (the cost of a success). "
               "*TCP / payload*: the bytes every process's sockets sent over the payload bytes every process received "
