@@ -37,6 +37,9 @@ class SweepCommand:
                                  "for any number)", default_text="the usable cores or the Ray cluster's CPUs, "
                                  "at most --seeds")
     threads: int = option(1, "torch intra-op threads per worker", min=1)
+    until_episode: int | None = option(None, "stop each method (checkpointed; --resume goes on) before the block "
+                                       "that starts at or after episode E, e.g. past the last --keep-checkpoints-at",
+                                       min=0, metavar="E", default_text="the end")
     progress: bool = option(True, "no progress bar")
 
     def __post_init__(self) -> None:
@@ -104,13 +107,17 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(cmd.threads)
     try:
         result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers,
-                           threads=cmd.threads, backend=backend)
+                           threads=cmd.threads, backend=backend, until=cmd.until_episode)
     except BackendError as err:
         print(f"kth sweep: error: {err}\nevery checkpointed block is on disk; continue with: "
               f"kth sweep --resume {out}", file=sys.stderr)
         return 1
     finally:
         backend.close()
+    if not result.complete and not result.interrupted:
+        print(f"stopped before episode {cmd.until_episode} as asked (--until-episode); go on with: "
+              f"kth sweep --resume {out}", file=sys.stderr)
+        return 0
     if not result.complete:
         print(f"stopped; every finished block is on disk. Continue with: kth sweep --resume {out}", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -32,6 +32,7 @@ from protocol.keys import Keys, agent_name
 from protocol.run_files import ENV_PROCESS, write_json
 from protocol.options import to_argv
 from protocol.session import Inbox, SessionError, open_session
+from protocol.socket_bytes import SOCKETS_DIR, SocketBytes
 from protocol.versions import versions
 
 _ROOT = Path(__file__).resolve().parents[2]
@@ -50,34 +51,40 @@ class Launcher:
         self.rejected: Counter[str] = Counter()  # malformed ctl/progress messages
         self._detected_at: float | None = None
         self.t0 = time.perf_counter()
+        self.sockets = SocketBytes()  # sampled at every progress message: the router leaves first
 
     def _node_options(self, name: str) -> dict:
         """The options every child takes, from the run's config (:class:`protocol.node_cli.NodeOptions` fields)."""
         cfg = self.cfg
-        checkpoints = cfg.checkpoint_every is not None
-        return dict(scenario=cfg.scenario, episodes=cfg.episodes, seed=cfg.seed, run_id=cfg.run_id, out=self.out,
+        checkpoints = cfg.checkpoint_every is not None or cfg.resume_episode > 0
+        return dict(scenario=cfg.scenario, episodes=cfg.episodes, stop_episode=cfg.stop_episode, seed=cfg.seed,
+                    run_id=cfg.run_id, out=self.out,
                     env_overrides=cfg.env_overrides, zenoh_config=cfg.zenoh_config,
                     checkpoint_every=cfg.checkpoint_every,
                     checkpoint_dir=self.out / "checkpoints" if checkpoints else None,
                     resume_episode=cfg.resume_episode,
                     record=self.out / "record" / f"{name}.mcap" if cfg.record else None)
 
+    def node_configs(self) -> list[tuple[str, EnvServerConfig | AgentNodeConfig]]:
+        """(name, config) of every child: the env server first, then agent 0 .. n-1."""
+        cfg = self.cfg
+        out: list[tuple[str, EnvServerConfig | AgentNodeConfig]] = [(ENV_PROCESS, EnvServerConfig(
+            listen=[cfg.listen], eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes,
+            **self._node_options(ENV_PROCESS)))]
+        for i in range(cfg.n_agents):
+            name = agent_name(i)
+            out.append((name, AgentNodeConfig(agent=i, method=cfg.method, connect=[cfg.connect], learner=cfg.learner,
+                                              transfer=cfg.transfer, switch_episode=cfg.switch_episode,
+                                              query_timeout=cfg.query_timeout, step_timeout=cfg.step_timeout,
+                                              **self._node_options(name))))
+        return out
+
     def _commands(self) -> list[Child]:
         """Every child's command line, written from its config dataclass (the one its parser is generated from)."""
         cfg, py, logs = self.cfg, [sys.executable, "-m"], self.out / "logs"
-        env_cfg = EnvServerConfig(listen=[cfg.listen], eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes,
-                                  **self._node_options(ENV_PROCESS))
-        children = [Child(ENV_PROCESS, py + ["env_server"] + to_argv(env_cfg) + cfg.extra_args.get(ENV_PROCESS, []),
-                          logs / f"{ENV_PROCESS}.log")]
-        for i in range(cfg.n_agents):
-            name = agent_name(i)
-            agent_cfg = AgentNodeConfig(agent=i, method=cfg.method, connect=[cfg.connect], learner=cfg.learner,
-                                        transfer=cfg.transfer, switch_episode=cfg.switch_episode,
-                                        query_timeout=cfg.query_timeout, step_timeout=cfg.step_timeout,
-                                        **self._node_options(name))
-            children.append(Child(name, py + ["agent_node"] + to_argv(agent_cfg) + cfg.extra_args.get(name, []),
-                                  logs / f"{name}.log"))
-        return children
+        module = {ENV_PROCESS: "env_server"}
+        return [Child(name, py + [module.get(name, "agent_node")] + to_argv(c) + cfg.extra_args.get(name, []),
+                      logs / f"{name}.log") for name, c in self.node_configs()]
 
     def _child_env(self) -> dict[str, str]:
         env = dict(os.environ)
@@ -106,6 +113,9 @@ class Launcher:
                 [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
                  for c in self.children], indent=2) + "\n")
             start = f", resumed at episode {cfg.resume_episode}" if cfg.resume_episode else ""
+            if cfg.from_sweep:
+                start = (f", episodes {cfg.start_episode} .. {cfg.end - 1} from the sweep {cfg.from_sweep} (resumed at "
+                         f"{cfg.resume_episode})")
             print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}{start}; "
                   f"the env server is the router on {cfg.listen}; {len(self.children)} processes; logs in "
                   f"{self.out / 'logs'}", file=sys.stderr)
@@ -117,6 +127,7 @@ class Launcher:
                         failure = self._watch(inbox, ctx=m.Context.of(mnt))
                     finally:
                         sub.undeclare()
+                        self.sockets.write(self.out, "launcher")
         except KeyboardInterrupt:
             self._detected_at = time.time()
             stop_all(self.children)
@@ -175,7 +186,7 @@ class Launcher:
             while (out / f"record.part{k}").exists():
                 k += 1
             record.rename(out / f"record.part{k}")
-        for stale in record.glob("*.mcap"):
+        for stale in [*record.glob("*.mcap"), *(out / SOCKETS_DIR).glob("*.json")]:
             stale.unlink()
         if cfg.record:
             record.mkdir(exist_ok=True)
@@ -187,7 +198,7 @@ class Launcher:
     def _watch(self, inbox: Inbox, ctx: m.Context) -> tuple[str, str | None] | None:
         """Wait for the env server to finish; if any child dies first, why and which one (None: a stall)."""
         cfg = self.cfg
-        bar = Progress(cfg.episodes, cfg.progress, cfg.resume_episode)
+        bar = Progress(cfg.end, cfg.progress, cfg.resume_episode)
         env_child = self.children[0]
         last_progress = time.monotonic()
         try:
@@ -202,6 +213,7 @@ class Launcher:
                         msg = m.decode(item[2], ctx, m.Progress)
                         last_progress = time.monotonic()
                         self.progress.append(msg)
+                        self.sockets.sample()
                         self._progress_cpu.append(cpu_s())
                         bar.update(msg)
                     except m.MessageError:

@@ -7,6 +7,7 @@ Layout of a sweep directory::
     metrics/<m>.eval.arrows  greedy evaluation rows of method m (with --eval-every), likewise
     outcomes/<m>.npy      (seeds, episodes, agents) int8 outcome of every agent-episode
     checkpoints/<m>.pt    learner state at the last checkpointed block (tensors only)
+    checkpoints/<m>.ep<K>.pt   learner state before episode K, kept (--keep-checkpoints-at; kth run --from-sweep)
     progress.json         blocks finished and checkpointed per method
     metrics.parquet, summary.json, success.png, messages.png   when the sweep is complete
     eval.parquet, eval.png                                     too, with --eval-every
@@ -99,16 +100,19 @@ class SweepResult:
     complete: bool
     agent_steps: int
     wall_s: float
+    interrupted: bool = False  # stopped by Ctrl-C (else, when not complete, by ``until``)
 
 
 def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True,
               workers: int = 1, threads: int = 1, backend: Backend | None = None,
-              interrupt: "Interrupt | None" = None, bar_options: dict | None = None) -> SweepResult:
+              interrupt: "Interrupt | None" = None, bar_options: dict | None = None,
+              until: int | None = None) -> SweepResult:
     """Run (or continue) the sweep in ``out``; returns whether every method finished.
 
     ``workers`` > 1 splits the seeds over that many slices, run by ``backend`` (default: local
     processes; the same results on any, see :mod:`launch.sweep.backends`). ``interrupt`` and
     ``bar_options`` (extra tqdm arguments) are for sweeps run side by side (``kth grid``).
+    ``until``: stop each method, checkpointed and resumable, before the block that starts at or after this episode.
     """
     backend = backend or LocalBackend()
     out = Path(out)
@@ -141,6 +145,15 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
             try:
                 for block in range(start_block, n_blocks):
                     e0, e1 = block * cfg.block, min((block + 1) * cfg.block, cfg.episodes)
+                    if e0 in cfg.keep_checkpoints_at and not kept_checkpoint(out, name, e0).exists():
+                        _save_checkpoint(kept_checkpoint(out, name, e0), engine)
+                    if until is not None and e0 >= until:
+                        if block > entry["checkpoint_block"]:
+                            outcomes.flush()
+                            _save_checkpoint(ckpt, engine)
+                            entry.update(checkpoint_block=block)
+                            write_json(progress_file, state)
+                        break
                     results = []
                     for a, b in _segments(e0, e1, cfg.eval_every):
                         results += engine.run_block(a, b, lambda: bar.update(1))
@@ -173,13 +186,15 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
                 del outcomes
             if interrupt.requested:
                 break
-            ckpt.unlink(missing_ok=True)
+            if entry["complete"]:
+                ckpt.unlink(missing_ok=True)
+        interrupted = interrupt.requested
     bar.close()
     complete = all(state.get(m, {}).get("complete") for m in cfg.methods)
     wall = time.perf_counter() - t0
     if complete:
         finish(out, cfg, agent_steps, wall, {m: state[m].get("backend") for m in cfg.methods})
-    return SweepResult(complete, agent_steps, wall)
+    return SweepResult(complete, agent_steps, wall, interrupted)
 
 
 def _segments(first: int, stop: int, every: int | None) -> list[tuple[int, int]]:
@@ -187,6 +202,11 @@ def _segments(first: int, stop: int, every: int | None) -> list[tuple[int, int]]
     cuts = [p for p in evaluation.points(stop, every) if first < p < stop]
     bounds = [first, *cuts, stop]
     return list(zip(bounds[:-1], bounds[1:]))
+
+
+def kept_checkpoint(out: Path, method: str, episode: int) -> Path:
+    """The learners' state of ``method`` before ``episode``, kept by ``--keep-checkpoints-at``."""
+    return Path(out) / "checkpoints" / f"{method}.ep{episode}.pt"
 
 
 def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
