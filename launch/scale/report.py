@@ -69,7 +69,7 @@ def _f(x, nd=1) -> str:
 
 def markdown(res: dict) -> str:
     """The tables of ``scale.md``."""
-    study, real, engine = res["study"], res["real"], res["engine"]
+    study, real = res["study"], res["real"]
     lines = ["# Transfer messages and bytes against the number of agents, at three stages of training", "",
              f"Command: `{res['command']}`", "", "## What ran", ""]
     lines += [f"* {line}" for line in res["status"]] + [""]
