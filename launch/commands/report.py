@@ -229,19 +229,30 @@ def against_markdown(against: dict[str, dict[str, dict]], reference: Path) -> st
     """One row per (dir, method): the paired difference of each figure against the same method in ``reference``."""
     keys = [f for f in FIGURES if any(f[1] in p for ms in against.values() for p in ms.values())]
     rows = ["", f"### Against the same method in {reference}, paired by seed", "",
-            "| dir | method | " + " | ".join(f"{t} difference, points [95 % CI] | wins | P(improvement)"
-                                           for _, _, t in keys) + " |",
-            "|---|---|" + "---|---|---|" * len(keys)]
-    for d, methods in against.items():
-        for method, p in methods.items():
-            cells = []
-            for _, key, _ in keys:
-                f = p.get(key)
-                cells += ["-", "-", "-"] if f is None else [
-                    _pct(f["mean_diff"], f["diff_ci95"], sign=True), f"{f['wins']}/{f['seeds']}",
-                    f"{f['prob_improvement']:.2f}"]
-            rows.append(f"| {d} | {method} | " + " | ".join(cells) + " |")
+            "| dir | " + _paired_header(keys), "|---|" + _paired_rule(keys)]
+    rows += [f"| {d} | {method} | " + " | ".join(_paired_cells(p, keys)) + " |"
+             for d, methods in against.items() for method, p in methods.items()]
     return "\n".join(rows)
+
+
+def _paired_header(keys) -> str:
+    """The method column and, per figure, the columns of :func:`_paired_cells` (a Markdown header row)."""
+    return "method | " + " | ".join(f"{t} difference, points [95 % CI] | wins | P(improvement)"
+                                    for _, _, t in keys) + " |"
+
+
+def _paired_rule(keys) -> str:
+    return "---|" + "---|---|---|" * len(keys)
+
+
+def _paired_cells(p: dict, keys) -> list[str]:
+    """Per figure of ``keys``: the paired difference with its CI, the wins and P(improvement) ("-" when absent)."""
+    cells = []
+    for _, key, _ in keys:
+        f = p.get(key)
+        cells += ["-", "-", "-"] if f is None else [
+            _pct(f["mean_diff"], f["diff_ci95"], sign=True), f"{f['wins']}/{f['seeds']}", f"{f['prob_improvement']:.2f}"]
+    return cells
 
 
 def across_scenarios(table: dict[str, dict[str, dict]]) -> dict[str, dict[str, dict]]:
@@ -286,17 +297,9 @@ def statistics_markdown(table: dict[str, dict[str, dict]], paired: dict | None, 
         if paired is not None:
             keys = [f for f in FIGURES if any(f[1] in p for p in paired[scenario].values())]
             rows += ["", f"### {scenario}: paired by seed against {baseline}", "",
-                     "| method | " + " | ".join(f"{t} difference, points [95 % CI] | wins | P(improvement)"
-                                              for _, _, t in keys) + " |",
-                     "|---|" + "---|---|---|" * len(keys)]
-            for method, p in paired[scenario].items():
-                cells = []
-                for _, key, _ in keys:
-                    f = p.get(key)
-                    cells += ["-", "-", "-"] if f is None else [
-                        _pct(f["mean_diff"], f["diff_ci95"], sign=True), f"{f['wins']}/{f['seeds']}",
-                        f"{f['prob_improvement']:.2f}"]
-                rows.append(f"| {method} | " + " | ".join(cells) + " |")
+                     "| " + _paired_header(keys), "|" + _paired_rule(keys)]
+            rows += [f"| {method} | " + " | ".join(_paired_cells(p, keys)) + " |"
+                     for method, p in paired[scenario].items()]
     if across:
         keys = [f for f in FIGURES if any(f[1] in a for a in across.values())]
         rows += ["", f"### Across {len(table)} scenarios: IQM of all runs, % [95 % CI, stratified bootstrap]", "",
