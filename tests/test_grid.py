@@ -97,3 +97,18 @@ def test_grid_cells_equal_their_sweeps_the_report_merges_seed_ranges_and_a_rerun
     capsys.readouterr()
     assert kth(["grid", str(grid), "--out", str(out), "--no-progress"]) == 0
     assert "2 sweeps (2 complete)" in capsys.readouterr().err
+
+
+def test_the_published_screening_grid_is_the_study_it_says(tmp_path):
+    """docs/results/screening/grid.toml: every reading of the screening, four methods, seeds 0-9, E = 500, evaluation."""
+    cells = load_cells(ROOT / "docs/results/screening/grid.toml", tmp_path / "out")
+    readings = {c.reading: c.cfg for c in cells}
+    assert set(readings) == {"default", "boost-replay", "boost-window", "boost-lr-0.05", "boost-advice-off",
+                             "tau-episodes", "collision-reference", "ask-0.5", "sparse"}
+    for cfg in readings.values():
+        assert (cfg.methods, cfg.seed, cfg.seeds, cfg.episodes, cfg.switch_episode) == (
+            ["idqn", "metl-es", "etl", "kt-hybrid"], 0, 10, 5000, 500)
+        assert (cfg.eval_every, cfg.eval_episodes) == (500, 100)
+    assert readings["default"].transfer == {} and readings["default"].env_overrides == {}
+    assert readings["boost-lr-0.05"].transfer == {"boost_lr": 0.05}
+    assert readings["sparse"].env_overrides == {"reward_mode": "sparse"} and readings["sparse"].learner == {"gamma": 0.9}
