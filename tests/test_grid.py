@@ -83,7 +83,7 @@ def test_grid_cells_equal_their_sweeps_the_report_merges_seed_ranges_and_a_rerun
     out = tmp_path / "out"
     assert kth(["grid", str(grid), "--out", str(out), "--no-progress"]) == 0
     report = capsys.readouterr().out
-    assert "## fast" in report and "Seeds: [3]" in report  # the two seed ranges of the cell, merged
+    assert "## fast" in report and "Seeds: 3;" in report  # the two seed ranges of the cell, merged
     assert (out / "report.md").read_text().strip() == report.strip()
     alone = tmp_path / "alone"
     assert kth(["sweep", "--scenario", "3a5m", "--methods", "etl", "--seed", "5", "--seeds", "1", "--episodes", "6",

@@ -4,6 +4,7 @@ and KT-Hybrid's switch episode E as a vertical line."""
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import matplotlib
@@ -20,6 +21,10 @@ from launch.sweep.stats import mean_ci95_columns  # noqa: E402
 
 #: One colour per method, the same in every figure.
 COLORS = dict(zip(METHOD_NAMES, plt.get_cmap("tab10").colors))
+
+
+#: One figure at a time: pyplot and its text parsing are not thread-safe (kth grid runs sweeps in threads).
+_DRAWING = threading.Lock()
 
 
 def _curves(table: pa.Table, method: str, values) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -47,30 +52,31 @@ def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: boo
     """One curve per method; ``log``: a symmetric-log axis (linear near 0), on which a method that sends
     nothing stays visible as a line at 0, with "(none)" in the legend. Returns the legend's labels, the
     y-axis scale and limits (what a reader of the picture sees)."""
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
-    curves = {m: _curves(table, m, values) for m in dict.fromkeys(table.column("method").to_pylist())}
-    positive = [c[1][c[1] > 0].min() for c in curves.values() if (c[1] > 0).any()]
-    for method, (x, mean, lo, hi) in curves.items():
-        color = COLORS.get(method)
-        label = f"{method} (none)" if log and not mean.any() else method
-        ax.plot(x, mean, label=label, lw=1.4, color=color, marker=marker, ms=3)
-        ax.fill_between(x, np.maximum(lo, 0.0) if log else lo, hi, color=color, alpha=0.2, lw=0)
-    if switch_episode is not None and "kt-hybrid" in curves:
-        ax.axvline(switch_episode, color=COLORS["kt-hybrid"], ls="--", lw=1, label=f"E = {switch_episode}")
-    ax.set_xlabel("episode")
-    ax.set_ylabel(ylabel)
-    if log:
-        ax.set_yscale("symlog", linthresh=min(positive, default=1.0), linscale=0.5)
-        ax.set_ylim(bottom=0.0)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(frameon=False, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    shown = {"labels": [t.get_text() for t in ax.get_legend().get_texts()], "yscale": ax.get_yscale(),
-             "ylim": ax.get_ylim()}
-    plt.close(fig)
-    return shown
+    with _DRAWING:  # matplotlib is not thread-safe; kth grid finishes sweeps in threads
+        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+        curves = {m: _curves(table, m, values) for m in dict.fromkeys(table.column("method").to_pylist())}
+        positive = [c[1][c[1] > 0].min() for c in curves.values() if (c[1] > 0).any()]
+        for method, (x, mean, lo, hi) in curves.items():
+            color = COLORS.get(method)
+            label = f"{method} (none)" if log and not mean.any() else method
+            ax.plot(x, mean, label=label, lw=1.4, color=color, marker=marker, ms=3)
+            ax.fill_between(x, np.maximum(lo, 0.0) if log else lo, hi, color=color, alpha=0.2, lw=0)
+        if switch_episode is not None and "kt-hybrid" in curves:
+            ax.axvline(switch_episode, color=COLORS["kt-hybrid"], ls="--", lw=1, label=f"E = {switch_episode}")
+        ax.set_xlabel("episode")
+        ax.set_ylabel(ylabel)
+        if log:
+            ax.set_yscale("symlog", linthresh=min(positive, default=1.0), linscale=0.5)
+            ax.set_ylim(bottom=0.0)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend(frameon=False, fontsize=8)
+        fig.tight_layout()
+        fig.savefig(path)
+        shown = {"labels": [t.get_text() for t in ax.get_legend().get_texts()], "yscale": ax.get_yscale(),
+                 "ylim": ax.get_ylim()}
+        plt.close(fig)
+        return shown
 
 
 def plot_sweep(table: pa.Table, out: Path, title: str, switch_episode: int | None = None,
