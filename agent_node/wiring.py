@@ -76,10 +76,8 @@ class Wiring:
 
     def decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
         """The message, counted as received; None (rejected, counted) if it does not decode as ``kind``."""
-        try:
-            msg = m.decode(payload, self.ctx, kind)
-        except m.MessageError as exc:
-            self.traffic.reject(kind.TYPE, f"{exc} on {key}")
+        msg = self.traffic.parse(kind, payload, self.ctx, key)
+        if msg is None:
             return None
         self.traffic.rx[kind.TYPE] += 1
         return msg

@@ -106,10 +106,8 @@ class EnvServer:
         self.rec.tx(key, msg.TYPE, payload)
 
     def _decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
-        try:
-            msg = m.decode(payload, self.ctx, kind)
-        except m.MessageError as exc:
-            self.traffic.reject(kind.TYPE, f"{exc} on {key}")
+        msg = self.traffic.parse(kind, payload, self.ctx, key)
+        if msg is None:
             return None
         who = parse_agent(self.keys.last_chunk(key))
         if who is None or who != getattr(msg, "agent"):

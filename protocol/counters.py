@@ -25,6 +25,17 @@ class Traffic:
                              kind, reason, kind)
         self.rejected[kind] += 1
 
+    def parse(self, kind: type, payload: bytes, ctx, key: str):
+        """``payload`` decoded as message type ``kind`` (:func:`protocol.messages.decode`), or None when it does
+        not decode: then rejected and counted here (``rx`` is the caller's, once it accepts the message)."""
+        from protocol import messages as m
+
+        try:
+            return m.decode(payload, ctx, kind)
+        except m.MessageError as exc:
+            self.reject(kind.TYPE, f"{exc} on {key}")
+            return None
+
     def state(self) -> dict[str, dict[str, int]]:
         """The counters as plain dicts (for a checkpoint)."""
         return {"tx": dict(self.tx), "rx": dict(self.rx), "rejected": dict(self.rejected)}
