@@ -46,6 +46,14 @@ def test_every_cell_is_the_sweep_its_options_say(tmp_path):
     assert cells[0].cfg.learner == {} and cells[0].cfg.env_overrides == {}
 
 
+def test_a_reading_may_run_its_own_methods(tmp_path):
+    cells = load_cells(_grid(tmp_path, GRID.replace("[readings.fast]", '[readings.fast]\nmethods = ["etl"]')),
+                       tmp_path / "out")
+    assert [c.name for c in cells] == [f"3a5m/base/{m}/seeds-{s}" for m in ("idqn", "etl") for s in ("3-4", "5-5")] \
+        + ["3a5m/fast/etl/seeds-3-4", "3a5m/fast/etl/seeds-5-5"]
+    assert cells[-1].cfg.learner == {"lr": 0.1, "target_sync": 7}
+
+
 @pytest.mark.parametrize("text, message", [
     ("colour = 1\n" + GRID, "unknown key 'colour'"),
     (GRID + "colour = 1\n", "readings.fast: unknown option 'colour'"),
@@ -56,6 +64,7 @@ def test_every_cell_is_the_sweep_its_options_say(tmp_path):
     (GRID.replace('"5-5"]', '"4-6"]'), "seed-ranges 3-4 and 4-6 overlap"),
     (GRID.replace("lr = 0.1", "lr = 'fast'"), "argument --lr: invalid float value: 'fast'"),
     (GRID.replace("[options]", 'dir = "{scenario}/{methods}"\n[options]'), "would both write"),
+    (GRID.replace("[readings.fast]", "[readings.fast]\nmethods = 'etl'"), "readings.fast.methods must be a non-empty"),
 ])
 def test_a_bad_grid_is_a_one_line_error_before_any_work(tmp_path, capsys, text, message):
     out = tmp_path / "out"
@@ -100,14 +109,17 @@ def test_grid_cells_equal_their_sweeps_the_report_merges_seed_ranges_and_a_rerun
 
 
 def test_the_published_screening_grid_is_the_study_it_says(tmp_path):
-    """docs/results/screening/grid.toml: every reading of the screening, four methods, seeds 0-9, E = 500, evaluation."""
+    """docs/results/screening/grid.toml: every reading of the screening with the methods it changes, seeds 0-9,
+    E = 500, evaluation."""
     cells = load_cells(ROOT / "docs/results/screening/grid.toml", tmp_path / "out")
     readings = {c.reading: c.cfg for c in cells}
-    assert set(readings) == {"default", "boost-replay", "boost-window", "boost-lr-0.05", "boost-advice-off",
-                             "tau-episodes", "collision-reference", "ask-0.5", "sparse"}
+    four = ["idqn", "metl-es", "etl", "kt-hybrid"]
+    assert {r: cfg.methods for r, cfg in readings.items()} == {
+        "default": four, "boost-replay": ["kt-hybrid"], "boost-window": ["kt-hybrid"],
+        "boost-lr-0.05": ["kt-hybrid"], "boost-advice-off": ["kt-hybrid"], "tau-episodes": ["metl-es", "kt-hybrid"],
+        "collision-reference": four, "ask-0.5": ["etl", "kt-hybrid"], "sparse": four}
     for cfg in readings.values():
-        assert (cfg.methods, cfg.seed, cfg.seeds, cfg.episodes, cfg.switch_episode) == (
-            ["idqn", "metl-es", "etl", "kt-hybrid"], 0, 10, 5000, 500)
+        assert (cfg.seed, cfg.seeds, cfg.episodes, cfg.switch_episode) == (0, 10, 5000, 500)
         assert (cfg.eval_every, cfg.eval_episodes) == (500, 100)
     assert readings["default"].transfer == {} and readings["default"].env_overrides == {}
     assert readings["boost-lr-0.05"].transfer == {"boost_lr": 0.05}

@@ -14,6 +14,8 @@ The grid file (TOML)::
     [readings.default]                   # one table per reading (default: one reading, "default")
     [readings.lr-0.1]
     lr = 0.1
+    methods = ["kt-hybrid"]              # optional: this reading's own methods (a reading that
+                                         # changes one method need not re-run the others)
 
 Every option key is parsed by the `kth sweep` parser itself, so any option the sweep has is a grid key.
 """
@@ -74,10 +76,10 @@ def _seed_range(text: str) -> tuple[int, int]:
     return int(first), int(last)
 
 
-def _list(grid: dict, key: str) -> list:
+def _list(grid: dict, key: str, where: str = "") -> list:
     value = grid.get(key)
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
-        raise ValueError(f"{key} must be a non-empty list of strings")
+        raise ValueError(f"{where}{key} must be a non-empty list of strings")
     return value
 
 
@@ -112,8 +114,11 @@ def load_cells(path: Path, out: Path):
     cells = []
     for scenario in scenarios:
         for reading, opts in readings.items():
+            opts = dict(opts)
+            own = _list(opts, "methods", f"readings.{reading}.") if "methods" in opts else method_sets
+            opts.pop("methods", None)
             extra = _argv(parser, shared, "options") + _argv(parser, opts, f"readings.{reading}")
-            for methods in method_sets:
+            for methods in own:
                 for first, last in ranges:
                     argv = ["--scenario", scenario, "--methods", methods, "--seed", str(first),
                             "--seeds", str(last - first + 1), *extra]
