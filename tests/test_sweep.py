@@ -107,6 +107,27 @@ def test_existing_dir_is_not_overwritten(tmp_path, capsys):
     assert _sweep(out, "--methods", "etl", "--force") == 0
 
 
+def test_a_sweep_dir_in_use_is_refused_not_shared(tmp_path, capsys):
+    """A second process continuing (or --force restarting) a running sweep is refused; its files stay as they were."""
+    import fcntl
+
+    out = tmp_path / "sw"
+    assert _sweep(out, "--methods", "idqn", "--until-episode", "4") == 0
+    progress = (out / "progress.json").read_text()
+    capsys.readouterr()
+    with open(out / ".lock", "w") as held:  # as a running sweep holds it
+        held.write("4242")
+        held.flush()
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert kth(["sweep", "--resume", str(out), "--no-progress"]) == 2
+        assert "is being run by another process (pid 4242)" in capsys.readouterr().err
+        assert _sweep(out, "--methods", "idqn", "--force") == 2
+        assert "is being run by another process" in capsys.readouterr().err
+        assert (out / "progress.json").read_text() == progress
+    assert kth(["sweep", "--resume", str(out), "--no-progress"]) == 0  # released: it goes on
+    assert json.loads((out / "summary.json").read_text())["methods"]["idqn"]["episodes"] == 12
+
+
 @pytest.mark.slow
 def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path):
     args = ["--scenario", "3a5m", "--methods", "metl-es", "--seeds", "2", "--episodes", "40", "--block", "2",

@@ -108,6 +108,9 @@ def main(args: argparse.Namespace) -> int:
     try:
         result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers,
                            threads=cmd.threads, backend=backend, until=cmd.until_episode)
+    except SweepDirError as err:
+        print(f"kth sweep: error: {err}", file=sys.stderr)
+        return EXIT_CONFIG
     except BackendError as err:
         print(f"kth sweep: error: {err}\nevery checkpointed block is on disk; continue with: "
               f"kth sweep --resume {out}", file=sys.stderr)

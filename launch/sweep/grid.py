@@ -22,7 +22,7 @@ from tqdm import tqdm
 from launch.sweep import metrics
 from launch.sweep.backends import Backend
 from launch.sweep.config import SweepConfig
-from launch.sweep.runner import Interrupt, SweepDirError, prepare_dir, run_sweep
+from launch.sweep.runner import Interrupt, SweepDirError, holds_files, prepare_dir, run_sweep
 
 
 @dataclass
@@ -59,7 +59,7 @@ def check_dirs(cells: list[Cell], force: bool) -> None:
         elif cfg_file.exists():
             raise SweepDirError(f"{c.out} holds a different sweep than grid cell {c.name!r}; "
                                 f"use another --out or --force")
-        elif any(c.out.iterdir()):
+        elif holds_files(c.out):
             raise SweepDirError(f"{c.out} is not empty and holds no sweep; use another --out or --force")
 
 

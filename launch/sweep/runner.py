@@ -16,7 +16,9 @@ Layout of a sweep directory::
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
+import os
 import signal
 import time
 from dataclasses import dataclass
@@ -50,8 +52,20 @@ def prepare_dir(out: Path, cfg: SweepConfig, force: bool) -> None:
             raise SweepDirError(f"{out} already holds this sweep; continue it with --resume {out} "
                                 f"or start again with --force")
         raise SweepDirError(f"{out} holds a different sweep config; use another --out or --force to overwrite")
-    if out.exists() and any(out.iterdir()) and not cfg_file.exists() and not force:
+    if holds_files(out) and not cfg_file.exists() and not force:
         raise SweepDirError(f"{out} is not empty and holds no sweep; use another --out or --force")
+    out.mkdir(parents=True, exist_ok=True)
+    with dir_lock(out):
+        _clear(out, cfg)
+
+
+def holds_files(out: Path) -> bool:
+    """``out`` exists and holds something besides a sweep's lock file."""
+    return out.exists() and any(f.name != ".lock" for f in out.iterdir())
+
+
+def _clear(out: Path, cfg: SweepConfig) -> None:
+    """Remove a previous sweep's files from ``out`` and write ``cfg`` as its config.json."""
     for sub in ("metrics", "outcomes", "checkpoints"):
         d = out / sub
         if d.exists():
@@ -61,7 +75,7 @@ def prepare_dir(out: Path, cfg: SweepConfig, force: bool) -> None:
     for f in ("progress.json", "summary.json", "metrics.parquet", "success.png", "messages.png", "eval.parquet",
               "eval.png"):
         (out / f).unlink(missing_ok=True)
-    write_json(cfg_file, {"config": cfg.to_json(), "readings": cfg.readings(), "versions": versions()})
+    write_json(out / "config.json", {"config": cfg.to_json(), "readings": cfg.readings(), "versions": versions()})
 
 
 def load_config(out: Path) -> SweepConfig:
@@ -70,6 +84,32 @@ def load_config(out: Path) -> SweepConfig:
     if not cfg_file.exists():
         raise SweepDirError(f"{out} holds no sweep (no config.json) to resume")
     return SweepConfig.from_json(json.loads(cfg_file.read_text())["config"])
+
+
+@contextlib.contextmanager
+def dir_lock(out: Path):
+    """Hold ``out/.lock`` (an exclusive ``flock``) while a sweep runs in ``out``.
+
+    Two processes continuing one sweep would interleave its metrics and checkpoints; the second is
+    refused with :class:`SweepDirError`. The lock goes with the process (a killed sweep leaves none).
+    """
+    path = Path(out) / ".lock"
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            raise SweepDirError(f"{out} is being run by another process (pid {holder}); "
+                                f"wait for it or stop it first") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 class Interrupt:
@@ -113,9 +153,17 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     processes; the same results on any, see :mod:`launch.sweep.backends`). ``interrupt`` and
     ``bar_options`` (extra tqdm arguments) are for sweeps run side by side (``kth grid``).
     ``until``: stop each method, checkpointed and resumable, before the block that starts at or after this episode.
+    Raises :class:`SweepDirError` when another process is running the sweep in ``out``.
     """
+    with dir_lock(out):
+        return _run_locked(Path(out), cfg, checkpoint_minutes, progress, workers, threads, backend, interrupt,
+                           bar_options, until)
+
+
+def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress: bool, workers: int, threads: int,
+                backend: Backend | None, interrupt: "Interrupt | None", bar_options: dict | None,
+                until: int | None) -> SweepResult:
     backend = backend or LocalBackend()
-    out = Path(out)
     progress_file = out / "progress.json"
     state = json.loads(progress_file.read_text()) if progress_file.exists() else {}
     n_blocks = -(-cfg.episodes // cfg.block)
