@@ -82,8 +82,8 @@ def test_summary_has_the_intervals():
     assert s["success_iqm_ci95"] == stats.iqm_ci95([0.75, 0.25])
 
 
-def _summary_dir(path, scenario: str, methods: dict[str, tuple[list[int], list[float]]]):
-    """A sweep dir with a hand-made summary.json: method -> (seeds, per-seed success)."""
+def _summary_dir(path, scenario: str, methods: dict[str, tuple[list[int], list[float]]], readings: dict | None = None):
+    """A sweep dir with a hand-made summary.json: method -> (seeds, per-seed success); ``readings`` off the defaults."""
     path.mkdir()
     entries = {}
     for name, (seeds, success) in methods.items():
@@ -91,7 +91,14 @@ def _summary_dir(path, scenario: str, methods: dict[str, tuple[list[int], list[f
                          "success_std": float(np.std(success, ddof=1)), "final_success_mean": float(np.mean(success)),
                          **stats.describe(success, "success"),
                          "per_seed": {"seed": seeds, "success": success, "final_success": success}}
-    (path / "summary.json").write_text(json.dumps({"scenario": scenario, "methods": entries}))
+    summary = {"scenario": scenario, "methods": entries}
+    if readings is not None:
+        from agent_node.config import LearnerConfig, TransferConfig
+        from agent_node.config import readings as default_readings
+        from env_server.mnt_core import scenario_config
+
+        summary["readings"] = default_readings(scenario_config(scenario), LearnerConfig(), TransferConfig()) | readings
+    (path / "summary.json").write_text(json.dumps(summary))
     return str(path)
 
 
@@ -142,3 +149,21 @@ def test_report_against_a_reference_dir_pairs_the_same_method(tmp_path, capsys):
     assert kth(["report", other, "--against", ref]) == 2
     err = capsys.readouterr().err
     assert "holds no 3a5m/idqn to pair" in err and err.count("\n") == 1
+
+
+def test_report_names_one_method_of_several_readings_by_the_readings(tmp_path, capsys):
+    """The defaults' dir and a reading's dir in one report: a row per reading, the reference not paired with itself."""
+    ref = _summary_dir(tmp_path / "ref", "3a5m", {"kt-hybrid": ([0, 1], [0.4, 0.5]), "idqn": ([0, 1], [0.5, 0.5])}, {})
+    reading = _summary_dir(tmp_path / "replay", "3a5m", {"kt-hybrid": ([0, 1], [0.6, 0.6])},
+                           {"boost_learning": "replay"})
+    assert kth(["report", reading, ref, "--against", ref, "--baseline", "idqn", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc["scenarios"]["3a5m"]["paired"]) == {"kt-hybrid [boost_learning replay]", "kt-hybrid [defaults]"}
+    # against idqn by seed: replay 0.6 - 0.5, 0.6 - 0.5; defaults 0.4 - 0.5, 0.5 - 0.5
+    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [boost_learning replay]"]["success"]["mean_diff"] == \
+        pytest.approx(0.1)
+    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [defaults]"]["success"]["mean_diff"] == pytest.approx(-0.05)
+    assert list(doc["against"]["dirs"]) == [reading]
+    twin = _summary_dir(tmp_path / "twin", "3a5m", {"kt-hybrid": ([0, 1], [0.6, 0.6])}, {})
+    assert kth(["report", twin, ref]) == 2
+    assert "3a5m/kt-hybrid appears in two dirs under the same readings" in capsys.readouterr().err

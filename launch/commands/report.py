@@ -22,10 +22,12 @@ PAPER_TABLE_1 = {
 def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
     """scenario -> method -> summary entry, from each dir's summary.json.
 
-    A summary written before the statistics existed (no ``per_seed``) is summarised again from the
-    dir's ``metrics.parquet`` when there is one, so that its intervals and paired figures can be shown.
+    A method run in several dirs of one scenario under different readings (a readings study) is one
+    row per dir, named ``method [reading value, ...]`` by the readings off their defaults. A summary
+    written before the statistics existed (no ``per_seed``) is summarised again from the dir's
+    ``metrics.parquet`` when there is one, so that its intervals and paired figures can be shown.
     """
-    table: dict[str, dict[str, dict]] = {}
+    found: list[tuple[Path, str, str, dict]] = []
     for d in dirs:
         path = Path(d) / "summary.json"
         if not path.exists():
@@ -34,10 +36,17 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
         methods = _methods(Path(d), summary)
         if any("per_seed" not in e for e in methods.values()) and (Path(d) / "metrics.parquet").exists():
             methods = _resummarize(Path(d), methods)
-        for method, entry in methods.items():
-            if method in table.setdefault(summary["scenario"], {}):
-                raise ValueError(f"{d}: {summary['scenario']}/{method} appears in two dirs")
-            table[summary["scenario"]][method] = entry
+        found += [(Path(d), summary["scenario"], method, entry) for method, entry in methods.items()]
+    table: dict[str, dict[str, dict]] = {}
+    for d, scenario, method, entry in found:
+        twins = [other for other, s, m, _ in found if (s, m) == (scenario, method)]
+        name = method
+        if len(twins) > 1:
+            labels = [", ".join(f"{k} {v}" for k, v in off_default(t).items()) for t in twins]
+            if len(set(labels)) < len(labels):
+                raise ValueError(f"{d}: {scenario}/{method} appears in two dirs under the same readings")
+            name = f"{method} [{labels[twins.index(d)] or 'defaults'}]"
+        table.setdefault(scenario, {})[name] = entry
     return table
 
 
@@ -146,21 +155,32 @@ def _join(values: list[int]) -> str:
     return " or ".join(f"{v:,}" for v in values)
 
 
-def readings_text(dirs: list[Path]) -> str:
-    """One line per dir: the readings (docs/spec.md section 6) its results were made with; a reading
-    off its default is in bold. Results of a version that did not record them made today's defaults."""
+def _readings(d: Path) -> tuple[dict, dict, bool]:
+    """(the readings of dir ``d``, their defaults for its scenario, whether the dir recorded them)."""
     from agent_node.config import LearnerConfig, TransferConfig, readings
     from env_server.mnt_core import scenario_config
 
+    path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
+    saved = json.loads(path.read_text())
+    scenario = saved.get("scenario") or saved.get("config", {}).get("scenario", "3a5m")
+    default = readings(scenario_config(scenario), LearnerConfig(), TransferConfig())
+    return saved.get("readings", default), default, "readings" in saved
+
+
+def off_default(d: Path) -> dict:
+    """The readings of dir ``d`` that are not their defaults."""
+    got, default, _ = _readings(d)
+    return {k: v for k, v in got.items() if v is not None and v != default.get(k)}
+
+
+def readings_text(dirs: list[Path]) -> str:
+    """One line per dir: the readings (docs/spec.md section 6) its results were made with; a reading
+    off its default is in bold. Results of a version that did not record them made today's defaults."""
     lines = ["Readings (docs/spec.md; **bold**: not the default):"]
     for d in dirs:
-        path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
-        saved = json.loads(path.read_text())
-        scenario = saved.get("scenario") or saved.get("config", {}).get("scenario", "3a5m")
-        default = readings(scenario_config(scenario), LearnerConfig(), TransferConfig())
-        got = saved.get("readings", default)
+        got, default, recorded = _readings(d)
         cells = [f"**{k} {v}**" if v != default.get(k) else f"{k} {v}" for k, v in got.items() if v is not None]
-        lines.append(f"- {d}: " + ", ".join(cells) + ("" if "readings" in saved else " (not recorded: the defaults)"))
+        lines.append(f"- {d}: " + ", ".join(cells) + ("" if recorded else " (not recorded: the defaults)"))
     return "\n".join(lines)
 
 
@@ -214,6 +234,8 @@ def against_figures(dirs: list[Path], reference: Path) -> dict[str, dict[str, di
     ref = load_summaries([reference])
     out: dict[str, dict[str, dict]] = {}
     for d in dirs:
+        if Path(d).resolve() == Path(reference).resolve():
+            continue
         for scenario, methods in load_summaries([d]).items():
             base = ref.get(scenario, {})
             for method, e in methods.items():
