@@ -257,6 +257,46 @@ def against_markdown(against: dict[str, dict[str, dict]], reference: Path) -> st
     return "\n".join(rows)
 
 
+def messages_figures(dirs: list[Path]) -> dict[str, dict[str, dict]]:
+    """dir -> method -> window -> :func:`launch.sweep.phases.messages_per_episode` (complete sweep dirs)."""
+    import pyarrow.parquet as pq
+
+    from launch.sweep import phases
+
+    out: dict[str, dict[str, dict]] = {}
+    for d in dirs:
+        path = Path(d) / "metrics.parquet"
+        if not path.exists():
+            raise FileNotFoundError(f"{d}: no metrics.parquet (--messages needs complete sweep dirs)")
+        cfg = json.loads((Path(d) / "config.json").read_text())["config"]
+        table = pq.read_table(path)
+        for method in cfg["methods"]:
+            switch = cfg.get("switch_episode")  # KT-Hybrid's E; every method of the sweep over the same episodes
+            out.setdefault(str(d), {})[method] = {
+                name: phases.messages_per_episode(table, method, a, b)
+                for name, (a, b) in phases.windows(cfg["episodes"], switch).items()}
+    return out
+
+
+def messages_markdown(figures: dict[str, dict[str, dict]]) -> str:
+    """One row per (dir, method): transfer messages per episode in each window, mean [95 % CI] over seeds."""
+    names = list(dict.fromkeys(w for ms in figures.values() for m in ms.values() for w in m))
+    rows = ["", "### Transfer messages per episode by phase (all kinds, mean over seeds [95 % CI])", "",
+            "| dir | method | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for d, methods in figures.items():
+        for method, w in methods.items():
+            cells = []
+            for name in names:
+                f = w.get(name)
+                ci = f and f["ci95"]
+                cells.append("-" if f is None else f"{f['mean']:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""))
+            rows.append(f"| {d} | {method} | " + " | ".join(cells) + " |")
+    rows += ["", "E: the sweep's KT-Hybrid switch episode (every method of the sweep over the same episodes); a "
+                 "window holds the blocks that start in it "
+                 "(launch/sweep/phases.py)."]
+    return "\n".join(rows)
+
+
 def _paired_header(keys) -> str:
     """The method column and, per figure, the columns of :func:`_paired_cells` (a Markdown header row)."""
     return "method | " + " | ".join(f"{t} difference, points [95 % CI] | wins | P(improvement)"
@@ -377,6 +417,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--against", type=Path, metavar="REF_DIR", default=None,
                    help="also compare every method of each DIR with the same method in REF_DIR, paired by seed "
                         "(a readings study: each DIR one reading off REF_DIR's defaults, on the same seeds)")
+    p.add_argument("--messages", action="store_true",
+                   help="also the transfer messages per episode of each method in the first and last 10 %% of "
+                        "training and, in a sweep with kt-hybrid, before and from its switch episode E")
     p.add_argument("--json", action="store_true",
                    help="print (and --out write) the figures as JSON instead of Markdown")
     p.set_defaults(func=main)
@@ -393,6 +436,7 @@ def main(args: argparse.Namespace) -> int:
         paired = paired_figures(table, args.baseline) if args.baseline is not None else None
         across = across_scenarios(table)
         against = against_figures(args.dirs, args.against) if args.against is not None else None
+        messages = messages_figures(args.dirs) if args.messages else None
     except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"kth report: error: {err}", file=sys.stderr)
         return 2
@@ -402,12 +446,16 @@ def main(args: argparse.Namespace) -> int:
             doc["partial_episodes"] = episodes
         if against is not None:
             doc["against"] = {"reference": str(args.against), "dirs": against}
+        if messages is not None:
+            doc["messages_by_phase"] = messages
         text = json.dumps(doc, indent=2)
     else:
         text = markdown_table(table, with_paper=not args.no_paper) + "\n\n" + readings_text(args.dirs)
         text += "\n" + statistics_markdown(table, paired, args.baseline, across)
         if against is not None:
             text += "\n" + against_markdown(against, args.against)
+        if messages is not None:
+            text += "\n" + messages_markdown(messages)
         if partial is not None:
             finished = all((Path(d) / "summary.json").exists() for d in args.dirs)
             why = "every sweep has finished" if finished else "the sweeps had not finished"

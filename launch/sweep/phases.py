@@ -1,0 +1,45 @@
+"""Transfer messages per episode over windows of training: the first and last 10 %, and before and after E.
+
+The paper's claims about communication are about phases: MeTL-ES's experience messages fall fast as
+its agents learn, and KT-Hybrid sends fewer messages than eTL in its Boosting phase (from the switch
+episode E on). Per method of a sweep's ``metrics.parquet`` rows, each window's messages per episode
+(all agents of a field together, every transfer kind summed) are a per-seed value; the window's figure
+is their mean with a 95 % t interval over seeds (:func:`launch.sweep.stats.mean_ci95`). A window is
+a range of block starts, so it holds whole blocks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from agent_node.accounting import TRANSFER_KINDS
+from launch.sweep import stats
+
+
+def windows(episodes: int, switch_episode: int | None, fraction: float = 0.1) -> dict[str, tuple[int, int]]:
+    """name -> [first, stop) episode range of block starts: ``first 10 %``, ``last 10 %``, and with a
+    switch episode E ``before E`` and ``from E``."""
+    edge = max(1, int(round(episodes * fraction)))
+    out = {f"first {fraction:.0%}": (0, edge), f"last {fraction:.0%}": (episodes - edge, episodes)}
+    if switch_episode is not None:
+        out |= {"before E": (0, switch_episode), "from E": (switch_episode, episodes)}
+    return out
+
+
+def messages_per_episode(table: pa.Table, method: str, first: int, stop: int) -> dict:
+    """Per seed, transfer messages per episode over blocks starting in [first, stop) of ``method``;
+    ``{"seeds", "per_seed", "mean", "ci95"}``. ValueError when no block starts there."""
+    t = table.filter(pc.and_(pc.equal(table["method"], method),
+                             pc.and_(pc.greater_equal(table["episode_start"], first),
+                                     pc.less(table["episode_start"], stop))))
+    if t.num_rows == 0:
+        raise ValueError(f"{method}: no block starts in episodes {first}-{stop - 1}")
+    seed = np.asarray(t["seed"])
+    sent = sum(np.asarray(t[k], dtype=np.float64) for k in TRANSFER_KINDS)
+    episodes = np.asarray(t["episodes"], dtype=np.float64)
+    seeds = np.unique(seed)
+    per_seed = np.array([sent[seed == s].sum() / episodes[seed == s].sum() for s in seeds])
+    return {"seeds": seeds.tolist(), "per_seed": per_seed.tolist(), "mean": float(per_seed.mean()),
+            "ci95": stats.mean_ci95(per_seed)}

@@ -1,0 +1,57 @@
+"""Every published sweep result in docs/results re-computes exactly from the code.
+
+For each committed sweep dir (a ``config.json`` of ``kth sweep`` beside a ``metrics.parquet``), the
+same config is run again for the first two seeds and the first two blocks (seeds and learners are
+independent, so a sweep of fewer seeds gives the same rows for them), and every column of those
+``metrics.parquet`` rows, the transfer counts included, must be equal.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+
+from launch.sweep import metrics
+from launch.sweep.config import SweepConfig
+from launch.sweep.runner import prepare_dir, run_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+PUBLISHED = sorted(p.parent for p in (ROOT / "docs/results").rglob("config.json")
+                   if (p.parent / "metrics.parquet").exists() and "config" in json.loads(p.read_text()))
+BLOCKS = 2
+SEEDS = 2
+
+
+def _first_rows(table, seeds: list[int], blocks: int):
+    t = table.filter(pc.and_(pc.is_in(table["seed"], value_set=pa.array(seeds)),
+                             pc.less(table["block"], blocks)))
+    return t.sort_by([("method", "ascending"), ("seed", "ascending"), ("block", "ascending")])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cell", PUBLISHED, ids=[str(p.relative_to(ROOT / "docs/results")) for p in PUBLISHED])
+def test_published_rows_recompute_exactly(cell, tmp_path):
+    cfg = SweepConfig.from_json(json.loads((cell / "config.json").read_text())["config"])
+    short = replace(cfg, seeds=SEEDS, keep_checkpoints_at=[])
+    out = tmp_path / "again"
+    prepare_dir(out, short, force=False)
+    run_sweep(out, short, progress=False, until=BLOCKS * cfg.block)
+    seeds = [int(s) for s in short.seed_list]
+    for method in cfg.methods:
+        again = metrics.read_stream(out / "metrics" / f"{method}.arrows")
+        published = pq.read_table(cell / "metrics.parquet")
+        published = published.filter(pc.equal(published["method"], method))
+        want, got = _first_rows(published, seeds, BLOCKS), _first_rows(again, seeds, BLOCKS)
+        assert want.num_rows == SEEDS * BLOCKS
+        assert got.select(want.column_names).equals(want), f"{cell.name}/{method}"
+
+
+def test_some_results_are_published():
+    """The test above has something to check (the screening, at least, is committed)."""
+    assert any("screening" in str(p) for p in PUBLISHED)
