@@ -67,8 +67,8 @@ class Counters:
             name: getattr(self, name) for name in self._RUN_COUNTERS}
 
     def restore(self, state: dict, episodes_done: int) -> None:
-        """Go on from :meth:`state` (arrays may be tensors: anything ``np.asarray`` takes)."""
+        """Go on from :meth:`state` (its values as a checkpoint holds them: arrays, the ints 0-d arrays)."""
         self.sent[:episodes_done] = np.asarray(state["sent"])
         self.received[:] = np.asarray(state["received"])
         for name in self._RUN_COUNTERS:
-            setattr(self, name, state[name])
+            setattr(self, name, int(state[name]))

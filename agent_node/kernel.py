@@ -1,4 +1,4 @@
-"""Which learner step runs: the compiled kernel (``agent_node._kernel``) or the torch path of qnet.py.
+"""Which learner step runs: the compiled kernel (``agent_node._kernel``) or the torch path of qnet_torch.py.
 
 The kernel does a learner's whole SGD step in one C call per engine or node step (gather its
 minibatch from the buffer, target forward, online forward, loss, backward, SGD, target copy)
@@ -15,7 +15,7 @@ the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found 
 - ``torch.sum`` over 32 samples: rows 0-15 plus rows 16-31 for the vectorised columns (0-31
   of 36, 0-3 of 5), four interleaved partial sums added left to right for the others.
 - numpy's float32 ``exp``: its AVX512F/AVX2 Cody-Waite + P5/Q2 routine (checked equal over all
-  2**32 float32 inputs); the elementwise steps in the order qnet.py writes them.
+  2**32 float32 inputs); the elementwise steps in the order qnet_torch.py writes them.
 
 The kernel uses IEEE operations and ``fmaf`` only and is compiled with ``-ffp-contract=off``,
 so its bits are the same on every CPU and for each of its builds (AVX-512, AVX2, baseline).

@@ -17,14 +17,13 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-import torch
 
 from agent_node import kernel, transfer
 from agent_node.config import LearnerConfig, check_together
 from agent_node.methods import Phase
 from agent_node.policy import epsilon_greedy, greedy
-from agent_node.qnet import QNet, forward, init_qnet, sgd_step
-from agent_node.replay import Minibatch, ReplayBuffer, Transitions
+from agent_node.qnet import QNet, init_qnet
+from agent_node.replay import ReplayBuffer, Transitions
 from protocol.keyed_random import Purpose, uniforms
 
 
@@ -126,6 +125,13 @@ class BatchedLearner:
             else None
         self._all_rows = np.arange(b, dtype=np.int64)
         self._kernel = kernel.for_shape(cfg.hidden, cfg.batch_size, obs_dim)
+        self._torch = None
+        if self._kernel is None:  # the torch path; importing it imports torch, which the kernel path never does
+            from agent_node import qnet_torch
+
+            self._torch = qnet_torch
+        #: The learner step in use: ``"c"`` (the compiled kernel) or ``"torch"``.
+        self.path = "torch" if self._kernel is None else "c"
         self.tau = np.zeros(b, dtype=np.int64)  # learning steps (updates made)
         self.successes = np.zeros(b, dtype=np.int64)  # l: episodes that reached the target
         self.max_q = np.zeros(b, dtype=np.float64)  # M: largest own chosen Q so far
@@ -142,59 +148,59 @@ class BatchedLearner:
     # ------------------------------------------------------------- checkpoints
     _ARRAYS = ("tau", "successes", "max_q", "q_slots", "ask_budget", "give_budget")
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        """Everything that evolves, as tensors (load with ``torch.load(..., weights_only=True)``).
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything that evolves, as numpy arrays (the learner's own, not copies: save them before it goes on).
 
-        Valid between episodes, when no staged state is pending.
+        Valid between episodes, when no staged state is pending. A sweep stores it as tensors
+        (:mod:`launch.sweep.state_file`), an agent node in its ``.npz`` checkpoint.
         """
-        state = {f"online.{i}": t for i, t in enumerate(self.online.tensors())}
-        state |= {f"target.{i}": t for i, t in enumerate(self.target.tensors())}
+        state = {f"online.{i}": a for i, a in enumerate(self.online.arrays())}
+        state |= {f"target.{i}": a for i, a in enumerate(self.target.arrays())}
         for name, buf in self._buffers():
-            state |= {f"{name}.data": buf.data, f"{name}.size": torch.from_numpy(buf.size),
-                      f"{name}.ptr": torch.from_numpy(buf.ptr)}
-        state |= {name: torch.from_numpy(getattr(self, name)) for name in self._ARRAYS}
-        state |= {k: torch.from_numpy(v) for k, v in self.visits.to_arrays(self.buffer.obs_dim).items()}
-        return state
+            state |= {f"{name}.data": buf.data, f"{name}.size": buf.size, f"{name}.ptr": buf.ptr}
+        state |= {name: getattr(self, name) for name in self._ARRAYS}
+        return state | self.visits.to_arrays(self.buffer.obs_dim)
 
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore a :meth:`state_dict` of a learner built with the same configuration.
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore a :meth:`state_dict` of a learner built with the same configuration (arrays of its shapes).
 
         Raises ValueError for a non-finite weight or stored float (a corrupted checkpoint): the
         learner (either path) assumes finite inputs and would otherwise spread NaN/inf silently.
         """
         for key in ("buffer.data", "max_q", "q_slots", *(f"{p}.{i}" for p in ("online", "target") for i in range(6))):
-            if not bool(torch.isfinite(state[key]).all()):
+            if not np.isfinite(state[key]).all():
                 raise ValueError(f"non-finite values in {key}")
         for net, prefix in ((self.online, "online"), (self.target, "target")):
-            for i, t in enumerate(net.tensors()):
-                t.copy_(state[f"{prefix}.{i}"])
+            for i, a in enumerate(net.arrays()):
+                np.copyto(a, _same_shape(a, state, f"{prefix}.{i}"))
         for name, buf in self._buffers():
-            buf.data.copy_(state[f"{name}.data"])
-            buf.size = state[f"{name}.size"].numpy().copy()
-            buf.ptr = state[f"{name}.ptr"].numpy().copy()
+            np.copyto(buf.data, _same_shape(buf.data, state, f"{name}.data"))
+            buf.size = _same_shape(buf.size, state, f"{name}.size").astype(np.int64)
+            buf.ptr = _same_shape(buf.ptr, state, f"{name}.ptr").astype(np.int64)
         for name in self._ARRAYS:
-            setattr(self, name, state[name].numpy().copy())
+            mine = getattr(self, name)
+            setattr(self, name, _same_shape(mine, state, name).astype(mine.dtype))
         self._pending_max_q = self.max_q.copy()
-        self.visits.load_arrays(state["visit_rows"].numpy(), state["visit_obs"].numpy(),
-                                state["visit_counts"].numpy())
+        self.visits.load_arrays(np.asarray(state["visit_rows"]), np.asarray(state["visit_obs"]),
+                                np.asarray(state["visit_counts"]))
 
     def _buffers(self) -> list[tuple[str, ReplayBuffer]]:
         return [("buffer", self.buffer)] + ([("window", self.window)] if self.window is not None else [])
 
     @staticmethod
-    def concat_states(states: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    def concat_states(states: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
         """One :meth:`state_dict` of the rows of ``states`` one after another (shards of one batch, in order)."""
-        out: dict[str, torch.Tensor] = {}
+        out: dict[str, np.ndarray] = {}
         offsets = np.cumsum([0] + [len(s["tau"]) for s in states[:-1]])
         for key in states[0]:
             parts = [s[key] for s in states]
             if key == "visit_rows":
                 parts = [p + int(off) for p, off in zip(parts, offsets)]
-            out[key] = torch.cat(parts)
+            out[key] = np.concatenate(parts)
         return out
 
     @staticmethod
-    def slice_state(state: dict[str, torch.Tensor], start: int, stop: int) -> dict[str, torch.Tensor]:
+    def slice_state(state: dict[str, np.ndarray], start: int, stop: int) -> dict[str, np.ndarray]:
         """The :meth:`state_dict` of rows ``start .. stop - 1`` of ``state``."""
         keep = (state["visit_rows"] >= start) & (state["visit_rows"] < stop)
         out = {}
@@ -221,9 +227,8 @@ class BatchedLearner:
             q = np.empty((len(index), 5), dtype=np.float32)
             self._kernel.forward(self.online.arrays(), index, np.ascontiguousarray(obs, dtype=np.float32), q)
             return q
-        net = self.online if rows is None else self.online.select(torch.from_numpy(np.asarray(rows, np.int64)))
-        x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).unsqueeze(1)
-        return forward(net, x).numpy()[:, 0]
+        net = self.online if rows is None else self.online.select(np.asarray(rows, dtype=np.int64))
+        return self._torch.q_values(net, obs)
 
     def start_episode(self) -> None:
         """Forget which states were advised this episode (AdHoc: at most once per state per episode)."""
@@ -374,31 +379,36 @@ class BatchedLearner:
         lr = cfg.lr if phase.lr is None else phase.lr
         if self._kernel is not None:
             self._learn_compiled(store, own, rows, lr, episode, step)
-            return
+        else:
+            self._learn_torch(store, own, rows, learning, lr, episode, step)
+
+    def _learn_torch(self, store: ReplayBuffer | None, own: Transitions, rows: np.ndarray, learning: np.ndarray,
+                     lr: float, episode: int, step: int) -> None:
+        """:meth:`_learn` on the torch path, for ``rows`` (the learning rows, int64; ``learning`` their (B,) mask)."""
+        cfg, tp = self.cfg, self._torch
         compact = 2 * rows.size <= len(learning)
         batch_rows = rows if compact else self._all_rows
-        if replay:
+        if store is not None:
             u = self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)
-            batch = store.sample(batch_rows, u[rows] if compact else u)
+            packed = store.gather(batch_rows, u[rows] if compact else u)
         else:
-            batch = Minibatch.unpack(own.take(batch_rows).pack()[:, None], self.buffer.obs_dim)
+            packed = own.take(batch_rows).pack()[:, None]
+        batch = tp.Minibatch.unpack(packed, self.buffer.obs_dim)
         if compact:
-            index = torch.from_numpy(rows)
-            online, target = self.online.select(index), self.target.select(index)
+            online, target = self.online.select(rows), self.target.select(rows)
         else:
             online, target = self.online, self.target
-        q_next = np.where(batch.next_mask, forward(target, batch.next_obs).numpy(), -np.inf).max(2)
+        q_next = np.where(batch.next_mask, tp.forward(target, batch.next_obs).numpy(), -np.inf).max(2)
         q_next = np.where(batch.next_mask.any(2) & ~batch.terminal, q_next, np.float32(0.0))
         y = batch.reward + cfg.gamma * q_next
         every = rows.size == len(learning)
-        sgd_step(online, batch.obs, batch.action, y, lr, None if compact or every else learning)
+        tp.sgd_step(online, batch.obs, batch.action, y, lr, None if compact or every else learning)
         if compact:
-            self.online.put(index, online)
+            self.online.put(rows, online)
         self.tau[rows] += 1
         sync = rows[self.tau[rows] % cfg.target_sync == 0]
         if sync.size:
-            sync_index = torch.from_numpy(sync)
-            self.target.put(sync_index, self.online.select(sync_index))
+            self.target.put(sync, self.online.select(sync))
 
     def _learn_compiled(self, store: ReplayBuffer | None, own: Transitions, rows: np.ndarray, lr: float, episode: int,
                         step: int) -> None:
@@ -406,7 +416,7 @@ class BatchedLearner:
         a minibatch of ``store`` (the replay buffer or the Boosting window), or the latest transition without one."""
         cfg = self.cfg
         if store is not None:
-            data = store.rows
+            data = store.data
             index = store.index(rows, self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)[rows])
         else:
             data = own.take(rows).pack()
@@ -415,3 +425,11 @@ class BatchedLearner:
         sync = self.tau[rows] % cfg.target_sync == 0
         self._kernel.update(self.online.arrays(), self.target.arrays(), data, index, rows,
                             np.full(rows.size, lr, dtype=np.float32), cfg.gamma, sync)
+
+
+def _same_shape(mine: np.ndarray, state: dict[str, np.ndarray], key: str) -> np.ndarray:
+    """``state[key]`` as an array, ValueError unless it has the shape of ``mine`` (a learner of another config)."""
+    saved = np.asarray(state[key])
+    if saved.shape != mine.shape:
+        raise ValueError(f"{key} has shape {saved.shape}, this learner's is {mine.shape}")
+    return saved

@@ -9,6 +9,7 @@ Zenoh side :mod:`agent_node.wiring`, the report's counters :mod:`agent_node.coun
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import socket
 import sys
@@ -36,10 +37,12 @@ from protocol.node_cli import (NodeOptions, node_parser, query_timeout_option, r
                                step_timeout_option, stop_on_sigterm)
 from protocol.options import REQUIRED, check, given, option
 from protocol.recording import LATE, OK, REJECTED, field_of
-from protocol.run_files import AGENT_EXT, checkpoint_due, write_json
+from protocol.run_files import checkpoint_due, write_json
 from protocol.session import QueryItem, Sample, SessionError, TokenChange, node_session
 from protocol.socket_bytes import SocketBytes
 
+#: The prefix of the learner's arrays in a checkpoint.
+_LEARNER = "learner."
 
 
 class NodeFailure(RuntimeError):
@@ -76,9 +79,6 @@ class AgentNode:
     """One learner of a run: the step loop (its Zenoh side is :class:`Wiring`, its advice :mod:`agent_node.advice`)."""
 
     def __init__(self, cfg: AgentNodeConfig) -> None:
-        import torch
-
-        torch.set_num_threads(1)
         from agent_node.learner import BatchedLearner, LearnerConfig
         from agent_node.methods import check_transfer_options, make_method
         from agent_node.transfer import TransferConfig
@@ -100,11 +100,15 @@ class AgentNode:
         self.learner = TimedLearner(BatchedLearner(
             self.learner_cfg, transfer_cfg, self.mnt.obs_dim, np.array([cfg.seed], dtype=np.int64),
             np.array([cfg.agent], dtype=np.int64), self.n, self.mnt.max_steps), self.counters)
+        if self.learner.path == "torch":  # only then is torch imported (agent_node/qnet_torch.py)
+            import torch
+
+            torch.set_num_threads(1)
         self.log = node_logger(self.name)
         self.wire = Wiring(self.i, Keys(cfg.run_id), m.Context.of(self.mnt), cfg.episodes, self.log)
         self.asker = Asker(self.wire, self.counters, self.n, cfg.query_timeout)
         self.advisor = Advisor(self.wire, self.counters, self.learner, self.method)
-        self.checkpoints = Checkpoints(cfg.checkpoint_dir, self.name, AGENT_EXT, self.log)
+        self.checkpoints = Checkpoints(cfg.checkpoint_dir, self.name, self.log)
         self.steps = Steps(self.wire, self.learner, self.counters, self.asker, self.advisor, self.method, self.n,
                            cfg.episodes, self.learner_cfg, self.mnt.terminal_outcomes, self._episode_ended)
         self.evaluator = Evaluator(self.wire, self.steps, self.learner)
@@ -253,22 +257,19 @@ class AgentNode:
 
     # =========================================================== checkpoints
     def _save_checkpoint(self, episodes_done: int) -> None:
-        """The learner (networks, replay buffer, transfer state) and this node's counters, tensors and plain
-        values only. Plain SGD keeps no optimizer state, and every random draw is keyed by (seed, agent,
-        episode, step), so the episode count is the whole random state."""
-        import torch
-
-        counters = self.counters.state(episodes_done)
+        """The learner (networks, replay buffer, transfer state: ``learner.<key>``), this node's counters and its
+        traffic counts (JSON), plain arrays only. Plain SGD keeps no optimizer state, and every random draw is
+        keyed by (seed, agent, episode, step), so the episode count is the whole random state."""
         state = {"episodes_done": episodes_done, "agent": self.i, "method": self.method.name, "seed": self.cfg.seed,
-                 "learner": self.learner.state_dict(), "traffic": self.wire.traffic.state()} | counters | {
-            "sent": torch.from_numpy(counters["sent"]), "received": torch.from_numpy(counters["received"])}
+                 "traffic": json.dumps(self.wire.traffic.state())} | self.counters.state(episodes_done)
+        state |= {_LEARNER + k: v for k, v in self.learner.state_dict().items()}
         self.checkpoints.save(episodes_done, state)
 
     def _load_checkpoint(self, episodes_done: int) -> None:
         def restore(state: dict) -> None:
-            self.learner.load_state_dict(state["learner"])
+            self.learner.load_state_dict({k[len(_LEARNER):]: v for k, v in state.items() if k.startswith(_LEARNER)})
             self.counters.restore(state, episodes_done)
-            self.wire.traffic.restore(state["traffic"])
+            self.wire.traffic.restore(json.loads(str(state["traffic"])))
 
         self.checkpoints.load(episodes_done, {"episodes_done": episodes_done, "agent": self.i,
                                               "method": self.method.name, "seed": self.cfg.seed}, restore)
@@ -295,7 +296,9 @@ class AgentNode:
 
             out = Path(self.cfg.out)
             out.mkdir(parents=True, exist_ok=True)
-            write_json(out / f"{self.name}.json", report_dict(rep) | {"agent": self.name, "pid": os.getpid()})
+            write_json(out / f"{self.name}.json", report_dict(rep) | {
+                "agent": self.name, "pid": os.getpid(), "learner_path": self.learner.path,
+                "torch_imported": "torch" in sys.modules})
 
 
 def build_parser() -> argparse.ArgumentParser:

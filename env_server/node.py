@@ -34,7 +34,7 @@ from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_record
 from env_server.control import Control, RunAborted
 from env_server.results import write_results
 from protocol.checkpoint import Checkpoints
-from protocol.run_files import ENV_EXT, ENV_PROCESS, checkpoint_due
+from protocol.run_files import ENV_PROCESS, checkpoint_due
 from protocol.session import Inbox, Outlets, Sample, SessionError, TokenChange, node_session
 from protocol.socket_bytes import SocketBytes
 
@@ -89,7 +89,7 @@ class EnvServer:
         self.rec = NullRecorder()
         self.sockets = SocketBytes()  # sampled after every episode: the agents may leave before the end
         self._obs_keys = [self.keys.obs(i) for i in range(n)]
-        self.checkpoints = Checkpoints(cfg.checkpoint_dir, ENV_PROCESS, ENV_EXT, self.log)
+        self.checkpoints = Checkpoints(cfg.checkpoint_dir, ENV_PROCESS, self.log)
         if cfg.resume_episode:
             self._load_checkpoint(cfg.resume_episode)
         if cfg.out is not None:

@@ -53,7 +53,18 @@ class Traffic:
 
 
 def peak_rss_kib() -> int:
-    """This process's peak resident set size in KiB (Linux ``ru_maxrss``)."""
+    """This process's peak resident set size in KiB: ``VmHWM`` of /proc/self/status, else ``ru_maxrss``.
+
+    ``VmHWM`` where there is one (Linux): ``ru_maxrss`` survives fork and exec, so a node started by a
+    launcher of 150 MiB would report at least 150 MiB, whatever it used itself.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 

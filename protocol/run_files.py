@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterable
 
 KEEP_GENERATIONS = 2
 ENV_PROCESS = "env_server"  # the env server's process name: its log, record and checkpoint file names
-AGENT_EXT, ENV_EXT = "pt", "npz"  # checkpoint files: torch tensors (agents), plain arrays (env server)
+CHECKPOINT_EXT = "npz"  # every node's checkpoint file: plain numpy arrays (protocol/checkpoint.py)
 _GENERATION = re.compile(r"^ep(\d{8})$")
 
 
@@ -66,7 +66,7 @@ def node_file(root: Path, episodes_done: int, node: str, ext: str) -> Path:
 
 def checkpoint_files(agent_names: Iterable[str]) -> list[str]:
     """The file names one generation holds when it is complete: the env server's and every agent's."""
-    return [f"{ENV_PROCESS}.{ENV_EXT}"] + [f"{name}.{AGENT_EXT}" for name in agent_names]
+    return [f"{name}.{CHECKPOINT_EXT}" for name in (ENV_PROCESS, *agent_names)]
 
 
 def prune(root: Path, node: str, ext: str, keep: int = KEEP_GENERATIONS) -> None:

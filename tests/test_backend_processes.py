@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from agent_node.learner import BatchedLearner
 from agent_node.methods import make_method
@@ -30,7 +29,7 @@ def test_state_slices_concatenate_back_and_continue_as_the_whole():
     back = BatchedLearner.concat_states(pieces)
     assert back.keys() == state.keys()
     for k in state:
-        assert torch.equal(back[k], state[k]), k
+        assert np.array_equal(back[k], state[k]), k
     first, rest = SweepEngine(cfg, method, 12, [0]), SweepEngine(cfg, method, 12, [1, 2])
     first.load_state_dict(pieces[0])
     rest.load_state_dict(pieces[1])
@@ -52,7 +51,7 @@ def test_two_workers_give_the_episodes_of_one_process(name):
             _assert_same(one.run_episode(e), two.run_episode(e))
         state, mine = two.state_dict(), one.state_dict()
         for k in mine:
-            assert torch.equal(state[k], mine[k]), k
+            assert np.array_equal(state[k], mine[k]), k
         assert int(state["tau"].min()) > 0  # they learned
 
 

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from launch.bench.lockstep_floor import lockstep_floor
@@ -21,3 +25,14 @@ def test_lockstep_floor_runs_every_step_and_counts_the_agents_cpu():
     assert r["steps"] == 200 and r["steps_per_s"] > 0
     # Each of the 2 agents spins 300 us of CPU per step: their CPU alone is at least 0.6 ms per step.
     assert r["cpu_ms_per_step"] >= 0.6
+
+
+def test_a_child_reports_its_own_peak_rss_not_its_parents():
+    """A node's ``peak_rss_kib`` (summary.json's ``peak_rss_mib``): ru_maxrss would carry this process's 300 MB
+    over fork and exec into the child; VmHWM is the child's own (a bare python with numpy: well under 100 MB)."""
+    ballast = bytearray(300 * 2**20)  # touched: 300 MB resident here
+    code = "from protocol.counters import peak_rss_kib; print(peak_rss_kib())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert 1_000 < int(r.stdout) < 100 * 1024 < len(ballast) // 1024

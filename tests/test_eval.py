@@ -91,7 +91,7 @@ def test_engine_evaluation_changes_nothing(method, switch):
             assert np.array_equal(getattr(a, field), getattr(b, field)), field
     assert plain_state.keys() == state.keys()
     for k in state:
-        assert torch.equal(plain_state[k], state[k]), k
+        assert np.array_equal(plain_state[k], state[k]), k
     assert all(np.array_equal(evals[i], evals[i + 1]) for i in range(0, len(evals), 2))
     assert evals[0].shape == (2, 2, 3) and set(np.unique(np.concatenate(evals))) <= {1, 2, 3, 4}
 

@@ -31,8 +31,8 @@ def one_thread():
 
 
 def _states_equal(a: dict, b: dict) -> list[str]:
-    """Keys whose tensors differ in any bit."""
-    return [k for k in a if a[k].numpy().tobytes() != b[k].numpy().tobytes()]
+    """Keys whose arrays differ in any bit."""
+    return [k for k in a if a[k].tobytes() != b[k].tobytes()]
 
 
 def _run_both(name: str, scenario: str, n_episodes: int, seeds: list[int], switch: int | None = None,
@@ -136,10 +136,10 @@ def test_bad_input_is_an_error_not_memory_corruption():
     args = (online.arrays(), target.arrays())
     bad_action = data.copy()
     bad_action[index[1, 3], 2 * 28] = 7.0
-    before = online.w1.clone()
+    before = online.w1.copy()
     with pytest.raises(ValueError, match="action outside"):
         _kernel.update(*args, bad_action, index[:2], rows, lr, 0.5, sync)
-    assert torch.equal(online.w1[1], before[1])  # the row with the bad sample was not changed
+    assert np.array_equal(online.w1[1], before[1])  # the row with the bad sample was not changed
     with pytest.raises(IndexError, match="transition index"):
         _kernel.update(*args, data, index[:2] + 1000, rows, lr, 0.5, sync)
     with pytest.raises(IndexError, match="network index"):
@@ -181,7 +181,47 @@ def test_checkpoint_with_nan_weights_is_refused():
     from agent_node.learner import BatchedLearner
 
     lr = BatchedLearner(LearnerConfig(), TransferConfig(), 28, np.array([0]), np.array([0]), 3)
-    state = {k: v.clone() for k, v in lr.state_dict().items()}
+    state = {k: v.copy() for k, v in lr.state_dict().items()}
     state["online.2"][0, 3, 4] = float("nan")
     with pytest.raises(ValueError, match="non-finite values in online.2"):
         lr.load_state_dict(state)
+
+
+_NODE_WITHOUT_TORCH = """
+import sys
+import numpy as np
+from agent_node.methods import Phase
+from agent_node.node import AgentNode, AgentNodeConfig
+from agent_node.replay import Transitions
+
+def node(resume):
+    return AgentNode(AgentNodeConfig(agent=1, method="metl-es", episodes=6, run_id="t", checkpoint_dir=sys.argv[1],
+                                     checkpoint_every=2, resume_episode=resume))
+
+a = node(0)
+rng = np.random.default_rng(0)
+for step in range(40):  # 40 transitions: from the 32nd on, a replay update per step
+    obs = (rng.random((1, 28)) < 0.3).astype(np.float32)
+    a.learner.decide(obs, np.ones((1, 5), bool), np.ones(1, bool), 0, step % 30, 0.5)
+    own = Transitions(obs, rng.integers(0, 5, 1), rng.random(1, dtype=np.float32), obs[:, ::-1].copy(),
+                      np.ones((1, 5), bool), np.zeros(1, bool))
+    a.learner.end_step(Phase(share=True, advice=None, learning="replay"), own, np.ones(1, bool), [], np.zeros(1, bool),
+                       obs, 0, step % 30)
+a._save_checkpoint(2)
+b = node(2)
+sa, sb = a.learner.state_dict(), b.learner.state_dict()
+same = sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa)
+print(a.learner.path, int(a.learner.tau[0]), same, "torch" in sys.modules)
+"""
+
+
+def test_a_node_on_the_kernel_path_never_imports_torch(tmp_path):
+    """Learning, a checkpoint (.npz) and a resume from it in a fresh process: torch is never imported."""
+    env = dict(os.environ, KTH_KERNEL="c")
+    r = subprocess.run([sys.executable, "-c", _NODE_WITHOUT_TORCH, str(tmp_path)], env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["c", "9", "True", "False"]  # 9 updates: steps 31 .. 39
+    assert (tmp_path / "ep00000002" / "agent_1.npz").is_file()
+    with np.load(tmp_path / "ep00000002" / "agent_1.npz", allow_pickle=False) as z:
+        assert z["learner.tau"].tolist() == [9] and str(z["method"]) == "metl-es"

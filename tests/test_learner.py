@@ -45,8 +45,8 @@ def const_q(net, row: int, qs) -> None:
     only the output bias b3[a] and the output weights w3[:, a] of the actions taken.
     """
     for p in (net.w1, net.b1, net.w2, net.b2, net.w3):
-        p[row].zero_()
-    net.b3[row, 0] = torch.tensor([logit(q) for q in qs], dtype=torch.float32)
+        p[row] = 0.0
+    net.b3[row, 0] = np.array([logit(q) for q in qs], dtype=np.float32)
 
 
 def obs_rows(*values) -> np.ndarray:
@@ -166,7 +166,7 @@ def test_buffer_own_then_received_in_sender_order_done_receiver_stores():
     assert [reward_col(lr, 0, i) for i in range(3)] == pytest.approx([0.10, 0.40, 0.50])
     assert [reward_col(lr, 1, i) for i in range(2)] == pytest.approx([0.31, 0.51])
     # fields are stored as sent
-    d = lr.buffer.data[0].numpy()
+    d = lr.buffer.data[0]
     np.testing.assert_array_equal(d[:D], own.obs[0])
     np.testing.assert_array_equal(d[D : 2 * D], own.next_obs[0])
     assert d[2 * D] == 0 and d[2 * D + 7] == 0.0
@@ -208,13 +208,13 @@ def prepared(phase_rows=1, **cfg):
 def check_update(lr, row, action, db3):
     # only b3[a] and w3[:, a] move: w3[j, a] changes by h2_j * db3 = 0.5 * db3
     b3 = lr.online.b3[row, 0].tolist()
-    w3 = lr.online.w3[row].numpy()
+    w3 = lr.online.w3[row]
     assert b3[action] == pytest.approx(db3, abs=2e-7)
     assert [b3[c] for c in range(5) if c != action] == [0.0] * 4
     np.testing.assert_allclose(w3[:, action], 0.5 * db3, atol=2e-7)
     assert np.all(np.delete(w3, action, axis=1) == 0.0)
     for p in (lr.online.w1, lr.online.b1, lr.online.w2, lr.online.b2):
-        assert torch.all(p[row] == 0.0)
+        assert np.all(p[row] == 0.0)
 
 
 @pytest.mark.parametrize("phase", [REPLAY, ONLINE], ids=["replay", "online"])
@@ -259,7 +259,7 @@ def test_online_learning_neither_writes_nor_samples_the_buffer():
     end(lr, REPLAY, filler, np.array([False, False]), [Incoming(np.full(2, 1), np.ones(2, bool), filler, np.zeros(2))])
     end(lr, REPLAY, filler, np.array([False, False]), [Incoming(np.full(2, 1), np.ones(2, bool), filler, np.zeros(2))])
     assert lr.buffer.size.tolist() == [2, 2]
-    before_data = lr.buffer.data.clone()
+    before_data = lr.buffer.data.copy()
     target_before = snapshot(lr.target)
     online_before = snapshot(lr.online)
     own = transitions([0.25, 0.25], [3, 3], [False, False], next_mask=[NEXT_MASK, NEXT_MASK])
@@ -267,7 +267,7 @@ def test_online_learning_neither_writes_nor_samples_the_buffer():
     # row 0 acts, row 1 is done
     end(lr, ONLINE, own, np.array([True, False]), incoming)
     assert lr.buffer.size.tolist() == [2, 2]
-    assert torch.equal(lr.buffer.data, before_data)
+    assert np.array_equal(lr.buffer.data, before_data)
     check_update(lr, 0, 3, 0.03125)  # from its own latest transition only, batch 1
     assert rows_equal(lr.online, online_before, 1)
     assert lr.tau.tolist() == [1, 0]

@@ -19,13 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from protocol.recording import open_record
-from protocol.run_files import generation_dir, latest_complete, node_file, prune, write_atomic
+from protocol.run_files import checkpoint_files, generation_dir, latest_complete, node_file, prune, write_atomic
 from tests.test_runtime import ROOT, _alive, _wait_for, engine, kth_run
 
-NODE_FILES = ["env_server.npz", "agent_0.pt", "agent_1.pt", "agent_2.pt"]
+NODE_FILES = checkpoint_files(["agent_0", "agent_1", "agent_2"])
 
 
 def _start(out: Path, method: str, episodes: int, seed: int, *extra: str) -> subprocess.Popen:
@@ -138,8 +137,8 @@ def test_resume_errors_fail_before_any_child_starts(tmp_path):
 
 
 def test_a_checkpoint_is_never_half_written(tmp_path):
-    path = node_file(tmp_path, 4, "agent_0", "pt")
-    write_atomic(path, lambda tmp: torch.save({"w": torch.ones(3)}, tmp))
+    path = node_file(tmp_path, 4, "agent_0", "npz")
+    write_atomic(path, lambda tmp: tmp.write_bytes(b"the whole checkpoint"))
 
     def crash(tmp: Path) -> None:
         tmp.write_bytes(b"half a checkpoint")
@@ -147,11 +146,11 @@ def test_a_checkpoint_is_never_half_written(tmp_path):
 
     with pytest.raises(OSError):
         write_atomic(path, crash)
-    assert torch.equal(torch.load(path, weights_only=True)["w"], torch.ones(3))  # the old one, whole
+    assert path.read_bytes() == b"the whole checkpoint"  # the old one, whole
 
 
 def test_the_latest_complete_generation_and_pruning(tmp_path):
-    files = ["env_server.npz", "agent_0.pt"]
+    files = checkpoint_files(["agent_0"])
     for e, names in ((2, files), (4, files), (6, files[:1])):  # the agent died while writing generation 6
         for name in names:
             generation_dir(tmp_path, e).mkdir(parents=True, exist_ok=True)
@@ -159,10 +158,10 @@ def test_the_latest_complete_generation_and_pruning(tmp_path):
     assert latest_complete(tmp_path, files) == 4
     prune(tmp_path, "env_server", "npz")  # keeps its last two: 4 and 6
     assert not (generation_dir(tmp_path, 2) / "env_server.npz").exists()
-    assert (generation_dir(tmp_path, 2) / "agent_0.pt").exists()
-    prune(tmp_path, "agent_0", "pt")  # it has 2 and 4: both kept
+    assert (generation_dir(tmp_path, 2) / "agent_0.npz").exists()
+    prune(tmp_path, "agent_0", "npz")  # it has 2 and 4: both kept
     assert latest_complete(tmp_path, files) == 4
-    prune(tmp_path, "agent_0", "pt", keep=1)
+    prune(tmp_path, "agent_0", "npz", keep=1)
     assert not generation_dir(tmp_path, 2).exists()  # emptied, removed
     assert latest_complete(tmp_path, files) == 4
 

@@ -8,11 +8,17 @@ import numpy as np
 import pytest
 import torch
 
-from agent_node.qnet import N_ACTIONS, QNet, forward, init_qnet, sgd_step
+from agent_node.qnet import QNet, init_qnet
+from agent_node.qnet_torch import forward, sgd_step
+from protocol.constants import N_ACTIONS
 
 
 def t(values) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float32)
+
+
+def arr(values) -> np.ndarray:
+    return np.array(values, dtype=np.float32)
 
 
 def step(net: QNet, x: torch.Tensor, actions: torch.Tensor, y: torch.Tensor, lr: float,
@@ -30,12 +36,12 @@ def sig(z: float) -> float:
 def tiny_net() -> QNet:
     """obs_dim 2, hidden 1, one network, weights chosen so that every pre-activation is 0."""
     return QNet(
-        w1=t([[[0.0], [0.7]]]),  # (1, 2, 1)
-        b1=t([[[0.0]]]),
-        w2=t([[[2.0]]]),
-        b2=t([[[-1.0]]]),
-        w3=t([[[0.0, 0.0, 2.0, 0.0, 0.0]]]),  # (1, 1, 5)
-        b3=t([[[0.3, 0.0, -1.0, 0.0, 0.0]]]),
+        w1=arr([[[0.0], [0.7]]]),  # (1, 2, 1)
+        b1=arr([[[0.0]]]),
+        w2=arr([[[2.0]]]),
+        b2=arr([[[-1.0]]]),
+        w3=arr([[[0.0, 0.0, 2.0, 0.0, 0.0]]]),  # (1, 1, 5)
+        b3=arr([[[0.3, 0.0, -1.0, 0.0, 0.0]]]),
     )
 
 
@@ -101,7 +107,7 @@ def test_sgd_step_hidden2_against_math_chain_rule():
     acts = [1, 4]
     ys = [0.9, 0.1]
     lr, K, H = 0.5, 2, 2
-    net = QNet(t([w1]), t([[b1]]), t([w2]), t([[b2]]), t([w3]), t([[b3]]))
+    net = QNet(arr([w1]), arr([[b1]]), arr([w2]), arr([[b2]]), arr([w3]), arr([[b3]]))
 
     g = {"w1": [[0.0] * H for _ in range(2)], "b1": [0.0] * H, "w2": [[0.0] * H for _ in range(H)],
          "b2": [0.0] * H, "w3": [[0.0] * 5 for _ in range(H)], "b3": [0.0] * 5}
@@ -179,7 +185,7 @@ def _check_batch_independence(b: int, k: int) -> None:
     x = torch.rand((b, k, d), generator=gen)
     actions = torch.randint(0, N_ACTIONS, (b, k), generator=gen)
     y = torch.rand((b, k), generator=gen)
-    singles = [net.select(torch.tensor([r])) for r in range(b)]
+    singles = [net.select(np.array([r])) for r in range(b)]
     q_all = forward(net, x)
     loss_all = step(net, x, actions, y, 0.5)
     for r in range(b):
@@ -225,7 +231,7 @@ def test_sgd_step_row_mask_moves_only_selected_networks():
 def test_select_put_leaves_other_rows_bit_identical():
     net = random_net(5)
     before = net.clone()
-    rows = torch.tensor([1, 3])
+    rows = np.array([1, 3])
     part = net.select(rows)
     gen = torch.Generator().manual_seed(3)
     step(part, torch.rand((2, 4, 28), generator=gen), torch.randint(0, 5, (2, 4), generator=gen),
@@ -243,8 +249,18 @@ def test_select_put_leaves_other_rows_bit_identical():
 def test_clone_is_independent():
     net = random_net(2)
     copy = net.clone()
-    copy.w1.add_(1.0)
-    assert not torch.equal(copy.w1, net.w1)
+    copy.w1 += 1.0
+    assert not np.array_equal(copy.w1, net.w1)
+
+
+def test_weights_are_64_byte_aligned_as_torch_tensors():
+    # the torch path's MKL calls see the layout of torch-allocated tensors; the kernel does not care
+    net = random_net(3)
+    for made in (net, net.clone(), net.select(np.array([2, 0]))):
+        for p in made.arrays():
+            assert p.ctypes.data % 64 == 0 and p.flags.c_contiguous and p.dtype == np.float32
+        for p, q in zip(made.tensors(), made.arrays()):
+            assert p.data_ptr() == q.ctypes.data  # views, not copies
 
 
 def test_init_qnet_shapes_bounds_and_keying():

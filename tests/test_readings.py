@@ -79,10 +79,10 @@ def test_window_rides_in_checkpoints_and_shard_slices():
     parts = [lr.slice_state(state, 0, 1), lr.slice_state(state, 1, 4)]
     assert parts[1]["window.data"].shape[0] == 3 * 3
     joined = lr.concat_states(parts)
-    assert all(torch.equal(joined[k], state[k]) for k in state)
+    assert all(np.array_equal(joined[k], state[k]) for k in state)
     other = make_learner(4, batch_size=1, transfer_cfg=tc)
     other.load_state_dict(state)
-    assert torch.equal(other.window.data, lr.window.data) and other.window.size.tolist() == [1, 1, 1, 1]
+    assert np.array_equal(other.window.data, lr.window.data) and other.window.size.tolist() == [1, 1, 1, 1]
 
 
 # ------------------------------------------------------------------ --tau-unit, --share-a, --share-b

@@ -59,6 +59,20 @@ def engine(method: str, episodes: int, seed: int, switch: int | None = None, env
     return np.array(outcomes), np.array(messages)
 
 
+def default_learner_path() -> str:
+    """The learner step agents of the default learner options on 3a5m take here: ``c`` or ``torch``."""
+    from agent_node import kernel
+    from agent_node.config import LearnerConfig
+
+    cfg = LearnerConfig()
+    return "c" if kernel.for_shape(cfg.hidden, cfg.batch_size, scenario_config("3a5m").obs_dim) else "torch"
+
+
+def learners(path: str, n: int = 3) -> dict:
+    """``summary.json``'s ``learners`` of a run whose n agents all take ``path`` (torch imported only for it)."""
+    return {f"agent_{i}": {"path": path, "torch_imported": path == "torch"} for i in range(n)}
+
+
 def connect(port: int, timeout: float = 120.0):
     """A client session to the router of a run on ``tcp/127.0.0.1:port``, retried until the env server listens."""
     from protocol.session import SessionError, open_session
@@ -107,6 +121,7 @@ def test_run_matches_engine(tmp_path, method, episodes, switch):
     assert rec["advice_reply"] == summary["transfer_messages"]["advice_reply"]
     assert summary["success_rate"] == pytest.approx(float((outcomes == Outcome.TARGET).mean()))
     assert set(summary["peak_rss_mib"]) == {"launcher", "env_server", "agent_0", "agent_1", "agent_2"}
+    assert summary["learners"] == learners(default_learner_path())  # on the kernel path no agent imports torch
     assert summary["env_steps_per_s"] > 0 and summary["wall_s"] > 0
     if method == "kt-hybrid":  # Igniting (sharing) before the switch, Boosting (advice) from it on
         assert messages[:switch, 0].sum() > 0 and messages[:switch, 1:].sum() == 0
@@ -134,6 +149,7 @@ def test_learner_transfer_and_environment_overrides_reach_every_node(tmp_path):
     ep = np.load(tmp_path / "episodes.npz")
     assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
     assert ep["steps"].max() <= 20
+    assert s["learners"] == learners("torch")  # minibatches of 8: the torch path, imported by the agents that use it
     plain, _ = engine("etl", 6, 4)
     assert not np.array_equal(plain, outcomes)  # the overrides change the episodes: the comparison can fail
 

@@ -129,6 +129,35 @@ def test_a_sweep_dir_in_use_is_refused_not_shared(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_sweep_checkpoints_stay_torch_files_both_ways(tmp_path):
+    """checkpoints/<method>.pt: a torch.save of torch-allocated tensors (every sweep dir written before the learner
+    held numpy arrays) resumes the engine where it was, and what state_file writes torch.load reads as tensors."""
+    import torch
+
+    from agent_node.methods import make_method
+    from env_server.mnt_core import scenario_config
+    from launch.sweep import state_file
+    from launch.sweep.engine import SweepEngine
+
+    cfg, method = scenario_config("3a5m"), make_method("metl-es", 8)
+    whole = SweepEngine(cfg, method, 8, [0, 1])
+    for e in range(4):
+        whole.run_episode(e)
+    old = tmp_path / "old.pt"
+    torch.save({k: torch.tensor(v) for k, v in whole.state_dict().items()}, old)  # copies: torch's own tensors
+    resumed = SweepEngine(cfg, method, 8, [0, 1])
+    resumed.load_state_dict(state_file.load(old))
+    state_file.save(tmp_path / "new.pt", resumed.state_dict())
+    written = torch.load(tmp_path / "new.pt", weights_only=True)
+    assert written.keys() == whole.state_dict().keys()
+    assert all(isinstance(v, torch.Tensor) and np.array_equal(v.numpy(), whole.state_dict()[k]) for k, v in written.items())
+    assert int(written["tau"].min()) > 0  # learned before the cut: the state is not the initial one
+    for e in range(4, 8):
+        a, b = whole.run_episode(e), resumed.run_episode(e)
+        assert np.array_equal(a.outcomes, b.outcomes) and np.array_equal(a.messages, b.messages), e
+    assert all(np.array_equal(v, resumed.state_dict()[k]) for k, v in whole.state_dict().items())
+
+
 def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path):
     args = ["--scenario", "3a5m", "--methods", "metl-es", "--seeds", "2", "--episodes", "40", "--block", "2",
             "--eval-every", "3", "--eval-episodes", "2", "--no-progress"]  # evaluation points inside and at block ends

@@ -8,7 +8,8 @@ client -> router -> client). Then it runs real ``kth run``s for n = 3, 5, 10, 15
 learners' own compute per step (CPU time inside learner calls: the larger of the slowest agent's
 and all agents' shared over the cores), the rest (communication, the nodes' own Python and
 scheduling) in units of the two-hop floor, the CPU time of all processes per step, advice
-timeouts, the peak RSS of the agent processes and the host's steal time during the run (the
+timeouts, the peak RSS of the agent processes with their learner step (the compiled kernel ``c`` or
+``torch``) and whether they imported torch, and the host's steal time during the run (the
 share of CPU time the hypervisor gave to other machines: on this shared host it swings from 0
 to 50 %, and every figure with it).
 
@@ -131,6 +132,7 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record:
     # sharing the cores; what is left is communication, the nodes' own Python and scheduling.
     compute_ms = max(max(learner), sum(learner) / cores)
     agent_rss = [v for k, v in s["peak_rss_mib"].items() if k.startswith("agent_")]
+    learners = s["learners"].values()
     return {
         "n": n, "scenario": scenario, "method": method, "record": record, "ok": True, "episodes": episodes,
         "env_steps": s["env_steps"], "env_steps_per_s": s["env_steps_per_s"], "step_ms": step_ms,
@@ -139,6 +141,8 @@ def bench_one(n: int, method: str, episodes: int, seed: int, work: Path, record:
         "transfer_messages": s["transfer_messages"], "advice_timeouts": s["advice_timeouts"],
         "cpu_ms_per_env_step": s["cpu_ms_per_env_step"],
         "max_agent_rss_mib": max(agent_rss), "env_server_rss_mib": s["peak_rss_mib"]["env_server"],
+        "agent_learner": ",".join(sorted({a["path"] for a in learners})),
+        "agent_torch_imported": any(a["torch_imported"] for a in learners),
         "wall_s": time.perf_counter() - t0, "host_steal_share": steal,
         "record_write_cpu_s": write_cpu,
         "loop_cpu_s_total": sum(s["loop_cpu_s"].values()),
@@ -237,7 +241,8 @@ def run(args: argparse.Namespace) -> int:
                       f" (learners' CPU {1000.0 * r['learner_ms_per_step_sum'] / n:.0f} us per agent per env-step)"
                       f" ({r['other_per_two_hop_floor']:.1f}x two-hop floor); CPU {r['cpu_ms_per_env_step']['total']:.2f} ms/step;"
                       f" timeouts {r['advice_timeouts']};"
-                      f" agent RSS {r['max_agent_rss_mib']:.0f} MiB; host steal {100 * r['host_steal_share']:.0f} %", flush=True)
+                      f" agent RSS {r['max_agent_rss_mib']:.0f} MiB (learner {r['agent_learner']}, torch"
+                      f" {'imported' if r['agent_torch_imported'] else 'not imported'}); host steal {100 * r['host_steal_share']:.0f} %", flush=True)
                 if args.lockstep_floor and not any((x["n"], x["method"]) == (n, meth) for x in lockstep):
                     lockstep.append(_lockstep_row(n, meth, r["learner_ms_per_step_sum"] / n))
             else:

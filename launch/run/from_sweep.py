@@ -109,12 +109,11 @@ def write_node_checkpoints(cfg: RunConfig) -> None:
     import shutil
     from dataclasses import replace
 
-    import torch
-
     from agent_node.learner import BatchedLearner
     from agent_node.node import AgentNode, AgentNodeConfig
     from env_server.node import EnvServer
     from launch.run.launcher import Launcher
+    from launch.sweep import state_file
     from launch.sweep.runner import kept_checkpoint
 
     sweep_dir, k, n = Path(cfg.from_sweep), cfg.start_episode, cfg.n_agents
@@ -122,7 +121,7 @@ def write_node_checkpoints(cfg: RunConfig) -> None:
     if k == 0:
         return
     sweep = _sweep(sweep_dir)
-    state = torch.load(kept_checkpoint(sweep_dir, cfg.method, k), weights_only=True)
+    state = state_file.load(kept_checkpoint(sweep_dir, cfg.method, k))
     s = int(cfg.seed - sweep.seed)  # the seed's index: rows s*n .. s*n + n - 1
     for name, node_cfg in Launcher(cfg).node_configs():
         node_cfg = replace(node_cfg, resume_episode=0, out=None, record=None)  # built to save, not to run

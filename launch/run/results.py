@@ -26,6 +26,12 @@ from protocol.socket_bytes import read_tcp_bytes
 from protocol.versions import versions
 
 
+def _learner(out: Path, name: str) -> dict:
+    """An agent's learner step (``c`` or ``torch``) and whether its process imported torch, from its ``<name>.json``."""
+    a = json.loads((out / f"{name}.json").read_text())
+    return {"path": a["learner_path"], "torch_imported": a["torch_imported"]}
+
+
 def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejected: Counter,
               launcher_cpu_ms: float | None) -> dict:
     """``summary.json`` and ``metrics.parquet`` of a finished run, from the files its processes wrote."""
@@ -89,6 +95,7 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "advice_timings_ms": {name: a["timings"] for name, a in agents.items() if a["timings"]},
         "peak_rss_mib": {"launcher": peak_rss_kib() / 1024, "env_server": res["peak_rss_kib"] / 1024}
         | {name: a["peak_rss_kib"] / 1024 for name, a in agents.items()},
+        "learners": {name: _learner(out, name) for name in agents},
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items() if k != "extra_args"},
         "readings": cfg.readings(),
         "processes": [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd)} for c in children],

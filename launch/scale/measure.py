@@ -55,12 +55,11 @@ def measure_run(d: Path) -> dict:
 def engine_window(study, out: Path, n: int, method: str, k: int) -> list[dict]:
     """The engine's per-episode counts of episodes K .. K+M-1 for every seed, from the sweep's kept state
     (at K = 0 from the initial state, which needs no sweep)."""
-    import torch
-
     from agent_node.config import LearnerConfig, TransferConfig
     from env_server.mnt_core import scenario_config
     from launch.scale.study import sweep_dir
     from launch.sweep.config import SweepConfig
+    from launch.sweep import state_file
     from launch.sweep.engine import SweepEngine
     from launch.sweep.runner import kept_checkpoint, load_config
 
@@ -71,7 +70,7 @@ def engine_window(study, out: Path, n: int, method: str, k: int) -> list[dict]:
     engine = SweepEngine(scenario_config(cfg.scenario, **cfg.env_overrides), cfg.method(method), cfg.episodes,
                          cfg.seed_list, LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer))
     if k:
-        engine.load_state_dict(torch.load(kept_checkpoint(sd, method, k), weights_only=True))
+        engine.load_state_dict(state_file.load(kept_checkpoint(sd, method, k)))
     results = engine.run_block(k, k + study.episodes)
     m = study.episodes
     msgs = np.stack([r.messages for r in results]).sum(0)  # (S, 3)

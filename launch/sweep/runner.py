@@ -25,16 +25,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from agent_node.config import LearnerConfig, TransferConfig
 from env_server.mnt_core import scenario_config
-from launch.sweep import metrics, stats
+from launch.sweep import metrics, state_file, stats
 from launch.sweep.backends import Backend, LocalBackend
 from launch.sweep.config import SweepConfig
 from protocol import evaluation
-from protocol.run_files import write_atomic, write_json
+from protocol.run_files import write_json
 from protocol.versions import versions
 
 
@@ -184,7 +183,7 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
             start_block = entry["checkpoint_block"]
             ckpt = out / "checkpoints" / f"{name}.pt"
             if start_block:
-                engine.load_state_dict(torch.load(ckpt, weights_only=True))
+                engine.load_state_dict(state_file.load(ckpt))
             outcomes = _outcomes_file(out / "outcomes" / f"{name}.npy", (cfg.seeds, cfg.episodes, env_cfg.n_agents))
             stream = metrics.BlockStream(out / "metrics" / f"{name}.arrows", keep_blocks=start_block)
             eval_stream = metrics.BlockStream(out / "metrics" / f"{name}.eval.arrows", keep_blocks=start_block,
@@ -264,8 +263,7 @@ def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
 
 
 def _save_checkpoint(path: Path, engine) -> None:
-    state = engine.state_dict()
-    write_atomic(path, lambda tmp: torch.save(state, tmp))
+    state_file.save(path, engine.state_dict())
 
 
 def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float, backends: dict | None = None) -> dict:

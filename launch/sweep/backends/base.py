@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-import torch
 
 from agent_node.learner import BatchedLearner
 
@@ -19,8 +18,8 @@ class Engine(Protocol):
 
     def run_block(self, first: int, stop: int, on_episode=...) -> list: ...
     def evaluate(self, n_episodes: int) -> np.ndarray: ...
-    def state_dict(self) -> dict[str, torch.Tensor]: ...
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None: ...
+    def state_dict(self) -> dict[str, np.ndarray]: ...
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None: ...
     def close(self) -> None: ...
 
 
@@ -47,16 +46,16 @@ def seed_slices(seeds, parts: int) -> list[np.ndarray]:
     return list(np.array_split(seeds, parts))
 
 
-def split_state(state: dict[str, torch.Tensor], slices: list[np.ndarray], n_agents: int) -> list[dict[str, np.ndarray]]:
-    """A whole :meth:`state_dict` cut into the slices' states, as plain arrays."""
+def split_state(state: dict[str, np.ndarray], slices: list[np.ndarray], n_agents: int) -> list[dict[str, np.ndarray]]:
+    """A whole :meth:`state_dict` cut into the slices' states."""
     pieces, start = [], 0
     for part in slices:
         stop = start + len(part) * n_agents
-        pieces.append({k: v.numpy() for k, v in BatchedLearner.slice_state(state, start, stop).items()})
+        pieces.append(BatchedLearner.slice_state(state, start, stop))
         start = stop
     return pieces
 
 
-def join_states(pieces: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
+def join_states(pieces: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """The slices' states as one :meth:`state_dict` of all rows (inverse of :func:`split_state`)."""
-    return BatchedLearner.concat_states([{k: torch.from_numpy(v) for k, v in p.items()} for p in pieces])
+    return BatchedLearner.concat_states(pieces)

@@ -2,7 +2,7 @@
 
 Seeds are independent, so each worker runs a :class:`SweepEngine` over a contiguous slice of the
 seeds and the results are concatenated in seed order. A learner's numbers depend only on its own
-row and the per-row shapes (see :mod:`agent_node.qnet`), so the episodes are the same whatever
+row and the per-row shapes (see :mod:`agent_node.qnet_torch`), so the episodes are the same whatever
 the number of workers; a checkpoint is one state of all rows, so a sweep can resume with another
 number of workers.
 
@@ -57,9 +57,9 @@ def _worker(conn, engine_args: tuple, engine_kwargs: dict, threads: int) -> None
             elif op == b"eval":
                 conn.send_bytes(_pack({"outcomes": engine.evaluate(int(arg))}))
             elif op == b"state":
-                conn.send_bytes(_pack({k: v.numpy() for k, v in engine.state_dict().items()}))
+                conn.send_bytes(_pack(engine.state_dict()))
             elif op == b"load":
-                engine.load_state_dict({k: torch.from_numpy(v) for k, v in _unpack(arg).items()})
+                engine.load_state_dict(_unpack(arg))
                 conn.send_bytes(b"ok")
             elif op == b"stop":
                 return
@@ -149,11 +149,11 @@ class ShardedEngine:
         parts = self._ask_all([b"eval %d" % n_episodes] * len(self._conns))
         return np.concatenate([_unpack(p)["outcomes"] for p in parts])
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
+    def state_dict(self) -> dict[str, np.ndarray]:
         """The learner state of all rows, as one :class:`SweepEngine` of every seed would give it."""
         return join_states([_unpack(r) for r in self._ask_all([b"state"] * len(self._conns))])
 
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         """Restore a :meth:`state_dict` (of any number of workers) into the workers' slices."""
         self._ask_all([b"load " + _pack(piece) for piece in split_state(state, self.slices, self.n_agents)])
 

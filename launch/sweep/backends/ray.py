@@ -66,12 +66,12 @@ class _Slice:
         return self.engine.evaluate(n_episodes)
 
     def state(self) -> dict[str, np.ndarray]:
-        """The slice's learner state as arrays."""
-        return {k: v.numpy() for k, v in self.engine.state_dict().items()}
+        """The slice's learner state."""
+        return self.engine.state_dict()
 
     def load(self, state: dict[str, np.ndarray]) -> None:
-        """Restore a :meth:`state` (arrays from the object store are read-only: copied)."""
-        self.engine.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state.items()})
+        """Restore a :meth:`state` (arrays from the object store are read-only; the learner copies them in)."""
+        self.engine.load_state_dict(state)
 
 
 class RayEngine:
@@ -129,12 +129,12 @@ class RayEngine:
         refs = [a.evaluate.remote(n_episodes) for a in self._actors]
         return np.concatenate([self._get(i, r) for i, r in enumerate(refs)])
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
+    def state_dict(self) -> dict[str, np.ndarray]:
         """The learner state of all rows, as one :class:`SweepEngine` of every seed would give it."""
         refs = [a.state.remote() for a in self._actors]
         return join_states([self._get(i, r) for i, r in enumerate(refs)])
 
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         """Restore a :meth:`state_dict` (of any number of slices) into the actors' slices."""
         pieces = split_state(state, self.slices, self.n_agents)
         refs = [a.load.remote(p) for a, p in zip(self._actors, pieces)]
