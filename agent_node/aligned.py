@@ -7,6 +7,8 @@ reads them as they are, and the torch path views them with ``torch.from_numpy``,
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 ALIGN = 64
@@ -15,9 +17,9 @@ ALIGN = 64
 def empty(shape: tuple[int, ...], dtype: np.dtype | type = np.float32) -> np.ndarray:
     """An uninitialised C-contiguous array of ``shape`` whose first element is ``ALIGN``-byte aligned."""
     dtype = np.dtype(dtype)
-    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    nbytes = math.prod(shape) * dtype.itemsize
     raw = np.empty(nbytes + ALIGN, dtype=np.uint8)
-    start = -raw.ctypes.data % ALIGN
+    start = -raw.__array_interface__["data"][0] % ALIGN
     return raw[start : start + nbytes].view(dtype).reshape(shape)
 
 

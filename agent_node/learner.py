@@ -227,7 +227,7 @@ class BatchedLearner:
             q = np.empty((len(index), 5), dtype=np.float32)
             self._kernel.forward(self.online.arrays(), index, np.ascontiguousarray(obs, dtype=np.float32), q)
             return q
-        net = self.online if rows is None else self.online.select(np.asarray(rows, dtype=np.int64))
+        net = self.online if rows is None else self._torch.select(self.online, np.asarray(rows, dtype=np.int64))
         return self._torch.q_values(net, obs)
 
     def start_episode(self) -> None:
@@ -395,7 +395,7 @@ class BatchedLearner:
             packed = own.take(batch_rows).pack()[:, None]
         batch = tp.Minibatch.unpack(packed, self.buffer.obs_dim)
         if compact:
-            online, target = self.online.select(rows), self.target.select(rows)
+            online, target = tp.select(self.online, rows), tp.select(self.target, rows)
         else:
             online, target = self.online, self.target
         q_next = np.where(batch.next_mask, tp.forward(target, batch.next_obs).numpy(), -np.inf).max(2)
@@ -404,11 +404,11 @@ class BatchedLearner:
         every = rows.size == len(learning)
         tp.sgd_step(online, batch.obs, batch.action, y, lr, None if compact or every else learning)
         if compact:
-            self.online.put(rows, online)
+            tp.put(self.online, rows, online)
         self.tau[rows] += 1
         sync = rows[self.tau[rows] % cfg.target_sync == 0]
         if sync.size:
-            self.target.put(sync, self.online.select(sync))
+            tp.put(self.target, sync, tp.select(self.online, sync))
 
     def _learn_compiled(self, store: ReplayBuffer | None, own: Transitions, rows: np.ndarray, lr: float, episode: int,
                         step: int) -> None:

@@ -46,30 +46,28 @@ class QNet:
         return (self.w1, self.b1, self.w2, self.b2, self.w3, self.b3)
 
     def tensors(self) -> tuple["torch.Tensor", ...]:
-        """torch views of :meth:`arrays` (the same memory), made at the first call: the torch path's parameters."""
+        """torch views of :meth:`arrays` (the same memory), made at the first call: the torch path's parameters.
+
+        Made outside inference mode even when the first call is inside it, so that they can be updated in place
+        (``index_copy_``) anywhere.
+        """
         if self._tensors is None:
             import torch
 
-            self._tensors = tuple(torch.from_numpy(a) for a in self.arrays())
+            with torch.inference_mode(False):
+                self._tensors = tuple(torch.from_numpy(a) for a in self.arrays())
         return self._tensors
+
+    @staticmethod
+    def of_tensors(tensors: tuple["torch.Tensor", ...]) -> "QNet":
+        """Networks over the memory of torch tensors in :meth:`arrays` order (the torch path's row selections)."""
+        net = QNet(*(t.numpy() for t in tensors))
+        net._tensors = tuple(tensors)
+        return net
 
     def clone(self) -> "QNet":
         """An independent copy (used for the target network)."""
         return QNet(*(aligned.copy(a) for a in self.arrays()))
-
-    def select(self, rows: np.ndarray) -> "QNet":
-        """A copy of the networks at ``rows`` (int64 indices)."""
-        out = []
-        for a in self.arrays():
-            part = aligned.empty((len(rows), *a.shape[1:]), a.dtype)
-            np.take(a, rows, axis=0, out=part)
-            out.append(part)
-        return QNet(*out)
-
-    def put(self, rows: np.ndarray, other: "QNet") -> None:
-        """Overwrite the networks at ``rows`` (int64 indices) with ``other``'s, in order."""
-        for mine, theirs in zip(self.arrays(), other.arrays()):
-            mine[rows] = theirs
 
 
 def init_qnet(seeds: np.ndarray, agents: np.ndarray, obs_dim: int, hidden: int) -> QNet:

@@ -44,6 +44,19 @@ class Minibatch:
                          p[..., 2 * d + 7] > 0.5)
 
 
+def select(net: QNet, rows: np.ndarray) -> QNet:
+    """A copy of the networks at ``rows`` (int64 indices), in torch-allocated memory."""
+    index = torch.from_numpy(rows)
+    return QNet.of_tensors(tuple(t.index_select(0, index) for t in net.tensors()))
+
+
+def put(net: QNet, rows: np.ndarray, other: QNet) -> None:
+    """Overwrite the networks at ``rows`` (int64 indices) of ``net`` with ``other``'s, in order."""
+    index = torch.from_numpy(rows)
+    for mine, theirs in zip(net.tensors(), other.tensors()):
+        mine.index_copy_(0, index, theirs)
+
+
 class _Workspace:
     """Buffers of one network batch for inputs of one shape (B, K, D), with numpy views of them.
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from agent_node.qnet import QNet, init_qnet
-from agent_node.qnet_torch import forward, sgd_step
+from agent_node.qnet_torch import forward, put, select, sgd_step
 from protocol.constants import N_ACTIONS
 
 
@@ -185,7 +185,7 @@ def _check_batch_independence(b: int, k: int) -> None:
     x = torch.rand((b, k, d), generator=gen)
     actions = torch.randint(0, N_ACTIONS, (b, k), generator=gen)
     y = torch.rand((b, k), generator=gen)
-    singles = [net.select(np.array([r])) for r in range(b)]
+    singles = [select(net, np.array([r])) for r in range(b)]
     q_all = forward(net, x)
     loss_all = step(net, x, actions, y, 0.5)
     for r in range(b):
@@ -232,14 +232,14 @@ def test_select_put_leaves_other_rows_bit_identical():
     net = random_net(5)
     before = net.clone()
     rows = np.array([1, 3])
-    part = net.select(rows)
+    part = select(net, rows)
     gen = torch.Generator().manual_seed(3)
     step(part, torch.rand((2, 4, 28), generator=gen), torch.randint(0, 5, (2, 4), generator=gen),
              torch.rand((2, 4), generator=gen), 0.5)
     # select copies: the batch is untouched until put
     for p, q in zip(net.tensors(), before.tensors()):
         assert torch.equal(p, q)
-    net.put(rows, part)
+    put(net, rows, part)
     for p, q, r in zip(net.tensors(), before.tensors(), part.tensors()):
         assert torch.equal(p[[0, 2, 4]], q[[0, 2, 4]])
         assert torch.equal(p[[1, 3]], r)
@@ -256,7 +256,7 @@ def test_clone_is_independent():
 def test_weights_are_64_byte_aligned_as_torch_tensors():
     # the torch path's MKL calls see the layout of torch-allocated tensors; the kernel does not care
     net = random_net(3)
-    for made in (net, net.clone(), net.select(np.array([2, 0]))):
+    for made in (net, net.clone(), select(net, np.array([2, 0]))):
         for p in made.arrays():
             assert p.ctypes.data % 64 == 0 and p.flags.c_contiguous and p.dtype == np.float32
         for p, q in zip(made.tensors(), made.arrays()):
