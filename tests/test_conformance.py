@@ -47,6 +47,19 @@ def _outsider(agent: int, port: int, run_id: str, episodes: int, seed: int) -> s
                              "--timeout", "300"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
 
 
+def _wait_alive(port: int, run_id: str, names: list[str], timeout: float = 120.0) -> None:
+    """Until the nodes ``names`` of run ``run_id`` hold their liveliness tokens (they are connected)."""
+    with connect(port) as session:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            replies = session.liveliness().get(f"kth/{run_id}/ctl/alive/*", timeout=5)
+            alive = {str(r.ok.key_expr).rsplit("/", 1)[1] for r in replies if r.ok is not None}
+            if set(names) <= alive:
+                return
+            time.sleep(0.2)
+    pytest.fail(f"{names} did not connect within {timeout:g} s")
+
+
 def _finish(procs: list[subprocess.Popen], timeout: float = 300.0) -> list[tuple[int, str]]:
     """(exit code, stderr) of every process; kills those that outlive ``timeout``."""
     out = []
@@ -125,8 +138,9 @@ def test_an_agent_node_whose_ready_is_rejected_says_why_and_exits_non_zero(tmp_p
     """agent_2 runs another seed: it exits 5 naming the difference; the env server aborts (3), the others stop."""
     port, run_id, episodes = free_port(), "bad-seed", 4
     procs = [_env_server(tmp_path, port, run_id, episodes, 0, "--ready-timeout", "200"),
-             _outsider(0, port, run_id, episodes, 0), _outsider(1, port, run_id, episodes, 0),
-             _agent_node(2, port, run_id, episodes, 99)]
+             _outsider(0, port, run_id, episodes, 0), _outsider(1, port, run_id, episodes, 0)]
+    _wait_alive(port, run_id, ["agent_0", "agent_1"])  # connected before the run is aborted, so they see its stop
+    procs.append(_agent_node(2, port, run_id, episodes, 99))
     (env_code, env_err), (c0, e0), (c1, _), (c2, e2) = _finish(procs)
     reason = "agent_2 runs scenario 3a5m, 4 episodes, seed 99; the env server runs 3a5m, 4 episodes, seed 0"
     assert c2 == 5 and f"the env server rejected this node's ready: {reason}" in e2, e2
