@@ -22,8 +22,12 @@ so its bits are the same on every CPU and for each of its builds (AVX-512, AVX2,
 Whether torch's are the same depends on the CPU: hence the choice below.
 
 ``KTH_KERNEL`` (environment, read at import) picks the path: ``auto`` (default) the kernel when
-it is built, this CPU has AVX-512 (where the orders above were verified) and the kernel's exp
-equals numpy's here, else torch; ``c`` the kernel wherever it is built; ``torch`` the torch path.
+it is built, else torch; ``c`` the kernel (an error if it is not built); ``torch`` the torch path.
+``auto`` prefers the kernel on every CPU because its bits are the same on every CPU: they are
+the reference machine's torch bits, so published results re-compute exactly wherever the kernel
+builds. The torch path's bits depend on the CPU (MKL picks its summation orders by CPU: on an AMD
+EPYC with AVX-512 they differ from the reference machine's after one learning step);
+tests/test_kernel.py compares the paths bit for bit where torch's orders are the kernel's, else to rounding.
 The kernel serves learners of 36 hidden units and minibatches of 32 (the orders were probed for
 those shapes); others take the torch path. :data:`PATH` says what is in use; every result's
 ``versions`` records it.
@@ -39,18 +43,6 @@ from typing import Iterator
 import numpy as np
 
 _CHOICES = ("auto", "c", "torch")
-
-
-def _exp_matches(kernel) -> bool:
-    """The kernel's float32 exp equals numpy's on this machine over a spread of inputs (incl. subnormal results)."""
-    x = np.concatenate([np.linspace(-110, 95, 20011, dtype=np.float32),
-                        np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 88.72283935546875, -103.97208404541015625,
-                                  -87.33654, -87.33655, 1e-30, -1e-30], dtype=np.float32)])
-    out = np.empty_like(x)
-    kernel.expf(x, out)
-    with np.errstate(all="ignore"):
-        ref = np.exp(x)
-    return bool(np.all((out.view(np.uint32) == ref.view(np.uint32)) | (np.isnan(out) & np.isnan(ref))))
 
 
 def _choose() -> tuple[object | None, str]:
@@ -70,13 +62,7 @@ def _choose() -> tuple[object | None, str]:
             raise SystemExit(2)
         return None, "torch (agent_node._kernel not built)"
     name = f"c-{_kernel.BEST_ISA} (hidden {_kernel.HIDDEN}, minibatch {_kernel.BATCH}; other shapes torch)"
-    if want == "c":
-        return _kernel, name + " (KTH_KERNEL=c)"
-    if _kernel.BEST_ISA != "avx512":
-        return None, "torch (no AVX-512: torch's summation orders on this CPU are not the kernel's verified ones)"
-    if not _exp_matches(_kernel):
-        return None, "torch (numpy's float32 exp on this machine differs from the kernel's)"
-    return _kernel, name
+    return _kernel, name + (" (KTH_KERNEL=c)" if want == "c" else "")
 
 
 KERNEL, PATH = _choose()

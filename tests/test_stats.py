@@ -165,5 +165,6 @@ def test_report_names_one_method_of_several_readings_by_the_readings(tmp_path, c
     assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [defaults]"]["success"]["mean_diff"] == pytest.approx(-0.05)
     assert list(doc["against"]["dirs"]) == [reading]
     twin = _summary_dir(tmp_path / "twin", "3a5m", {"kt-hybrid": ([0, 1], [0.6, 0.6])}, {})
-    assert kth(["report", twin, ref]) == 2
-    assert "3a5m/kt-hybrid appears in two dirs under the same readings" in capsys.readouterr().err
+    assert kth(["report", twin, ref, "--json"]) == 0  # the same readings: the dirs name the rows
+    assert set(json.loads(capsys.readouterr().out)["scenarios"]["3a5m"]["methods"]) == {f"kt-hybrid [{twin}]",
+                                                                            f"kt-hybrid [{ref}]", "idqn"}

@@ -22,8 +22,8 @@ PAPER_TABLE_1 = {
 def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
     """scenario -> method -> summary entry, from each dir's summary.json.
 
-    A method run in several dirs of one scenario under different readings (a readings study) is one
-    row per dir, named ``method [reading value, ...]`` by the readings off their defaults. A summary
+    A method run in several dirs of one scenario is one row per dir, named ``method [reading value, ...]``
+    by the readings off their defaults (a readings study), or ``method [dir]`` when the dirs share them. A summary
     written before the statistics existed (no ``per_seed``) is summarised again from the dir's
     ``metrics.parquet`` when there is one, so that its intervals and paired figures can be shown.
     """
@@ -42,10 +42,10 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
         twins = [other for other, s, m, _ in found if (s, m) == (scenario, method)]
         name = method
         if len(twins) > 1:
-            labels = [", ".join(f"{k} {v}" for k, v in off_default(t).items()) for t in twins]
-            if len(set(labels)) < len(labels):
-                raise ValueError(f"{d}: {scenario}/{method} appears in two dirs under the same readings")
-            name = f"{method} [{labels[twins.index(d)] or 'defaults'}]"
+            labels = [", ".join(f"{k} {v}" for k, v in off_default(t).items()) or "defaults" for t in twins]
+            if len(set(labels)) < len(labels):  # the same readings (another E, say): the dirs name them
+                labels = [str(t) for t in twins]
+            name = f"{method} [{labels[twins.index(d)]}]"
         table.setdefault(scenario, {})[name] = entry
     return table
 
