@@ -117,10 +117,34 @@ def test_the_published_screening_grid_is_the_study_it_says(tmp_path):
     assert {r: cfg.methods for r, cfg in readings.items()} == {
         "default": four, "boost-replay": ["kt-hybrid"], "boost-window": ["kt-hybrid"],
         "boost-lr-0.05": ["kt-hybrid"], "boost-advice-off": ["kt-hybrid"], "tau-episodes": ["metl-es", "kt-hybrid"],
-        "collision-reference": four, "ask-0.5": ["etl", "kt-hybrid"], "sparse": four}
+        "collision-reference": four, "ask-0.5": ["etl", "kt-hybrid"], "sparse": four,
+        "combination-dense": four, "combination-sparse": four}
     for cfg in readings.values():
         assert (cfg.seed, cfg.seeds, cfg.episodes, cfg.switch_episode) == (0, 10, 5000, 500)
         assert (cfg.eval_every, cfg.eval_episodes) == (500, 100)
     assert readings["default"].transfer == {} and readings["default"].env_overrides == {}
     assert readings["boost-lr-0.05"].transfer == {"boost_lr": 0.05}
     assert readings["sparse"].env_overrides == {"reward_mode": "sparse"} and readings["sparse"].learner == {"gamma": 0.9}
+    assert _is_the_sparse_combination(readings["combination-sparse"])
+
+
+def _is_the_sparse_combination(cfg) -> bool:
+    return (cfg.transfer, cfg.env_overrides, cfg.learner) == (
+        {"boost_learning": "replay"}, {"reward_mode": "sparse", "collision": "reference"}, {"gamma": 0.9})
+
+
+def test_the_published_study_grids_carry_the_sparse_combination(tmp_path):
+    """docs/results/{headline,scenarios,e-sensitivity}/grid.toml: the cells issue 12 asks for, on fresh seeds."""
+    four = ["idqn", "metl-es", "etl", "kt-hybrid"]
+    head = {c.reading: c.cfg for c in load_cells(ROOT / "docs/results/headline/grid.toml", tmp_path / "h")}
+    assert set(head) == {"default", "combination"} and _is_the_sparse_combination(head["combination"])
+    for cfg in head.values():
+        assert (cfg.methods, cfg.seed, cfg.seeds, cfg.episodes, cfg.switch_episode) == (four, 10, 30, 20000, 2000)
+    other = load_cells(ROOT / "docs/results/scenarios/grid.toml", tmp_path / "s")
+    assert {(c.scenario, c.reading) for c in other} == {(s, r) for s in ("5a10m", "10a5m", "15a3m")
+                                                        for r in ("default", "combination")}
+    assert all((c.cfg.seed, c.cfg.seeds, c.cfg.episodes, c.cfg.switch_episode) == (10, 10, 10000, 1000) for c in other)
+    e = {c.reading: c.cfg for c in load_cells(ROOT / "docs/results/e-sensitivity/grid.toml", tmp_path / "e")}
+    assert {r: cfg.switch_episode for r, cfg in e.items()} == {"E-250": 250, "E-500": 500, "E-1000": 1000,
+                                                              "E-2500": 2500}
+    assert all(_is_the_sparse_combination(cfg) and cfg.episodes == 5000 for cfg in e.values())

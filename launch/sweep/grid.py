@@ -125,7 +125,7 @@ def grid_tables(cells: list[Cell]) -> dict[str, dict[str, dict[str, dict]]]:
 
 def grid_report(cells: list[Cell]) -> str:
     """Markdown: one methods x scenarios table per reading (see ``kth report``)."""
-    from launch.commands.report import markdown_table
+    from launch.report.markdown import markdown_table
 
     parts = []
     for reading, table in grid_tables(cells).items():

@@ -1,0 +1,1 @@
+"""``kth report``'s pieces: reading dirs (load), computing figures (figures), writing Markdown (markdown)."""

@@ -1,0 +1,133 @@
+"""Reading sweep and run dirs for ``kth report``: their summaries (complete or partial) and readings."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
+    """scenario -> method -> summary entry, from each dir's summary.json.
+
+    A method run in several dirs of one scenario is one row per dir, named ``method [reading value, ...]``
+    by the readings off their defaults (a readings study), or ``method [dir]`` when the dirs share them. A summary
+    written before the statistics existed (no ``per_seed``) is summarised again from the dir's
+    ``metrics.parquet`` when there is one, so that its intervals and paired figures can be shown.
+    """
+    found: list[tuple[Path, str, str, dict]] = []
+    for d in dirs:
+        path = Path(d) / "summary.json"
+        if not path.exists():
+            raise FileNotFoundError(f"{d}: no summary.json (is the sweep complete? `kth sweep --resume {d}`)")
+        summary = json.loads(path.read_text())
+        methods = _methods(Path(d), summary)
+        if any("per_seed" not in e for e in methods.values()) and (Path(d) / "metrics.parquet").exists():
+            methods = _resummarize(Path(d), methods)
+        found += [(Path(d), summary["scenario"], method, entry) for method, entry in methods.items()]
+    table: dict[str, dict[str, dict]] = {}
+    for d, scenario, method, entry in found:
+        twins = [other for other, s, m, _ in found if (s, m) == (scenario, method)]
+        name = method
+        if len(twins) > 1:
+            labels = [", ".join(f"{k} {v}" for k, v in off_default(t).items()) or "defaults" for t in twins]
+            if len(set(labels)) < len(labels):  # the same readings (another E, say): the dirs name them
+                labels = [str(t) for t in twins]
+            name = f"{method} [{labels[twins.index(d)]}]"
+        table.setdefault(scenario, {})[name] = entry
+    return table
+
+def _methods(d: Path, summary: dict) -> dict[str, dict]:
+    """method -> summary entry of a sweep dir's summary.json, or of a ``kth run`` dir (one method, one
+    seed, from its metrics.parquet and eval.parquet, as a sweep summarises them)."""
+    if summary.get("runtime") != "kth run":
+        if "methods" not in summary:
+            raise ValueError(f"{d}: summary.json holds no per-method results (not a kth sweep or run dir)")
+        return summary["methods"]
+    if not summary.get("ok"):
+        raise ValueError(f"{d}: the run did not finish ({summary.get('failure')}); its summary.json has no results")
+    import pyarrow.parquet as pq
+
+    from launch.sweep import metrics
+
+    evals = pq.read_table(d / "eval.parquet") if (d / "eval.parquet").exists() else None
+    return metrics.summarize(pq.read_table(d / "metrics.parquet"), summary["episodes"], evals=evals)
+
+def _resummarize(d: Path, methods: dict[str, dict]) -> dict[str, dict]:
+    import pyarrow.parquet as pq
+
+    from launch.sweep import metrics
+
+    episodes = {e["episodes"] for e in methods.values()}
+    if len(episodes) != 1:
+        return methods
+    return metrics.summarize(pq.read_table(d / "metrics.parquet"), episodes.pop())
+
+def load_partial(dirs: list[Path]):
+    """Summaries of sweeps still running or stopped, over the episodes every method has finished.
+
+    Returns (scenario -> method -> summary entry, the truncated per-block table, the truncated greedy
+    evaluation table, episodes covered).
+    """
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from launch.sweep import metrics
+
+    parts = []
+    for d in dirs:
+        cfg_file = Path(d) / "config.json"
+        if not cfg_file.exists():
+            raise FileNotFoundError(f"{d}: no config.json (not a sweep dir)")
+        cfg = json.loads(cfg_file.read_text())["config"]
+        for method in cfg["methods"]:
+            t = metrics.read_stream(Path(d) / "metrics" / f"{method}.arrows")
+            ev = metrics.read_stream(Path(d) / "metrics" / f"{method}.eval.arrows", metrics.EVAL_SCHEMA)
+            blocks = np.asarray(t["block"])
+            full = [b for b in np.unique(blocks) if (blocks == b).sum() == cfg["seeds"]]
+            done = 0
+            while done in full:
+                done += 1
+            parts.append((cfg, t, ev, done))
+    if not parts:
+        raise ValueError("no methods found")
+    blocks_done = min(done for *_, done in parts)
+    block = {cfg["block"] for cfg, *_ in parts}
+    if len(block) != 1 or blocks_done == 0:
+        raise ValueError("the sweeps differ in --block, or some method has no finished block yet")
+    episodes = blocks_done * block.pop()
+    table: dict[str, dict[str, dict]] = {}
+    kept, kept_evals = [], []
+    for cfg, t, ev, _ in parts:
+        t = t.filter(pc.less(t["block"], blocks_done))
+        ev = ev.filter(pc.less(ev["block"], blocks_done))  # an evaluation is written before its block's rows
+        kept.append(t)
+        kept_evals.append(ev)
+        table.setdefault(cfg["scenario"], {}).update(metrics.summarize(t, episodes, evals=ev))
+    return table, pa.concat_tables(kept), pa.concat_tables(kept_evals), episodes
+
+def readings_of(d: Path) -> tuple[dict, dict, bool]:
+    """(the readings of dir ``d``, their defaults for its scenario, whether the dir recorded them)."""
+    from agent_node.config import LearnerConfig, TransferConfig, readings
+    from env_server.mnt_core import scenario_config
+
+    path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
+    saved = json.loads(path.read_text())
+    scenario = saved.get("scenario") or saved.get("config", {}).get("scenario", "3a5m")
+    default = readings(scenario_config(scenario), LearnerConfig(), TransferConfig())
+    return saved.get("readings", default), default, "readings" in saved
+
+def off_default(d: Path) -> dict:
+    """The readings of dir ``d`` that are not their defaults."""
+    got, default, _ = readings_of(d)
+    return {k: v for k, v in got.items() if v is not None and v != default.get(k)}
+
+def switch_episode(dirs: list[Path]) -> int | None:
+    """KT-Hybrid's E from the dirs' config.json (the first that has one)."""
+    for d in dirs:
+        cfg_file = Path(d) / "config.json"
+        if cfg_file.exists():
+            e = json.loads(cfg_file.read_text())["config"].get("switch_episode")
+            if e is not None:
+                return e
+    return None
