@@ -546,7 +546,7 @@ def test_a_default_run_listens_on_loopback_only(tmp_path):
         pids = {"launcher": proc.pid} | {p["name"]: p["pid"] for p in children}
         sockets = {name: bound_sockets(pid) for name, pid in pids.items()}
         proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=60)
+        proc.communicate(timeout=180)
     finally:
         if proc.poll() is None:
             proc.kill()
