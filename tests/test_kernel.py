@@ -68,19 +68,27 @@ def _torch_orders_match() -> bool:
     return not _states_equal(engines["torch"].state_dict(), engines["c"].state_dict())
 
 
-BITWISE = _torch_orders_match()
+_PROBE: list[bool] = []
+
+
+def _bitwise() -> bool:
+    """:func:`_torch_orders_match`, probed once, at the first comparison (not at collection)."""
+    if not _PROBE:
+        _PROBE.append(_torch_orders_match())
+    return _PROBE[0]
 
 
 def _run_both(name: str, scenario: str, n_episodes: int, seeds: list[int], switch: int | None = None,
               transfer: dict | None = None) -> None:
     engines = _engines(name, scenario, n_episodes, seeds, switch, transfer)
+    bitwise = _bitwise()
     for episode in range(n_episodes):
         rt, rc = (engines[p].run_episode(episode) for p in ("torch", "c"))
         assert rt.outcomes.tolist() == rc.outcomes.tolist(), f"episode {episode}"
         assert rt.messages.tolist() == rc.messages.tolist(), f"episode {episode}"
-        differ = _states_equal(engines["torch"].state_dict(), engines["c"].state_dict(), BITWISE)
+        differ = _states_equal(engines["torch"].state_dict(), engines["c"].state_dict(), bitwise)
         assert not differ, f"episode {episode}: {differ} differ"
-        if not BITWISE:
+        if not bitwise:
             engines["torch"].load_state_dict(engines["c"].state_dict())
     tau = engines["c"].learner.tau
     assert tau.min() > 0  # every learner did learn
