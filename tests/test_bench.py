@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from launch.bench.lockstep_floor import lockstep_floor
-from launch.bench.sweep_throughput import engine_rate
+from launch.bench.sweep_throughput import engine_rate, peak_rss
 
 
 def test_engine_rate_counts_the_same_agent_steps_for_one_and_two_workers():
@@ -36,3 +36,16 @@ def test_a_child_reports_its_own_peak_rss_not_its_parents():
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr
     assert 1_000 < int(r.stdout) < 100 * 1024 < len(ballast) // 1024
+
+
+def test_peak_rss_child_reports_at_least_its_full_replay_buffers():
+    """The 15a3m memory figure of ``kth bench sweep``: a child fills every replay buffer and reports its VmHWM."""
+    import numpy as np
+
+    from agent_node.methods import make_method
+    from env_server.mnt_core import scenario_config
+    from launch.sweep.engine import SweepEngine
+
+    buffers = SweepEngine(scenario_config("3a5m"), make_method("kt-hybrid", 10, 1), 10, np.arange(4)).learner.buffer.data.nbytes
+    rss = peak_rss("3a5m", 4, episodes=1)
+    assert buffers < rss < buffers + 2 * 2**30

@@ -12,8 +12,8 @@ from __future__ import annotations
 import copy
 import multiprocessing as mp
 import os
+import queue as queue_module
 import random
-import resource
 import time
 from collections import deque
 
@@ -24,7 +24,7 @@ from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.sweep.engine import SweepEngine
 from launch.sweep.backends.processes import open_engine
-from protocol.counters import cpu_s_of, host_cpu_ticks, steal_share
+from protocol.counters import cpu_s_of, host_cpu_ticks, peak_rss_kib, steal_share
 
 
 def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3, workers: int = 1) -> dict:
@@ -117,10 +117,10 @@ def _peak_rss_child(scenario: str, seeds: int, episodes: int, queue) -> None:
     torch.set_num_threads(1)
     engine = SweepEngine(scenario_config(scenario), make_method("kt-hybrid", 10, 1), 10, np.arange(seeds))
     # Fill every replay buffer completely so that the figure is the steady-state footprint.
-    engine.learner.buffer.data.fill_(0.5)
+    engine.learner.buffer.data.fill(0.5)
     for e in range(episodes):
         engine.run_episode(e)
-    queue.put(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+    queue.put(peak_rss_kib() * 1024)  # VmHWM: this child's own peak, not its parent's carried over
 
 
 def peak_rss(scenario: str, seeds: int, episodes: int = 2) -> int:
@@ -129,6 +129,16 @@ def peak_rss(scenario: str, seeds: int, episodes: int = 2) -> int:
     queue = ctx.Queue()
     child = ctx.Process(target=_peak_rss_child, args=(scenario, seeds, episodes, queue))
     child.start()
-    value = queue.get(timeout=600)
+    deadline = time.monotonic() + 600
+    while True:
+        try:
+            value = queue.get(timeout=1.0)
+            break
+        except queue_module.Empty:
+            if not child.is_alive():
+                raise RuntimeError(f"the peak-RSS child exited with code {child.exitcode} before reporting") from None
+            if time.monotonic() > deadline:
+                child.kill()
+                raise RuntimeError("the peak-RSS child did not report within 600 s") from None
     child.join(timeout=60)
     return int(value)
