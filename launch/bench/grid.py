@@ -24,7 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="3a5m")
     p.add_argument("--method", default="idqn")
     p.add_argument("--seeds", type=int, default=8, help="seeds of each sweep")
-    p.add_argument("--episodes", type=int, default=200, help="episodes of each sweep")
+    p.add_argument("--episodes", type=int, default=2000,
+                   help="episodes of each sweep (long enough that starting the actors is a small share)")
     p.add_argument("--json", type=Path, help="write the figures here")
     p.set_defaults(func=main)
 
@@ -48,6 +49,7 @@ def main(args: argparse.Namespace) -> int:
     """Run the benchmark and print its figures."""
     from launch.bench.ray_cluster import TwoNodeCluster, rss_mib
     from launch.sweep.backends.ray import RayBackend
+    from launch.sweep.backends import LocalBackend
     from launch.sweep.grid import Cell, check_dirs, run_grid
     from launch.sweep.config import SweepConfig
     from launch.sweep.runner import prepare_dir, run_sweep
@@ -65,13 +67,30 @@ def main(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="kth-bench-grid-") as tmp:
         tmp = Path(tmp)
 
+        def cells(where: str) -> list[Cell]:
+            out = [Cell(f"seeds-{s}", args.scenario, "bench", args.method, cfg(s), tmp / where / f"seeds-{s}")
+                   for s in (args.seeds, 2 * args.seeds)]
+            check_dirs(out, force=False)
+            return out
+
         def one() -> int:
-            prepare_dir(tmp / "one", cfg(0), force=False)
-            return run_sweep(tmp / "one", cfg(0), progress=False).agent_steps
+            prepare_dir(tmp / "one", cfg(args.seeds), force=False)
+            return run_sweep(tmp / "one", cfg(args.seeds), progress=False).agent_steps
 
         single = _phase(one)
-        print(f"1 sweep, 1 worker, in-process: {single['agent_steps_per_s']:8.0f} agent-steps/s "
+        print(f"1 sweep, 1 worker, in-process:     {single['agent_steps_per_s']:8.0f} agent-steps/s "
               f"(steal {100 * single['host_steal_share']:.1f} %, idle {100 * single['host_idle_share']:.0f} %)")
+        local_cells = cells("local")
+
+        def local_grid() -> int:
+            assert run_grid(local_cells, LocalBackend(spawn=True), progress=False) == "complete"
+            return sum(_summary_steps(c.out) for c in local_cells)
+
+        local = _phase(local_grid)
+        local_ratio = local["agent_steps_per_s"] / single["agent_steps_per_s"]
+        print(f"grid of 2 sweeps, local processes: {local['agent_steps_per_s']:8.0f} agent-steps/s "
+              f"(steal {100 * local['host_steal_share']:.1f} %, idle {100 * local['host_idle_share']:.0f} %) "
+              f"= {local_ratio:.2f}x the single worker")
         cluster = TwoNodeCluster(tmp)
         os.environ.update({k: cluster.env[k] for k in ("RAY_USAGE_STATS_ENABLED", "RAY_AUTH_MODE",
                                                        "RAY_AUTH_TOKEN_PATH")})
@@ -79,23 +98,25 @@ def main(args: argparse.Namespace) -> int:
             cluster.start()
             idle = {n: rss_mib(cluster.pids(n)) for n in cluster.nodes}
             backend = RayBackend(cluster.address)
-            cells = [Cell(f"seeds-{s}", args.scenario, "bench", args.method, cfg(s), tmp / "grid" / f"seeds-{s}")
-                     for s in (args.seeds, 2 * args.seeds)]
-            check_dirs(cells, force=False)
+            ray_cells = cells("ray")
             peak = dict.fromkeys(cluster.nodes, 0.0)
+            cpu0 = {n: _cpu_by_pid(cluster.pids(n)) for n in cluster.nodes}
+            cpu = {n: dict(c) for n, c in cpu0.items()}  # the last CPU seconds seen of every process of a node
             stop = threading.Event()
 
             def sample() -> None:
-                while not stop.wait(0.5):
+                while not stop.wait(0.2):
                     for n in cluster.nodes:
-                        peak[n] = max(peak[n], rss_mib(cluster.pids(n)))
+                        pids = cluster.pids(n)
+                        peak[n] = max(peak[n], rss_mib(pids))
+                        cpu[n].update(_cpu_by_pid(pids))
 
             sampler = threading.Thread(target=sample, daemon=True)
             sampler.start()
 
             def grid() -> int:
-                assert run_grid(cells, backend, progress=False) == "complete"
-                return sum(_summary_steps(c.out) for c in cells)
+                assert run_grid(ray_cells, backend, progress=False) == "complete"
+                return sum(_summary_steps(c.out) for c in ray_cells)
 
             try:
                 two = _phase(grid)
@@ -105,22 +126,47 @@ def main(args: argparse.Namespace) -> int:
                 backend.close()
             after = {n: rss_mib(cluster.pids(n)) for n in cluster.nodes}
             nodes = {c.name: sorted({s["node_ip"] + " " + s["node_id"][:8] for s in _slices(c.out, args.method)})
-                     for c in cells}
+                     for c in ray_cells}
+            actors = {s["pid"] for c in ray_cells for s in _slices(c.out, args.method)}
+            node_cpu = {n: {"actors_s": sum(v - cpu0[n].get(p, 0.0) for p, v in cpu[n].items() if p in actors),
+                            "ray_s": sum(v - cpu0[n].get(p, 0.0) for p, v in cpu[n].items() if p not in actors)}
+                        for n in cluster.nodes}
         finally:
             cluster.stop()
     ratio = two["agent_steps_per_s"] / single["agent_steps_per_s"]
     print(f"grid of 2 sweeps on 2 Ray nodes: {two['agent_steps_per_s']:8.0f} agent-steps/s "
           f"(steal {100 * two['host_steal_share']:.1f} %, idle {100 * two['host_idle_share']:.0f} %, "
-          f"driver CPU {two['driver_cpu_s']:.1f} s of {two['wall_s']:.1f} s)  = {ratio:.2f}x the single worker")
+          f"driver CPU {two['driver_cpu_s']:.1f} s of {two['wall_s']:.1f} s)  = {ratio:.2f}x the single worker, "
+          f"{two['agent_steps_per_s'] / local['agent_steps_per_s']:.2f}x the local-process grid")
     print(f"sweeps' nodes: {nodes}")
+    actors_s = sum(c["actors_s"] for c in node_cpu.values())
+    print(f"CPU seconds of the grid's {two['wall_s']:.1f} s: actors {actors_s:.1f} "
+          f"({two['agent_steps'] / max(actors_s, 1e-9):.0f} agent-steps per actor CPU-s; the single worker "
+          f"{single['agent_steps'] / max(single['driver_cpu_s'], 1e-9):.0f} per CPU-s), "
+          + ", ".join(f"Ray's own on {n} {c['ray_s']:.1f}" for n, c in node_cpu.items())
+          + f", driver {two['driver_cpu_s']:.1f}")
     for n in cluster.nodes:
         print(f"Ray's own memory, {n}: {idle[n]:.0f} MiB before the grid, {after[n]:.0f} MiB after "
               f"(peak with its actor {peak[n]:.0f} MiB)")
     if args.json:
-        write_json(args.json, {"single": single, "grid": two, "ratio": ratio, "nodes": nodes,
+        write_json(args.json, {"single": single, "local_grid": local, "local_ratio": local_ratio,
+                               "grid": two, "ratio": ratio, "nodes": nodes, "node_cpu_s": node_cpu,
                                "ray_rss_mib": {"before": idle, "after": after, "peak_with_actors": peak},
                                "args": vars(args) | {"json": str(args.json), "func": None}, "versions": versions()})
     return 0
+
+
+def _cpu_by_pid(pids: list[int]) -> dict[int, float]:
+    """CPU seconds so far of each of ``pids`` still alive."""
+    from protocol.counters import cpu_s_of
+
+    out = {}
+    for pid in pids:
+        try:
+            out[pid] = cpu_s_of([pid])
+        except OSError:
+            pass
+    return out
 
 
 def _summary_steps(out: Path) -> int:
