@@ -14,6 +14,7 @@ training episode before the point (what a resumed sweep keeps).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +122,18 @@ def write_parquet(tables: list[pa.Table], path: Path, schema: pa.Schema = SCHEMA
     return table
 
 
+def per_episode_by_seed(t: pa.Table, columns: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed of the rows ``t``: the sum of ``columns`` over its rows divided by its episodes.
+
+    Returns (seeds in ascending order, values).
+    """
+    seed = np.asarray(t["seed"])
+    episodes = np.asarray(t["episodes"], dtype=np.float64)
+    total = sum(np.asarray(t[c], dtype=np.float64) for c in columns)
+    seeds = np.unique(seed)
+    return seeds, np.array([total[seed == s].sum() / episodes[seed == s].sum() for s in seeds])
+
+
 def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1, evals: pa.Table | None = None) -> dict:
     """Per-method summary over seeds (see the README's "Outputs").
 
@@ -148,8 +161,7 @@ def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1, eva
                              for s in seeds])
 
         def sum_per_episode(col: str) -> float:
-            v = np.asarray(t[col], dtype=np.float64)
-            return float(np.mean([v[seed == s].sum() / episodes[seed == s].sum() for s in seeds]))
+            return float(per_episode_by_seed(t, [col])[1].mean())
 
         success = per_seed("success")
         final = start >= final_start

@@ -10,12 +10,11 @@ a range of block starts, so it holds whole blocks.
 
 from __future__ import annotations
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from agent_node.accounting import TRANSFER_KINDS
-from launch.sweep import stats
+from launch.sweep import metrics, stats
 
 
 def windows(episodes: int, switch_episode: int | None, fraction: float = 0.1) -> dict[str, tuple[int, int]]:
@@ -36,10 +35,6 @@ def messages_per_episode(table: pa.Table, method: str, first: int, stop: int) ->
                                      pc.less(table["episode_start"], stop))))
     if t.num_rows == 0:
         raise ValueError(f"{method}: no block starts in episodes {first}-{stop - 1}")
-    seed = np.asarray(t["seed"])
-    sent = sum(np.asarray(t[k], dtype=np.float64) for k in TRANSFER_KINDS)
-    episodes = np.asarray(t["episodes"], dtype=np.float64)
-    seeds = np.unique(seed)
-    per_seed = np.array([sent[seed == s].sum() / episodes[seed == s].sum() for s in seeds])
+    seeds, per_seed = metrics.per_episode_by_seed(t, TRANSFER_KINDS)
     return {"seeds": seeds.tolist(), "per_seed": per_seed.tolist(), "mean": float(per_seed.mean()),
             "ci95": stats.mean_ci95(per_seed)}
