@@ -200,6 +200,9 @@ class AgentNode:
         else:
             self._dispatch(item)
             return
+        if self.wire.rec.path is None:  # not recording: nothing to mark
+            self._dispatch(item)
+            return
         traffic, counters = self.wire.traffic, self.counters
         rejected, late = traffic.rejected.total(), counters.late_replies
         try:

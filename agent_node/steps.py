@@ -180,7 +180,6 @@ class Steps:
             self._begin_step(obs)
 
     def _begin_step(self, obs: m.Observation) -> None:
-        from agent_node.learner import Answers
         from agent_node.policy import epsilon
 
         e, t = obs.episode, obs.step
@@ -200,14 +199,19 @@ class Steps:
                 self.asker.send(m.AdviceQuery(e, t, self.i, phase.advice, own.obs[0], own.mask[0],
                                               int(self.learner.successes[0]), float(own.decision.significance[0])))
                 return  # _advance finishes the decision when the get is done
-        self._finish_decision(Answers(*(np.zeros((1, self.n), dt) for dt in (bool, np.int64, np.int64, np.float64))))
+        self._finish_decision(None)
 
     def _finish_decision(self, answers) -> None:
-        """Adopt advice (with the replies gathered, or none), decide to share, and send the action."""
+        """Adopt advice (with the replies gathered; ``None``: no query, no answers), decide to share, and send the
+        action."""
+        from agent_node.learner import Answers
+
         own = self.own
         phase = own.phase
         executed = own.decision.action
         if phase.advice is not None:
+            if answers is None:
+                answers = Answers(*(np.zeros((1, self.n), dt) for dt in (bool, np.int64, np.int64, np.float64)))
             executed = self.learner.adopt(kind=phase.advice, decision=own.decision, obs=own.obs, mask=own.mask,
                                           answers=answers, mutate=phase.mutate, episode=own.episode, step=own.step)
         own.executed = executed

@@ -21,11 +21,14 @@ class TimedLearner:
         if name not in TIMED_CALLS:
             return attr
 
+        counters = self._counters
+
         def timed(*args, **kwargs):
             t = time.thread_time()
             try:
                 return attr(*args, **kwargs)
             finally:
-                self._counters.learner_s += time.thread_time() - t
+                counters.learner_s += time.thread_time() - t
 
+        setattr(self, name, timed)  # found in the instance from now on: one wrapper per call name, not per call
         return timed

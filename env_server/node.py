@@ -105,6 +105,16 @@ class EnvServer:
         self.traffic.tx[msg.TYPE] += 1
         self.rec.tx(key, msg.TYPE, payload)
 
+    def _put_state(self, episode: int, step: int, reward: np.ndarray, final: bool) -> None:
+        """Publish the :class:`~protocol.messages.EnvState` of ``step``; counted always, built only when it goes
+        somewhere (a subscriber, e.g. a viewer, or the record): Zenoh would drop it unread otherwise."""
+        if self.rec.path is None and not self._outlets.listened(self.keys.state):
+            self.traffic.tx[m.EnvState.TYPE] += 1
+            return
+        env = self.env
+        self._put(self.keys.state, m.EnvState(episode, step, env.pos[0], env.bearing[0], env.status[0], reward,
+                                              env.target[0], env.mines[0], final))
+
     def _decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
         msg = self.traffic.parse(kind, payload, self.ctx, key)
         if msg is None:
@@ -121,6 +131,9 @@ class EnvServer:
         """Process one inbox item and record it (rx) if it carries a message, marked as dropped or not."""
         if isinstance(item, TokenChange):
             self._on_token(item)
+            return
+        if self.rec.path is None:  # not recording: nothing to mark
+            self._dispatch(item, expect_actions, step_key, active)
             return
         rejected = self.traffic.rejected.total()
         try:
@@ -231,11 +244,10 @@ class EnvServer:
         env = self.env
         obs, mask, feasible = env.observe()[0], env.action_mask()[0], env.feasible_mask()[0]
         status = env.status[0]
-        for i in range(self.n):
+        for i, s in enumerate(status.tolist()):
             self._put(self._obs_keys[i], m.Observation(episode, step, i, obs[i], mask[i], feasible[i],
-                                                       bool(status[i] == 0), final, reward[i], int(status[i]), shared))
-        self._put(self.keys.state, m.EnvState(episode, step, env.pos[0], env.bearing[0], status, reward,
-                                              env.target[0], env.mines[0], final))
+                                                       s == 0, final, reward[i], s, shared))
+        self._put_state(episode, step, reward, final)
 
     def _play(self, episode: int) -> None:
         env, n = self.env, self.n

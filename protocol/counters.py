@@ -8,6 +8,8 @@ import resource
 from collections import Counter
 from pathlib import Path
 
+from protocol import messages as m
+
 
 class Traffic:
     """Messages sent (``tx``) and received (``rx``) by message type; rejected ones by type, logged once per type."""
@@ -28,8 +30,6 @@ class Traffic:
     def parse(self, kind: type, payload: bytes, ctx, key: str):
         """``payload`` decoded as message type ``kind`` (:func:`protocol.messages.decode`), or None when it does
         not decode: then rejected and counted here (``rx`` is the caller's, once it accepts the message)."""
-        from protocol import messages as m
-
         try:
             return m.decode(payload, ctx, kind)
         except m.MessageError as exc:

@@ -112,7 +112,9 @@ def _str(v: Any, name: str, choices: tuple[str, ...] | None = None) -> str:
 
 
 _F32 = np.dtype("<f4")
-_EXP_MASK = np.uint32(0x7F800000)
+_BOOL_TYPES = {bool}
+_NO_ACTION = [False] * N_ACTIONS  # the mask of an agent that is done
+_INT_TYPES = {int}
 
 
 def _f32vec(v: Any, name: str, n: int) -> np.ndarray:
@@ -120,14 +122,14 @@ def _f32vec(v: Any, name: str, n: int) -> np.ndarray:
         raise MessageError(f"{name} must be bin (little-endian float32), got {type(v).__name__}")
     if len(v) != 4 * n:
         raise MessageError(f"{name} must hold {n} float32 ({4 * n} bytes), got {len(v)} bytes")
-    bits = np.frombuffer(v, dtype="<u4")
-    if ((bits & _EXP_MASK) == _EXP_MASK).any():  # all exponent bits set: inf or NaN
+    a = np.frombuffer(v, dtype=_F32)
+    if not np.isfinite(a).all():  # inf or NaN (quiet or signalling)
         raise MessageError(f"{name} holds a non-finite value")
-    return bits.view(_F32).astype(np.float32)
+    return a.astype(np.float32)
 
 
 def _boolvec(v: Any, name: str, n: int) -> np.ndarray:
-    if type(v) is not list or len(v) != n or not all(type(x) is bool for x in v):
+    if type(v) is not list or len(v) != n or not set(map(type, v)) <= _BOOL_TYPES:
         raise MessageError(f"{name} must be an array of {n} booleans")
     return np.array(v, dtype=bool)
 
@@ -135,8 +137,9 @@ def _boolvec(v: Any, name: str, n: int) -> np.ndarray:
 def _intvec(v: Any, name: str, n: int, lo: int, hi: int) -> np.ndarray:
     if type(v) is not list or len(v) != n:
         raise MessageError(f"{name} must be an array of {n} integers")
-    for x in v:
-        _int(x, name + "[]", lo, hi)
+    if not (set(map(type, v)) <= _INT_TYPES and (not v or lo <= min(v) and max(v) <= hi)):
+        for x in v:  # the first bad element, named
+            _int(x, name + "[]", lo, hi)
     return np.array(v, dtype=np.int64)
 
 
@@ -245,9 +248,9 @@ class Observation(Message):
                 _bool(d["active"], "active"), _bool(d["final"], "final"), _f32(d["reward"], "reward"),
                 _int(d["outcome"], "outcome", 0, N_OUTCOMES - 1),
                 _intvec(d["shared"], "shared", ctx.n_agents, 0, _MAX_SHARED))
-        if d["mask"] != [f and m.active for f in d["feasible"]]:
+        if d["mask"] != (d["feasible"] if m.active else _NO_ACTION):
             raise MessageError("mask must equal feasible AND active")
-        if m.step == 0 and m.shared.any():
+        if m.step == 0 and any(d["shared"]):
             raise MessageError("no experience is shared before step 0")
         if m.active and m.outcome != 0:
             raise MessageError("an active agent has outcome 0 (active)")
@@ -612,6 +615,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
                         AdviceReply, Ready, Progress, Report, Stop, Error)
 }
 _FIELDS = {t: frozenset(f.name for f in fields(m)) for t, m in MESSAGE_TYPES.items()}
+_KEYS = {t: names | {"v", "t"} for t, names in _FIELDS.items()}  # a map's keys when every field is there
 #: Fields a sender may leave out (later additions: an older or outside implementation does not send them).
 _OPTIONAL = {"ready": frozenset({"stop_episode"})}
 
@@ -638,6 +642,16 @@ def decode(payload: bytes, ctx: Context, expect: type[Message] | None = None) ->
         raise MessageError(f"unknown message type {tag!r}")
     if expect is not None and cls is not expect:
         raise MessageError(f"message type {tag!r} where {expect.TYPE!r} was expected")
+    if d.keys() != _KEYS[tag]:
+        _check_fields(tag, d)
+    try:
+        return cls.parse(d, ctx)
+    except MessageError as exc:
+        raise MessageError(f"{tag}: {exc}") from None
+
+
+def _check_fields(tag: str, d: dict) -> None:
+    """Raise :class:`MessageError` unless ``d`` holds the fields of ``tag``, the optional ones aside."""
     got = set(d) - {"v", "t"}
     want = _FIELDS[tag]
     if got != want and not (got <= want and want - got <= _OPTIONAL.get(tag, frozenset())):
@@ -645,7 +659,3 @@ def decode(payload: bytes, ctx: Context, expect: type[Message] | None = None) ->
         raise MessageError(f"{tag}: " + "; ".join(
             ([f"missing field(s) {', '.join(missing)}"] if missing else [])
             + ([f"unknown field(s) {', '.join(map(str, extra))}"] if extra else [])))
-    try:
-        return cls.parse(d, ctx)
-    except MessageError as exc:
-        raise MessageError(f"{tag}: {exc}") from None

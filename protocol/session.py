@@ -123,6 +123,10 @@ class Outlets:
         self._session = session
         self._publishers = {k: session.declare_publisher(k, congestion_control=CONGESTION) for k in per_step_keys}
 
+    def listened(self, key: str) -> bool:
+        """Whether a subscriber matches the declared publisher of ``key`` now (Zenoh's matching status)."""
+        return self._publishers[key].matching_status.matching
+
     def put(self, key: str, payload: bytes) -> None:
         """Send ``payload`` on ``key`` with ``CongestionControl.BLOCK``."""
         publisher = self._publishers.get(key)
