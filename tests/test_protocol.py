@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 
 import msgpack
 import numpy as np
@@ -11,7 +12,8 @@ import pytest
 
 from protocol import messages as m
 from protocol.keys import Keys, agent_name, check_run_id, parse_agent
-from protocol.session import SessionError, check_endpoint, free_port, make_config, open_session
+from protocol.session import (Outlets, SessionError, check_endpoint, default_listen, free_port, make_config,
+                              open_session)
 
 CTX = m.Context(n_agents=3, obs_dim=28, n_mines=5, size=16)
 RNG = np.random.default_rng(0)
@@ -138,6 +140,13 @@ REJECTIONS = {
     "obs not bytes": mutated(OBS, obs=[0.0] * 28),
     "obs with NaN": mutated(OBS, obs=np.full(28, np.nan, "<f4").tobytes()),
     "obs with inf": mutated(EXP, next_obs=np.full(28, np.inf, "<f4").tobytes()),
+    "obs with one inf": mutated(OBS, obs=np.r_[np.zeros(27), np.inf].astype("<f4").tobytes()),
+    "obs with a signalling NaN": mutated(OBS, obs=b"\x01\x00\x80\x7f" + b"\x00" * (4 * 27)),
+    "mask with one int": mutated(OBS, mask=[True, True, 1, True, True]),
+    "shared with one bool": mutated(OBS, shared=[0, True, 0]),
+    "shared above the cap": mutated(OBS, shared=[0, 1025, 0]),
+    "field name as bytes": pack({**{k: v for k, v in raw(ACT).items() if k != "shared"}, b"shared": 0}),
+    "done agent with a mask": mutated(samples()[1], mask=[True] * 5),
     "mask too long": mutated(OBS, mask=[True] * 6),
     "mask of ints": mutated(OBS, mask=[1, 1, 0, 1, 0]),
     "mask not feasible and active": mutated(OBS, mask=[True] * 5),
@@ -305,3 +314,18 @@ def test_port_in_use_is_a_clear_error():
 def test_nothing_to_connect_to_is_a_clear_error():
     with pytest.raises(SessionError, match="cannot open"):
         open_session("client", connect=[f"tcp/127.0.0.1:{free_port()}"])
+
+
+def test_outlets_know_whether_a_subscriber_listens():
+    """The env server builds an EnvState only when this says a subscriber (a viewer) takes it."""
+    listen = default_listen()
+    with open_session("peer", listen=[listen]) as router, open_session("client", connect=[listen]) as viewer:
+        out = Outlets(router, ["t/state", "t/other"])
+        assert not out.listened("t/state")
+        sub = viewer.declare_subscriber("t/state", lambda sample: None)
+        deadline = time.monotonic() + 10
+        while not out.listened("t/state") and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert out.listened("t/state")
+        assert not out.listened("t/other")
+        sub.undeclare()
