@@ -40,6 +40,7 @@ from pathlib import Path
 from agent_node.methods import METHOD_NAMES
 from protocol.counters import host_cpu_ticks, steal_share
 from protocol.session import CONGESTION, default_listen, open_session
+from protocol.versions import versions
 
 SCENARIO_OF_N = {3: "3a5m", 5: "5a10m", 10: "10a5m", 15: "15a3m"}
 _ROOT = Path(__file__).resolve().parent.parent
@@ -258,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
                   f"ratio {c['cpu_ratio']:.3f}; the recorders' own CPU "
                   + ("-" if share is None else f"{100 * share:.1f} %") + " of the loop CPU", flush=True)
     result = {"bench": "run", "learner_kernel": PATH, "zenoh_floor": floor, "runs": rows, "recording": recording, "lockstep_floor": lockstep,
-              "episodes": args.episodes, "seed": args.seed,
+              "episodes": args.episodes, "seed": args.seed, "versions": versions(),
               "command": "kth bench run " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["bench", "run"] else [])}
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")

@@ -37,6 +37,8 @@ from launch.sweep.engine import EpisodeResult, SweepEngine
 _RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps")
 #: Seconds to wait for the actors of one method to start (a worker process importing torch on a busy node).
 PLACE_TIMEOUT_S = 180.0
+#: Calls per actor and block of episodes (so progress moves ten times per block).
+CHUNKS = 10
 #: Seconds to wait for a Ray address to accept a TCP connection before calling it unreachable.
 CONNECT_TIMEOUT_S = 5.0
 
@@ -56,10 +58,10 @@ class _Slice:
         return {"node_id": ray.get_runtime_context().get_node_id(), "node_ip": ray.util.get_node_ip_address(),
                 "host": socket.gethostname(), "pid": os.getpid()}
 
-    def episode(self, episode: int) -> dict[str, np.ndarray]:
-        """Play and learn one episode of the slice's seeds."""
-        r = self.engine.run_episode(episode)
-        return {f: getattr(r, f) for f in _RESULT_FIELDS}
+    def episodes(self, first: int, stop: int) -> dict[str, np.ndarray]:
+        """Play and learn episodes ``first .. stop - 1`` of the slice's seeds; each field stacked over them."""
+        results = self.engine.run_block(first, stop)
+        return {f: np.stack([getattr(r, f) for r in results]) for f in _RESULT_FIELDS}
 
     def evaluate(self, n_episodes: int) -> np.ndarray:
         """(S, M, n) outcomes of M greedy episodes of the slice's seeds (see :meth:`SweepEngine.evaluate`)."""
@@ -114,14 +116,18 @@ class RayEngine:
         return self.run_block(episode, episode + 1)[0]
 
     def run_block(self, first: int, stop: int, on_episode: Callable[[], None] = lambda: None) -> list[EpisodeResult]:
-        """Episodes ``first .. stop - 1``: every actor is sent them all at once and goes at its own pace;
-        ``on_episode`` is called once per episode finished by every actor."""
-        refs = [[a.episode.remote(e) for e in range(first, stop)] for a in self._actors]
+        """Episodes ``first .. stop - 1``: every actor is sent them all at once, in :data:`CHUNKS` calls (one
+        Ray call per episode cost the driver ~1 ms of CPU each), and goes at its own pace; ``on_episode`` is
+        called once per episode finished by every actor, a chunk at a time."""
+        step = -(-(stop - first) // CHUNKS)
+        bounds = [(e, min(e + step, stop)) for e in range(first, stop, step)]
+        refs = [[a.episodes.remote(a0, a1) for a0, a1 in bounds] for a in self._actors]
         results = []
-        for k in range(stop - first):
+        for k, (a0, a1) in enumerate(bounds):
             parts = [self._get(i, refs[i][k]) for i in range(len(self._actors))]
-            results.append(EpisodeResult(*(np.concatenate([p[f] for p in parts]) for f in _RESULT_FIELDS)))
-            on_episode()
+            for j in range(a1 - a0):
+                results.append(EpisodeResult(*(np.concatenate([p[f][j] for p in parts]) for f in _RESULT_FIELDS)))
+                on_episode()
         return results
 
     def evaluate(self, n_episodes: int) -> np.ndarray:
