@@ -239,3 +239,25 @@ def test_transfer_options_need_a_method_that_uses_them():
     check_transfer_options(["etl"], {"ask_prob": 0.5})
     with pytest.raises(ValueError, match="--boost-advice applies to the Boosting phase"):
         check_transfer_options(["etl", "metl-es"], {"boost_advice": "off"})
+
+
+def test_plots_of_one_method_at_several_e_draw_a_named_curve_per_dir(tmp_path):
+    """``kth report A B --plots``: KT-Hybrid in two dirs (another E) is two curves named by their dirs, coloured
+    apart from each other and from I-DQN's own colour, and no single E line is drawn for the two."""
+    import pyarrow.parquet as pq
+
+    from launch.report.load import switch_episode
+    from launch.sweep.plots import COLORS, _colors
+
+    dirs = []
+    for e, methods in ((1, "idqn,kt-hybrid"), (3, "kt-hybrid")):
+        dirs.append(tmp_path / f"E-{e}")
+        assert kth(["sweep", "--methods", methods, "--seeds", "2", "--episodes", "4", "--block", "2", "--workers", "1",
+                    "--switch-episode", str(e), "--no-progress", "--out", str(dirs[-1])]) == 0
+    assert switch_episode(dirs[:1]) == 1 and switch_episode(dirs) is None
+    assert kth(["report", *map(str, dirs), "--plots", str(tmp_path / "plots")]) == 0
+    names = set(pq.read_table(tmp_path / "plots" / "metrics.parquet").column("method").to_pylist())
+    assert names == {"idqn", f"kt-hybrid [{dirs[0]}]", f"kt-hybrid [{dirs[1]}]"}
+    assert (tmp_path / "plots" / "success.png").stat().st_size > 0
+    colors = _colors(sorted(names))
+    assert colors["idqn"] == COLORS["idqn"] and len(set(colors.values())) == 3

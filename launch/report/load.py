@@ -24,17 +24,28 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
         if any("per_seed" not in e for e in methods.values()) and (Path(d) / "metrics.parquet").exists():
             methods = _resummarize(Path(d), methods)
         found += [(Path(d), summary["scenario"], method, entry) for method, entry in methods.items()]
+    names = row_names([(d, scenario, method) for d, scenario, method, _ in found])
     table: dict[str, dict[str, dict]] = {}
     for d, scenario, method, entry in found:
-        twins = [other for other, s, m, _ in found if (s, m) == (scenario, method)]
+        table.setdefault(scenario, {})[names[d, method]] = entry
+    return table
+
+
+def row_names(rows: list[tuple[Path, str, str]]) -> dict[tuple[Path, str], str]:
+    """(dir, method) -> the name of its row (and curve): ``method``, or for a method run in several dirs of
+    one scenario ``method [reading value, ...]`` by the readings off their defaults, ``method [dir]`` when
+    the dirs share them (another E, say). ``rows``: (dir, scenario, method) of every method of every dir."""
+    names = {}
+    for d, scenario, method in rows:
+        twins = [other for other, s, m in rows if (s, m) == (scenario, method)]
         name = method
         if len(twins) > 1:
             labels = [", ".join(f"{k} {v}" for k, v in off_default(t).items()) or "defaults" for t in twins]
-            if len(set(labels)) < len(labels):  # the same readings (another E, say): the dirs name them
+            if len(set(labels)) < len(labels):
                 labels = [str(t) for t in twins]
             name = f"{method} [{labels[twins.index(d)]}]"
-        table.setdefault(scenario, {})[name] = entry
-    return table
+        names[d, method] = name
+    return names
 
 def _methods(d: Path, summary: dict) -> dict[str, dict]:
     """method -> summary entry of a sweep dir's summary.json, or of a ``kth run`` dir (one method, one
@@ -123,11 +134,29 @@ def off_default(d: Path) -> dict:
     return {k: v for k, v in got.items() if v is not None and v != default.get(k)}
 
 def switch_episode(dirs: list[Path]) -> int | None:
-    """KT-Hybrid's E from the dirs' config.json (the first that has one)."""
+    """KT-Hybrid's E from the dirs' config.json, when they agree on one (None if none has one, or several)."""
+    found = set()
     for d in dirs:
         cfg_file = Path(d) / "config.json"
         if cfg_file.exists():
             e = json.loads(cfg_file.read_text())["config"].get("switch_episode")
             if e is not None:
-                return e
-    return None
+                found.add(e)
+    return found.pop() if len(found) == 1 else None
+
+
+def curve_names(dirs: list[Path]) -> dict[tuple[Path, str], str]:
+    """(dir, method) -> the name of its curve in ``--plots``: its row's name in the tables."""
+    rows = []
+    for d in dirs:
+        cfg = json.loads((Path(d) / "config.json").read_text())["config"]
+        rows += [(Path(d), cfg["scenario"], m) for m in cfg["methods"]]
+    return row_names(rows)
+
+
+def named_rows(table, d: Path, names: dict[tuple[Path, str], str]):
+    """``table`` with its method column renamed by ``names`` (of dir ``d``)."""
+    import pyarrow as pa
+
+    col = pa.array([names[d, m] for m in table.column("method").to_pylist()], pa.string())
+    return table.set_column(table.schema.get_field_index("method"), "method", col)

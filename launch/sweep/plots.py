@@ -47,6 +47,15 @@ def _curves(table: pa.Table, method: str, values) -> tuple[np.ndarray, np.ndarra
     return (start + length / 2.0, *mean_ci95_columns(grid))
 
 
+def _colors(names: list[str]) -> dict[str, tuple]:
+    """A colour per curve: a method's own (:data:`COLORS`) when its name is the method's; the curves of one
+    method in several dirs (``method [reading]``) get the colours no plain method of the figure uses."""
+    palette = plt.get_cmap("tab20").colors
+    used = {COLORS[n] for n in names if n in COLORS}
+    free = iter([c for c in palette if c not in used] * (1 + len(names) // len(palette)))
+    return {n: COLORS[n] if n in COLORS else next(free) for n in names}
+
+
 def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: bool = False,
           switch_episode: int | None = None, marker: str | None = None) -> dict:
     """One curve per method; ``log``: a symmetric-log axis (linear near 0), on which a method that sends
@@ -56,12 +65,13 @@ def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: boo
         fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
         curves = {m: _curves(table, m, values) for m in dict.fromkeys(table.column("method").to_pylist())}
         positive = [c[1][c[1] > 0].min() for c in curves.values() if (c[1] > 0).any()]
+        colors = _colors(list(curves))
         for method, (x, mean, lo, hi) in curves.items():
-            color = COLORS.get(method)
+            color = colors[method]
             label = f"{method} (none)" if log and not mean.any() else method
             ax.plot(x, mean, label=label, lw=1.4, color=color, marker=marker, ms=3)
             ax.fill_between(x, np.maximum(lo, 0.0) if log else lo, hi, color=color, alpha=0.2, lw=0)
-        if switch_episode is not None and "kt-hybrid" in curves:
+        if switch_episode is not None and any(m.split(" [")[0] == "kt-hybrid" for m in curves):
             ax.axvline(switch_episode, color=COLORS["kt-hybrid"], ls="--", lw=1, label=f"E = {switch_episode}")
         ax.set_xlabel("episode")
         ax.set_ylabel(ylabel)
