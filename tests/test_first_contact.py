@@ -155,6 +155,8 @@ def test_report_reads_a_run_dir(small_run, capsys):
     row = next(x for x in text.splitlines() if x.startswith("| metl-es |"))
     assert f"{100 * (ep == Outcome.TARGET).mean():.2f} % ± 0.00" in row and "77.09 %" in row  # the paper's beside it
     assert next(x for x in text.splitlines() if x.startswith("Mean ± sample std")).endswith("Seeds: 1; episodes: 4.")
+    assert kth(["report", str(out), "--plots", str(out.parent / "plots")]) == 0  # a run dir's curves too
+    assert (out.parent / "plots" / "success.png").stat().st_size > 0
     summary = json.loads((out / "summary.json").read_text())
     failed = out.parent / "failed"
     failed.mkdir()

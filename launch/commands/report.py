@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from launch.report.figures import across_scenarios, against_figures, messages_figures, paired_figures, report_json
-from launch.report.load import curve_names, load_partial, load_summaries, named_rows, switch_episode
+from launch.report.load import load_partial, load_summaries, name_curves, switch_episode
 from launch.report.markdown import (against_markdown, markdown_table, messages_markdown, readings_text,
                                     statistics_markdown)
 
@@ -91,10 +91,9 @@ def main(args: argparse.Namespace) -> int:
         if partial is not None:
             tables, evals = [partial], [partial_evals]
         else:  # each method's curve named as its row (a method of several dirs: one curve per dir)
-            names = curve_names(args.dirs)
-            tables = [named_rows(pq.read_table(Path(d) / "metrics.parquet"), Path(d), names) for d in args.dirs]
-            evals = [named_rows(pq.read_table(Path(d) / "eval.parquet"), Path(d), names) for d in args.dirs
-                     if (Path(d) / "eval.parquet").exists()]
+            tables = name_curves(args.dirs, [pq.read_table(Path(d) / "metrics.parquet") for d in args.dirs])
+            with_evals = [d for d in args.dirs if (Path(d) / "eval.parquet").exists()]
+            evals = name_curves(with_evals, [pq.read_table(Path(d) / "eval.parquet") for d in with_evals])
         merged = metrics.write_parquet(tables, args.plots / "metrics.parquet")
         evals = metrics.write_parquet(evals, args.plots / "eval.parquet", metrics.EVAL_SCHEMA) if evals else None
         scenario = next(iter(table))
@@ -102,4 +101,3 @@ def main(args: argparse.Namespace) -> int:
         plots.plot_sweep(merged, args.plots, title=f"{scenario}, {'/'.join(map(str, seeds))} seeds",
                          switch_episode=switch_episode(args.dirs), evals=evals)
     return 0
-

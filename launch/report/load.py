@@ -145,18 +145,14 @@ def switch_episode(dirs: list[Path]) -> int | None:
     return found.pop() if len(found) == 1 else None
 
 
-def curve_names(dirs: list[Path]) -> dict[tuple[Path, str], str]:
-    """(dir, method) -> the name of its curve in ``--plots``: its row's name in the tables."""
-    rows = []
-    for d in dirs:
-        cfg = json.loads((Path(d) / "config.json").read_text())["config"]
-        rows += [(Path(d), cfg["scenario"], m) for m in cfg["methods"]]
-    return row_names(rows)
-
-
-def named_rows(table, d: Path, names: dict[tuple[Path, str], str]):
-    """``table`` with its method column renamed by ``names`` (of dir ``d``)."""
+def name_curves(dirs: list[Path], tables: list) -> list:
+    """The metrics ``tables`` of ``dirs`` (one each) with each method renamed as its row in the report
+    (:func:`row_names`), so that a method of several dirs is a curve per dir in ``--plots``."""
     import pyarrow as pa
 
-    col = pa.array([names[d, m] for m in table.column("method").to_pylist()], pa.string())
-    return table.set_column(table.schema.get_field_index("method"), "method", col)
+    rows = [(Path(d), json.loads((Path(d) / "summary.json").read_text())["scenario"], m)
+            for d, t in zip(dirs, tables) for m in dict.fromkeys(t.column("method").to_pylist())]
+    names = row_names(rows)
+    return [t.set_column(t.schema.get_field_index("method"), "method",
+                         pa.array([names[Path(d), m] for m in t.column("method").to_pylist()], pa.string()))
+            for d, t in zip(dirs, tables)]
