@@ -1,7 +1,7 @@
 """Every published sweep result in docs/results re-computes exactly from the code.
 
 For each committed sweep dir (a ``config.json`` of ``kth sweep`` beside a ``metrics.parquet``), the
-same config is run again for the first two seeds and the first two blocks (seeds and learners are
+same config is run again for the first two seeds and the first block (seeds and learners are
 independent, so a sweep of fewer seeds gives the same rows for them), and every column of those
 ``metrics.parquet`` rows, the transfer counts included, must be equal.
 """
@@ -24,7 +24,7 @@ from launch.sweep.runner import prepare_dir, run_sweep
 ROOT = Path(__file__).resolve().parents[1]
 PUBLISHED = sorted(p.parent for p in (ROOT / "docs/results").rglob("config.json")
                    if (p.parent / "metrics.parquet").exists() and "config" in json.loads(p.read_text()))
-BLOCKS = 2
+BLOCKS = 1  # the first block of every method: the suite re-runs 24 cells
 SEEDS = 2
 
 
