@@ -27,6 +27,24 @@ def test_lockstep_floor_runs_every_step_and_counts_the_agents_cpu():
     assert r["cpu_ms_per_step"] >= 0.6
 
 
+@pytest.mark.slow
+def test_lockstep_floor_with_messages_exchanges_valid_observations_and_actions():
+    """The router decodes every reply as an Action (MessageError otherwise): the agents decoded a real
+    Observation and answered with a real Action, not the fixed filler of the plain floor."""
+    r = lockstep_floor(2, steps=100, warmup=5, messages=True)
+    assert r["messages"] is True and r["steps"] == 100 and r["steps_per_s"] > 0
+
+
+def test_the_floors_observations_are_valid_wire_messages():
+    from launch.bench.lockstep_floor import _context, _observation
+    from protocol import messages as m
+
+    for k in (0, 1, 31):
+        obs = m.decode(m.encode(_observation(3, 2, k)), _context(3), m.Observation)
+        assert (obs.episode, obs.step, obs.agent) == (k // 30, k % 30, 2)
+        assert obs.mask.tolist() == [True, True, k % 2 == 0, True, True]
+
+
 def test_a_child_reports_its_own_peak_rss_not_its_parents():
     """A node's ``peak_rss_kib`` (summary.json's ``peak_rss_mib``): ru_maxrss would carry this process's 300 MB
     over fork and exec into the child; VmHWM is the child's own (a bare python with numpy: well under 100 MB)."""

@@ -15,9 +15,10 @@ to 50 %, and every figure with it).
 
 After the first run of each (n, method) it measures the bare lockstep floor
 (:mod:`launch.bench.lockstep_floor`): a run's observation and action messages (not its transfer
-messages) between n + 1 processes with no node code, once without compute and once with each agent spinning for the
-learners' measured CPU per agent-step. That is what the middleware and the host allow; the real
-run's shortfall against it is the nodes' own work.
+messages) between n + 1 processes with no node code, once without compute, once with each agent spinning for the
+learners' measured CPU per agent-step, and once more so with the wire contract's real Observation and
+Action messages encoded and decoded. That is what the middleware, the wire format and the host allow;
+the real run's shortfall against the last is the nodes' own work (the env's step, the learners' glue).
 
 With ``--record both`` (the default) every (n, method) runs with and without MCAP recording
 (``--repeats`` pairs, the order alternating), and the recording's cost is the ratio of the
@@ -195,16 +196,27 @@ def recording_cost(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _lockstep_row(n: int, method: str, learner_ms: float) -> dict:
-    """The bare lockstep floor at n: without compute, and with each agent busy for the learners' measured time."""
+def _lockstep_row(n: int, method: str, learner_ms: float, run_step_ms: float) -> dict:
+    """The bare lockstep floor at n: without compute, with each agent busy for the learners' measured time, and
+    that with the wire contract's real messages encoded and decoded; the run's step time against each."""
     from launch.bench.lockstep_floor import lockstep_floor
 
-    bare, busy = lockstep_floor(n), lockstep_floor(n, work_us=1000.0 * learner_ms)
+    work_us = 1000.0 * learner_ms
+    bare, busy = lockstep_floor(n), lockstep_floor(n, work_us=work_us)
+    wire = lockstep_floor(n, work_us=work_us, messages=True)
     print(f"        bare lockstep (observations and actions only, no node code): {bare['steps_per_s']:7.1f} steps/s; with "
-          f"{1000.0 * learner_ms:.0f} us busy per agent-step (the learners' measured compute): "
-          f"{busy['steps_per_s']:7.1f} steps/s, CPU {busy['cpu_ms_per_step']:.2f} ms/step "
-          f"(host steal {100 * bare['host_steal_share']:.0f} / {100 * busy['host_steal_share']:.0f} %)", flush=True)
-    return {"n": n, "method": method, "bare": bare, "with_learner_compute": busy}
+          f"{work_us:.0f} us busy per agent-step (the learners' measured compute): "
+          f"{busy['steps_per_s']:7.1f} steps/s, CPU {busy['cpu_ms_per_step']:.2f} ms/step; that with real messages "
+          f"encoded and decoded: {wire['steps_per_s']:7.1f} steps/s, CPU {wire['cpu_ms_per_step']:.2f} ms/step "
+          f"(host steal {100 * bare['host_steal_share']:.0f} / {100 * busy['host_steal_share']:.0f} / "
+          f"{100 * wire['host_steal_share']:.0f} %)", flush=True)
+    ratios = {"run_per_busy_floor": run_step_ms / busy["step_ms"], "run_per_wire_floor": run_step_ms / wire["step_ms"],
+              "wire_floor_per_busy_floor": wire["step_ms"] / busy["step_ms"]}
+    print(f"        the run's step time: {ratios['run_per_busy_floor']:.2f}x the floor with the learners' compute, "
+          f"{ratios['run_per_wire_floor']:.2f}x that with real messages (which is "
+          f"{ratios['wire_floor_per_busy_floor']:.2f}x the former)", flush=True)
+    return {"n": n, "method": method, "bare": bare, "with_learner_compute": busy,
+            "with_learner_compute_and_messages": wire, "run_step_ms": run_step_ms, **ratios}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -245,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
                       f" agent RSS {r['max_agent_rss_mib']:.0f} MiB (learner {r['agent_learner']}, torch"
                       f" {'imported' if r['agent_torch_imported'] else 'not imported'}); host steal {100 * r['host_steal_share']:.0f} %", flush=True)
                 if args.lockstep_floor and not any((x["n"], x["method"]) == (n, meth) for x in lockstep):
-                    lockstep.append(_lockstep_row(n, meth, r["learner_ms_per_step_sum"] / n))
+                    lockstep.append(_lockstep_row(n, meth, r["learner_ms_per_step_sum"] / n, r["step_ms"]))
             else:
                 print(f"  n={n:2d} {meth:11s} {tag} FAILED: {r['error'].strip().splitlines()[-1:]}", flush=True)
             rows.append(r)
