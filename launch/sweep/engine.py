@@ -54,7 +54,8 @@ class SweepEngine:
         #: _peer[j][b]: the row of agent j in row b's seed.
         self._peer = [(rows // n) * n + j for j in range(n)]
         self._receivers = np.array([receivers(k, n) for k in TRANSFER_KINDS], dtype=np.int64)
-        self._terminal = env_cfg.terminal_outcomes  # outcomes not bootstrapped from (--collision)
+        #: Per outcome: not bootstrapped from (--collision); indexed by status, cheaper than np.isin per step.
+        self._terminal = np.isin(np.arange(len(Outcome)), env_cfg.terminal_outcomes)
 
     def state_dict(self) -> dict:
         """The learners' state (see :meth:`BatchedLearner.state_dict`)."""
@@ -109,7 +110,7 @@ class SweepEngine:
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
             next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
-            own = Transitions(obs, executed, reward, next_obs, feasible, np.isin(status, self._terminal))
+            own = Transitions(obs, executed, reward, next_obs, feasible, self._terminal[status])
             incoming: list[Incoming] = []
             if phase.share:
                 q_exec = decision.q[rows, executed].astype(np.float64)
