@@ -46,6 +46,7 @@ def test_slope_interval_over_seeds_by_hand():
     (["--stages", "0,100"], "--stages"),
     (["--steps", "sweeps,plots"], "--steps"),
     (["--n", "2,300"], "do not fit"),
+    (["--workers", "0"], "--workers must be >= 1"),
 ])
 def test_bad_input_fails_before_any_work(tmp_path, capsys, argv, needle):
     from launch.cli import main
@@ -66,13 +67,30 @@ def test_another_study_in_the_same_directory_is_refused(tmp_path, capsys):
     assert "holds another study" in capsys.readouterr().err
 
 
+def test_a_second_kth_scale_on_a_locked_directory_is_refused(tmp_path, capsys):
+    import fcntl
+
+    from launch.cli import main
+
+    out = tmp_path / "s"
+    out.mkdir()
+    with open(out / ".lock", "w") as held:
+        held.write("4242")
+        held.flush()
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert main(["scale", "--methods", "metl-es", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 2
+        assert "another kth scale is working on" in (err := capsys.readouterr().err) and "pid 4242" in err
+        assert not (out / "study.json").exists()
+    assert main(["scale", "--methods", "metl-es", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 0
+
+
 @pytest.mark.slow
 def test_a_small_study_counts_real_runs_equal_to_the_engine(tmp_path, capsys):
     from launch.cli import main
 
     out = tmp_path / "study"
     argv = ["scale", "--methods", "metl-es", "--n", "2,3", "--engine-n", "4", "--stages", "0", "--schedule", "20",
-            "--seeds", "2", "--episodes", "2", "--block", "5", "--out", str(out)]
+            "--seeds", "2", "--episodes", "2", "--block", "5", "--workers", "2", "--out", str(out)]
     assert main(argv) == 0
     res = json.loads((out / "scale.json").read_text())
     assert res["todo"] == [] and len(res["real"]) == 4

@@ -10,16 +10,22 @@ over the seeds, beside the paper's Eq. 16-19.
 
 Every piece (a sweep, a run, an engine window) is kept in ``--out`` and skipped once complete: the study
 goes on where it stopped, ``--steps`` picks which pieces to work on now and ``--max-minutes`` stops
-starting new ones after that long. The tables say what is complete and what is not.
+starting new ones after that long. ``--workers W`` runs W sweeps, or W real runs, at a time (each is
+a process of its own, or a group of them). One ``kth scale`` works on a directory at a time (a lock
+file). The tables say what is complete and what is not.
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -52,7 +58,7 @@ def _study(args: argparse.Namespace):
         scenario_config(args.scenario, n_agents=n)
     if not args.stages or any(not 0 <= p < 100 for p in args.stages):
         raise ValueError(f"--stages: percents of the schedule in 0 .. 99, got {list(args.stages)}")
-    for name in ("schedule", "seeds", "episodes", "block"):
+    for name in ("schedule", "seeds", "episodes", "block", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
     study = Study(args.scenario, tuple(sorted(set(args.n))), tuple(sorted(set(args.engine_n) - set(args.n))), methods,
@@ -77,9 +83,20 @@ class _Clock:
         return self.deadline is not None and time.monotonic() > self.deadline
 
 
-def do_sweeps(study, out: Path, clock: _Clock) -> None:
+def _each(pieces: Iterable, workers: int, clock: _Clock, work: Callable) -> None:
+    """``work(piece)`` for every piece in order, ``workers`` at a time; none starts once the clock is up."""
+    def start(piece) -> None:
+        if not clock.up():
+            work(piece)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for f in [pool.submit(start, p) for p in pieces]:
+            f.result()  # re-raise a worker's exception here
+
+
+def do_sweeps(study, out: Path, clock: _Clock, workers: int = 1) -> None:
     """First every sweep's directory and initial state (seconds each: stage-0 runs can start at once), then
-    the sweeps one after another, smallest n first."""
+    the sweeps, smallest n first, ``workers`` at a time."""
     from launch.scale.study import root, sweep_command, sweep_dir, sweep_done
 
     for n in (*study.ns, *study.engine_ns):
@@ -88,32 +105,36 @@ def do_sweeps(study, out: Path, clock: _Clock) -> None:
                 cmd = sweep_command(study, out, n, method)
                 cmd[cmd.index("--until-episode") + 1] = "0"
                 subprocess.run(cmd, cwd=root(), capture_output=True)
-    for n in (*study.ns, *study.engine_ns):
-        for method in study.methods:
-            if sweep_done(study, out, n, method) or clock.up():
-                continue
-            _log(f"sweep n={n} {method} ...")
-            code = subprocess.run(sweep_command(study, out, n, method), cwd=root()).returncode
-            if code != 0:
-                _log(f"sweep n={n} {method} exited {code}")
+
+    def sweep(piece: tuple[int, str]) -> None:
+        n, method = piece
+        _log(f"sweep n={n} {method} ...")
+        t0 = time.perf_counter()
+        proc = subprocess.run(sweep_command(study, out, n, method), cwd=root(), capture_output=True, text=True)
+        tail = proc.stderr.strip().splitlines()[-1:] if proc.returncode else []
+        _log(f"  sweep n={n} {method} exit {proc.returncode} in {time.perf_counter() - t0:.0f} s"
+             + (f": {tail[0][:300]}" if tail else ""))
+
+    _each([(n, m) for n in (*study.ns, *study.engine_ns) for m in study.methods
+           if not sweep_done(study, out, n, m)], workers, clock, sweep)
 
 
-def do_runs(study, out: Path, clock: _Clock) -> None:
+def do_runs(study, out: Path, clock: _Clock, workers: int = 1) -> None:
+    """Every real run whose sweep has kept its stage's state, stage by stage, ``workers`` at a time."""
     from launch.scale.study import root, run_command, run_done, stage_ready
 
-    for stage, k in study.starts.items():
-        for n in study.ns:
-            for method in study.methods:
-                for seed in study.seed_list:
-                    if clock.up() or not stage_ready(out, n, method, k) or run_done(
-                            out, n, method, k, seed, study.episodes):
-                        continue
-                    _log(f"run n={n} {method} stage {stage} % (episodes {k}..{k + study.episodes - 1}) seed {seed} ...")
-                    t0 = time.perf_counter()
-                    proc = subprocess.run(run_command(study, out, n, method, k, seed), cwd=root(), capture_output=True,
-                                          text=True)
-                    tail = proc.stderr.strip().splitlines()[-1:] or [""]
-                    _log(f"  exit {proc.returncode} in {time.perf_counter() - t0:.0f} s: {tail[0][:300]}")
+    def run(piece: tuple[int, int, int, str, int]) -> None:
+        stage, k, n, method, seed = piece
+        _log(f"run n={n} {method} stage {stage} % (episodes {k}..{k + study.episodes - 1}) seed {seed} ...")
+        t0 = time.perf_counter()
+        proc = subprocess.run(run_command(study, out, n, method, k, seed), cwd=root(), capture_output=True, text=True)
+        tail = proc.stderr.strip().splitlines()[-1:] or [""]
+        _log(f"  exit {proc.returncode} in {time.perf_counter() - t0:.0f} s: {tail[0][:300]}")
+
+    _each([(stage, k, n, method, seed) for stage, k in study.starts.items() for n in study.ns for method in study.methods
+           for seed in study.seed_list
+           if stage_ready(out, n, method, k) and not run_done(out, n, method, k, seed, study.episodes)],
+          workers, clock, run)
 
 
 def do_engine(study, out: Path, clock: _Clock) -> None:
@@ -189,8 +210,6 @@ def report(study, out: Path, command: str) -> dict:
 
 
 def main(args: argparse.Namespace) -> int:
-    from protocol.run_files import write_json
-
     try:
         study = _study(args)
     except ValueError as exc:
@@ -205,6 +224,25 @@ def main(args: argparse.Namespace) -> int:
         print(f"kth scale: error: {out} holds another study ({saved}); use another --out", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".lock", "a+") as lock:  # the lock goes with the file's closing, or the process's end
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            print(f"kth scale: error: another kth scale is working on {out} (pid {lock.read().strip() or '?'}); "
+                  "wait for it to end or stop it", file=sys.stderr)
+            return 2
+        lock.truncate(0)
+        lock.write(str(os.getpid()))
+        lock.flush()
+        return _work(study, out, args)
+
+
+def _work(study, out: Path, args: argparse.Namespace) -> int:
+    """:func:`main` with the study checked and its directory locked."""
+    from protocol.run_files import write_json
+
+    saved = out / "study.json"
     write_json(saved, study.to_json())
     command = ("kth scale --scenario {scenario} --methods {m} --n {ns} --engine-n {ens} --stages {st} --schedule "
                "{schedule} --seeds {seeds} --seed {seed} --episodes {episodes} --block {block} --out {out}").format(
@@ -214,9 +252,12 @@ def main(args: argparse.Namespace) -> int:
                                                                    "episodes", "block")})
     clock = _Clock(args.max_minutes)
     steps = args.steps.split(",")
-    for name, step in (("sweeps", do_sweeps), ("runs", do_runs), ("engine", do_engine)):
-        if name in steps:
-            step(study, out, clock)
+    if "sweeps" in steps:
+        do_sweeps(study, out, clock, args.workers)
+    if "runs" in steps:
+        do_runs(study, out, clock, args.workers)
+    if "engine" in steps:
+        do_engine(study, out, clock)
     if "report" in steps:
         res = report(study, out, command)
         for line in res["status"]:
@@ -249,5 +290,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--block", type=int, default=10, help="the sweeps' metrics block (stage starts are rounded to it)")
     p.add_argument("--steps", default=",".join(STEPS), help=f"pieces to work on now, among {','.join(STEPS)}")
     p.add_argument("--max-minutes", type=float, default=None, help="start no new piece after this many minutes")
+    p.add_argument("--workers", type=int, default=1,
+                   help="sweeps, or real runs, at a time (a real run of n agents is n + 1 processes)")
     p.add_argument("--out", type=Path, required=True, help="the study's directory (sweeps/, runs/, engine/, results)")
     p.set_defaults(func=main)
