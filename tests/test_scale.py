@@ -103,6 +103,9 @@ def test_a_small_study_counts_real_runs_equal_to_the_engine(tmp_path, capsys):
         assert pe["tcp_bytes"] > pe["transfer_bytes"] > 0
     fit = next(f for f in res["fits"] if f["quantity"] == "sent_experience")
     assert fit["real"]["seeds"] == 2 and fit["engine_all_n"]["seeds"] == 2 and fit["predicted"] == 1.0
+    # The engine over the real runs' points counts what they counted: the same slopes, seed by seed.
+    assert fit["engine"]["per_seed"] == pytest.approx(fit["real"]["per_seed"])
+    assert fit["engine_all_n"]["per_seed"] != pytest.approx(fit["real"]["per_seed"])  # n = 4 is engine-only
     assert "| metl-es | 0 % | 3 | 2 |" in (out / "scale.md").read_text()
     assert (out / "scale.png").stat().st_size > 0
     capsys.readouterr()

@@ -17,19 +17,20 @@ QUANTITIES = {"sent_experience": "experience sent", "sent_advice_query": "querie
 ENGINE_QUANTITIES = ("sent_experience", "sent_advice_query", "sent_advice_reply", "sent_total", "delivered_total")
 
 
-def _by_seed(rows: list[dict], quantity: str, max_n: int | None = None) -> dict[int, dict[int, float]]:
+def _by_seed(rows: list[dict], quantity: str, keep: set[tuple[int, int]] | None = None) -> dict[int, dict[int, float]]:
+    """``{seed: {n: per-episode quantity}}`` of ``rows`` (only the (seed, n) points in ``keep``, if given)."""
     out: dict[int, dict[int, float]] = {}
     for r in rows:
         v = r["per_episode"].get(quantity)
-        if v is not None and (max_n is None or r["n"] <= max_n):
+        if v is not None and (keep is None or (r["seed"], r["n"]) in keep):
             out.setdefault(r["seed"], {})[r["n"]] = v
     return out
 
 
 def fits(real: list[dict], engine: list[dict], study, phase_share) -> list[dict]:
-    """A slope row per (method, stage, quantity): real runs, engine over the real runs' n, engine over all n."""
+    """A slope row per (method, stage, quantity): real runs, engine over the n of the real runs (the same slope
+    where their counts agree), engine over all n."""
     out = []
-    max_real = max(study.ns)
     for method in study.methods:
         for stage, k in study.starts.items():
             pick = lambda rows: [r for r in rows if r["method"] == method and r["k"] == k]  # noqa: E731
@@ -43,7 +44,7 @@ def fits(real: list[dict], engine: list[dict], study, phase_share) -> list[dict]
                 row = {"method": method, "stage": stage, "k": k, "quantity": q, "real": slope_ci(_by_seed(rr, q)),
                        "predicted": pred, "form_over_n": form_slope(pred, real_ns), "from": src}
                 if q in ENGINE_QUANTITIES:
-                    row["engine"] = slope_ci(_by_seed(er, q, max_real))
+                    row["engine"] = slope_ci(_by_seed(er, q, {(r["seed"], r["n"]) for r in rr}))
                     row["engine_all_n"] = slope_ci(_by_seed(er, q))
                 out.append(row)
     return out
@@ -77,7 +78,8 @@ def markdown(res: dict) -> str:
               "Per episode of the window, one least-squares slope per seed, mean and 95 % t-interval over the seeds "
               "(seeds with a slope in parentheses). *real*: `kth run` processes over Zenoh, counted from the MCAP "
               "records and the kernel's TCP counters; *engine*: counted by the sweep engine over the same windows "
-              "from the same state, over the real runs' n and over every n it counted.", "",
+              "from the same state, over the real runs' points (seed and n: the same slope wherever the counts "
+              "agree) and over every n it counted.", "",
               "*paper over these n*: the slope the paper's form (n, or n (n - 1)) has over the n of the real runs "
               "(a power law fitted to n (n - 1) has a slope above 2 at small n).", "",
               "| method | stage | quantity | real | engine (same n) | engine (all n) | paper | paper over these n "
