@@ -55,3 +55,23 @@ def test_published_rows_recompute_exactly(cell, tmp_path):
 def test_some_results_are_published():
     """The test above has something to check (the screening, at least, is committed)."""
     assert any("screening" in str(p) for p in PUBLISHED)
+
+
+SCALE = ROOT / "docs/results/scale/scale.json"
+
+
+@pytest.mark.slow
+def test_published_scale_engine_counts_of_stage_zero_recompute_exactly(tmp_path):
+    """The scaling study's stage-0 windows start from the learners' initial state, so no sweep is needed to count
+    them again: n = 2 and 3, every method and seed, every per-episode count equal to the published one."""
+    from launch.scale.measure import engine_window
+    from launch.scale.study import Study
+
+    res = json.loads(SCALE.read_text())
+    study = Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["study"].items() if k != "starts"})
+    for n in (2, 3):
+        for method in study.methods:
+            want = sorted((e["seed"], e["per_episode"]) for e in res["engine"]
+                          if (e["n"], e["method"], e["k"]) == (n, method, 0))
+            got = sorted((r["seed"], r["per_episode"]) for r in engine_window(study, tmp_path, n, method, 0))
+            assert len(want) == study.seeds and got == want, (n, method)
