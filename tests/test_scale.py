@@ -109,5 +109,10 @@ def test_a_small_study_counts_real_runs_equal_to_the_engine(tmp_path, capsys):
     assert "| metl-es | 0 % | 3 | 2 |" in (out / "scale.md").read_text()
     assert (out / "scale.png").stat().st_size > 0
     capsys.readouterr()
-    assert main(argv) == 0  # every piece is done: nothing runs again
+    points = sorted(out.glob("runs/*/*/scale_point.json"))
+    assert len(points) == 4  # every run measured once, cached beside its summary
+    mtimes = [p.stat().st_mtime_ns for p in points]
+    assert main(argv) == 0  # every piece is done: nothing runs again, no record is read again
     assert "run n=" not in capsys.readouterr().err
+    assert [p.stat().st_mtime_ns for p in points] == mtimes
+    assert json.loads((out / "scale.json").read_text())["real"] == res["real"]

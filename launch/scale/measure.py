@@ -10,6 +10,7 @@ send (no bytes: nothing is sent).
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -18,10 +19,28 @@ import numpy as np
 from protocol.constants import TRANSFER_KINDS, Outcome
 
 SENT = (*TRANSFER_KINDS, "total")
+#: Bump when :func:`measure_run` counts differently: points cached by older code are measured again.
+MEASURE_VERSION = 1
 
 
 def measure_run(d: Path) -> dict:
-    """One real run's per-episode counts (``d``: its run directory)."""
+    """One real run's per-episode counts (``d``: its run directory), cached in ``scale_point.json`` beside its
+    ``summary.json`` (reading a record takes seconds; a run redone has another summary, so it is read again)."""
+    from protocol.run_files import write_json
+
+    key = {"version": MEASURE_VERSION, "summary_sha256": hashlib.sha256((d / "summary.json").read_bytes()).hexdigest()}
+    cache = d / "scale_point.json"
+    if cache.is_file():
+        kept = json.loads(cache.read_text())
+        if kept.get("key") == key:
+            return kept["point"]
+    point = _measure(d)
+    write_json(cache, {"key": key, "point": point})
+    return point
+
+
+def _measure(d: Path) -> dict:
+    """:func:`measure_run` without the cache."""
     from launch.record.analysis import payload_bytes
     from protocol.recording import OK, RX, TX, open_record
 
