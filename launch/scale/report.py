@@ -157,15 +157,14 @@ def plot(res: dict, path: Path) -> None:
                                 else f"{method} (engine)")
             panel = [(r["n"], r["per_episode"][q]) for r in real + engine
                      if r["stage"] == stage and r["per_episode"].get(q)]
-            if len({n for n, _ in panel}) >= 2:  # guides through the median point at the smallest n
-                first = min(n for n, _ in panel)
-                x = np.array([first, max(n for n, _ in panel)], dtype=float)
-                y0 = float(np.median([v for n, v in panel if n == first]))
+            ns_here = sorted({n for n, _ in panel})
+            if len(ns_here) >= 2:  # guides through the median point at the smallest n
+                x = np.array([ns_here[0], ns_here[-1]], dtype=float)
+                y0 = float(np.median([v for n, v in panel if n == ns_here[0]]))
                 for p, ls in ((1, ":"), (2, "-.")):
                     ax.plot(x, y0 * (x / x[0]) ** p, ls, color="gray", lw=0.8, label="∝ n" if p == 1 else "∝ n²")
             ax.set_xscale("log")
             ax.set_yscale("log")
-            ns_here = sorted({n for n, _ in panel})
             if ns_here:
                 ax.set_xticks([n for n in (2, 3, 5, 10, 20, 50, 100) if ns_here[0] <= n <= ns_here[-1]])
             ax.xaxis.set_major_formatter(plain)
