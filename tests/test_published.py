@@ -75,3 +75,25 @@ def test_published_scale_engine_counts_of_stage_zero_recompute_exactly(tmp_path)
                           if (e["n"], e["method"], e["k"]) == (n, method, 0))
             got = sorted((r["seed"], r["per_episode"]) for r in engine_window(study, tmp_path, n, method, 0))
             assert len(want) == study.seeds and got == want, (n, method)
+
+
+@pytest.mark.slow
+def test_published_scale_engine_counts_of_later_stages_recompute_exactly(tmp_path):
+    """The later stages start from a trained state, so the study's own sweep command trains it again: KT-Hybrid at
+    n = 2 (sharing before E, advice after it) from the initial state to the states kept before episodes 1,250 and
+    4,500; both windows' counts, every seed, equal the published ones (and so the real runs', which equal them)."""
+    import subprocess
+
+    from launch.scale.measure import engine_window
+    from launch.scale.study import Study, root, sweep_command
+
+    res = json.loads(SCALE.read_text())
+    study = Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["study"].items() if k != "starts"})
+    study = replace(study, stages=tuple(p for p in study.stages if p))
+    n, method = 2, "kt-hybrid"
+    subprocess.run(sweep_command(study, tmp_path, n, method), cwd=root(), check=True, capture_output=True)
+    for k in study.starts.values():
+        want = sorted((e["seed"], e["per_episode"]) for e in res["engine"]
+                      if (e["n"], e["method"], e["k"]) == (n, method, k))
+        got = sorted((r["seed"], r["per_episode"]) for r in engine_window(study, tmp_path, n, method, k))
+        assert len(want) == study.seeds and got == want, k
