@@ -40,8 +40,6 @@ import sys
 from contextlib import contextmanager
 from typing import Iterator
 
-import numpy as np
-
 _CHOICES = ("auto", "c", "torch")
 
 

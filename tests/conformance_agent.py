@@ -65,8 +65,9 @@ def run(args: argparse.Namespace, edit_report: Callable[[dict], dict] = lambda r
         # (keep every declared object: dropping one undeclares it)
         act = session.declare_publisher(f"{root}/env/act/{me}", congestion_control=BLOCK)
         keys = {"obs": f"env/obs/{me}", "stop": "ctl/stop", "error": f"ctl/error/{me}"}
-        subs = [session.declare_subscriber(f"{root}/{key}", lambda s, t=tag: inbox.put((t, s.payload.to_bytes())))
-                for tag, key in keys.items()]  # noqa: F841 (held until the end)
+        subs = [  # noqa: F841 (held until the end)
+            session.declare_subscriber(f"{root}/{key}", lambda s, t=tag: inbox.put((t, s.payload.to_bytes())))
+            for tag, key in keys.items()]
         token = session.liveliness().declare_token(f"{root}/ctl/alive/{me}")  # noqa: F841 (held until the end)
         ready = encode("ready", agent=args.agent, scenario=args.scenario, method="idqn", switch_episode=None,
                        episodes=args.episodes, seed=args.seed, pid=os.getpid(), host=socket.gethostname(),

@@ -69,7 +69,7 @@ def zenoh_floor(rounds: int = 2000, payload: int = 200) -> dict:
 
     listen = default_listen()
     prefix = f"kthbench/{int(time.time() * 1e6)}"
-    with open_session("peer", listen=[listen]) as router, open_session("client", connect=[listen]) as s:
+    with open_session("peer", listen=[listen]), open_session("client", connect=[listen]) as s:
         seen = threading.Event()
         live = s.liveliness().declare_subscriber(f"{prefix}/alive", lambda smp: seen.set(), history=True)
         echo = subprocess.Popen([sys.executable, "-m", "launch.bench.run", "--echo", listen, prefix],
