@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 #: Subcommand modules; each has ``register(subparsers)`` that adds its parser and sets ``func``.
@@ -44,10 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``kth`` console script; returns the exit status."""
+    """Entry point of the ``kth`` console script; returns the exit status. SIGTERM and SIGHUP stop a command as a
+    Ctrl-C that cannot wait does (a sweep goes on from its last checkpoint with ``--resume``)."""
+    from protocol.stop_signals import handled, interrupt
+
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with handled(interrupt, (signal.SIGTERM, signal.SIGHUP)):
+            return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

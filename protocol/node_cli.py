@@ -14,6 +14,7 @@ from pathlib import Path
 
 from protocol.options import REQUIRED, add_options, option, options_of
 from protocol.run_files import check_checkpoint_config
+from protocol.stop_signals import interrupt
 
 
 # ----------------------------------------------------------- options shared by several configs
@@ -98,10 +99,6 @@ def node_parser(cls, prog: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 def stop_on_sigterm() -> None:
     """Turn SIGTERM (the launcher stopping a run) into KeyboardInterrupt, so that sessions and records close."""
-    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGTERM, interrupt)

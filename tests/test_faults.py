@@ -29,7 +29,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from test_runtime import ROOT, _wait_for, connect, engine, free_port
+from test_runtime import ROOT, _kill_run, _wait_for, connect, engine, free_port
 
 N = 3  # agents of 3a5m
 AGENTS = [f"agent_{i}" for i in range(N)]
@@ -548,8 +548,7 @@ def test_a_default_run_listens_on_loopback_only(tmp_path):
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=180)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        _kill_run(proc, tmp_path)
     assert set(sockets) == {"launcher", "env_server", *AGENTS}
     exposed = {name: [s for s in socks if not _loopback(s[1])] for name, socks in sockets.items()}
     assert not any(exposed.values()), exposed

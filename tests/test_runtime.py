@@ -255,19 +255,41 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _kill_run(proc: subprocess.Popen, out: Path) -> None:
+    """A test's clean-up: SIGKILL the launcher and every child it listed (each in a process group of its own), so
+    that a failing test leaves no long run behind."""
+    if proc.poll() is None:
+        proc.kill()
+    try:
+        children = json.loads((out / "processes.json").read_text())
+    except (OSError, ValueError):
+        return
+    for c in children:
+        try:
+            os.killpg(c["pid"], signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
+def _sigint_ignored() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @pytest.mark.slow
-def test_ctrl_c_stops_every_child(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_stop_signal_to_the_launcher_stops_every_child(tmp_path, sig):
+    """Ctrl-C or ``kill`` (SIGHUP takes the same path): the launcher stops its children (in sessions of their own,
+    which the signal does not reach) and exits 130. It starts with SIGINT ignored, as ``kth run &`` in a script does."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "launch", "run", "--method", "idqn", "--episodes", "100000", "--out", str(tmp_path),
-         "--no-progress"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+         "--no-progress"], cwd=ROOT, stderr=subprocess.PIPE, text=True, preexec_fn=_sigint_ignored)
     try:
         _wait_for(tmp_path / "logs" / "env_server.log", "agents ready", 120)
         procs = [p["pid"] for p in json.loads((tmp_path / "processes.json").read_text())]
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        _kill_run(proc, tmp_path)
     assert proc.returncode == 130, err
     assert "interrupted" in err
     assert not any(_alive(pid) for pid in procs)

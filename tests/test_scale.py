@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 
 import pytest
 
@@ -116,3 +117,51 @@ def test_a_small_study_counts_real_runs_equal_to_the_engine(tmp_path, capsys):
     assert "run n=" not in capsys.readouterr().err
     assert [p.stat().st_mtime_ns for p in points] == mtimes
     assert json.loads((out / "scale.json").read_text())["real"] == res["real"]
+
+
+def _processes_naming(text: str) -> list[int]:
+    """The pids of every process whose command line names ``text``."""
+    from pathlib import Path
+
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and d.name != str(os.getpid()):
+            try:
+                if text in (d / "cmdline").read_bytes().decode(errors="replace"):
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.slow
+def test_sigterm_to_kth_scale_stops_the_real_run_it_started(tmp_path):
+    """``kill`` of ``kth scale`` alone, while a real run plays: the run's launcher and its nodes (in sessions of their
+    own) stop with it, and ``kth scale`` exits 130; no process of the study is left."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from launch.scale.study import root
+
+    out = tmp_path / "study"
+    argv = ["scale", "--methods", "etl", "--n", "2,3", "--engine-n", "", "--stages", "0", "--schedule", "5000",
+            "--seeds", "1", "--episodes", "4000", "--steps", "sweeps,runs", "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "launch", *argv], cwd=root(), stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not any("agents ready" in p.read_text() for p in out.glob("runs/**/logs/env_server.log")):
+            assert time.monotonic() < deadline and proc.poll() is None, "no real run started"
+            time.sleep(0.2)
+        assert len(_processes_naming(str(out))) >= 4  # the run's launcher, env server and two agents at least
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        for pid in _processes_naming(str(out)):
+            os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "stopping the pieces running" in err
+    assert _processes_naming(str(out)) == []

@@ -158,7 +158,11 @@ def test_sweep_checkpoints_stay_torch_files_both_ways(tmp_path):
     assert all(np.array_equal(v, resumed.state_dict()[k]) for k, v in whole.state_dict().items())
 
 
-def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path):
+@pytest.mark.parametrize("sig,to_group", [(signal.SIGINT, True), (signal.SIGTERM, False), (signal.SIGHUP, True)],
+                         ids=["ctrl-c", "kill", "hang-up"])
+def test_a_stop_signal_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path, sig, to_group):
+    """Ctrl-C at a terminal (the whole group), ``kill`` of the sweep alone, or the terminal closed (the whole group):
+    the sweep finishes its block, checkpoints and exits 130; the workers leave the signal to it."""
     args = ["--scenario", "3a5m", "--methods", "metl-es", "--seeds", "2", "--episodes", "40", "--block", "2",
             "--eval-every", "3", "--eval-episodes", "2", "--no-progress"]  # evaluation points inside and at block ends
     whole = tmp_path / "whole"
@@ -172,7 +176,10 @@ def test_ctrl_c_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and (not stream.exists() or stream.stat().st_size < 3000):
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the workers get it too, and must leave it to the parent
+    if to_group:
+        os.killpg(proc.pid, sig)  # as a terminal does: the workers get it too, and must leave it to the parent
+    else:
+        proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "--resume" in err

@@ -21,13 +21,18 @@ import argparse
 import fcntl
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
+
+from protocol.constants import EXIT_INTERRUPTED
+from protocol.stop_signals import handled
 
 STEPS = ("sweeps", "runs", "engine", "report")
 
@@ -75,69 +80,119 @@ def _log(text: str) -> None:
     print(f"kth scale: {text}", file=sys.stderr, flush=True)
 
 
-class _Clock:
+class _Pieces:
+    """The study's child processes (a sweep, a real run): started while there is time, stopped together.
+
+    They share this process group, so a terminal's Ctrl-C reaches them too; a SIGTERM to ``kth scale`` alone does
+    not, so :meth:`stop` passes it on. A stopped sweep goes on from its last checkpoint, a stopped run starts again.
+    """
+
     def __init__(self, minutes: float | None) -> None:
         self.deadline = None if minutes is None else time.monotonic() + 60 * minutes
+        self._running: set[subprocess.Popen] = set()
+        self._lock = threading.Lock()
+        self._stopped = False
 
     def up(self) -> bool:
-        return self.deadline is not None and time.monotonic() > self.deadline
+        """No new piece starts: the time is up, or the study was stopped."""
+        return self._stopped or (self.deadline is not None and time.monotonic() > self.deadline)
+
+    def run(self, cmd: list[str]) -> subprocess.CompletedProcess:
+        """``cmd`` to its end (its output captured), or at once with exit 130 once stopped."""
+        from launch.scale.study import root
+
+        with self._lock:
+            if self._stopped:
+                return subprocess.CompletedProcess(cmd, EXIT_INTERRUPTED, "", "stopped")
+            proc = subprocess.Popen(cmd, cwd=root(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            self._running.add(proc)
+        try:
+            out, err = proc.communicate()
+        except KeyboardInterrupt:  # here in the main thread: the piece ends with the study
+            with handled(signal.SIG_IGN):
+                proc.terminate()
+                proc.wait()
+            raise
+        finally:
+            with self._lock:
+                self._running.discard(proc)
+        return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+    def stop(self) -> None:
+        """Start nothing more; SIGTERM every piece running (a run's launcher then stops its nodes)."""
+        with self._lock:
+            self._stopped = True
+            for proc in self._running:
+                try:
+                    proc.terminate()
+                except ProcessLookupError:
+                    pass
 
 
-def _each(pieces: Iterable, workers: int, clock: _Clock, work: Callable) -> None:
-    """``work(piece)`` for every piece in order, ``workers`` at a time; none starts once the clock is up."""
+def _each(pieces: Iterable, workers: int, work_on: _Pieces, work: Callable) -> None:
+    """``work(piece)`` for every piece in order, ``workers`` at a time; none starts once ``work_on`` is up. On
+    Ctrl-C or SIGTERM the pieces running are stopped and waited for."""
     def start(piece) -> None:
-        if not clock.up():
+        if not work_on.up():
             work(piece)
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for f in [pool.submit(start, p) for p in pieces]:
-            f.result()  # re-raise a worker's exception here
+        futures = [pool.submit(start, p) for p in pieces]
+        try:
+            for f in futures:
+                f.result()  # re-raise a worker's exception here
+        except KeyboardInterrupt:
+            _log("interrupted: stopping the pieces running (done pieces are kept; run the same command to go on)")
+            work_on.stop()
+            with handled(signal.SIG_IGN):
+                pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
-def do_sweeps(study, out: Path, clock: _Clock, workers: int = 1) -> None:
+def do_sweeps(study, out: Path, work_on: _Pieces, workers: int = 1) -> None:
     """First every sweep's directory and initial state (seconds each: stage-0 runs can start at once), then
     the sweeps, smallest n first, ``workers`` at a time."""
-    from launch.scale.study import root, sweep_command, sweep_dir, sweep_done
+    from launch.scale.study import sweep_command, sweep_dir, sweep_done
 
     for n in (*study.ns, *study.engine_ns):
         for method in study.methods:
             if not (sweep_dir(out, n, method) / "config.json").is_file():
                 cmd = sweep_command(study, out, n, method)
                 cmd[cmd.index("--until-episode") + 1] = "0"
-                subprocess.run(cmd, cwd=root(), capture_output=True)
+                work_on.run(cmd)
 
     def sweep(piece: tuple[int, str]) -> None:
         n, method = piece
         _log(f"sweep n={n} {method} ...")
         t0 = time.perf_counter()
-        proc = subprocess.run(sweep_command(study, out, n, method), cwd=root(), capture_output=True, text=True)
+        proc = work_on.run(sweep_command(study, out, n, method))
         tail = proc.stderr.strip().splitlines()[-1:] if proc.returncode else []
         _log(f"  sweep n={n} {method} exit {proc.returncode} in {time.perf_counter() - t0:.0f} s"
              + (f": {tail[0][:300]}" if tail else ""))
 
     _each([(n, m) for n in (*study.ns, *study.engine_ns) for m in study.methods
-           if not sweep_done(study, out, n, m)], workers, clock, sweep)
+           if not sweep_done(study, out, n, m)], workers, work_on, sweep)
 
 
-def do_runs(study, out: Path, clock: _Clock, workers: int = 1) -> None:
+def do_runs(study, out: Path, work_on: _Pieces, workers: int = 1) -> None:
     """Every real run whose sweep has kept its stage's state, stage by stage, ``workers`` at a time."""
-    from launch.scale.study import root, run_command, run_done, stage_ready
+    from launch.scale.study import run_command, run_done, stage_ready
 
     def run(piece: tuple[int, int, int, str, int]) -> None:
         stage, k, n, method, seed = piece
         _log(f"run n={n} {method} stage {stage} % (episodes {k}..{k + study.episodes - 1}) seed {seed} ...")
         t0 = time.perf_counter()
-        proc = subprocess.run(run_command(study, out, n, method, k, seed), cwd=root(), capture_output=True, text=True)
+        proc = work_on.run(run_command(study, out, n, method, k, seed))
         tail = proc.stderr.strip().splitlines()[-1:] or [""]
         _log(f"  exit {proc.returncode} in {time.perf_counter() - t0:.0f} s: {tail[0][:300]}")
 
     _each([(stage, k, n, method, seed) for stage, k in study.starts.items() for n in study.ns for method in study.methods
            for seed in study.seed_list
            if stage_ready(out, n, method, k) and not run_done(out, n, method, k, seed, study.episodes)],
-          workers, clock, run)
+          workers, work_on, run)
 
 
-def do_engine(study, out: Path, clock: _Clock) -> None:
+def do_engine(study, out: Path, work_on: _Pieces) -> None:
     from launch.scale.measure import engine_window
     from launch.scale.study import engine_file, stage_ready
     from protocol.run_files import write_json
@@ -146,7 +201,7 @@ def do_engine(study, out: Path, clock: _Clock) -> None:
         for method in study.methods:
             for stage, k in study.starts.items():
                 f = engine_file(out, n, method, k)
-                if f.is_file() or clock.up() or not (k == 0 or stage_ready(out, n, method, k)):
+                if f.is_file() or work_on.up() or not (k == 0 or stage_ready(out, n, method, k)):
                     continue
                 _log(f"engine n={n} {method} stage {stage} % ...")
                 f.parent.mkdir(parents=True, exist_ok=True)
@@ -250,14 +305,14 @@ def _work(study, out: Path, args: argparse.Namespace) -> int:
         st=",".join(map(str, study.stages)), out=out, **{k: v for k, v in study.to_json().items()
                                                           if k in ("scenario", "schedule", "seeds", "seed",
                                                                    "episodes", "block")})
-    clock = _Clock(args.max_minutes)
+    work_on = _Pieces(args.max_minutes)
     steps = args.steps.split(",")
     if "sweeps" in steps:
-        do_sweeps(study, out, clock, args.workers)
+        do_sweeps(study, out, work_on, args.workers)
     if "runs" in steps:
-        do_runs(study, out, clock, args.workers)
+        do_runs(study, out, work_on, args.workers)
     if "engine" in steps:
-        do_engine(study, out, clock)
+        do_engine(study, out, work_on)
     if "report" in steps:
         res = report(study, out, command)
         for line in res["status"]:

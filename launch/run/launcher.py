@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -33,6 +34,7 @@ from protocol.run_files import ENV_PROCESS, write_json
 from protocol.options import to_argv
 from protocol.session import Inbox, SessionError, open_session
 from protocol.socket_bytes import SOCKETS_DIR, SocketBytes
+from protocol.stop_signals import handled, interrupt
 from protocol.versions import versions
 
 _ROOT = Path(__file__).resolve().parents[2]
@@ -103,41 +105,46 @@ class Launcher:
         env = self._child_env()
         inbox = Inbox()
         session = sub = None
-        try:
-            for c in self.children:
-                log = open(c.log_path, "ab")  # a resumed run goes on in the same logs
-                c.proc = subprocess.Popen(c.cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                          env=env, cwd=os.getcwd(), start_new_session=True)
-                log.close()
-            (self.out / "processes.json").write_text(json.dumps(
-                [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
-                 for c in self.children], indent=2) + "\n")
-            start = f", resumed at episode {cfg.resume_episode}" if cfg.resume_episode else ""
-            if cfg.from_sweep:
-                start = (f", episodes {cfg.start_episode} .. {cfg.end - 1} from the sweep {cfg.from_sweep} (resumed at "
-                         f"{cfg.resume_episode})")
-            print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}{start}; "
-                  f"the env server is the router on {cfg.listen}; {len(self.children)} processes; logs in "
-                  f"{self.out / 'logs'}", file=sys.stderr)
-            session, failure = self._connect()
-            if session is not None:
-                with session:
-                    sub = inbox.subscribe(session, Keys(cfg.run_id).progress, "progress")
-                    try:
-                        failure = self._watch(inbox, ctx=m.Context.of(mnt))
-                    finally:
-                        sub.undeclare()
-                        self.sockets.write(self.out, "launcher")
-        except KeyboardInterrupt:
-            self._detected_at = time.time()
-            stop_all(self.children)
-            print("kth run: interrupted; stopped " + ", ".join(c.name for c in self.children), file=sys.stderr)
-            self._write_failure("interrupted (Ctrl-C or SIGTERM)", None)
-            return EXIT_INTERRUPTED
+        # the children are in sessions of their own: a stop signal reaches only this process, which must pass it on
+        # (also when started with SIGINT ignored, as `kth run &` in a script is)
+        with handled(interrupt):
+            try:
+                for c in self.children:
+                    log = open(c.log_path, "ab")  # a resumed run goes on in the same logs
+                    c.proc = subprocess.Popen(c.cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                              env=env, cwd=os.getcwd(), start_new_session=True)
+                    log.close()
+                (self.out / "processes.json").write_text(json.dumps(
+                    [{"name": c.name, "pid": c.proc.pid, "cmd": shlex.join(c.cmd), "log": str(c.log_path)}
+                     for c in self.children], indent=2) + "\n")
+                start = f", resumed at episode {cfg.resume_episode}" if cfg.resume_episode else ""
+                if cfg.from_sweep:
+                    start = (f", episodes {cfg.start_episode} .. {cfg.end - 1} from the sweep {cfg.from_sweep} "
+                             f"(resumed at {cfg.resume_episode})")
+                print(f"kth run {cfg.run_id}: {mnt.name}, {cfg.method}, {cfg.episodes} episodes, seed {cfg.seed}"
+                      f"{start}; the env server is the router on {cfg.listen}; {len(self.children)} processes; logs in "
+                      f"{self.out / 'logs'}", file=sys.stderr)
+                session, failure = self._connect()
+                if session is not None:
+                    with session:
+                        sub = inbox.subscribe(session, Keys(cfg.run_id).progress, "progress")
+                        try:
+                            failure = self._watch(inbox, ctx=m.Context.of(mnt))
+                        finally:
+                            sub.undeclare()
+                            self.sockets.write(self.out, "launcher")
+            except KeyboardInterrupt:
+                self._detected_at = time.time()
+                with handled(signal.SIG_IGN):  # a second Ctrl-C must not cut the stopping short
+                    stop_all(self.children)
+                print("kth run: interrupted; stopped " + ", ".join(c.name for c in self.children), file=sys.stderr)
+                self._write_failure("interrupted (Ctrl-C or SIGTERM)", None)
+                return EXIT_INTERRUPTED
         if failure is not None:
             reason, culprit = failure
             self._detected_at = time.time()
-            stop_all(self.children)
+            with handled(signal.SIG_IGN):
+                stop_all(self.children)
             print(f"kth run: {reason}", file=sys.stderr)
             self._write_failure(reason, culprit)
             return EXIT_FAILED

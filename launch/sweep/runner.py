@@ -34,6 +34,7 @@ from launch.sweep.backends import Backend, LocalBackend
 from launch.sweep.config import SweepConfig
 from protocol import evaluation
 from protocol.run_files import write_json
+from protocol.stop_signals import handled
 from protocol.versions import versions
 
 
@@ -112,24 +113,26 @@ def dir_lock(out: Path):
 
 
 class Interrupt:
-    """First Ctrl-C: finish the current block, checkpoint, stop. Second: stop at once."""
+    """First Ctrl-C (or SIGTERM, SIGHUP): finish the current block, checkpoint, stop. Second: stop at once."""
 
     def __init__(self) -> None:
         self.requested = False
-        self._old = None
+        self._handling = None
 
     def __enter__(self) -> "Interrupt":
-        self._old = signal.signal(signal.SIGINT, self._handle)
+        self._handling = handled(self._handle)
+        self._handling.__enter__()
         return self
 
     def _handle(self, signum, frame) -> None:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        tqdm.write("Ctrl-C: finishing the current block and saving a checkpoint (Ctrl-C again to stop now)")
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        tqdm.write(f"{name}: finishing the current block and saving a checkpoint (again to stop now)")
 
     def __exit__(self, *exc) -> None:
-        signal.signal(signal.SIGINT, self._old)
+        self._handling.__exit__(*exc)
 
 
 @dataclass

@@ -23,6 +23,7 @@ import torch
 
 from launch.sweep.backends.base import BackendError, join_states, seed_slices, split_state
 from launch.sweep.engine import EpisodeResult, SweepEngine
+from protocol.stop_signals import STOP_SIGNALS
 
 _RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps")
 
@@ -40,7 +41,8 @@ def _unpack(data: bytes) -> dict[str, np.ndarray]:
 
 def _worker(conn, engine_args: tuple, engine_kwargs: dict, threads: int) -> None:
     """Serve ``block``, ``eval``, ``state`` and ``load`` requests until ``stop`` or the pipe closes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (finish the block)
+    for sig in STOP_SIGNALS:  # Ctrl-C, kill and hang-up are the parent's to handle (finish the block); the worker
+        signal.signal(sig, signal.SIG_IGN)  # ends when the parent says stop or its pipe closes
     torch.set_num_threads(threads)
     engine = SweepEngine(*engine_args, **engine_kwargs)
     try:
@@ -65,7 +67,7 @@ def _worker(conn, engine_args: tuple, engine_kwargs: dict, threads: int) -> None
                 return
             else:
                 raise ValueError(f"unknown request {op!r}")
-    except EOFError:
+    except (EOFError, BrokenPipeError):  # the parent is gone: nothing to report to
         return
 
 
