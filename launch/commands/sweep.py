@@ -65,7 +65,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "sweep", help="many seeds x methods in one batched process (the research engine)",
         description="Train every (seed, agent) learner of each method in one process, batched, with the "
                     "same transfer code as the agent nodes. Writes per-block metrics, outcomes, summary.json "
-                    "and plots to --out. Ctrl-C finishes the current block and checkpoints; --resume goes on.",
+                    "and plots to --out. Ctrl-C, SIGTERM or SIGHUP finishes the current block and checkpoints "
+                    "(a second one stops at once); --resume goes on.",
     )
     add_options(p, SweepConfig)
     add_options(p, SweepCommand)
