@@ -34,7 +34,7 @@ from protocol.constants import (EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED,
 from protocol.counters import node_logger
 from protocol.keys import Keys, agent_name
 from protocol.node_cli import (NodeOptions, node_parser, query_timeout_option, run_id_option, seed_option,
-                               step_timeout_option, stop_on_sigterm)
+                               step_timeout_option, stop_on_signals)
 from protocol.options import REQUIRED, check, given, option
 from protocol.recording import LATE, OK, REJECTED, field_of
 from protocol.run_files import checkpoint_due, write_json
@@ -313,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = node_logger(f"agent_{args.agent}")
-    stop_on_sigterm()
+    stop_on_signals()
     try:
         node = AgentNode(AgentNodeConfig(**given(args, AgentNodeConfig)))
     except ValueError as exc:

@@ -28,7 +28,7 @@ from protocol import messages as m
 from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED, EXIT_NODE_FAILED, EXIT_OK
 from protocol.counters import Traffic, cpu_s, node_logger
 from protocol.keys import ENV_NODE, Keys, agent_name, parse_agent
-from protocol.node_cli import NodeOptions, node_parser, run_id_option, seed_option, stop_on_sigterm
+from protocol.node_cli import NodeOptions, node_parser, run_id_option, seed_option, stop_on_signals
 from protocol.options import REQUIRED, check, given, option
 from protocol.recording import OK, REJECTED, NullRecorder, field_of, open_recorder
 from env_server.control import Control, RunAborted
@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = node_logger(ENV_NODE)
-    stop_on_sigterm()
+    stop_on_signals()
     try:
         server = EnvServer(EnvServerConfig(**given(args, EnvServerConfig)))
     except ValueError as exc:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from protocol.options import REQUIRED, add_options, option, options_of
 from protocol.run_files import check_checkpoint_config
-from protocol.stop_signals import interrupt
+from protocol.stop_signals import STOP_SIGNALS, interrupt
 
 
 # ----------------------------------------------------------- options shared by several configs
@@ -99,6 +99,8 @@ def node_parser(cls, prog: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
-def stop_on_sigterm() -> None:
-    """Turn SIGTERM (the launcher stopping a run) into KeyboardInterrupt, so that sessions and records close."""
-    signal.signal(signal.SIGTERM, interrupt)
+def stop_on_signals() -> None:
+    """Turn Ctrl-C, SIGTERM (the launcher stopping a run) and SIGHUP (the terminal of a node started by hand closing)
+    into KeyboardInterrupt, so that sessions and records close; also where SIGINT was inherited ignored."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, interrupt)

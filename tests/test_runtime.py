@@ -295,6 +295,26 @@ def test_a_stop_signal_to_the_launcher_stops_every_child(tmp_path, sig):
     assert not any(_alive(pid) for pid in procs)
 
 
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGINT], ids=["hang-up", "ctrl-c"])
+def test_a_node_started_by_hand_closes_on_a_stop_signal(tmp_path, sig):
+    """An agent started by hand (SIGINT inherited ignored, as with ``&`` in a script), waiting for its env server:
+    its terminal closing or a Ctrl-C ends it as an interruption (exit 130, "interrupted" in its log)."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "agent_node", "--agent", "0", "--method", "idqn", "--episodes", "5",
+                             "--run-id", "hup", "--connect", f"tcp/127.0.0.1:{free_port()}", "--out", str(tmp_path)],
+                            cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True, preexec_fn=_sigint_ignored)
+    try:
+        time.sleep(3.0)  # past start-up: retrying its connection
+        assert proc.poll() is None
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+
+
 @pytest.mark.slow
 def test_nodes_started_by_hand(tmp_path):
     """The env server as the router (--listen), the agents as its clients (--connect): the run a host list would start."""
