@@ -158,6 +158,7 @@ def test_sweep_checkpoints_stay_torch_files_both_ways(tmp_path):
     assert all(np.array_equal(v, resumed.state_dict()[k]) for k, v in whole.state_dict().items())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig,to_group", [(signal.SIGINT, True), (signal.SIGTERM, False), (signal.SIGHUP, True)],
                          ids=["ctrl-c", "kill", "hang-up"])
 def test_a_stop_signal_keeps_blocks_and_resume_gives_the_uninterrupted_result(tmp_path, sig, to_group):
