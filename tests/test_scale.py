@@ -135,27 +135,42 @@ def _processes_naming(text: str) -> list[int]:
 
 
 @pytest.mark.slow
-def test_sigterm_to_kth_scale_stops_the_real_run_it_started(tmp_path):
-    """``kill`` of ``kth scale`` alone, while a real run plays: the run's launcher and its nodes (in sessions of their
-    own) stop with it, and ``kth scale`` exits 130; no process of the study is left."""
+@pytest.mark.parametrize("piece", ["run", "sweep"])
+def test_a_stop_of_kth_scale_stops_the_piece_it_started(tmp_path, piece):
+    """``kill`` of ``kth scale`` alone while a real run plays: the run's launcher and its nodes (in sessions of their
+    own) stop with it. Ctrl-C at its terminal (its whole process group) while a sweep trains: the sweep gets one
+    stop, so it finishes its block and checkpoints. Either way ``kth scale`` exits 130 and no process of the study
+    is left."""
+    import json
     import signal
     import subprocess
     import sys
     import time
 
-    from launch.scale.study import root
+    from launch.scale.study import root, sweep_dir
 
     out = tmp_path / "study"
-    argv = ["scale", "--methods", "etl", "--n", "2,3", "--engine-n", "", "--stages", "0", "--schedule", "5000",
-            "--seeds", "1", "--episodes", "4000", "--steps", "sweeps,runs", "--out", str(out)]
-    proc = subprocess.Popen([sys.executable, "-m", "launch", *argv], cwd=root(), stderr=subprocess.PIPE, text=True)
+    argv = ["scale", "--methods", "etl", "--n", "2,3", "--engine-n", "", "--seeds", "1", "--schedule", "5000",
+            "--out", str(out)]
+    if piece == "run":
+        argv += ["--stages", "0", "--episodes", "4000", "--steps", "sweeps,runs"]
+        started = lambda: any("agents ready" in p.read_text() for p in out.glob("runs/**/logs/env_server.log"))  # noqa: E731
+    else:
+        argv += ["--stages", "0,90", "--episodes", "2", "--steps", "sweeps"]
+        stream = sweep_dir(out, 2, "etl") / "metrics" / "etl.arrows"
+        started = lambda: stream.is_file() and stream.stat().st_size > 3000  # noqa: E731
+    proc = subprocess.Popen([sys.executable, "-m", "launch", *argv], cwd=root(), stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 120
-        while not any("agents ready" in p.read_text() for p in out.glob("runs/**/logs/env_server.log")):
-            assert time.monotonic() < deadline and proc.poll() is None, "no real run started"
+        while not started():
+            assert time.monotonic() < deadline and proc.poll() is None, f"no {piece} started"
             time.sleep(0.2)
-        assert len(_processes_naming(str(out))) >= 4  # the run's launcher, env server and two agents at least
-        proc.send_signal(signal.SIGTERM)
+        if piece == "run":
+            assert len(_processes_naming(str(out))) >= 4  # the run's launcher, env server and two agents at least
+            proc.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C
         _, err = proc.communicate(timeout=60)
     finally:
         for pid in _processes_naming(str(out)):
@@ -165,3 +180,6 @@ def test_sigterm_to_kth_scale_stops_the_real_run_it_started(tmp_path):
     assert proc.returncode == 130, err
     assert "stopping the pieces running" in err
     assert _processes_naming(str(out)) == []
+    if piece == "sweep":
+        progress = json.loads((sweep_dir(out, 2, "etl") / "progress.json").read_text())["etl"]
+        assert 0 < progress["checkpoint_block"] < 450 and not progress["complete"]  # its block finished and kept

@@ -84,8 +84,10 @@ def _log(text: str) -> None:
 class _Pieces:
     """The study's child processes (a sweep, a real run): started while there is time, stopped together.
 
-    They share this process group, so a terminal's Ctrl-C reaches them too; a SIGTERM to ``kth scale`` alone does
-    not, so :meth:`stop` passes it on. A stopped sweep goes on from its last checkpoint, a stopped run starts again.
+    Each runs in a session of its own, so that a stop (a terminal's Ctrl-C, or a SIGTERM to ``kth scale``) reaches
+    it once, from :meth:`stop`: a sweep then finishes its block and checkpoints (a second signal would cut that
+    short), a run's launcher stops its nodes. A stopped sweep goes on from there next time, a stopped run starts
+    again.
     """
 
     def __init__(self, minutes: float | None) -> None:
@@ -105,7 +107,8 @@ class _Pieces:
         with self._lock:
             if self._stopped:
                 return subprocess.CompletedProcess(cmd, EXIT_INTERRUPTED, "", "stopped")
-            proc = subprocess.Popen(cmd, cwd=root(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            proc = subprocess.Popen(cmd, cwd=root(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    start_new_session=True)
             self._running.add(proc)
         try:
             out, err = proc.communicate()
