@@ -60,21 +60,34 @@ def test_some_results_are_published():
 SCALE = ROOT / "docs/results/scale/scale.json"
 
 
-@pytest.mark.slow
-def test_published_scale_engine_counts_of_stage_zero_recompute_exactly(tmp_path):
-    """The scaling study's stage-0 windows start from the learners' initial state, so no sweep is needed to count
-    them again: n = 2 and 3, every method and seed, every per-episode count equal to the published one."""
-    from launch.scale.measure import engine_window
+def _published_study(stages: tuple[int, ...]):
+    """The published scaling study, with only these stages."""
     from launch.scale.study import Study
 
     res = json.loads(SCALE.read_text())
     study = Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["study"].items() if k != "starts"})
+    return replace(study, stages=stages)
+
+
+def _assert_published_windows(study, out: Path, n: int, method: str) -> None:
+    """The engine's count of each of the study's windows of (n, method), every seed, equals the published one."""
+    from launch.scale.measure import engine_window
+
+    engine = json.loads(SCALE.read_text())["engine"]
+    for k in study.starts.values():
+        want = sorted((e["seed"], e["per_episode"]) for e in engine if (e["n"], e["method"], e["k"]) == (n, method, k))
+        got = sorted((r["seed"], r["per_episode"]) for r in engine_window(study, out, n, method, k))
+        assert len(want) == study.seeds and got == want, (n, method, k)
+
+
+@pytest.mark.slow
+def test_published_scale_engine_counts_of_stage_zero_recompute_exactly(tmp_path):
+    """The scaling study's stage-0 windows start from the learners' initial state, so no sweep is needed to count
+    them again: n = 2 and 3, every method and seed, every per-episode count equal to the published one."""
+    study = _published_study(stages=(0,))
     for n in (2, 3):
         for method in study.methods:
-            want = sorted((e["seed"], e["per_episode"]) for e in res["engine"]
-                          if (e["n"], e["method"], e["k"]) == (n, method, 0))
-            got = sorted((r["seed"], r["per_episode"]) for r in engine_window(study, tmp_path, n, method, 0))
-            assert len(want) == study.seeds and got == want, (n, method)
+            _assert_published_windows(study, tmp_path, n, method)
 
 
 @pytest.mark.slow
@@ -84,16 +97,9 @@ def test_published_scale_engine_counts_of_later_stages_recompute_exactly(tmp_pat
     4,500; both windows' counts, every seed, equal the published ones (and so the real runs', which equal them)."""
     import subprocess
 
-    from launch.scale.measure import engine_window
-    from launch.scale.study import Study, root, sweep_command
+    from launch.scale.study import root, sweep_command
 
-    res = json.loads(SCALE.read_text())
-    study = Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["study"].items() if k != "starts"})
-    study = replace(study, stages=tuple(p for p in study.stages if p))
-    n, method = 2, "kt-hybrid"
-    subprocess.run(sweep_command(study, tmp_path, n, method), cwd=root(), check=True, capture_output=True)
-    for k in study.starts.values():
-        want = sorted((e["seed"], e["per_episode"]) for e in res["engine"]
-                      if (e["n"], e["method"], e["k"]) == (n, method, k))
-        got = sorted((r["seed"], r["per_episode"]) for r in engine_window(study, tmp_path, n, method, k))
-        assert len(want) == study.seeds and got == want, k
+    published = json.loads(SCALE.read_text())["study"]["stages"]
+    study = _published_study(stages=tuple(p for p in published if p))
+    subprocess.run(sweep_command(study, tmp_path, 2, "kt-hybrid"), cwd=root(), check=True, capture_output=True)
+    _assert_published_windows(study, tmp_path, 2, "kt-hybrid")

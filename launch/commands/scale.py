@@ -114,7 +114,7 @@ class _Pieces:
             out, err = proc.communicate()
         except KeyboardInterrupt:  # here in the main thread: the piece ends with the study
             with handled(signal.SIG_IGN):
-                proc.terminate()
+                self.stop()
                 proc.wait()
             raise
         finally:
@@ -127,10 +127,7 @@ class _Pieces:
         with self._lock:
             self._stopped = True
             for proc in self._running:
-                try:
-                    proc.terminate()
-                except ProcessLookupError:
-                    pass
+                proc.terminate()  # nothing if it has ended
 
 
 def _each(pieces: Iterable, workers: int, work_on: _Pieces, work: Callable) -> None:
