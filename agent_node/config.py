@@ -22,7 +22,7 @@ class LearnerConfig:
 
     hidden: int = option(36, "units in each of the two hidden layers", min=1)
     lr: float = option(0.5, "SGD learning rate", above=0, finite=True)
-    gamma: float = option(0.5, "discount of the bootstrapped target", min=0, below=1)
+    gamma: float = option(0.9, "discount of the bootstrapped target (the reference's 0.9 with the sparse reward; 0.5 with the immediate one)", min=0, below=1)
     buffer_size: int = option(10_000, "replay capacity per agent, in transitions", min=1)
     batch_size: int = option(32, "replay minibatch size", min=1)
     target_sync: int = option(100, "learning steps between copies of the online network to the target", min=1)

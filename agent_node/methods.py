@@ -113,17 +113,25 @@ def make_method(name: str, n_episodes: int, switch_episode: int | None = None,
 BOOST_OPTIONS = ("boost_learning", "boost_window", "boost_lr", "boost_advice")
 
 
-def check_transfer_options(methods: Iterable[str], transfer: dict) -> None:
-    """ValueError for a reading given (a key of the ``transfer`` overrides) that no method of the run uses."""
+def unused_transfer_options(methods: Iterable[str], transfer: dict) -> dict[str, str]:
+    """The readings of ``transfer`` (TransferConfig overrides) that no method of ``methods`` uses: name -> why."""
     methods = list(methods)
     boosting = [m for m in methods if _PHASES[m][1] is not None]
-    for name in BOOST_OPTIONS:
-        if name in transfer and not boosting:
-            raise ValueError(f"{flag(name)} applies to the Boosting phase, and no method of the run "
-                             f"({', '.join(methods)}) has one (kt-hybrid does)")
+    kt = [m for m in methods if any(p is not None and p.advice == "kt" for p in _PHASES[m])]
+    unused = {}
+    for name in transfer:
+        if name in BOOST_OPTIONS and not boosting:
+            unused[name] = (f"{flag(name)} applies to the Boosting phase, and no method of the run "
+                            f"({', '.join(methods)}) has one (kt-hybrid does)")
+        elif name == "ask_prob" and not kt:
+            unused[name] = (f"--ask-prob applies to the KT advice rules (etl, kt-hybrid), and no method of the run "
+                            f"({', '.join(methods)}) uses them")
+    return unused
+
+
+def check_transfer_options(methods: Iterable[str], transfer: dict) -> None:
+    """ValueError for a reading given (a key of the ``transfer`` overrides) that no method of the run uses."""
+    for why in unused_transfer_options(methods, transfer).values():
+        raise ValueError(why)
     if "boost_window" in transfer and transfer.get("boost_learning") != "window":
         raise ValueError("--boost-window applies to --boost-learning window")
-    kt = [m for m in methods if any(p is not None and p.advice == "kt" for p in _PHASES[m])]
-    if "ask_prob" in transfer and not kt:
-        raise ValueError(f"--ask-prob applies to the KT advice rules (etl, kt-hybrid), and no method of the run "
-                         f"({', '.join(methods)}) uses them")

@@ -65,11 +65,12 @@ class MNTConfig:
     size: int = option(16, "the field is size x size cells", min=2)
     max_steps: int = option(30, "steps per episode", min=1)
     agent_sonar: bool = option(True, "give 18-float observations without the agent sonar")
-    reward_mode: str = option("immediate", "'immediate' pays 1/(1+distance) every step, 'sparse' only the target",
+    reward_mode: str = option("sparse", "'sparse' pays 1 at the target and 0 elsewhere (the reference simulator's "
+                              "default), 'immediate' also 1/(1+distance) on every other cell but a mine",
                               choices=REWARD_MODES)
-    collision: str = option("terminal", "'terminal': a collision ends the agent's episode with reward 0, not "
-                            "bootstrapped; 'reference' (the Java simulator): the move pays its ordinary reward and is "
-                            "learnt bootstrapped from o', then the agent stops", choices=COLLISION_MODES)
+    collision: str = option("reference", "'reference' (the Java simulator): a colliding move pays its ordinary "
+                            "reward and is learnt bootstrapped from o', then the agent stops; 'terminal': a collision "
+                            "ends the agent's episode with reward 0, not bootstrapped", choices=COLLISION_MODES)
     name: str = field(default="custom", compare=False)
 
     def __post_init__(self) -> None:

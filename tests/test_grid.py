@@ -12,6 +12,7 @@ import pytest
 
 from launch.cli import main as kth
 from launch.commands.grid import load_cells
+from launch.reading_sets import beyond, resolved
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,8 +43,10 @@ def test_every_cell_is_the_sweep_its_options_say(tmp_path):
                                        for s in ("3-4", "5-5")]
     fast = cells[4].cfg
     assert (fast.methods, fast.seed, fast.seeds, fast.episodes, fast.block) == (["idqn"], 3, 2, 6, 3)
-    assert fast.learner == {"lr": 0.1, "target_sync": 7} and fast.env_overrides == {"agent_sonar": False}
-    assert cells[0].cfg.learner == {} and cells[0].cfg.env_overrides == {}
+    # beyond the default reading set's values, which every config writes out
+    assert beyond("reference", fast.learner) == {"lr": 0.1, "target_sync": 7}
+    assert beyond("reference", fast.env_overrides) == {"agent_sonar": False}
+    assert beyond("reference", cells[0].cfg.learner) == {} and beyond("reference", cells[0].cfg.env_overrides) == {}
 
 
 def test_a_reading_may_run_its_own_methods(tmp_path):
@@ -51,7 +54,7 @@ def test_a_reading_may_run_its_own_methods(tmp_path):
                        tmp_path / "out")
     assert [c.name for c in cells] == [f"3a5m/base/{m}/seeds-{s}" for m in ("idqn", "etl") for s in ("3-4", "5-5")] \
         + ["3a5m/fast/etl/seeds-3-4", "3a5m/fast/etl/seeds-5-5"]
-    assert cells[-1].cfg.learner == {"lr": 0.1, "target_sync": 7}
+    assert beyond("reference", cells[-1].cfg.learner) == {"lr": 0.1, "target_sync": 7}
 
 
 @pytest.mark.parametrize("text, message", [
@@ -110,41 +113,53 @@ def test_grid_cells_equal_their_sweeps_the_report_merges_seed_ranges_and_a_rerun
 
 def test_the_published_screening_grid_is_the_study_it_says(tmp_path):
     """docs/results/screening/grid.toml: every reading of the screening with the methods it changes, seeds 0-9,
-    E = 500, evaluation."""
+    E = 500, evaluation, each one reading off the set 'immediate'."""
     cells = load_cells(ROOT / "docs/results/screening/grid.toml", tmp_path / "out")
     readings = {c.reading: c.cfg for c in cells}
     four = ["idqn", "metl-es", "etl", "kt-hybrid"]
     assert {r: cfg.methods for r, cfg in readings.items()} == {
-        "default": four, "boost-replay": ["kt-hybrid"], "boost-window": ["kt-hybrid"],
+        "immediate": four, "boost-replay": ["kt-hybrid"], "boost-window": ["kt-hybrid"],
         "boost-lr-0.05": ["kt-hybrid"], "boost-advice-off": ["kt-hybrid"], "tau-episodes": ["metl-es", "kt-hybrid"],
         "collision-reference": four, "ask-0.5": ["etl", "kt-hybrid"], "sparse": four,
         "combination-dense": four, "combination-sparse": four}
     for cfg in readings.values():
         assert (cfg.seed, cfg.seeds, cfg.episodes, cfg.switch_episode) == (0, 10, 5000, 500)
         assert (cfg.eval_every, cfg.eval_episodes) == (500, 100)
-    assert readings["default"].transfer == {} and readings["default"].env_overrides == {}
-    assert readings["boost-lr-0.05"].transfer == {"boost_lr": 0.05}
-    assert readings["sparse"].env_overrides == {"reward_mode": "sparse"} and readings["sparse"].learner == {"gamma": 0.9}
+    base = resolved("immediate")
+    assert readings["immediate"].readings() == base
+    assert readings["boost-lr-0.05"].readings() == base | {"boost_lr": 0.05}
+    assert readings["sparse"].readings() == base | {"reward_mode": "sparse", "gamma": 0.9}
     assert _is_the_sparse_combination(readings["combination-sparse"])
 
 
 def _is_the_sparse_combination(cfg) -> bool:
-    return (cfg.transfer, cfg.env_overrides, cfg.learner) == (
-        {"boost_learning": "replay"}, {"reward_mode": "sparse", "collision": "reference"}, {"gamma": 0.9})
+    return cfg.readings() == resolved("sparse-combination", cfg.scenario)
 
 
 def test_the_published_study_grids_carry_the_sparse_combination(tmp_path):
-    """docs/results/{headline,scenarios,e-sensitivity}/grid.toml: the cells issue 12 asks for, on fresh seeds."""
+    """docs/results/{headline,scenarios,e-sensitivity}/grid.toml: the study's cells, on fresh seeds."""
     four = ["idqn", "metl-es", "etl", "kt-hybrid"]
     head = {c.reading: c.cfg for c in load_cells(ROOT / "docs/results/headline/grid.toml", tmp_path / "h")}
-    assert set(head) == {"default", "combination"} and _is_the_sparse_combination(head["combination"])
+    assert set(head) == {"immediate", "sparse-combination"} and _is_the_sparse_combination(head["sparse-combination"])
+    assert head["immediate"].readings() == resolved("immediate")
     for cfg in head.values():
         assert (cfg.methods, cfg.seed, cfg.seeds, cfg.episodes, cfg.switch_episode) == (four, 10, 30, 20000, 2000)
     other = load_cells(ROOT / "docs/results/scenarios/grid.toml", tmp_path / "s")
     assert {(c.scenario, c.reading) for c in other} == {(s, r) for s in ("5a10m", "10a5m", "15a3m")
-                                                        for r in ("default", "combination")}
+                                                        for r in ("immediate", "sparse-combination")}
     assert all((c.cfg.seed, c.cfg.seeds, c.cfg.episodes, c.cfg.switch_episode) == (10, 10, 10000, 1000) for c in other)
     e = {c.reading: c.cfg for c in load_cells(ROOT / "docs/results/e-sensitivity/grid.toml", tmp_path / "e")}
     assert {r: cfg.switch_episode for r, cfg in e.items()} == {"E-250": 250, "E-500": 500, "E-1000": 1000,
                                                               "E-2500": 2500}
     assert all(_is_the_sparse_combination(cfg) and cfg.episodes == 5000 for cfg in e.values())
+
+
+@pytest.mark.parametrize("study", ["headline", "scenarios", "screening", "e-sensitivity"])
+def test_every_published_cell_is_the_config_of_its_grid(study, tmp_path):
+    """The config.json (and readings) in each published dir is what its grid.toml's cell gives today."""
+    cells = load_cells(ROOT / "docs/results" / study / "grid.toml", tmp_path)
+    published = [c for c in cells if (ROOT / "docs/results" / study / c.name / "config.json").exists()]
+    assert published
+    for c in published:
+        saved = json.loads((ROOT / "docs/results" / study / c.name / "config.json").read_text())
+        assert (c.cfg.to_json(), c.cfg.readings()) == (saved["config"], saved["readings"]), c.name

@@ -29,7 +29,7 @@ def make_learner(n_rows=2, n_agents=None, seeds=None, agents=None, transfer_cfg=
     seeds = np.zeros(n_rows, dtype=np.int64) if seeds is None else np.asarray(seeds)
     agents = np.arange(n_rows) if agents is None else np.asarray(agents)
     n_agents = len(agents) if n_agents is None else n_agents
-    base = dict(hidden=4, batch_size=2, buffer_size=8, target_sync=3)
+    base = dict(hidden=4, batch_size=2, buffer_size=8, target_sync=3, gamma=0.5)  # the hand values take gamma 0.5
     base.update(cfg)
     return BatchedLearner(LearnerConfig(**base), transfer_cfg or TransferConfig(), obs_dim, seeds, agents, n_agents)
 

@@ -31,8 +31,10 @@ LEFT2, LEFT, AHEAD, RIGHT, RIGHT2 = range(5)  # actions: turn -90, -45, 0, +45, 
 
 
 def one_field(agents, target, mines=(), **cfg) -> MNTBatch:
-    """A batch of one field with this layout (cells as (x, y))."""
-    config = MNTConfig(n_agents=len(agents), n_mines=len(mines), **cfg)
+    """A batch of one field with this layout (cells as (x, y)); the immediate reward and terminal collisions
+    unless ``cfg`` says otherwise (the hand-computed rewards below are of that reading)."""
+    config = MNTConfig(n_agents=len(agents), n_mines=len(mines), **({"reward_mode": "immediate",
+                                                                       "collision": "terminal"} | cfg))
     batch = MNTBatch(config, 1)
     batch.reset_layout([list(map(list, agents))], [list(target)], [list(map(list, mines))])
     return batch

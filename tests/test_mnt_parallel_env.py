@@ -108,8 +108,13 @@ def test_terminations_truncations_and_outcomes():
     obs, rew, term, trunc, infos = env.step({"agent_0": AHEAD, "agent_1": AHEAD, "agent_2": LEFT2})
     assert set(obs) == set(rew) == set(term) == set(trunc) == set(infos) == {"agent_0", "agent_1", "agent_2"}
     assert rew["agent_0"] == 1.0 and rew["agent_1"] == 0.0
-    # agent_2 stays at (0, 15): Chebyshev to (5, 4) = max(5, 11) = 11 -> 1/12.
-    assert rew["agent_2"] == pytest.approx(1 / 12, rel=1e-6)
+    # agent_2 stays at (0, 15), off the target: the sparse reward (the default) pays 0 there
+    assert rew["agent_2"] == 0.0
+    # with the immediate reward: Chebyshev to (5, 4) = max(5, 11) = 11 -> 1/12
+    env = parallel_env("3a5m", n_mines=1, max_steps=2, reward_mode="immediate")
+    env.reset(seed=0, options={"layout": layout})
+    assert env.step({"agent_0": AHEAD, "agent_1": AHEAD, "agent_2": LEFT2})[1]["agent_2"] == pytest.approx(1 / 12,
+                                                                                                       rel=1e-6)
     assert (term["agent_0"], trunc["agent_0"], infos["agent_0"]["outcome"]) == (True, False, "target")
     assert (term["agent_1"], trunc["agent_1"], infos["agent_1"]["outcome"]) == (True, False, "mine")
     assert (term["agent_2"], trunc["agent_2"], infos["agent_2"]["outcome"]) == (False, False, "active")

@@ -11,10 +11,12 @@ import pytest
 import torch
 from test_learner import NEXT_MASK, check_update, end, make_learner, prepared, snapshot, transitions
 
-from agent_node.config import TransferConfig
+from agent_node.config import LearnerConfig, TransferConfig, readings
 from agent_node.methods import Phase, check_transfer_options, make_method
 from env_server.mnt_core import MNTBatch, MNTConfig, Outcome, scenario_config
+from launch import reading_sets
 from launch.cli import main as kth
+from launch.sweep.config import SweepConfig
 from launch.sweep.engine import SweepEngine
 from protocol.keyed_random import Purpose, uniforms
 
@@ -117,9 +119,9 @@ def test_ask_prob_is_a_keyed_draw_per_acting_agent_and_step():
 
 
 # ------------------------------------------------------------------ --collision, --n-agents
-def _collide(collision: str):
+def _collide(collision: str, reward_mode: str = "immediate"):
     """Two agents at (3, 3) and (5, 3), both facing south (target (4, 10)), step onto (4, 4) together."""
-    b = MNTBatch(MNTConfig(n_agents=2, n_mines=0, collision=collision), 1)
+    b = MNTBatch(MNTConfig(n_agents=2, n_mines=0, collision=collision, reward_mode=reward_mode), 1)
     b.reset_layout([[(3, 3), (5, 3)]], [(4, 10)], [[]])
     assert b.bearing.tolist() == [[4, 4]]
     reward = b.step(np.array([[1, 3]]))  # turn to SE and to SW, move
@@ -133,8 +135,10 @@ def test_collision_reference_pays_the_ordinary_reward_and_bootstraps():
     b, reward = _collide("reference")
     assert b.status.tolist() == [[Outcome.COLLISION] * 2]  # the agents still stop, as obstacles
     assert reward.tolist() == [[np.float32(1) / np.float32(7)] * 2]  # range 6 to the target: 1 / (1 + 6)
-    assert MNTConfig().terminal_outcomes == (Outcome.TARGET, Outcome.MINE, Outcome.COLLISION)
-    assert MNTConfig(collision="reference").terminal_outcomes == (Outcome.TARGET, Outcome.MINE)
+    b, reward = _collide("reference", "sparse")
+    assert reward.tolist() == [[0.0, 0.0]]  # the sparse reward's ordinary reward off the target
+    assert MNTConfig(collision="terminal").terminal_outcomes == (Outcome.TARGET, Outcome.MINE, Outcome.COLLISION)
+    assert MNTConfig().terminal_outcomes == (Outcome.TARGET, Outcome.MINE)  # the default: the reference's rule
 
 
 def test_n_agents_alone_keeps_mines_and_size():
@@ -212,7 +216,9 @@ def test_help_shows_every_reading_with_its_default(command, capsys):
     for needle in ("--boost-learning {online,replay,window}", "(default: online)", "--boost-window",
                    "(default: 1000)", "(default: the learner's --lr)", "--boost-advice {on,off}", "(default: on)",
                    "--tau-unit {updates,episodes}", "(default: updates)", "--share-a", "(default: 5)", "--share-b",
-                   "(default: 0.001)", "--ask-prob", "--collision {terminal,reference}", "(default: terminal)",
+                   "(default: 0.001)", "--ask-prob", "--collision {terminal,reference}", "(default: reference)",
+                   "--reward-mode {immediate,sparse}", "(default: sparse)", "--gamma", "(default: 0.9)",
+                   "--reading-set {reference,immediate,sparse-combination}", "(default: reference)",
                    "--n-agents", "(default: the scenario's)"):
         assert needle in text, needle
 
@@ -220,18 +226,51 @@ def test_help_shows_every_reading_with_its_default(command, capsys):
 def test_readings_recorded_and_reported(tmp_path, capsys):
     out = tmp_path / "sw"
     assert kth(["sweep", "--methods", "kt-hybrid", "--seeds", "1", "--episodes", "4", "--block", "2", "--workers", "1",
-                "--no-progress", "--out", str(out), "--collision", "reference", "--boost-learning", "replay",
-                "--n-agents", "2"]) == 0
+                "--no-progress", "--out", str(out), "--reading-set", "immediate", "--collision", "reference",
+                "--boost-learning", "replay", "--n-agents", "2"]) == 0
+    notes = capsys.readouterr().err
+    assert "--collision reference is used, not terminal of the reading set 'immediate'" in notes
+    assert "--boost-learning replay is used, not online of the reading set 'immediate'" in notes
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["config"]["env_overrides"] == {"collision": "reference", "n_agents": 2}
+    # config.json names every reading the set fixes, the options given over it
+    assert cfg["config"]["reading_set"] == "immediate"
+    assert cfg["config"]["env_overrides"] == {"collision": "reference", "n_agents": 2, "reward_mode": "immediate"}
+    assert cfg["config"]["learner"] == {"gamma": 0.5} and cfg["config"]["transfer"] == {"boost_learning": "replay"}
     assert cfg["readings"] | {} == json.loads((out / "summary.json").read_text())["readings"]
     r = cfg["readings"]
     assert (r["collision"], r["boost_learning"], r["n_agents"], r["boost_lr"], r["ask_prob"], r["tau_unit"]) == (
         "reference", "replay", 2, 0.5, 1.0, "updates")
-    capsys.readouterr()
     assert kth(["report", str(out)]) == 0
     text = capsys.readouterr().out
+    assert "*immediate + boost_learning replay + collision reference + n_agents 2*" in text
     assert "**collision reference**" in text and "**boost_learning replay**" in text and "tau_unit updates," in text
+
+
+def test_reading_sets_fix_what_they_say_and_the_default_set_is_the_configs_defaults():
+    assert reading_sets.resolved("reference") == readings(MNTConfig(), LearnerConfig(), TransferConfig())
+    assert {k: reading_sets.resolved("immediate")[k] for k in ("reward_mode", "gamma", "collision", "boost_learning")} \
+        == {"reward_mode": "immediate", "gamma": 0.5, "collision": "terminal", "boost_learning": "online"}
+    combo = reading_sets.resolved("sparse-combination")
+    assert combo == reading_sets.resolved("reference") | {"boost_learning": "replay"}
+    assert reading_sets.describe(combo) == "sparse-combination"
+    assert reading_sets.describe(combo | {"etl_mutation": 0.0}) == "sparse-combination + etl_mutation 0.0"
+    assert reading_sets.describe(combo, "immediate") == ("immediate + boost_learning replay + collision reference"
+                                                         " + reward_mode sparse + gamma 0.9")
+
+
+@pytest.mark.parametrize("command", ["sweep", "run"])
+def test_an_unknown_reading_set_lists_the_known_ones(command, tmp_path, capsys):
+    assert kth([command, "--reading-set", "mine", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"kth {command}: error: --reading-set: unknown reading set 'mine'; known: reference, immediate, "
+                   "sparse-combination"]
+
+
+def test_a_reading_set_written_in_a_config_reruns_the_same_readings():
+    cfg = SweepConfig(methods=["etl"], episodes=10, reading_set="sparse-combination", transfer={"etl_mutation": 0.0})
+    again = SweepConfig.from_json(cfg.to_json())
+    assert again.readings() == cfg.readings() == reading_sets.resolved("sparse-combination") | {"etl_mutation": 0.0}
+    cfg.validate()  # the set's Boosting reading is no option given for eTL
 
 
 def test_transfer_options_need_a_method_that_uses_them():

@@ -158,11 +158,11 @@ def test_report_names_one_method_of_several_readings_by_the_readings(tmp_path, c
                            {"boost_learning": "replay"})
     assert kth(["report", reading, ref, "--against", ref, "--baseline", "idqn", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc["scenarios"]["3a5m"]["paired"]) == {"kt-hybrid [boost_learning replay]", "kt-hybrid [defaults]"}
+    assert set(doc["scenarios"]["3a5m"]["paired"]) == {"kt-hybrid [reference + boost_learning replay]", "kt-hybrid [reference]"}
     # against idqn by seed: replay 0.6 - 0.5, 0.6 - 0.5; defaults 0.4 - 0.5, 0.5 - 0.5
-    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [boost_learning replay]"]["success"]["mean_diff"] == \
+    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [reference + boost_learning replay]"]["success"]["mean_diff"] == \
         pytest.approx(0.1)
-    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [defaults]"]["success"]["mean_diff"] == pytest.approx(-0.05)
+    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [reference]"]["success"]["mean_diff"] == pytest.approx(-0.05)
     assert list(doc["against"]["dirs"]) == [reading]
     twin = _summary_dir(tmp_path / "twin", "3a5m", {"kt-hybrid": ([0, 1], [0.6, 0.6])}, {})
     assert kth(["report", twin, ref, "--json"]) == 0  # the same readings: the dirs name the rows

@@ -8,6 +8,7 @@ the ``--env-overrides`` / ``--learner`` / ``--transfer`` JSON objects.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from agent_node.config import LearnerConfig, TransferConfig
 from env_server.mnt_core import MNTConfig
@@ -28,3 +29,13 @@ def add_override_options(parser: argparse.ArgumentParser) -> None:
 def collect_overrides(args: argparse.Namespace) -> tuple[dict, dict, dict]:
     """(env overrides, learner fields, transfer fields) given on the command line."""
     return tuple(given(args, cls) for _, cls in GROUPS)
+
+
+def say_replaced(args: argparse.Namespace, prog: str) -> None:
+    """On stderr, each option given that replaces a value of the ``--reading-set`` (the option wins)."""
+    from launch import reading_sets
+
+    env, learner, transfer = collect_overrides(args)
+    name = getattr(args, "reading_set", reading_sets.DEFAULT)
+    for line in reading_sets.replaced(name, {"env_overrides": env, "learner": learner, "transfer": transfer}):
+        print(f"{prog}: note: {line}", file=sys.stderr)

@@ -28,7 +28,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from launch.commands.options import add_override_options, collect_overrides
+from launch.commands.options import add_override_options, collect_overrides, say_replaced
 from launch.run.config import ConfigError, RunConfig
 from protocol.constants import EXIT_CONFIG
 from protocol.options import add_options, given
@@ -80,6 +80,8 @@ def main(args: argparse.Namespace) -> int:
             env, learner, transfer = collect_overrides(args)
             cfg = RunConfig(**given(args, RunConfig), env_overrides=env, learner=learner, transfer=transfer)
         cfg.validate()
+        if args.resume is None:
+            say_replaced(args, "kth run")
     except (ConfigError, ValueError, TypeError) as exc:
         print(f"kth run: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

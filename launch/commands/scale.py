@@ -32,6 +32,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+from launch import reading_sets
 from protocol.constants import EXIT_INTERRUPTED
 from protocol.stop_signals import handled
 
@@ -67,8 +68,10 @@ def _study(args: argparse.Namespace):
     for name in ("schedule", "seeds", "episodes", "block", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    reading_sets.get(args.reading_set)
     study = Study(args.scenario, tuple(sorted(set(args.n))), tuple(sorted(set(args.engine_n) - set(args.n))), methods,
-                  tuple(sorted(set(args.stages))), args.schedule, args.seeds, args.seed, args.episodes, args.block)
+                  tuple(sorted(set(args.stages))), args.schedule, args.seeds, args.seed, args.episodes, args.block,
+                  args.reading_set)
     if max(study.starts.values()) + study.episodes > study.schedule:
         raise ValueError(f"the last stage's window ends beyond the schedule's {study.schedule} episodes")
     steps = [s for s in args.steps.split(",") if s]
@@ -301,11 +304,12 @@ def _work(study, out: Path, args: argparse.Namespace) -> int:
     saved = out / "study.json"
     write_json(saved, study.to_json())
     command = ("kth scale --scenario {scenario} --methods {m} --n {ns} --engine-n {ens} --stages {st} --schedule "
-               "{schedule} --seeds {seeds} --seed {seed} --episodes {episodes} --block {block} --out {out}").format(
+               "{schedule} --seeds {seeds} --seed {seed} --episodes {episodes} --block {block} --reading-set {reading_set} "
+               "--out {out}").format(
         m=",".join(study.methods), ns=",".join(map(str, study.ns)), ens=",".join(map(str, study.engine_ns)),
         st=",".join(map(str, study.stages)), out=out, **{k: v for k, v in study.to_json().items()
                                                           if k in ("scenario", "schedule", "seeds", "seed",
-                                                                   "episodes", "block")})
+                                                                   "episodes", "block", "reading_set")})
     work_on = _Pieces(args.max_minutes)
     steps = args.steps.split(",")
     if "sweeps" in steps:
@@ -344,6 +348,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="the first seed")
     p.add_argument("--episodes", type=int, default=20, help="episodes per real run and engine window")
     p.add_argument("--block", type=int, default=10, help="the sweeps' metrics block (stage starts are rounded to it)")
+    p.add_argument("--reading-set", default=reading_sets.DEFAULT, metavar="{" + ",".join(reading_sets.NAMES) + "}",
+                   help="the named set of readings of every sweep and run (see kth sweep --help)")
     p.add_argument("--steps", default=",".join(STEPS), help=f"pieces to work on now, among {','.join(STEPS)}")
     p.add_argument("--max-minutes", type=float, default=None, help="start no new piece after this many minutes")
     p.add_argument("--workers", type=int, default=1,

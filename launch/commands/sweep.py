@@ -9,7 +9,7 @@ import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from launch.commands.options import add_override_options, collect_overrides
+from launch.commands.options import add_override_options, collect_overrides, say_replaced
 from launch.sweep.config import SweepConfig
 from protocol.constants import EXIT_CONFIG, EXIT_INTERRUPTED
 from protocol.options import add_options, check, given, option
@@ -93,6 +93,8 @@ def main(args: argparse.Namespace) -> int:
                 raise SweepDirError("--out DIR is required (or --resume DIR)")
             cfg, out = config_from_args(args), cmd.out
         cfg.validate()
+        if cmd.resume is None:
+            say_replaced(args, "kth sweep")
         resolve_workers(cmd.workers, cfg.seeds)  # a bad --workers fails before Ray starts
         backend = open_backend(args.ray)
         workers = resolve_workers(cmd.workers, cfg.seeds, backend.cpus)

@@ -40,7 +40,7 @@ def row_names(rows: list[tuple[Path, str, str]]) -> dict[tuple[Path, str], str]:
         twins = [other for other, s, m in rows if (s, m) == (scenario, method)]
         name = method
         if len(twins) > 1:
-            labels = [", ".join(f"{k} {v}" for k, v in off_default(t).items()) or "defaults" for t in twins]
+            labels = [reading_label(t) for t in twins]
             if len(set(labels)) < len(labels):
                 labels = [str(t) for t in twins]
             name = f"{method} [{labels[twins.index(d)]}]"
@@ -117,21 +117,32 @@ def load_partial(dirs: list[Path]):
         table.setdefault(cfg["scenario"], {}).update(metrics.summarize(t, episodes, evals=ev))
     return table, pa.concat_tables(kept), pa.concat_tables(kept_evals), episodes
 
-def readings_of(d: Path) -> tuple[dict, dict, bool]:
-    """(the readings of dir ``d``, their defaults for its scenario, whether the dir recorded them)."""
-    from agent_node.config import LearnerConfig, TransferConfig, readings
-    from env_server.mnt_core import scenario_config
+def readings_of(d: Path) -> tuple[dict, dict, str | None, bool]:
+    """(the readings of dir ``d``, those of its reading set for its scenario, the set's name as recorded (None for
+    a dir of a version that recorded none), whether the dir recorded its readings at all)."""
+    from launch import reading_sets
 
     path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
     saved = json.loads(path.read_text())
-    scenario = saved.get("scenario") or saved.get("config", {}).get("scenario", "3a5m")
-    default = readings(scenario_config(scenario), LearnerConfig(), TransferConfig())
-    return saved.get("readings", default), default, "readings" in saved
+    config = saved.get("config", {})
+    scenario = saved.get("scenario") or config.get("scenario", "3a5m")
+    name = saved.get("reading_set") or config.get("reading_set")
+    if name is None and (Path(d) / "config.json").exists():
+        name = json.loads((Path(d) / "config.json").read_text()).get("config", {}).get("reading_set")
+    got = saved.get("readings", reading_sets.resolved(name or reading_sets.DEFAULT, scenario))
+    label = reading_sets.describe(got, name, scenario).split(" + ")[0]
+    return got, reading_sets.resolved(label, scenario), name, "readings" in saved
 
-def off_default(d: Path) -> dict:
-    """The readings of dir ``d`` that are not their defaults."""
-    got, default, _ = readings_of(d)
-    return {k: v for k, v in got.items() if v is not None and v != default.get(k)}
+
+def reading_label(d: Path) -> str:
+    """Dir ``d``'s readings by set: ``immediate``, ``sparse-combination + etl_mutation 0``, ..."""
+    from launch import reading_sets
+
+    got, base, name, _ = readings_of(d)
+    scenario = json.loads((Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json"))
+                          .read_text()).get("scenario", "3a5m")
+    return reading_sets.describe(got, name, scenario if isinstance(scenario, str) else "3a5m")
+
 
 def switch_episode(dirs: list[Path]) -> int | None:
     """KT-Hybrid's E from the dirs' config.json, when they agree on one (None if none has one, or several)."""

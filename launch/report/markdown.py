@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from launch.report.figures import FIGURES
-from launch.report.load import readings_of
+from launch.report.load import reading_label, readings_of
 
 
 #: The paper's Table 1 (average success rate over training, 30 runs), for reference columns.
@@ -47,13 +47,14 @@ def _join(values: list[int]) -> str:
     return " or ".join(f"{v:,}" for v in values)
 
 def readings_text(dirs: list[Path]) -> str:
-    """One line per dir: the readings (docs/spec.md section 6) its results were made with; a reading
-    off its default is in bold. Results of a version that did not record them made today's defaults."""
-    lines = ["Readings (docs/spec.md; **bold**: not the default):"]
+    """One line per dir: its reading set and the readings (docs/spec.md section 6) its results were made with;
+    a reading off its set is in bold. Results of a version that did not record them made today's defaults."""
+    lines = ["Readings (docs/spec.md; the reading set first; **bold**: not the set's):"]
     for d in dirs:
-        got, default, recorded = readings_of(d)
-        cells = [f"**{k} {v}**" if v != default.get(k) else f"{k} {v}" for k, v in got.items() if v is not None]
-        lines.append(f"- {d}: " + ", ".join(cells) + ("" if recorded else " (not recorded: the defaults)"))
+        got, base, name, recorded = readings_of(d)
+        cells = [f"**{k} {v}**" if v != base.get(k) else f"{k} {v}" for k, v in got.items() if v is not None]
+        lines.append(f"- {d}: *{reading_label(d)}*" + ("" if name else " (set inferred)") + ": " + ", ".join(cells)
+                     + ("" if recorded else " (not recorded: the defaults)"))
     return "\n".join(lines)
 
 def against_markdown(against: dict[str, dict[str, dict]], reference: Path) -> str:

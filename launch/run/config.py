@@ -11,6 +11,7 @@ from pathlib import Path
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
 from agent_node.methods import check_transfer_options, make_method, switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
+from launch import reading_sets
 from protocol import evaluation
 from protocol.keys import agent_name, check_run_id
 from protocol.node_cli import (checkpoint_every_option, query_timeout_option, run_id_option, seed_option,
@@ -56,11 +57,15 @@ class RunConfig:
                                 cli=False)
     stop_episode: int | None = option(None, "the run stops before this episode (None: episodes)", cli=False)
     from_sweep: str | None = option(None, "the sweep directory the run started from (kth run --from-sweep)", cli=False)
+    reading_set: str = reading_sets.option_field()
     env_overrides: dict = option(help="MNTConfig fields over the scenario's", cli=False, factory=dict)
     learner: dict = option(help="LearnerConfig fields", cli=False, factory=dict)
     transfer: dict = option(help="TransferConfig fields", cli=False, factory=dict)
     #: extra arguments per child name, for tests and experiments (e.g. {"agent_1": ["--step-timeout", "5"]})
     extra_args: dict[str, list[str]] = option(help="extra arguments per child", cli=False, factory=dict)
+
+    def __post_init__(self) -> None:
+        reading_sets.fill(self)  # the set's readings written out, under any option given
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` for anything that would make a child fail at start."""
@@ -75,7 +80,7 @@ class RunConfig:
             raise ConfigError(str(exc)) from None
         try:
             method = make_method(self.method, self.episodes, self.switch_episode)
-            check_transfer_options([self.method], self.transfer)
+            check_transfer_options([self.method], reading_sets.beyond(self.reading_set, self.transfer))
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         self.switch_episode = method.switch_episode

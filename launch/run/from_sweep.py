@@ -22,7 +22,8 @@ import numpy as np
 from launch.run.config import ConfigError, RunConfig
 
 #: RunConfig fields a from-sweep run takes from the sweep (the numbers depend on them).
-FROM_SWEEP = ("scenario", "method", "episodes", "seed", "switch_episode", "env_overrides", "learner", "transfer")
+FROM_SWEEP = ("scenario", "method", "episodes", "seed", "switch_episode", "reading_set", "env_overrides", "learner",
+              "transfer")
 
 
 def _sweep(sweep_dir: Path):
@@ -44,6 +45,8 @@ def _differences(sweep, given: dict, env: dict, learner: dict, transfer: dict) -
     out = []
     if "scenario" in given and given["scenario"] != sweep.scenario:
         out.append(f"--scenario {given['scenario']} (the sweep's: {sweep.scenario})")
+    if "reading_set" in given and given["reading_set"] != sweep.reading_set:
+        out.append(f"--reading-set {given['reading_set']} (the sweep's: {sweep.reading_set})")
     resolved = (("env", scenario_config(sweep.scenario, **sweep.env_overrides), env),
                 ("learner", LearnerConfig(**sweep.learner), learner),
                 ("transfer", TransferConfig(**sweep.transfer), transfer))
@@ -96,7 +99,7 @@ def from_sweep_config(sweep_dir: Path, at_episode: int, given: dict, env: dict, 
         raise ConfigError(f"--from-sweep {sweep_dir}: differs from the sweep's configuration: {'; '.join(diff)}")
     rest = {"block": sweep.block} | {k: v for k, v in given.items() if k not in FROM_SWEEP}  # blocks as the sweep's
     return RunConfig(**rest, scenario=sweep.scenario, method=method, episodes=sweep.episodes, seed=seed,
-                     switch_episode=switch, env_overrides=dict(sweep.env_overrides), learner=dict(sweep.learner),
+                     switch_episode=switch, reading_set=sweep.reading_set, env_overrides=dict(sweep.env_overrides), learner=dict(sweep.learner),
                      transfer=dict(sweep.transfer), resume_episode=at_episode, start_episode=at_episode,
                      stop_episode=at_episode + m, from_sweep=str(Path(sweep_dir).resolve()))
 

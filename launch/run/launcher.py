@@ -19,6 +19,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from agent_node.methods import unused_transfer_options
 from agent_node.node import AgentNodeConfig
 from env_server.mnt_core import scenario_config
 from env_server.node import EnvServerConfig
@@ -73,10 +74,12 @@ class Launcher:
         out: list[tuple[str, EnvServerConfig | AgentNodeConfig]] = [(ENV_PROCESS, EnvServerConfig(
             listen=[cfg.listen], eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes,
             **self._node_options(ENV_PROCESS)))]
+        unused = unused_transfer_options([cfg.method], cfg.transfer)  # a reading set's, for another method
+        transfer = {k: v for k, v in cfg.transfer.items() if k not in unused}
         for i in range(cfg.n_agents):
             name = agent_name(i)
             out.append((name, AgentNodeConfig(agent=i, method=cfg.method, connect=[cfg.connect], learner=cfg.learner,
-                                              transfer=cfg.transfer, switch_episode=cfg.switch_episode,
+                                              transfer=transfer, switch_episode=cfg.switch_episode,
                                               query_timeout=cfg.query_timeout, step_timeout=cfg.step_timeout,
                                               **self._node_options(name))))
         return out

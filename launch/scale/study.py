@@ -39,6 +39,7 @@ class Study:
     seed: int
     episodes: int  # M, per real run and engine window
     block: int
+    reading_set: str = "reference"  # kth sweep --reading-set (the real runs take the sweep's)
 
     @property
     def starts(self) -> dict[int, int]:
@@ -74,7 +75,7 @@ def sweep_command(study: Study, out: Path, n: int, method: str) -> list[str]:
         return head + ["--resume", str(d), "--workers", "1", "--until-episode", str(last), "--no-progress"]
     return head + ["--scenario", study.scenario, "--n-agents", str(n), "--methods", method, "--seeds",
                    str(study.seeds), "--seed", str(study.seed), "--episodes", str(study.schedule), "--block",
-                   str(study.block), "--keep-checkpoints-at", ",".join(map(str, sorted(study.starts.values()))),
+                   str(study.block), "--reading-set", study.reading_set, "--keep-checkpoints-at", ",".join(map(str, sorted(study.starts.values()))),
                    "--until-episode", str(last), "--workers", "1", "--out", str(d), "--no-progress"]
 
 

@@ -9,6 +9,7 @@ import numpy as np
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
 from agent_node.methods import METHOD_NAMES, check_transfer_options, make_method, switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
+from launch import reading_sets
 from protocol import evaluation
 from protocol.options import check, option
 
@@ -48,9 +49,13 @@ class SweepConfig:
         help="keep the learners' state before episode K (a multiple of --block, below --episodes) as "
              "checkpoints/<method>.ep<K>.pt, for kth run --from-sweep", parse=episode_list, factory=list,
         metavar="K1,K2,...", default_text="none")
+    reading_set: str = reading_sets.option_field()
     env_overrides: dict = option(help="MNT fields over the scenario's", cli=False, factory=dict)
     learner: dict = option(help="LearnerConfig fields", cli=False, factory=dict)
     transfer: dict = option(help="TransferConfig fields", cli=False, factory=dict)
+
+    def __post_init__(self) -> None:
+        reading_sets.fill(self)  # the set's readings written out, under any option given
 
     def validate(self) -> None:
         """Raise ValueError naming the first problem; builds every object once to check it."""
@@ -71,7 +76,7 @@ class SweepConfig:
         if self.switch_episode is not None and "kt-hybrid" not in self.methods:
             raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
         check_together(LearnerConfig(**self.learner), TransferConfig(**self.transfer))
-        check_transfer_options(self.methods, self.transfer)
+        check_transfer_options(self.methods, reading_sets.beyond(self.reading_set, self.transfer))
         for m in self.methods:
             self.method(m)
 
