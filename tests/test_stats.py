@@ -152,15 +152,16 @@ def test_report_against_a_reference_dir_pairs_the_same_method(tmp_path, capsys):
 
 
 def test_report_names_one_method_of_several_readings_by_the_readings(tmp_path, capsys):
-    """The defaults' dir and a reading's dir in one report: a row per reading, the reference not paired with itself."""
+    """The default set's dir and a reading's dir in one report: a row per reading set (inferred from the readings
+    where none is recorded), the reference not paired with itself."""
     ref = _summary_dir(tmp_path / "ref", "3a5m", {"kt-hybrid": ([0, 1], [0.4, 0.5]), "idqn": ([0, 1], [0.5, 0.5])}, {})
     reading = _summary_dir(tmp_path / "replay", "3a5m", {"kt-hybrid": ([0, 1], [0.6, 0.6])},
                            {"boost_learning": "replay"})
     assert kth(["report", reading, ref, "--against", ref, "--baseline", "idqn", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc["scenarios"]["3a5m"]["paired"]) == {"kt-hybrid [reference + boost_learning replay]", "kt-hybrid [reference]"}
+    assert set(doc["scenarios"]["3a5m"]["paired"]) == {"kt-hybrid [sparse-combination]", "kt-hybrid [reference]"}
     # against idqn by seed: replay 0.6 - 0.5, 0.6 - 0.5; defaults 0.4 - 0.5, 0.5 - 0.5
-    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [reference + boost_learning replay]"]["success"]["mean_diff"] == \
+    assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [sparse-combination]"]["success"]["mean_diff"] == \
         pytest.approx(0.1)
     assert doc["scenarios"]["3a5m"]["paired"]["kt-hybrid [reference]"]["success"]["mean_diff"] == pytest.approx(-0.05)
     assert list(doc["against"]["dirs"]) == [reading]
