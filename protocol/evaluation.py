@@ -27,11 +27,23 @@ def episodes_option():
                   default_text="none")
 
 
+def final_option():
+    """``--eval-final F`` (kth sweep): the evaluation after the last training episode plays F episodes."""
+    return option(None, "greedy episodes of the evaluation after the last training episode, on layouts 0 .. F - 1 "
+                        "(the first M are those of every other point); needs --eval-every dividing --episodes",
+                  min=1, metavar="F", default_text="--eval-episodes")
+
+
 def check_options(every: int | None, episodes: int | None) -> None:
     """ValueError unless both are given or neither (their bounds are the options' own, checked with them)."""
     if (every is None) != (episodes is None):
         given, missing = ("--eval-every", "--eval-episodes") if episodes is None else ("--eval-episodes", "--eval-every")
         raise ValueError(f"{given} needs {missing}")
+
+
+def size(done: int, n_episodes: int, episodes: int, final: int | None) -> int:
+    """The greedy episodes of the evaluation after the first ``done`` of ``n_episodes`` training episodes."""
+    return final if final is not None and done == n_episodes else episodes
 
 
 def follows(done: int, every: int | None) -> bool:

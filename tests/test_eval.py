@@ -61,11 +61,40 @@ def test_eval_rows_and_summary_by_hand():
     second = eval_table("m", np.array([0, 1]), 1, 10, np.ones_like(outcomes))  # every agent succeeds
     import pyarrow as pa
 
-    summary, final = eval_summary(pa.concat_tables([first, second]), np.array([0, 1]))
+    summary, final, auc = eval_summary(pa.concat_tables([first, second]), np.array([0, 1]))
     assert final.tolist() == [1.0, 1.0] and summary["eval_success_final"] == 1.0
     assert summary["eval_curve"]["after_episodes"] == [5, 10]
     assert summary["eval_curve"]["mean"] == pytest.approx([2.5 / 6, 1.0])
-    assert summary["eval_episodes"] == 2
+    assert summary["eval_episodes"] == summary["eval_episodes_final"] == 2
+    # the area: each seed's mean over its two points, (4/6 + 1) / 2 and (1/6 + 1) / 2
+    assert auc.tolist() == pytest.approx([5 / 6, 7 / 12]) and summary["eval_success_auc"] == pytest.approx(17 / 24)
+
+
+def test_the_final_evaluation_plays_its_own_count_whose_first_episodes_are_every_points(tmp_path):
+    """--eval-final F: the last point plays F episodes on layouts 0 .. F - 1; an F-episode evaluation's first M
+    episodes are the M of an ordinary point (same layouts, same greedy policy)."""
+    out = tmp_path / "sw"
+    argv = ["sweep", "--methods", "idqn", "--seeds", "2", "--episodes", "6", "--block", "3", "--workers", "1",
+            "--no-progress", "--eval-every", "3", "--eval-episodes", "2"]
+    assert kth(argv + ["--eval-final", "5", "--out", str(out)]) == 0
+    ev = pq.read_table(out / "eval.parquet").to_pydict()
+    assert list(zip(ev["after_episodes"], ev["episodes"])) == [(3, 2), (3, 2), (6, 5), (6, 5)]
+    summary = json.loads((out / "summary.json").read_text())["methods"]["idqn"]
+    assert (summary["eval_episodes"], summary["eval_episodes_final"]) == (2, 5)
+    engine = SweepEngine(scenario_config("3a5m"), make_method("idqn", 6), 6, seeds=[0, 1])
+    for e in range(6):
+        engine.run_episode(e)
+    assert np.array_equal(engine.evaluate(5)[:, :2], engine.evaluate(2))
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--eval-final", "5"], "--eval-final needs an evaluation after the last episode"),
+    (["--eval-every", "4", "--eval-episodes", "2", "--eval-final", "5"], "--eval-every dividing --episodes 6"),
+    (["--eval-every", "3", "--eval-episodes", "2", "--eval-final", "0"], "--eval-final must be >= 1, got 0")])
+def test_a_final_evaluation_without_a_last_point_is_refused(extra, message, tmp_path, capsys):
+    argv = ["sweep", "--methods", "idqn", "--seeds", "1", "--episodes", "6", "--out", str(tmp_path / "x")]
+    assert kth(argv + extra) == 2
+    assert message in capsys.readouterr().err
 
 
 def _trace(method: str, episodes: int, evaluate_after: set[int], seeds=(3, 4), switch: int | None = None,

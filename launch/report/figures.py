@@ -11,7 +11,8 @@ from launch.report.load import load_summaries
 
 #: The per-seed figures the statistics are of: (summary key of the mean, per_seed key, column title).
 FIGURES = (("success_mean", "success", "success"), ("final_success_mean", "final_success", "final"),
-           ("eval_success_final", "eval_success_final", "greedy final"))
+           ("eval_success_final", "eval_success_final", "greedy final"),
+           ("eval_success_auc", "eval_success_auc", "greedy area"))
 
 def paired_figures(table: dict[str, dict[str, dict]], baseline: str) -> dict[str, dict[str, dict]]:
     """scenario -> method -> figure -> :func:`launch.sweep.stats.paired` of the method against ``baseline``.

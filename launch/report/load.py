@@ -21,7 +21,9 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
             raise FileNotFoundError(f"{d}: no summary.json (is the sweep complete? `kth sweep --resume {d}`)")
         summary = json.loads(path.read_text())
         methods = _methods(Path(d), summary)
-        if any("per_seed" not in e for e in methods.values()) and (Path(d) / "metrics.parquet").exists():
+        stale = any("per_seed" not in e or ("eval_success_final" in e and "eval_success_auc" not in e)
+                    for e in methods.values())
+        if stale and (Path(d) / "metrics.parquet").exists():
             methods = _resummarize(Path(d), methods)
         found += [(Path(d), summary["scenario"], method, entry) for method, entry in methods.items()]
     names = row_names([(d, scenario, method) for d, scenario, method, _ in found])
@@ -71,7 +73,8 @@ def _resummarize(d: Path, methods: dict[str, dict]) -> dict[str, dict]:
     episodes = {e["episodes"] for e in methods.values()}
     if len(episodes) != 1:
         return methods
-    return metrics.summarize(pq.read_table(d / "metrics.parquet"), episodes.pop())
+    evals = pq.read_table(d / "eval.parquet") if (d / "eval.parquet").exists() else None
+    return metrics.summarize(pq.read_table(d / "metrics.parquet"), episodes.pop(), evals=evals)
 
 def load_partial(dirs: list[Path]):
     """Summaries of sweeps still running or stopped, over the episodes every method has finished.

@@ -45,6 +45,7 @@ class SweepConfig:
     block: int = option(100, "episodes per metrics block", min=1)
     eval_every: int | None = evaluation.every_option()
     eval_episodes: int | None = evaluation.episodes_option()
+    eval_final: int | None = evaluation.final_option()
     keep_checkpoints_at: list[int] = option(
         help="keep the learners' state before episode K (a multiple of --block, below --episodes) as "
              "checkpoints/<method>.ep<K>.pt, for kth run --from-sweep", parse=episode_list, factory=list,
@@ -69,6 +70,9 @@ class SweepConfig:
             raise ValueError(f"a method is listed twice: {self.methods}")
         check(self)
         evaluation.check_options(self.eval_every, self.eval_episodes)
+        if self.eval_final is not None and (self.eval_every is None or self.episodes % self.eval_every):
+            raise ValueError(f"--eval-final needs an evaluation after the last episode: --eval-every dividing "
+                             f"--episodes {self.episodes}")
         for k in self.keep_checkpoints_at:
             if not 0 <= k < self.episodes or k % self.block:
                 raise ValueError(f"--keep-checkpoints-at {k}: not a block start (a multiple of --block {self.block} "

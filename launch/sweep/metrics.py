@@ -184,25 +184,31 @@ def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1, eva
         entry["per_seed"] = {"seed": seeds.tolist(), "success": success.tolist(), "final_success": final_success.tolist()}
         ev = None if evals is None else evals.filter(pc.equal(evals["method"], method))
         if ev is not None and ev.num_rows:
-            greedy, final_eval = eval_summary(ev, seeds)
+            greedy, final_eval, auc = eval_summary(ev, seeds)
             entry |= greedy
             entry["per_seed"]["eval_success_final"] = final_eval.tolist()
+            entry["per_seed"]["eval_success_auc"] = auc.tolist()
         out[method] = entry
     return out
 
 
-def eval_summary(t: pa.Table, seeds: np.ndarray) -> tuple[dict, np.ndarray]:
+def eval_summary(t: pa.Table, seeds: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
     """One method's greedy evaluation: ``eval_success_final`` (mean over seeds of the last point's success
-    rate) with :func:`launch.sweep.stats.describe`'s keys, ``eval_episodes`` (M), and ``eval_curve``: per
-    point ``after_episodes``, the ``mean`` over seeds and its 95 % t interval ``ci95`` ([lo, hi] per point;
-    null with one seed); and the per-seed success rates of the last point."""
+    rate) and ``eval_success_auc`` (the area under each seed's evaluation curve over its points, as a mean
+    success rate: the points are evenly spaced) with :func:`launch.sweep.stats.describe`'s keys,
+    ``eval_episodes`` (M) and ``eval_episodes_final``, and ``eval_curve``: per point ``after_episodes``, the
+    ``mean`` over seeds and its 95 % t interval ``ci95`` ([lo, hi] per point; null with one seed); and the
+    per-seed success rates of the last point and the per-seed areas."""
     seed, after = np.asarray(t["seed"]), np.asarray(t["after_episodes"])
     v = np.asarray(t["eval_success"], dtype=np.float64)
     points = np.unique(after)
     grid = np.array([[v[(seed == s) & (after == p)][0] for p in points] for s in seeds])
-    final = grid[:, -1]
+    final, auc = grid[:, -1], grid.mean(axis=1)
     mean, lo, hi = stats.mean_ci95_columns(grid)
     ci = [[float(a), float(b)] for a, b in zip(lo, hi)] if len(seeds) > 1 else None
+    sizes = np.asarray(t["episodes"])
     return {"eval_success_final": float(final.mean()), **stats.describe(final, "eval_success_final"),
-            "eval_episodes": int(np.asarray(t["episodes"])[0]),
-            "eval_curve": {"after_episodes": points.tolist(), "mean": mean.tolist(), "ci95": ci}}, final
+            "eval_success_auc": float(auc.mean()), **stats.describe(auc, "eval_success_auc"),
+            "eval_episodes": int(sizes[0]),
+            "eval_episodes_final": int(sizes[after == points[-1]][0]),
+            "eval_curve": {"after_episodes": points.tolist(), "mean": mean.tolist(), "ci95": ci}}, final, auc

@@ -208,8 +208,8 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
                     for a, b in _segments(e0, e1, cfg.eval_every):
                         results += engine.run_block(a, b, lambda: bar.update(1))
                         if evaluation.follows(b, cfg.eval_every):
-                            eval_stream.write(metrics.eval_table(name, cfg.seed_list, block, b,
-                                                                 engine.evaluate(cfg.eval_episodes)))
+                            m = evaluation.size(b, cfg.episodes, cfg.eval_episodes, cfg.eval_final)
+                            eval_stream.write(metrics.eval_table(name, cfg.seed_list, block, b, engine.evaluate(m)))
                     outcomes[:, e0:e1] = np.stack([r.outcomes for r in results], axis=1)
                     stream.write(metrics.block_table(
                         name, cfg.seed_list, block, e0, outcomes[:, e0:e1],
