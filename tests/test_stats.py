@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -34,6 +35,15 @@ def test_mean_ci_is_the_t_interval():
     assert [lo[1], hi[1]] == pytest.approx(stats.mean_ci95(grid[:, 1]))
 
 
+def test_holm_by_hand():
+    # m = 4, sorted 0.01, 0.03, 0.04, 0.5: 4 x 0.01 = 0.04; 3 x 0.03 = 0.09; 2 x 0.04 = 0.08 -> 0.09 (monotone);
+    # 1 x 0.5 = 0.5; given back in the order given; a product above 1 is 1
+    assert stats.holm([0.01, 0.04, 0.03, 0.5]) == pytest.approx([0.04, 0.09, 0.09, 0.5])
+    assert stats.holm([0.6, 0.2]) == pytest.approx([0.6, 0.4])  # 2 x 0.2; max(0.4, 1 x 0.6)
+    assert stats.holm([0.6, 0.7, 0.9]) == [1.0, 1.0, 1.0]  # 3 x 0.6 and 2 x 0.7 capped at 1
+    assert stats.holm([0.02]) == [0.02]
+
+
 def test_paired_by_seed_by_hand():
     x, seeds_x = [0.5, 0.6, 0.7], [0, 1, 2]
     y, seeds_y = [0.55, 0.5, 0.6], [2, 0, 1]  # the baseline's seeds in another order
@@ -45,6 +55,10 @@ def test_paired_by_seed_by_hand():
     assert p["diff_ci95"] == pytest.approx([0.05 - T975[2] * 0.05, 0.05 + T975[2] * 0.05], abs=1e-4)
     # all 9 pairs: x = 0.5 beats none and ties 0.5 (1/2); 0.6 beats 0.5, 0.55 and ties 0.6 (5/2); 0.7 beats all (3)
     assert p["prob_improvement"] == pytest.approx(6 / 9)
+    # paired t = 0.05 / 0.05 = 1 on 2 degrees of freedom; the t(2) CDF is 1/2 + t / (2 sqrt(t^2 + 2)):
+    # p = 2 (1 - (1/2 + 1 / (2 sqrt 3))) = 1 - 1 / sqrt 3
+    assert p["p_value"] == pytest.approx(1 - 1 / math.sqrt(3))
+    assert stats.paired([0.5, 0.6], [0, 1], [0.4, 0.5], [0, 1])["p_value"] is None  # equal differences
     with pytest.raises(stats.PairingError, match="seeds differ"):
         stats.paired(x, seeds_x, y, [0, 1, 3])
 

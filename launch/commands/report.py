@@ -10,10 +10,11 @@ import json
 import sys
 from pathlib import Path
 
-from launch.report.figures import across_scenarios, against_figures, messages_figures, paired_figures, report_json
+from launch.report.figures import (across_scenarios, against_figures, holm_family, messages_figures, paired_figures,
+                                   report_json)
 from launch.report.load import load_partial, load_summaries, name_curves, switch_episode
-from launch.report.markdown import (against_markdown, markdown_table, messages_markdown, readings_text,
-                                    statistics_markdown)
+from launch.report.markdown import (against_markdown, holm_markdown, markdown_table, messages_markdown,
+                                    readings_text, statistics_markdown)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,6 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--messages", action="store_true",
                    help="also the transfer messages per episode of each method in the first and last 10 %% of "
                         "training and, in a sweep with kt-hybrid, before and from its switch episode E")
+    p.add_argument("--holm", action="store_true",
+                   help="also correct the paired comparisons of success over training (--baseline, --against) "
+                        "for their number: Holm-Bonferroni adjusted p-values over all of them")
     p.add_argument("--json", action="store_true",
                    help="print (and --out write) the figures as JSON instead of Markdown")
     p.set_defaults(func=main)
@@ -53,6 +57,7 @@ def main(args: argparse.Namespace) -> int:
         across = across_scenarios(table)
         against = against_figures(args.dirs, args.against) if args.against is not None else None
         messages = messages_figures(args.dirs) if args.messages else None
+        holm = holm_family(paired, against) if args.holm else None
     except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"kth report: error: {err}", file=sys.stderr)
         return 2
@@ -64,6 +69,8 @@ def main(args: argparse.Namespace) -> int:
             doc["against"] = {"reference": str(args.against), "dirs": against}
         if messages is not None:
             doc["messages_by_phase"] = messages
+        if holm is not None:
+            doc["holm"] = holm
         text = json.dumps(doc, indent=2)
     else:
         text = markdown_table(table, with_paper=not args.no_paper) + "\n\n" + readings_text(args.dirs)
@@ -72,6 +79,8 @@ def main(args: argparse.Namespace) -> int:
             text += "\n" + against_markdown(against, args.against)
         if messages is not None:
             text += "\n" + messages_markdown(messages)
+        if holm is not None:
+            text += "\n\n" + holm_markdown(holm)
         if partial is not None:
             finished = all((Path(d) / "summary.json").exists() for d in args.dirs)
             why = "every sweep has finished" if finished else "the sweeps had not finished"

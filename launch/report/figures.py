@@ -108,3 +108,18 @@ def report_json(table: dict[str, dict[str, dict]], paired: dict | None, baseline
     scenarios = {s: {"methods": methods} | ({"paired": paired[s]} if paired is not None else {})
                  for s, methods in table.items()}
     return {"scenarios": scenarios, "baseline": baseline, "across_scenarios": across, "statistics": stats.DESCRIPTION}
+
+
+def holm_family(paired: dict | None, against: dict | None, figure: str = "success") -> list[dict]:
+    """Every paired comparison of ``figure`` the report makes (against the baseline method, then against the
+    reference dir), each with its Holm-Bonferroni adjusted p over all of them (:func:`launch.sweep.stats.holm`)."""
+    from launch.sweep import stats
+
+    rows = [{"comparison": f"{scenario}: {method} - baseline", **f[figure]}
+            for scenario, methods in (paired or {}).items() for method, f in methods.items() if figure in f]
+    rows += [{"comparison": f"{d}: {method} - the same method of --against", **f[figure]}
+             for d, methods in (against or {}).items() for method, f in methods.items() if figure in f]
+    rows = [r for r in rows if r["p_value"] is not None]
+    for r, adjusted in zip(rows, stats.holm([r["p_value"] for r in rows])):
+        r["p_holm"] = adjusted
+    return rows

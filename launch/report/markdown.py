@@ -146,3 +146,13 @@ def statistics_markdown(table: dict[str, dict[str, dict]], paired: dict | None, 
                  "pairs, ties one half; across scenarios: runs resampled within each scenario. Bootstrap: "
                  "scipy.stats.bootstrap, fixed seed (launch/sweep/stats.py)."]
     return "\n".join(rows)
+
+
+def holm_markdown(rows: list[dict], figure: str = "success over training") -> str:
+    """The Holm-Bonferroni table of :func:`launch.report.figures.holm_family`."""
+    lines = [f"### Holm-Bonferroni over the {len(rows)} paired comparisons of {figure} above", "",
+             "| comparison | difference, points [95 % CI] | p (paired t) | p, Holm | holds at 0.05 |", "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['comparison']} | {_pct(r['mean_diff'], r['diff_ci95'], sign=True)} | {r['p_value']:.2g} | "
+                     f"{r['p_holm']:.2g} | {'yes' if r['p_holm'] <= 0.05 else 'no'} |")
+    return "\n".join(lines)

@@ -105,7 +105,8 @@ def probability_of_improvement(x: Sequence[float], y: Sequence[float]) -> float:
 def paired(x: Sequence[float], seeds_x: Sequence[int], y: Sequence[float], seeds_y: Sequence[int]) -> dict:
     """A method (``x``) against a baseline (``y``), per-seed values paired by seed.
 
-    ``mean_diff`` and its t interval ``diff_ci95`` are of the per-seed differences x - y; ``wins`` is the
+    ``mean_diff`` and its t interval ``diff_ci95`` are of the per-seed differences x - y, ``p_value`` the
+    two-sided paired t-test's (None with fewer than two seeds, or all differences equal); ``wins`` is the
     number of seeds where x > y (``losses`` x < y); ``prob_improvement`` see :func:`probability_of_improvement`.
     Raises :class:`PairingError` when the two do not cover the same seeds.
     """
@@ -116,8 +117,22 @@ def paired(x: Sequence[float], seeds_x: Sequence[int], y: Sequence[float], seeds
     x = np.asarray(x, dtype=np.float64)
     y = np.array([y_of[s] for s in sx])
     d = x - y
+    p = stats.ttest_1samp(d, 0.0).pvalue if d.size >= 2 and np.ptp(d) > 0 else None
     return {"seeds": len(sx), "mean_diff": float(d.mean()), "diff_ci95": mean_ci95(d),
-            "wins": int((d > 0).sum()), "losses": int((d < 0).sum()), "prob_improvement": probability_of_improvement(x, y)}
+            "p_value": None if p is None else float(p), "wins": int((d > 0).sum()), "losses": int((d < 0).sum()), "prob_improvement": probability_of_improvement(x, y)}
+
+
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values of one family of m tests, in the order given: the k-th smallest
+    p (k = 1 .. m) becomes max over j <= k of min(1, (m - j + 1) p_(j)). A test survives at level alpha
+    when its adjusted p is at most alpha (the family-wise error rate is then at most alpha)."""
+    p = np.asarray(p_values, dtype=np.float64)
+    order = np.argsort(p, kind="stable")
+    m = p.size
+    adjusted = np.maximum.accumulate(np.minimum(1.0, (m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = adjusted
+    return out.tolist()
 
 
 def _seeds_text(seeds: list[int]) -> str:
