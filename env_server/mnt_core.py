@@ -123,7 +123,7 @@ def scenario_option():
 
 
 def scenario_config(scenario: str = "3a5m", **overrides) -> MNTConfig:
-    """The named scenario with any of :data:`OVERRIDABLE` overridden."""
+    """The named scenario with any of :data:`OVERRIDABLE` overridden; its name lists the overrides that change it."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     unknown = set(overrides) - set(OVERRIDABLE)
@@ -132,7 +132,8 @@ def scenario_config(scenario: str = "3a5m", **overrides) -> MNTConfig:
             f"unknown override(s) {', '.join(sorted(unknown))}; overridable: {', '.join(OVERRIDABLE)}"
         )
     base = SCENARIOS[scenario]
-    name = scenario if not overrides else scenario + "+" + ",".join(f"{k}={v}" for k, v in sorted(overrides.items()))
+    changed = sorted((k, v) for k, v in overrides.items() if getattr(base, k) != v)
+    name = scenario if not changed else scenario + "+" + ",".join(f"{k}={v}" for k, v in changed)
     return replace(base, **overrides, name=name)
 
 

@@ -42,9 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "run's Zenoh router on --listen, the agents its clients. Writes summary.json, episodes.npz, "
                     "metrics.parquet, success.png and messages.png to --out. Stops everything and exits non-zero "
                     "when any process dies, and exits 130 on Ctrl-C, SIGTERM or SIGHUP. The defaults are the main "
-                    "job: 3a5m (3 agents, 5 mines, 16 x 16), metl-es, 1,200 episodes, seed 0: about 1 minute on 2 "
-                    "idle cores (3 when busy), the success rate rising from 0.13 in the first block of 100 episodes "
-                    "to 0.33 in the last (KT-Hybrid does not learn visibly in that time: see the README).",
+                    "job: 3a5m (3 agents, 5 mines, 16 x 16), metl-es, 3,000 episodes, seed 0, the reading set "
+                    "'reference' (the sparse reward): the success rate rises from about 0.08 in the first block of "
+                    "100 episodes to about 0.25 in the last (the README gives its time).",
     )
     add_options(p, RunConfig, suppress=True)  # only what the user set is in args (--from-sweep checks it)
     p.add_argument("--resume", type=Path, default=None, metavar="DIR",

@@ -128,7 +128,7 @@ def readings_of(d: Path) -> tuple[dict, dict, str | None, bool]:
     path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
     saved = json.loads(path.read_text())
     config = saved.get("config", {})
-    scenario = saved.get("scenario") or config.get("scenario", "3a5m")
+    scenario = (saved.get("scenario") or config.get("scenario", "3a5m")).split("+")[0]  # a run's: "3a5m+n_mines=3"
     name = saved.get("reading_set") or config.get("reading_set")
     if name is None and (Path(d) / "config.json").exists():
         name = json.loads((Path(d) / "config.json").read_text()).get("config", {}).get("reading_set")
@@ -142,9 +142,10 @@ def reading_label(d: Path) -> str:
     from launch import reading_sets
 
     got, base, name, _ = readings_of(d)
-    scenario = json.loads((Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json"))
-                          .read_text()).get("scenario", "3a5m")
-    return reading_sets.describe(got, name, scenario if isinstance(scenario, str) else "3a5m")
+    saved = json.loads((Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json"))
+                       .read_text())
+    scenario = (saved.get("scenario") or saved.get("config", {}).get("scenario", "3a5m")).split("+")[0]
+    return reading_sets.describe(got, name, scenario)
 
 
 def switch_episode(dirs: list[Path]) -> int | None:

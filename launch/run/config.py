@@ -33,7 +33,7 @@ class RunConfig:
 
     scenario: str = scenario_option()
     method: str = option("metl-es", "the transfer method: idqn, metl-es, etl, kt-hybrid, adhoc-td, adhoc-visit")
-    episodes: int = option(1200, "training episodes", min=1)
+    episodes: int = option(3000, "training episodes", min=1)
     seed: int = seed_option()
     out: Path | None = option(None, "run directory (required unless --resume)", default_text="none")
     switch_episode: int | None = switch_episode_option()
