@@ -13,6 +13,7 @@ import pytest
 from launch.cli import main as kth
 from launch.commands.grid import load_cells
 from launch.reading_sets import beyond, resolved
+from launch.sweep.config import SweepConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -162,4 +163,5 @@ def test_every_published_cell_is_the_config_of_its_grid(study, tmp_path):
     assert published
     for c in published:
         saved = json.loads((ROOT / "docs/results" / study / c.name / "config.json").read_text())
-        assert (c.cfg.to_json(), c.cfg.readings()) == (saved["config"], saved["readings"]), c.name
+        again = SweepConfig.from_json(saved["config"])  # fields added since (at their defaults) included
+        assert (c.cfg.to_json(), c.cfg.readings()) == (again.to_json(), saved["readings"]), c.name
