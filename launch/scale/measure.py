@@ -85,7 +85,7 @@ def engine_window(study, out: Path, n: int, method: str, k: int) -> list[dict]:
     sd = sweep_dir(out, n, method)
     cfg = load_config(sd) if (sd / "config.json").is_file() else SweepConfig(
         scenario=study.scenario, methods=[method], seeds=study.seeds, seed=study.seed, episodes=study.schedule,
-        block=study.block, env_overrides={"n_agents": n})
+        block=study.block, reading_set=study.reading_set, env_overrides={"n_agents": n})
     engine = SweepEngine(scenario_config(cfg.scenario, **cfg.env_overrides), cfg.method(method), cfg.episodes,
                          cfg.seed_list, LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer))
     if k:
