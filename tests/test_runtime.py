@@ -25,6 +25,7 @@ import pytest
 from agent_node.accounting import TRANSFER_KINDS, receivers
 from agent_node.methods import make_method
 from env_server.mnt_core import Outcome, scenario_config
+from launch.reading_sets import beyond
 from launch.sweep.engine import SweepEngine
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -144,7 +145,8 @@ def test_learner_transfer_and_environment_overrides_reach_every_node(tmp_path):
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["scenario"] == "3a5m+max_steps=20,n_mines=3"
-    assert (s["config"]["env_overrides"], s["config"]["learner"], s["config"]["transfer"]) == (env, learner, transfer)
+    assert tuple(beyond("reference", s["config"][k]) for k in ("env_overrides", "learner", "transfer")) == (
+        env, learner, transfer)  # the options given, beside the reading set's values
     outcomes, messages = engine("etl", 6, 4, env=env, learner=learner, transfer=transfer)
     ep = np.load(tmp_path / "episodes.npz")
     assert np.array_equal(ep["outcomes"], outcomes) and np.array_equal(ep["messages"], messages)
@@ -346,12 +348,12 @@ def test_nodes_started_by_hand(tmp_path):
 READINGS = {
     "all": (["--boost-learning", "window", "--boost-window", "40", "--boost-lr", "0.25", "--boost-advice", "off",
              "--tau-unit", "episodes", "--share-a", "4", "--share-b", "0.002", "--ask-prob", "0.5",
-             "--collision", "reference", "--n-agents", "4"],
-            {"collision": "reference", "n_agents": 4},
+             "--collision", "terminal", "--n-agents", "4"],
+            {"collision": "terminal", "n_agents": 4},
             {"boost_learning": "window", "boost_window": 40, "boost_lr": 0.25, "boost_advice": "off",
              "tau_unit": "episodes", "share_a": 4.0, "share_b": 0.002, "ask_prob": 0.5}),
-    "advice": (["--boost-learning", "replay", "--boost-lr", "0.3", "--ask-prob", "0.5", "--collision", "reference"],
-               {"collision": "reference"}, {"boost_learning": "replay", "boost_lr": 0.3, "ask_prob": 0.5}),
+    "advice": (["--boost-learning", "replay", "--boost-lr", "0.3", "--ask-prob", "0.5", "--collision", "terminal"],
+               {"collision": "terminal"}, {"boost_learning": "replay", "boost_lr": 0.3, "ask_prob": 0.5}),
 }
 
 
@@ -373,8 +375,10 @@ def test_run_matches_engine_with_readings_off_their_defaults(tmp_path, case):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["rejected_messages"] == {} and summary["advice_timeouts"] == 0
     run_cfg = json.loads((tmp_path / "run_config.json").read_text())
-    assert run_cfg["env_overrides"] == env and run_cfg["transfer"] == transfer
-    assert summary["readings"]["collision"] == "reference" and summary["readings"]["n_agents"] == n
+    # the options given, beside the default reading set's values that every config writes out
+    assert run_cfg["reading_set"] == "reference"
+    assert beyond("reference", run_cfg["env_overrides"]) == env and beyond("reference", run_cfg["transfer"]) == transfer
+    assert summary["readings"]["collision"] == "terminal" and summary["readings"]["n_agents"] == n
 
 
 # ------------------------------------------------------------------ configuration errors
