@@ -127,10 +127,9 @@ class Asker:
     def answers(self) -> Any:
         """The finished get's replies as (1, n) :class:`~agent_node.learner.Answers`, column = advisor id (as the
         engine gathers them); the get is over."""
-        from agent_node.learner import Answers
+        from agent_node.decisions import Answers
 
-        out = Answers(np.zeros((1, self.n), bool), np.zeros((1, self.n), np.int64),
-                      np.zeros((1, self.n), np.int64), np.zeros((1, self.n), np.float64))
+        out = Answers.none(1, self.n)
         for j, r in self.get.replies.items():
             out.gives[0, j] = True
             out.action[0, j] = r.action

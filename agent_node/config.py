@@ -61,6 +61,9 @@ class TransferConfig:
                            choices=TAU_UNITS)
     ask_prob: float = option(1.0, "probability that an acting agent asks for advice in a step (KT rules: the "
                              "Boosting phase and eTL), a keyed draw", min=0, max=1)
+    super_bandwidth: float = option(0.1, "SUPER: share a transition whose |TD error| is above the (1 - B) quantile of "
+                                    "the window (0 shares nothing, 1 every transition)", min=0, max=1, finite=True)
+    super_window: int = option(1500, "SUPER: own transitions whose |TD error| the quantile is taken over", min=1)
 
     def __post_init__(self) -> None:
         check(self)

@@ -19,32 +19,18 @@ from typing import Sequence
 import numpy as np
 
 from agent_node import kernel, transfer
+from agent_node.advising import advice_rule
 from agent_node.config import LearnerConfig, check_together
+from agent_node.decisions import Answers, Decision
 from agent_node.methods import Phase
 from agent_node.policy import epsilon_greedy, greedy
 from agent_node.qnet import QNet, init_qnet
 from agent_node.replay import ReplayBuffer, Transitions
+from agent_node.sharing import SharingRule, sharing_rule
+from agent_node.visits import VisitCounts
 from protocol.keyed_random import Purpose, uniforms
 
-
-@dataclass
-class Decision:
-    """A learner's own choice in one step, before any advice."""
-
-    q: np.ndarray  # (B, 5) float32: Q(o, .) of the online network
-    action: np.ndarray  # (B,) int64: epsilon-greedy over feasible actions
-    max_q: np.ndarray  # (B,) float64: M after this choice (committed at the end of the step)
-    significance: np.ndarray  # (B,) float64: h = Q(o, a_own) / M
-
-
-@dataclass
-class Answers:
-    """Advisors' answers to one query each: (B,) arrays, or (B, K) when gathered per advisee."""
-
-    gives: np.ndarray  # bool: an answer is sent
-    action: np.ndarray  # int64: the advised action (greedy over the advisee's mask)
-    successes: np.ndarray  # int64: l_j (KT rules)
-    significance: np.ndarray  # float64: h_j (KT rules)
+__all__ = ["Answers", "BatchedLearner", "Decision", "Incoming", "LearnerConfig", "VisitCounts"]
 
 
 @dataclass
@@ -55,46 +41,6 @@ class Incoming:
     valid: np.ndarray  # (B,) bool: row b received one from this sender
     transitions: Transitions
     q: np.ndarray  # (B,) float64: the Q the sender attached (Eq. 12 slot)
-
-
-class VisitCounts:
-    """n(s) per learner for the AdHoc rules; MNT observations are discrete, so the bytes are the key."""
-
-    def __init__(self, batch: int) -> None:
-        self._counts: list[dict[bytes, int]] = [{} for _ in range(batch)]
-
-    @staticmethod
-    def keys(obs: np.ndarray) -> list[bytes]:
-        """One key per row of ``obs`` (B, D)."""
-        return [row.tobytes() for row in np.ascontiguousarray(obs, dtype=np.float32)]
-
-    def get(self, keys: Sequence[bytes], rows: np.ndarray | None = None) -> np.ndarray:
-        """n(s) of row b (or of row ``rows[k]``) for state ``keys[b]`` (``keys[k]``)."""
-        counts = self._counts if rows is None else [self._counts[r] for r in rows]
-        return np.array([c.get(k, 0) for c, k in zip(counts, keys)], dtype=np.int64)
-
-    def add(self, rows: np.ndarray, keys: Sequence[bytes]) -> None:
-        """Count one visit of ``keys[b]`` for every row b in ``rows``."""
-        for b in np.flatnonzero(rows):
-            counts = self._counts[b]
-            counts[keys[b]] = counts.get(keys[b], 0) + 1
-
-    def to_arrays(self, obs_dim: int) -> dict[str, np.ndarray]:
-        """Plain arrays (row, observation, count) for a checkpoint."""
-        rows = [b for b, c in enumerate(self._counts) for _ in c]
-        obs = [np.frombuffer(k, dtype=np.float32) for c in self._counts for k in c]
-        return {
-            "visit_rows": np.array(rows, dtype=np.int64),
-            "visit_obs": np.stack(obs) if obs else np.zeros((0, obs_dim), np.float32),
-            "visit_counts": np.array([v for c in self._counts for v in c.values()], dtype=np.int64),
-        }
-
-    def load_arrays(self, rows: np.ndarray, obs: np.ndarray, counts: np.ndarray) -> None:
-        """Restore what :meth:`to_arrays` wrote."""
-        for c in self._counts:
-            c.clear()
-        for b, key, n in zip(rows.tolist(), self.keys(obs), counts.tolist()):
-            self._counts[b][key] = n
 
 
 class BatchedLearner:
@@ -109,6 +55,7 @@ class BatchedLearner:
         agents: np.ndarray,
         n_agents: int,
         steps_per_episode: int = 30,
+        sharing_rules: Sequence[SharingRule] = (),
     ) -> None:
         check_together(cfg, transfer_cfg)
         self.cfg, self.transfer_cfg = cfg, transfer_cfg
@@ -139,11 +86,15 @@ class BatchedLearner:
         self.visits = VisitCounts(b)
         self.ask_budget = np.full(b, transfer_cfg.adhoc_ask_budget, dtype=np.int64)
         self.give_budget = np.full(b, transfer_cfg.adhoc_give_budget, dtype=np.int64)
-        self._advised: list[set[bytes]] = [set() for _ in range(b)]
+        self.advised: list[set[bytes]] = [set() for _ in range(b)]  # AdHoc: states advised this episode
         self._pending_max_q = self.max_q.copy()
         self._pending_given = np.zeros(b, dtype=np.int64)
         self._keys: list[bytes] | None = None
         self._draws: dict[int, object] = {}  # purpose -> (B, T, count) draws of episode self._draws[-1]
+        #: The state of the run's sharing rules, "<rule>.<name>" -> (B, ...) array (saved in checkpoints).
+        self.rule_state: dict[str, np.ndarray] = {}
+        for rule in sharing_rules:
+            self.rule_state |= {f"{rule.name}.{k}": v for k, v in rule.state(b, transfer_cfg).items()}
 
     # ------------------------------------------------------------- checkpoints
     _ARRAYS = ("tau", "successes", "max_q", "q_slots", "ask_budget", "give_budget")
@@ -158,7 +109,7 @@ class BatchedLearner:
         state |= {f"target.{i}": a for i, a in enumerate(self.target.arrays())}
         for name, buf in self._buffers():
             state |= {f"{name}.data": buf.data, f"{name}.size": buf.size, f"{name}.ptr": buf.ptr}
-        state |= {name: getattr(self, name) for name in self._ARRAYS}
+        state |= {name: getattr(self, name) for name in self._ARRAYS} | self.rule_state
         return state | self.visits.to_arrays(self.buffer.obs_dim)
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
@@ -180,6 +131,8 @@ class BatchedLearner:
         for name in self._ARRAYS:
             mine = getattr(self, name)
             setattr(self, name, _same_shape(mine, state, name).astype(mine.dtype))
+        for key, mine in self.rule_state.items():
+            np.copyto(mine, _same_shape(mine, state, key))
         self._pending_max_q = self.max_q.copy()
         self.visits.load_arrays(np.asarray(state["visit_rows"]), np.asarray(state["visit_obs"]),
                                 np.asarray(state["visit_counts"]))
@@ -232,11 +185,11 @@ class BatchedLearner:
 
     def start_episode(self) -> None:
         """Forget which states were advised this episode (AdHoc: at most once per state per episode)."""
-        for s in self._advised:
+        for s in self.advised:
             s.clear()
         self._draws.clear()
 
-    def _draw(self, purpose: Purpose, episode: int, step: int, count: int) -> np.ndarray:
+    def draw(self, purpose: Purpose, episode: int, step: int, count: int) -> np.ndarray:
         """(B, count) keyed uniforms at (seed, agent, episode, step, purpose).
 
         The whole episode's draws of a purpose are made at its first use (the same numbers, one call).
@@ -256,7 +209,7 @@ class BatchedLearner:
                eps: float) -> Decision:
         """Own epsilon-greedy choice; stages ``M = max(M, Q(o, a_own))`` and ``h = Q(o, a_own) / M``."""
         q = self.q_values(obs)
-        u = self._draw(Purpose.EXPLORE, episode, step, 2)
+        u = self.draw(Purpose.EXPLORE, episode, step, 2)
         action = epsilon_greedy(q, mask, eps, u)
         q_own = q[np.arange(len(action)), action].astype(np.float64)
         max_q = np.where(active, np.maximum(self.max_q, q_own), self.max_q)
@@ -264,83 +217,56 @@ class BatchedLearner:
         self._keys = None
         return Decision(q, action, max_q, transfer.self_significance(q_own, max_q))
 
-    def _state_keys(self, obs: np.ndarray) -> list[bytes]:
+    def state_keys(self, obs: np.ndarray) -> list[bytes]:
+        """The visit-count keys of this step's observations ``obs`` (made once per step)."""
         if self._keys is None:
             self._keys = VisitCounts.keys(obs)
         return self._keys
 
     def ask(self, kind: str, obs: np.ndarray, active: np.ndarray, episode: int, step: int) -> np.ndarray:
-        """(B,) bool: the learner queries the others this step."""
-        if kind == "kt":  # --ask-prob, a keyed draw per acting agent and step (default 1: always)
-            p = self.transfer_cfg.ask_prob
-            if p >= 1.0:
-                return active.copy()
-            return active & (self._draw(Purpose.ASK, episode, step, 1)[:, 0] < p)
-        keys = self._state_keys(obs)
-        fresh = np.array([k not in adv for k, adv in zip(keys, self._advised)], dtype=bool)
-        p = transfer.adhoc_ask_probability(self.visits.get(keys), self.transfer_cfg.adhoc_v_ask)
-        u = self._draw(Purpose.ASK, episode, step, 1)[:, 0]
-        return active & fresh & (self.ask_budget > 0) & (u < p)
+        """(B,) bool: the learner queries the others this step, by the advice rule ``kind``."""
+        return advice_rule(kind).ask(self, obs, active, episode, step)
 
     def answer(self, kind: str, obs: np.ndarray, mask: np.ndarray, successes: np.ndarray,
                significance: np.ndarray, advisee: np.ndarray, valid: np.ndarray,
                episode: int, step: int, rows: np.ndarray | None = None) -> Answers:
-        """Row b (or row ``rows[k]``) answers a query of agent ``advisee[k]`` about ``obs[k]`` where ``valid[k]``.
-
-        KT rules (Eq. 14, checked at the advisor): answer when ``l_i < l_j`` and ``h_i < h_j``.
-        AdHoc rules: answer with probability P_give while the give budget lasts.
-        """
+        """Row b (or row ``rows[k]``) answers a query of agent ``advisee[k]`` about ``obs[k]`` where ``valid[k]``,
+        by the advice rule ``kind``; the advised action is greedy over the advisee's mask."""
         r = np.arange(len(self.tau)) if rows is None else np.asarray(rows, dtype=np.int64)
         q = self.q_values(obs, rows)
-        action = greedy(q, mask)
-        if kind == "kt":
-            q_a = q[np.arange(len(action)), action].astype(np.float64)
-            h_j = transfer.advisor_significance(q_a, self.max_q[r])
-            gives = valid & transfer.advice_qualifies(successes, significance, self.successes[r], h_j)
-            return Answers(gives, action, self.successes[r], h_j)
-        visits = self.visits.get(VisitCounts.keys(obs), r)
-        tc = self.transfer_cfg
-        if kind == "adhoc-visit":
-            p = transfer.adhoc_visit_give_probability(visits, tc.adhoc_v_give_visit)
-        elif kind == "adhoc-td":
-            p = transfer.adhoc_td_give_probability(visits, q, mask, tc.adhoc_v_give_td)
-        else:
-            raise ValueError(f"unknown advice kind {kind!r}")
-        u = self._draw(Purpose.GIVE, episode, step, self.n_agents)[r, np.asarray(advisee, dtype=np.int64)]
-        gives = valid & (self.give_budget[r] > 0) & (u < p)
-        np.add.at(self._pending_given, r, gives)
-        zeros = np.zeros(len(action))
-        return Answers(gives, action, zeros.astype(np.int64), zeros)
+        return advice_rule(kind).answer(self, q, greedy(q, mask), obs, mask, successes, significance, advisee, valid,
+                                        r, episode, step)
 
     def adopt(self, kind: str, decision: Decision, obs: np.ndarray, mask: np.ndarray, answers: Answers,
               mutate: bool, episode: int, step: int) -> np.ndarray:
         """The executed action (B,) from the answers gathered per advisee (B, K), K ordered by advisor id."""
-        if kind == "kt":
-            best = transfer.rank_advice(answers.gives, answers.successes, answers.significance)
-        else:
-            best_action = transfer.majority_vote(answers.action, answers.gives)
-            adopted = best_action >= 0
-            self.ask_budget -= adopted
-            keys = self._state_keys(obs)
-            for b in np.flatnonzero(adopted):
-                self._advised[b].add(keys[b])
-            return np.where(adopted, best_action, decision.action)
-        adopted = best >= 0
-        advised = np.take_along_axis(answers.action, np.maximum(best, 0)[:, None], axis=1)[:, 0]
-        executed = np.where(adopted, advised, decision.action)
-        if mutate:
-            u = self._draw(Purpose.MUTATION, episode, step, 2)
-            executed = transfer.mutate_advice(executed, adopted, mask, u, self.transfer_cfg.etl_mutation)
-        return executed
+        return advice_rule(kind).adopt(self, decision, obs, mask, answers, mutate, episode, step)
+
+    def stage_given(self, rows: np.ndarray, gives: np.ndarray) -> None:
+        """Count answers given by ``rows`` this step against the give budget (committed in :meth:`end_step`)."""
+        np.add.at(self._pending_given, rows, gives)
 
     # --------------------------------------------------------------- after step
-    def share(self, q_executed: np.ndarray, acted: np.ndarray, episode: int) -> np.ndarray:
-        """(B,) bool: broadcast this step's experience (Eq. 11-13), with tau and Qbar of step t-1.
+    def share(self, q_executed: np.ndarray, acted: np.ndarray, episode: int, own: Transitions | None = None,
+              rule: str = "q-trigger") -> np.ndarray:
+        """(B,) bool: broadcast this step's experience ``own`` (its executed action's Q ``q_executed``), by the
+        sharing rule ``rule`` (default: Eq. 11-13, with tau and Qbar of step t-1)."""
+        return sharing_rule(rule).decide(self, q_executed, own, acted, episode)
 
-        tau (--tau-unit) counts the learner's updates, or the episodes before this one.
-        """
-        tau = self.tau if self.transfer_cfg.tau_unit == "updates" else np.full(len(self.tau), episode, np.int64)
-        return acted & transfer.share_trigger(q_executed, tau, self.q_slots, self.transfer_cfg)
+    def td_errors(self, own: Transitions, q_executed: np.ndarray) -> np.ndarray:
+        """(B,) float64 ``y - Q(o, a)`` of each row's transition ``own``, by the target the learner trains on
+        (``y = r + gamma max_a' Q_target(o', a')`` over the feasible a', 0 past a terminal or with none feasible),
+        with the networks as they are (before this step's update); ``q_executed``: ``Q(o, a)`` of the online net."""
+        if self._kernel is not None:
+            q_next = np.empty((len(own.action), 5), dtype=np.float32)
+            self._kernel.forward(self.target.arrays(), self._all_rows, np.ascontiguousarray(own.next_obs, np.float32),
+                                 q_next)
+        else:
+            q_next = self._torch.q_values(self.target, own.next_obs)
+        best = np.where(own.next_mask, q_next, -np.inf).max(1)
+        best = np.where(own.next_mask.any(1) & ~own.terminal, best, np.float32(0.0))
+        y = own.reward + np.float32(self.cfg.gamma) * best
+        return y.astype(np.float64) - q_executed
 
     def end_step(self, phase: Phase, own: Transitions, acted: np.ndarray, incoming: Sequence[Incoming],
                  reached_target: np.ndarray, obs: np.ndarray, episode: int, step: int) -> None:
@@ -359,8 +285,8 @@ class BatchedLearner:
         self.max_q = self._pending_max_q
         self.give_budget = np.maximum(self.give_budget - self._pending_given, 0)
         self._pending_given = np.zeros_like(self._pending_given)
-        if phase.advice in ("adhoc-td", "adhoc-visit"):
-            self.visits.add(acted, self._state_keys(obs))
+        if phase.advice is not None and advice_rule(phase.advice).counts_visits:
+            self.visits.add(acted, self.state_keys(obs))
 
     def _learn(self, phase: Phase, own: Transitions, acted: np.ndarray, episode: int, step: int) -> None:
         """One SGD step for every learner that acted: a minibatch of the replay buffer (or of the Boosting window),
@@ -389,7 +315,7 @@ class BatchedLearner:
         compact = 2 * rows.size <= len(learning)
         batch_rows = rows if compact else self._all_rows
         if store is not None:
-            u = self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)
+            u = self.draw(Purpose.REPLAY, episode, step, cfg.batch_size)
             packed = store.gather(batch_rows, u[rows] if compact else u)
         else:
             packed = own.take(batch_rows).pack()[:, None]
@@ -417,7 +343,7 @@ class BatchedLearner:
         cfg = self.cfg
         if store is not None:
             data = store.data
-            index = store.index(rows, self._draw(Purpose.REPLAY, episode, step, cfg.batch_size)[rows])
+            index = store.index(rows, self.draw(Purpose.REPLAY, episode, step, cfg.batch_size)[rows])
         else:
             data = own.take(rows).pack()
             index = np.arange(rows.size, dtype=np.int64)[:, None]

@@ -1,33 +1,90 @@
-"""The six transfer methods as phases of one learner (docs/spec.md section 3).
+"""The transfer methods: each one named composition of rules, in one registry (docs/spec.md section 3).
 
-A method says, for each episode, whether experiences are broadcast, which advice rule
-is on, and whether the learner learns from replay or online from its latest transition.
+A method is a :class:`Schedule` of :class:`Phase` s; a phase names the rules in force in an episode: a sharing
+rule (:mod:`agent_node.sharing`), an advice rule (:mod:`agent_node.advising`) and how the learner learns (from
+replay, online from its latest transition, or from a window). Everything else that depends on the method (the
+command lines' choices, the options a method takes, the message kinds it sends, ``kth report``'s rows,
+``kth scale``'s predicted slopes, the tests) reads :data:`REGISTRY`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Callable, Iterable
 
+from agent_node.advising import ADVICE_RULES, AdviceRule
 from agent_node.config import TransferConfig
+from agent_node.sharing import SHARING_RULES, SharingRule
 from protocol.options import flag, option
+
+#: The sharing rule ``Phase(share=True)`` stands for: the paper's trigger (Eq. 11-13).
+PAPER_SHARING = "q-trigger"
 
 
 @dataclass(frozen=True)
 class Phase:
     """The rules in force during one episode."""
 
-    share: bool  # broadcast experiences by Eq. 11-13 (3.1)
-    advice: str | None  # None, "kt" (Eq. 14-15, 3.2), "adhoc-td" or "adhoc-visit" (3.4)
+    share: str | bool | None  # the sharing rule's name, or None; True: the paper's Eq. 11-13 trigger (3.1)
+    advice: str | None  # the advice rule's kind: None, "kt" (Eq. 14-15, 3.2), "adhoc-td" or "adhoc-visit" (3.4)
     learning: str  # "replay" (buffer of own and received experiences), "online" (Eq. 21) or "window"
     mutate: bool = False  # eTL's stochastic mutation of adopted advice
     lr: float | None = None  # the SGD rate of this phase; None: the learner's
     window: int | None = None  # "window" learning: minibatches from the latest this many own transitions
 
+    def __post_init__(self) -> None:
+        share = PAPER_SHARING if self.share is True else None if self.share is False else self.share
+        object.__setattr__(self, "share", share)
+        if share is not None and share not in SHARING_RULES:
+            raise ValueError(f"unknown sharing rule {share!r}; known: {', '.join(SHARING_RULES)}")
+        if self.advice is not None and self.advice not in ADVICE_RULES:
+            raise ValueError(f"unknown advice rule {self.advice!r}; known: {', '.join(ADVICE_RULES)}")
 
-_IDQN = Phase(share=False, advice=None, learning="replay")
-_SHARE = Phase(share=True, advice=None, learning="replay")
+    @property
+    def sharing_rule(self) -> SharingRule | None:
+        return None if self.share is None else SHARING_RULES[self.share]
 
+    @property
+    def advice_rule(self) -> AdviceRule | None:
+        return None if self.advice is None else ADVICE_RULES[self.advice]
+
+
+# ---------------------------------------------------------------------------------------------- schedules
+class Schedule:
+    """Which phase is in force in which episode; ``options``: TransferConfig fields that only apply to this
+    schedule, ``applies_to`` names it in the error for a run with no method that has it."""
+
+    switch = False  # the schedule changes phase at a switch episode E (given, or 10 % of the run)
+    options: tuple[str, ...] = ()
+    applies_to = ""
+
+    def phases(self, cfg: TransferConfig) -> tuple[Phase, ...]:
+        """Every phase of a run with ``cfg``'s readings, in order."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class OnePhase(Schedule):
+    """The same phase in every episode."""
+
+    phase: Phase
+
+    def phases(self, cfg: TransferConfig) -> tuple[Phase, ...]:
+        return (self.phase,)
+
+
+@dataclass(frozen=True)
+class Switch(Schedule):
+    """``before`` until the switch episode E, then the phase that ``after`` makes of the run's readings."""
+
+    before: Phase
+    after: Callable[[TransferConfig], Phase]
+    options: tuple[str, ...] = ()
+    applies_to: str = ""
+    switch = True
+
+    def phases(self, cfg: TransferConfig) -> tuple[Phase, ...]:
+        return self.before, self.after(cfg)
 
 
 def boost_phase(cfg: TransferConfig) -> Phase:
@@ -36,33 +93,92 @@ def boost_phase(cfg: TransferConfig) -> Phase:
                  lr=cfg.boost_lr, window=cfg.boost_window if cfg.boost_learning == "window" else None)
 
 
-_BOOST = boost_phase(TransferConfig())
+#: The TransferConfig fields :func:`boost_phase` reads.
+BOOST_OPTIONS = ("boost_learning", "boost_window", "boost_lr", "boost_advice")
 
-#: name -> (phase before the switch episode, the default phase from it on or None if there is no switch)
-_PHASES: dict[str, tuple[Phase, Phase | None]] = {
-    "idqn": (_IDQN, None),
-    "metl-es": (_SHARE, None),
-    "etl": (Phase(share=False, advice="kt", learning="replay", mutate=True), None),
-    "kt-hybrid": (_SHARE, _BOOST),
-    "adhoc-td": (Phase(share=False, advice="adhoc-td", learning="replay"), None),
-    "adhoc-visit": (Phase(share=False, advice="adhoc-visit", learning="replay"), None),
-}
 
-METHOD_NAMES = tuple(_PHASES)
+# ---------------------------------------------------------------------------------------------- the registry
+@dataclass(frozen=True)
+class MethodSpec:
+    """A registered method: its name (on the command lines and in every record) and its schedule."""
+
+    name: str
+    schedule: Schedule
+    summary: str  # one line, with the section of docs/spec.md that defines it
+
+    def phases(self, cfg: TransferConfig | None = None) -> tuple[Phase, ...]:
+        """Every phase a run of this method plays with ``cfg``'s readings (default: the defaults)."""
+        return self.schedule.phases(cfg or TransferConfig())
+
+    def sharing_rules(self, cfg: TransferConfig | None = None) -> tuple[SharingRule, ...]:
+        """The sharing rules of its phases, each once."""
+        return tuple(dict.fromkeys(p.sharing_rule for p in self.phases(cfg) if p.sharing_rule is not None))
+
+    def advice_rules(self, cfg: TransferConfig | None = None) -> tuple[AdviceRule, ...]:
+        """The advice rules of its phases, each once."""
+        return tuple(dict.fromkeys(p.advice_rule for p in self.phases(cfg) if p.advice_rule is not None))
+
+    def owners(self) -> tuple:
+        """Its schedule and the rules of its phases: the owners of the options it takes."""
+        return (self.schedule, *self.sharing_rules(), *self.advice_rules())
+
+    def sends(self, phase: Phase | None = None) -> tuple[str, ...]:
+        """The transfer message kinds it sends (in ``phase``, or in any phase by default readings), in the order of
+        :data:`agent_node.accounting.TRANSFER_KINDS`."""
+        phases = self.phases() if phase is None else (phase,)
+        share = any(p.share is not None for p in phases)
+        advice = any(p.advice is not None for p in phases)
+        return ("experience",) * share + ("advice_query", "advice_reply") * advice
+
+
+REGISTRY: dict[str, MethodSpec] = {}
+
+
+def register(spec: MethodSpec) -> MethodSpec:
+    """Add ``spec`` to :data:`REGISTRY` (its name not taken)."""
+    if spec.name in REGISTRY:
+        raise ValueError(f"method {spec.name!r} is registered already")
+    REGISTRY[spec.name] = spec
+    return spec
+
+
+_REPLAY = "replay"
+register(MethodSpec("idqn", OnePhase(Phase(share=None, advice=None, learning=_REPLAY)),
+                    "independent DQN learners, no transfer (section 2)"))
+register(MethodSpec("metl-es", OnePhase(Phase(share=True, advice=None, learning=_REPLAY)),
+                    "experience sharing by the Eq. 11-13 trigger (3.1)"))
+register(MethodSpec("etl", OnePhase(Phase(share=None, advice="kt", learning=_REPLAY, mutate=True)),
+                    "action advising by Eq. 14-15, adopted advice mutated (3.2)"))
+register(MethodSpec("kt-hybrid", Switch(Phase(share=True, advice=None, learning=_REPLAY), boost_phase, BOOST_OPTIONS,
+                                        "the Boosting phase"),
+                    "MeTL-ES's sharing before the switch episode E, advice and online learning from E on (3.3)"))
+register(MethodSpec("adhoc-td", OnePhase(Phase(share=None, advice="adhoc-td", learning=_REPLAY)),
+                    "AdHocTD action advising (3.4)"))
+register(MethodSpec("adhoc-visit", OnePhase(Phase(share=None, advice="adhoc-visit", learning=_REPLAY)),
+                    "AdHocVisit action advising (3.4)"))
+
+METHOD_NAMES = tuple(REGISTRY)
+
+
+def spec_of(name: str) -> MethodSpec:
+    """The registered method ``name``; ValueError naming the known ones."""
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}") from None
 
 
 @dataclass(frozen=True)
 class Method:
-    """A named method; ``switch_episode`` is KT-Hybrid's E (Igniting before it, Boosting from it on)."""
+    """A named method of a run; ``switch_episode`` is a switching schedule's E (KT-Hybrid: Igniting before it,
+    Boosting from it on), ``boost`` the phase from E on (the run's readings)."""
 
     name: str
     switch_episode: int | None = None
-    boost: Phase = field(default=_BOOST, compare=False)  # the phase from the switch on (--boost-* readings)
+    boost: Phase = field(default=boost_phase(TransferConfig()), compare=False)
 
     def __post_init__(self) -> None:
-        if self.name not in _PHASES:
-            raise ValueError(f"unknown method {self.name!r}; known: {', '.join(METHOD_NAMES)}")
-        has_switch = _PHASES[self.name][1] is not None
+        has_switch = spec_of(self.name).schedule.switch
         if has_switch and self.switch_episode is None:
             raise ValueError(f"method {self.name!r} needs a switch episode")
         if not has_switch and self.switch_episode is not None:
@@ -70,18 +186,32 @@ class Method:
         if self.switch_episode is not None and self.switch_episode < 0:
             raise ValueError(f"switch episode must be >= 0, got {self.switch_episode}")
 
+    @property
+    def spec(self) -> MethodSpec:
+        return REGISTRY[self.name]
+
     def phase(self, episode: int) -> Phase:
         """The rules in force in ``episode`` (0-based)."""
-        before, after = _PHASES[self.name]
-        if after is not None and episode >= self.switch_episode:
+        first = self.spec.phases()[0]
+        if self.spec.schedule.switch and episode >= self.switch_episode:
             return self.boost
-        return before
+        return first
+
+    @property
+    def phases(self) -> tuple[Phase, ...]:
+        """Every phase of the run, in order."""
+        first = self.spec.phases()[0]
+        return (first, self.boost) if self.spec.schedule.switch else (first,)
+
+    @property
+    def sharing_rules(self) -> tuple[SharingRule, ...]:
+        """The sharing rules of the run's phases, each once (their state lives in the learner)."""
+        return tuple(dict.fromkeys(p.sharing_rule for p in self.phases if p.sharing_rule is not None))
 
     @property
     def uses_advice(self) -> bool:
         """True when some episode of this method asks for advice."""
-        before, after = _PHASES[self.name]
-        return before.advice is not None or (after is not None and self.boost.advice is not None)
+        return any(p.advice is not None for p in self.phases)
 
 
 def switch_episode_option():
@@ -98,40 +228,51 @@ def default_switch_episode(n_episodes: int) -> int:
 def make_method(name: str, n_episodes: int, switch_episode: int | None = None,
                 transfer: TransferConfig | None = None) -> Method:
     """The method ``name`` for a run of ``n_episodes``, with E defaulted for methods that switch, and the
-    Boosting phase of ``transfer``'s readings."""
-    if name not in _PHASES:
-        raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}")
-    if _PHASES[name][1] is None:
+    phase after the switch of ``transfer``'s readings."""
+    spec = spec_of(name)
+    if not spec.schedule.switch:
         return Method(name, switch_episode)  # rejects a switch episode for a method without a switch
     e = default_switch_episode(n_episodes) if switch_episode is None else switch_episode
     if e > n_episodes:
         raise ValueError(f"switch episode {e} is beyond the {n_episodes} episodes of the run")
-    return Method(name, e, boost_phase(transfer or TransferConfig()))
+    return Method(name, e, spec.phases(transfer)[-1])
 
 
-#: Options of the Boosting phase (TransferConfig fields): an error for a run with no method that has one.
-BOOST_OPTIONS = ("boost_learning", "boost_window", "boost_lr", "boost_advice")
+def switching_methods(methods: Iterable[str]) -> list[str]:
+    """The ``methods`` whose schedule has a switch episode (those that take --switch-episode)."""
+    return [m for m in methods if spec_of(m).schedule.switch]
 
 
 def unused_transfer_options(methods: Iterable[str], transfer: dict) -> dict[str, str]:
-    """The readings of ``transfer`` (TransferConfig overrides) that no method of ``methods`` uses: name -> why."""
+    """The options of ``transfer`` (TransferConfig overrides) that apply only to a rule or schedule that no method
+    of ``methods`` has: name -> why."""
     methods = list(methods)
-    boosting = [m for m in methods if _PHASES[m][1] is not None]
-    kt = [m for m in methods if any(p is not None and p.advice == "kt" for p in _PHASES[m])]
     unused = {}
-    for name in transfer:
-        if name in BOOST_OPTIONS and not boosting:
-            unused[name] = (f"{flag(name)} applies to the Boosting phase, and no method of the run "
-                            f"({', '.join(methods)}) has one (kt-hybrid does)")
-        elif name == "ask_prob" and not kt:
-            unused[name] = (f"--ask-prob applies to the KT advice rules (etl, kt-hybrid), and no method of the run "
-                            f"({', '.join(methods)}) uses them")
+    for owner in dict.fromkeys(o for spec in REGISTRY.values() for o in spec.owners()):
+        users = [name for name, spec in REGISTRY.items() if owner in spec.owners()]
+        for name in owner.options:
+            if name in transfer and not any(m in users for m in methods):
+                unused[name] = (f"{flag(name)} applies to {owner.applies_to} ({', '.join(users)}), and no method "
+                                f"of the run ({', '.join(methods)}) has it")
     return unused
 
 
 def check_transfer_options(methods: Iterable[str], transfer: dict) -> None:
-    """ValueError for a reading given (a key of the ``transfer`` overrides) that no method of the run uses."""
+    """ValueError for an option given (a key of the ``transfer`` overrides) that no method of the run uses."""
     for why in unused_transfer_options(methods, transfer).values():
         raise ValueError(why)
     if "boost_window" in transfer and transfer.get("boost_learning") != "window":
         raise ValueError("--boost-window applies to --boost-learning window")
+
+
+def wire_methods() -> list[MethodSpec]:
+    """The registered methods ``kth run`` runs: every sharing rule of theirs is decided before the action is sent
+    (the wire announces a step's shares with its actions)."""
+    return [s for s in REGISTRY.values() if not any(r.after_transition for r in s.sharing_rules())]
+
+
+def check_wire_method(name: str) -> None:
+    """ValueError unless ``kth run`` runs method ``name`` (see :func:`wire_methods`)."""
+    if spec_of(name) not in wire_methods():
+        raise ValueError(f"kth run does not run {name}: its sharing rule decides after the transition, which this "
+                         f"wire cannot announce (kth sweep runs it)")

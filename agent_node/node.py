@@ -80,7 +80,7 @@ class AgentNode:
 
     def __init__(self, cfg: AgentNodeConfig) -> None:
         from agent_node.learner import BatchedLearner, LearnerConfig
-        from agent_node.methods import check_transfer_options, make_method
+        from agent_node.methods import check_transfer_options, check_wire_method, make_method
         from agent_node.transfer import TransferConfig
 
         self.cfg = cfg
@@ -96,10 +96,11 @@ class AgentNode:
             raise ValueError(f"--learner / --transfer: {exc}") from None
         self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode, transfer_cfg)
         check_transfer_options([cfg.method], cfg.transfer)
+        check_wire_method(cfg.method)
         self.counters = Counters(cfg.episodes)
         self.learner = TimedLearner(BatchedLearner(
             self.learner_cfg, transfer_cfg, self.mnt.obs_dim, np.array([cfg.seed], dtype=np.int64),
-            np.array([cfg.agent], dtype=np.int64), self.n, self.mnt.max_steps), self.counters)
+            np.array([cfg.agent], dtype=np.int64), self.n, self.mnt.max_steps, self.method.sharing_rules), self.counters)
         if self.learner.path == "torch":  # only then is torch imported (agent_node/qnet_torch.py)
             import torch
 

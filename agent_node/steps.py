@@ -204,19 +204,20 @@ class Steps:
     def _finish_decision(self, answers) -> None:
         """Adopt advice (with the replies gathered; ``None``: no query, no answers), decide to share, and send the
         action."""
-        from agent_node.learner import Answers
+        from agent_node.decisions import Answers
 
         own = self.own
         phase = own.phase
         executed = own.decision.action
         if phase.advice is not None:
             if answers is None:
-                answers = Answers(*(np.zeros((1, self.n), dt) for dt in (bool, np.int64, np.int64, np.float64)))
+                answers = Answers.none(1, self.n)
             executed = self.learner.adopt(kind=phase.advice, decision=own.decision, obs=own.obs, mask=own.mask,
                                           answers=answers, mutate=phase.mutate, episode=own.episode, step=own.step)
         own.executed = executed
-        if phase.share:
+        if phase.share is not None:
             own.q_exec = own.decision.q[np.arange(1), executed].astype(np.float64)
-            own.shared = int(self.learner.share(q_executed=own.q_exec, acted=own.active, episode=own.episode)[0])
+            own.shared = int(self.learner.share(q_executed=own.q_exec, acted=own.active, episode=own.episode,
+                                                rule=phase.share)[0])
         if own.active[0]:  # the count rides in the action; the env server relays it to every agent
             self.wire.put(self.wire.act_key, m.Action(own.episode, own.step, self.i, int(executed[0]), own.shared))

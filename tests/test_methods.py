@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from agent_node.methods import METHOD_NAMES, Method, Phase, default_switch_episode, make_method
+from agent_node.methods import METHOD_NAMES, REGISTRY, Method, Phase, default_switch_episode, make_method, register
 
 
 def test_the_six_methods():
@@ -83,3 +83,55 @@ def test_make_method_rejects_a_switch_for_methods_without_one(name):
     # regression: make_method() used to drop the switch silently (`kth run --method idqn --switch-episode 5`)
     with pytest.raises(ValueError, match="no phase switch"):
         make_method(name, 100, 10)
+
+
+# ------------------------------------------------------------------ every registered method, picked up by itself
+@pytest.mark.parametrize("name", METHOD_NAMES)
+def test_every_registered_method_sends_only_the_kinds_the_registry_says(name):
+    """A short sweep of each registered method: the kinds it never sends are 0, a kind it sends is counted."""
+    import numpy as np
+
+    from agent_node.accounting import TRANSFER_KINDS
+    from env_server.mnt_core import scenario_config
+    from launch.sweep.engine import SweepEngine
+
+    episodes = 12
+    method = make_method(name, episodes, episodes // 2 if REGISTRY[name].schedule.switch else None)
+    engine = SweepEngine(scenario_config("3a5m"), method, episodes, np.arange(2))
+    sent = sum(r.messages.sum(0) for r in engine.run_block(0, episodes))
+    sends = REGISTRY[name].sends()
+    for kind, count in zip(TRANSFER_KINDS, sent.tolist()):
+        if kind not in sends:
+            assert count == 0, (kind, count)
+        elif kind != "advice_reply":  # a reply needs a qualified advisor, which a short run may not have
+            assert count > 0, (kind, count)
+
+
+@pytest.mark.parametrize("name", METHOD_NAMES)
+def test_every_option_of_a_rule_is_refused_without_a_method_that_has_it(name):
+    """An option owned by a rule or schedule of ``name`` passes with ``name`` and is refused with a method that
+    has none of its owners (I-DQN has no rule)."""
+    from agent_node.config import TransferConfig
+    from agent_node.methods import check_transfer_options
+
+    assert REGISTRY["idqn"].owners()[1:] == ()
+    for owner in REGISTRY[name].owners():
+        for option in owner.options:
+            value = {"boost_learning": "window"} if option == "boost_window" else {}
+            given = value | {option: getattr(TransferConfig(), option)}
+            check_transfer_options([name], given)
+            with pytest.raises(ValueError, match=f"applies to {owner.applies_to}"):
+                check_transfer_options(["idqn"], given)
+
+
+def test_the_registry_names_each_method_once_and_every_rule_is_known():
+    from agent_node.advising import ADVICE_RULES
+    from agent_node.sharing import SHARING_RULES
+    from protocol.messages import ADVICE_KINDS
+
+    assert set(ADVICE_RULES) == set(ADVICE_KINDS)  # the wire knows every advice rule's kind
+    for spec in REGISTRY.values():
+        assert all(p.share in (None, *SHARING_RULES) and p.advice in (None, *ADVICE_RULES) for p in spec.phases())
+        assert spec.summary
+    with pytest.raises(ValueError, match="registered already"):
+        register(REGISTRY["idqn"])

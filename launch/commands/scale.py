@@ -48,11 +48,12 @@ def _ints(text: str) -> tuple[int, ...]:
 
 def _study(args: argparse.Namespace):
     """The study of the command line; ValueError naming the first bad option."""
-    from agent_node.methods import METHOD_NAMES
+    from agent_node.methods import METHOD_NAMES, wire_methods
     from env_server.mnt_core import scenario_config
     from launch.scale.study import Study
 
-    methods = tuple(m for m in args.methods.split(",") if m)
+    text = args.methods if args.methods is not None else ",".join(s.name for s in wire_methods() if s.sends())
+    methods = tuple(m for m in text.split(",") if m)
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown or not methods:
         raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none)'}; known: {', '.join(METHOD_NAMES)}")
@@ -249,9 +250,8 @@ def report(study, out: Path, command: str) -> dict:
     real, engine, todo = collect(study, out)
     rep.engine_equals_real(real, engine)
 
-    def phase_share(method: str, k: int) -> bool | None:
-        phase = make_method(method, study.schedule, None).phase(k)
-        return None if method != "kt-hybrid" else phase.share
+    def phase_at(method: str, k: int):
+        return make_method(method, study.schedule, None).phase(k)
 
     n_runs = len(study.ns) * len(study.methods) * len(study.starts) * study.seeds
     status = [f"real runs: {len(real)} of {n_runs} complete ({study.episodes} episodes each)",
@@ -260,7 +260,7 @@ def report(study, out: Path, command: str) -> dict:
                + (" ..." if len(todo) > 8 else "") + f"; go on with: {command}")]
     res = {"command": command, "study": asdict(study) | {"starts": {str(p): k for p, k in study.starts.items()}},
            "status": status, "todo": todo, "real": real, "engine": engine,
-           "fits": rep.fits(real, engine, study, phase_share)}
+           "fits": rep.fits(real, engine, study, phase_at)}
     write_json(out / "scale.json", res)
     (out / "scale.md").write_text(rep.markdown(res))
     if real or engine:
@@ -337,7 +337,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "scale", help="messages, deliveries and bytes vs the number of agents, at stages of training (real runs)",
         description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--methods", default="metl-es,etl,kt-hybrid,adhoc-td,adhoc-visit", help="comma-separated")
+    p.add_argument("--methods", default=None,
+                   help="comma-separated (default: every method that sends transfer messages and kth run runs)")
     p.add_argument("--scenario", default="3a5m", help="the field and mine count of every n (its n_agents overridden)")
     p.add_argument("--n", type=_ints, default=(2, 3, 5, 8, 10, 15, 20), help="agent counts of the real runs")
     p.add_argument("--engine-n", type=_ints, default=(30, 40, 50),

@@ -9,7 +9,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
-from agent_node.methods import check_transfer_options, make_method, switch_episode_option
+from agent_node.methods import (METHOD_NAMES, check_transfer_options, check_wire_method, make_method,
+                                switch_episode_option)
 from env_server.mnt_core import scenario_config, scenario_option
 from launch import reading_sets
 from protocol import evaluation
@@ -32,7 +33,7 @@ class RunConfig:
     """Every option of ``kth run`` (the fields with ``cli=False`` are state, not options)."""
 
     scenario: str = scenario_option()
-    method: str = option("metl-es", "the transfer method: idqn, metl-es, etl, kt-hybrid, adhoc-td, adhoc-visit")
+    method: str = option("metl-es", f"the transfer method: {', '.join(METHOD_NAMES)}")
     episodes: int = option(3000, "training episodes", min=1)
     seed: int = seed_option()
     out: Path | None = option(None, "run directory (required unless --resume)", default_text="none")
@@ -80,6 +81,7 @@ class RunConfig:
             raise ConfigError(str(exc)) from None
         try:
             method = make_method(self.method, self.episodes, self.switch_episode)
+            check_wire_method(self.method)
             check_transfer_options([self.method], reading_sets.beyond(self.reading_set, self.transfer))
         except ValueError as exc:
             raise ConfigError(str(exc)) from None

@@ -17,6 +17,7 @@ from env_server.mnt_core import Outcome
 from launch.run.config import RunConfig
 from launch.run.supervise import Child
 from launch.sweep import metrics
+from launch.sweep.config import DEFAULT_METHODS
 from protocol import evaluation
 from protocol import messages as m
 from protocol.counters import peak_rss_kib
@@ -165,8 +166,8 @@ def closing_lines(cfg: RunConfig) -> list[str]:
         "next:",
         *replay,
         f"  kth scale --method {cfg.method} --n 3,5,10 --episodes 20 --out runs/scale   # messages vs agents, real runs",
-        f"  kth sweep --methods idqn,metl-es,etl,kt-hybrid --seeds 3 {same} --out {sweep_out}"
-        "   # the same config in the batched engine, 4 methods x 3 seeds",
+        f"  kth sweep --methods {','.join(DEFAULT_METHODS)} --seeds 3 {same} --out {sweep_out}"
+        f"   # the same config in the batched engine, {len(DEFAULT_METHODS)} methods x 3 seeds",
     ]
 
 def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict:

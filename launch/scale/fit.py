@@ -22,17 +22,31 @@ PREDICTED = {
     "sent_advice_reply": (2.0, "Eq. 18: p_ask n p_ans (n-1)"),
     "delivered_total": (2.0, "n - 1 receivers per broadcast or get"),
 }
-PREDICTED_TOTAL = {"metl-es": (1.0, "Eq. 17"), "etl": (2.0, "Eq. 18"), "adhoc-td": (2.0, "Eq. 18"),
-                   "adhoc-visit": (2.0, "Eq. 18"), "kt-hybrid": (None, "Eq. 19: Eq. 17 before E, Eq. 18 after")}
 
 
-def predicted(quantity: str, method: str, phase_share: bool | None = None) -> tuple[float | None, str]:
-    """The paper's slope for ``quantity`` of ``method`` (KT-Hybrid: by the phase of the window)."""
-    if quantity == "sent_total":
-        if method == "kt-hybrid" and phase_share is not None:
-            return (1.0, "Eq. 19, before E (Eq. 17)") if phase_share else (2.0, "Eq. 19, after E (Eq. 18)")
-        return PREDICTED_TOTAL.get(method, (None, ""))
-    return PREDICTED.get(quantity, (None, ""))
+def _total(kinds: tuple[str, ...]) -> tuple[float | None, str]:
+    """The slope of all transfer messages of a phase that sends ``kinds``: replies dominate (Eq. 18), else
+    broadcasts (Eq. 17)."""
+    if "advice_reply" in kinds:
+        return 2.0, "Eq. 18"
+    return (1.0, "Eq. 17") if kinds else (None, "")
+
+
+def predicted(quantity: str, method: str, phase=None) -> tuple[float | None, str]:
+    """The paper's slope for ``quantity`` of the registered ``method``; a method whose schedule switches is
+    predicted by the phase of the window (``phase``, a :class:`~agent_node.methods.Phase`; Eq. 19)."""
+    from agent_node.methods import spec_of
+
+    if quantity != "sent_total":
+        return PREDICTED.get(quantity, (None, ""))
+    spec = spec_of(method)
+    if not spec.schedule.switch:
+        return _total(spec.sends())
+    if phase is None:
+        return None, "Eq. 19: Eq. 17 before E, Eq. 18 after"
+    first = phase == spec.phases()[0]
+    slope, eq = _total(spec.sends(phase))
+    return slope, f"Eq. 19, {'before' if first else 'after'} E ({eq})"
 
 
 def form_slope(power: float | None, ns) -> float | None:

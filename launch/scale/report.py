@@ -27,19 +27,21 @@ def _by_seed(rows: list[dict], quantity: str, keep: set[tuple[int, int]] | None 
     return out
 
 
-def fits(real: list[dict], engine: list[dict], study, phase_share) -> list[dict]:
+def fits(real: list[dict], engine: list[dict], study, phase_at) -> list[dict]:
     """A slope row per (method, stage, quantity): real runs, engine over the n of the real runs (the same slope
-    where their counts agree), engine over all n."""
+    where their counts agree), engine over all n; ``phase_at(method, k)``: the method's phase at episode k."""
+    from agent_node.methods import spec_of
+
     out = []
     for method in study.methods:
         for stage, k in study.starts.items():
             pick = lambda rows: [r for r in rows if r["method"] == method and r["k"] == k]  # noqa: E731
             rr, er = pick(real), pick(engine)
+            sends = spec_of(method).sends()
             for q in QUANTITIES:
-                if (q.startswith("sent_advice") and method == "metl-es") or (
-                        q == "sent_experience" and method in ("etl", "adhoc-td", "adhoc-visit")):
+                if q.startswith("sent_") and q != "sent_total" and q.removeprefix("sent_") not in sends:
                     continue  # a kind the method never sends
-                pred, src = predicted(q, method, phase_share(method, k))
+                pred, src = predicted(q, method, phase_at(method, k))
                 real_ns = sorted({r["n"] for r in rr if r["per_episode"].get(q)})
                 row = {"method": method, "stage": stage, "k": k, "quantity": q, "real": slope_ci(_by_seed(rr, q)),
                        "predicted": pred, "form_over_n": form_slope(pred, real_ns), "from": src}

@@ -7,7 +7,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
-from agent_node.methods import METHOD_NAMES, check_transfer_options, make_method, switch_episode_option
+from agent_node.methods import (METHOD_NAMES, check_transfer_options, make_method, spec_of, switch_episode_option,
+                                switching_methods)
 from env_server.mnt_core import scenario_config, scenario_option
 from launch import reading_sets
 from protocol import evaluation
@@ -64,8 +65,7 @@ class SweepConfig:
         if not self.methods:
             raise ValueError("no method given")
         for m in self.methods:
-            if m not in METHOD_NAMES:
-                raise ValueError(f"unknown method {m!r}; known: {', '.join(METHOD_NAMES)}")
+            spec_of(m)
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"a method is listed twice: {self.methods}")
         check(self)
@@ -77,16 +77,17 @@ class SweepConfig:
             if not 0 <= k < self.episodes or k % self.block:
                 raise ValueError(f"--keep-checkpoints-at {k}: not a block start (a multiple of --block {self.block} "
                                  f"in 0 .. {self.episodes - 1})")
-        if self.switch_episode is not None and "kt-hybrid" not in self.methods:
-            raise ValueError("--switch-episode applies to kt-hybrid, which is not among the methods")
+        if self.switch_episode is not None and not switching_methods(self.methods):
+            raise ValueError(f"--switch-episode applies to a method with a phase switch "
+                             f"({', '.join(switching_methods(METHOD_NAMES))}), and none is among the methods")
         check_together(LearnerConfig(**self.learner), TransferConfig(**self.transfer))
         check_transfer_options(self.methods, reading_sets.beyond(self.reading_set, self.transfer))
         for m in self.methods:
             self.method(m)
 
     def method(self, name: str):
-        """The method object, with KT-Hybrid's E defaulted to 10 % of the episodes and its Boosting readings."""
-        return make_method(name, self.episodes, self.switch_episode if name == "kt-hybrid" else None,
+        """The method object, with a switch episode E defaulted to 10 % of the episodes and its Boosting readings."""
+        return make_method(name, self.episodes, self.switch_episode if switching_methods([name]) else None,
                            TransferConfig(**self.transfer))
 
     def readings(self) -> dict:
@@ -102,8 +103,8 @@ class SweepConfig:
     def to_json(self) -> dict:
         """Plain data, with the resolved switch episode."""
         d = asdict(self)
-        if "kt-hybrid" in self.methods:
-            d["switch_episode"] = self.method("kt-hybrid").switch_episode
+        for name in switching_methods(self.methods):
+            d["switch_episode"] = self.method(name).switch_episode
         return d
 
     @staticmethod

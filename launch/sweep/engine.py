@@ -48,7 +48,7 @@ class SweepEngine:
         self.env = MNTBatch(env_cfg, s)
         self.learner = BatchedLearner(
             self.learner_cfg, transfer_cfg or TransferConfig(), env_cfg.obs_dim,
-            np.repeat(self.seeds, n), np.tile(np.arange(n), s), n, env_cfg.max_steps,
+            np.repeat(self.seeds, n), np.tile(np.arange(n), s), n, env_cfg.max_steps, method.sharing_rules,
         )
         rows = np.arange(s * n)
         #: _peer[j][b]: the row of agent j in row b's seed.
@@ -112,9 +112,9 @@ class SweepEngine:
             next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
             own = Transitions(obs, executed, reward, next_obs, feasible, self._terminal[status])
             incoming: list[Incoming] = []
-            if phase.share:
+            if phase.share is not None:
                 q_exec = decision.q[rows, executed].astype(np.float64)
-                shared = learner.share(q_executed=q_exec, acted=active, episode=episode)
+                shared = learner.share(q_executed=q_exec, acted=active, episode=episode, own=own, rule=phase.share)
                 messages[:, 0] += shared.reshape(s, n).sum(1)
                 for j, src in enumerate(self._peer):
                     valid = shared[src] & (learner.agents != j)
@@ -152,8 +152,7 @@ class SweepEngine:
         """
         learner, n = self.learner, self.env_cfg.n_agents
         b = len(asking)
-        out = Answers(np.zeros((b, n), bool), np.zeros((b, n), np.int64),
-                      np.zeros((b, n), np.int64), np.zeros((b, n), np.float64))
+        out = Answers.none(b, n)
         advisee = np.flatnonzero(asking)  # rows that ask
         if advisee.size == 0:
             return out

@@ -16,11 +16,12 @@ import pyarrow as pa  # noqa: E402
 import pyarrow.compute as pc  # noqa: E402
 
 from agent_node.accounting import TRANSFER_KINDS  # noqa: E402
-from agent_node.methods import METHOD_NAMES  # noqa: E402
+from agent_node.methods import METHOD_NAMES, switching_methods  # noqa: E402
 from launch.sweep.stats import mean_ci95_columns  # noqa: E402
 
 #: One colour per method, the same in every figure.
 COLORS = dict(zip(METHOD_NAMES, plt.get_cmap("tab10").colors))
+SWITCHING = switching_methods(METHOD_NAMES)  # the methods whose curves a switch episode line belongs to
 
 
 #: One figure at a time: pyplot and its text parsing are not thread-safe (kth grid runs sweeps in threads).
@@ -71,8 +72,10 @@ def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: boo
             label = f"{method} (none)" if log and not mean.any() else method
             ax.plot(x, mean, label=label, lw=1.4, color=color, marker=marker, ms=3)
             ax.fill_between(x, np.maximum(lo, 0.0) if log else lo, hi, color=color, alpha=0.2, lw=0)
-        if switch_episode is not None and any(m.split(" [")[0] == "kt-hybrid" for m in curves):
-            ax.axvline(switch_episode, color=COLORS["kt-hybrid"], ls="--", lw=1, label=f"E = {switch_episode}")
+        switching = [m for m in curves if m.split(" [")[0] in SWITCHING]
+        if switch_episode is not None and switching:
+            ax.axvline(switch_episode, color=COLORS[switching[0].split(" [")[0]], ls="--", lw=1,
+                       label=f"E = {switch_episode}")
         ax.set_xlabel("episode")
         ax.set_ylabel(ylabel)
         if log:
