@@ -2,9 +2,10 @@
 
 Row b of every array is one learner, keyed by ``(seeds[b], agents[b])``. The sweep engine
 holds all (seed, agent) learners in one instance; an agent node holds one row. A step
-calls, in this order: :meth:`decide`; for advice, :meth:`ask` (advisee), :meth:`answer`
-(advisors, once per query) and :meth:`adopt` (advisee); after the environment step,
-:meth:`share`; then :meth:`end_step` with the step's own and received experiences.
+calls, in the order of :mod:`agent_node.step_order`: :meth:`decide`; for advice, :meth:`ask`
+(advisee), :meth:`answer` (advisors, once per query) and :meth:`adopt` (advisee); after the
+environment step, :meth:`share`; then :meth:`end_step` with the step's own and received experiences.
+The rules themselves are in :mod:`agent_node.advising` and :mod:`agent_node.sharing`.
 
 Step timing (docs/spec.md section 4): every decision and answer in step t uses the state as it
 stood at the end of step t-1. State that step t changes (``M``, visit counts, the give

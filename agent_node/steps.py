@@ -1,8 +1,8 @@
 """The step order of one agent node (docs/spec.md section 4): observations in, learner calls, experiences and actions out.
 
 It makes exactly the learner calls that :meth:`launch.sweep.engine.SweepEngine.run_episode` makes
-for its row, in the same order and with one-row arrays, so that both runtimes give the same
-episodes. Step t of episode e, for this agent i (docs/spec.md section 4):
+for its row, through the same functions of :mod:`agent_node.step_order` and with one-row arrays, so
+that both runtimes give the same episodes. Step t of episode e, for this agent i (docs/spec.md section 4):
 
 1. ``Observation(e, t)`` arrives. If t > 0 it ends step t - 1 first: it builds its own
    transition from the observation (reward, outcome, next observation and mask), publishes its
@@ -31,6 +31,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from agent_node import step_order as order
 from agent_node.advice import Advisor, Asker
 from agent_node.counters import KIND, Counters
 from agent_node.wiring import Wiring
@@ -170,8 +171,7 @@ class Steps:
                                          np.array([e.q], dtype=np.float64)))
                 self.counters.received[KIND["experience"]] += 1
         reached = own.active & (obs.outcome == int(Outcome.TARGET))
-        self.learner.end_step(phase=own.phase, own=mine, acted=own.active, incoming=incoming, reached_target=reached,
-                              obs=own.obs, episode=own.episode, step=own.step)
+        order.learn(self.learner, own.phase, mine, own.active, incoming, reached, own.obs, own.episode, own.step)
         if obs.final:
             self.wire.cursor = (own.episode + 1, 0)
             self.on_episode_end(own.episode + 1)
@@ -189,11 +189,10 @@ class Steps:
         lc = self.learner_cfg
         eps = epsilon(e, self.episodes, lc.eps_start, lc.eps_end)
         own = _Own(e, t, phase, obs.obs[None], obs.mask[None], np.array([obs.active]))
-        own.decision = self.learner.decide(obs=own.obs, mask=own.mask, active=own.active, episode=e, step=t, eps=eps)
+        own.decision, asking = order.decide_and_ask(self.learner, phase, own.obs, own.mask, own.active, e, t, eps)
         self.counters.agent_steps += int(obs.active)
         self.own = own
-        if phase.advice is not None:
-            asking = self.learner.ask(kind=phase.advice, obs=own.obs, active=own.active, episode=e, step=t)
+        if asking is not None:
             if asking[0]:
                 self.progress()
                 self.asker.send(m.AdviceQuery(e, t, self.i, phase.advice, own.obs[0], own.mask[0],
@@ -208,16 +207,12 @@ class Steps:
 
         own = self.own
         phase = own.phase
-        executed = own.decision.action
-        if phase.advice is not None:
-            if answers is None:
-                answers = Answers.none(1, self.n)
-            executed = self.learner.adopt(kind=phase.advice, decision=own.decision, obs=own.obs, mask=own.mask,
-                                          answers=answers, mutate=phase.mutate, episode=own.episode, step=own.step)
+        if phase.advice is not None and answers is None:
+            answers = Answers.none(1, self.n)
+        executed = order.adopt(self.learner, phase, own.decision, own.obs, own.mask, answers, own.episode, own.step)
         own.executed = executed
-        if phase.share is not None:
-            own.q_exec = own.decision.q[np.arange(1), executed].astype(np.float64)
-            own.shared = int(self.learner.share(q_executed=own.q_exec, acted=own.active, episode=own.episode,
-                                                rule=phase.share)[0])
+        own.q_exec = order.executed_q(phase, own.decision, executed)
+        if own.q_exec is not None:  # a rule decided before the transition: its count rides in the action
+            own.shared = int(order.share(self.learner, phase, own.q_exec, own.active, own.episode, None)[0])
         if own.active[0]:  # the count rides in the action; the env server relays it to every agent
             self.wire.put(self.wire.act_key, m.Action(own.episode, own.step, self.i, int(executed[0]), own.shared))

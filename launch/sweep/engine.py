@@ -1,8 +1,8 @@
 """The in-process sweep engine: S seeds x n agents of one method, batched in one process.
 
 Every (seed, agent) learner is one row of a :class:`BatchedLearner`; the S fields are one
-:class:`MNTBatch`. Messages are not sent but counted: each rule's decision is the same
-function call an agent node makes, and the engine wires its results through arrays in the
+:class:`MNTBatch`. A step follows :mod:`agent_node.step_order`. Messages are not sent but counted:
+each rule's decision is the same function call an agent node makes, and the engine wires its results through arrays in the
 order an agent node receives them (own experience first, then by sender id).
 """
 
@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from agent_node import step_order as order
 from agent_node.accounting import TRANSFER_KINDS, receivers
 from agent_node.learner import Answers, BatchedLearner, Incoming, LearnerConfig
 from agent_node.methods import Method
@@ -91,36 +92,32 @@ class SweepEngine:
         learner.start_episode()
         messages = np.zeros((s, len(TRANSFER_KINDS)), dtype=np.int64)
         agent_steps = np.zeros(s, dtype=np.int64)
-        rows = np.arange(b)
         step = 0
         obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
         while not env.field_done.all():
             active = env.active.reshape(b)
             mask = feasible & active[:, None]
             agent_steps += active.reshape(s, n).sum(1)
-            decision = learner.decide(obs=obs, mask=mask, active=active, episode=episode, step=step, eps=eps)
-            executed = decision.action
-            if phase.advice is not None:
-                asking = learner.ask(kind=phase.advice, obs=obs, active=active, episode=episode, step=step)
+            decision, asking = order.decide_and_ask(learner, phase, obs, mask, active, episode, step, eps)
+            answers = None
+            if asking is not None:
                 answers = self._answers(phase.advice, obs, mask, asking, decision.significance, episode, step)
-                executed = learner.adopt(kind=phase.advice, decision=decision, obs=obs, mask=mask, answers=answers,
-                                         mutate=phase.mutate, episode=episode, step=step)
                 messages[:, 1] += asking.reshape(s, n).sum(1)
                 messages[:, 2] += answers.gives.reshape(s, n * n).sum(1)
+            executed = order.adopt(learner, phase, decision, obs, mask, answers, episode, step)
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
             next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
             own = Transitions(obs, executed, reward, next_obs, feasible, self._terminal[status])
             incoming: list[Incoming] = []
-            if phase.share is not None:
-                q_exec = decision.q[rows, executed].astype(np.float64)
-                shared = learner.share(q_executed=q_exec, acted=active, episode=episode, own=own, rule=phase.share)
+            q_exec = order.executed_q(phase, decision, executed)
+            if q_exec is not None:
+                shared = order.share(learner, phase, q_exec, active, episode, own)
                 messages[:, 0] += shared.reshape(s, n).sum(1)
                 for j, src in enumerate(self._peer):
                     valid = shared[src] & (learner.agents != j)
                     incoming.append(Incoming(np.full(b, j), valid, own.take(src), q_exec[src]))
-            learner.end_step(phase=phase, own=own, acted=active, incoming=incoming,
-                             reached_target=active & (status == _TARGET), obs=obs, episode=episode, step=step)
+            order.learn(learner, phase, own, active, incoming, active & (status == _TARGET), obs, episode, step)
             obs = next_obs  # the state does not change between the end of a step and the next observation
             step += 1
         return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps)
