@@ -156,6 +156,8 @@ register(MethodSpec("adhoc-td", OnePhase(Phase(share=None, advice="adhoc-td", le
                     "AdHocTD action advising (3.4)"))
 register(MethodSpec("adhoc-visit", OnePhase(Phase(share=None, advice="adhoc-visit", learning=_REPLAY)),
                     "AdHocVisit action advising (3.4)"))
+register(MethodSpec("super", OnePhase(Phase(share="super", advice=None, learning=_REPLAY)),
+                    "SUPER: sharing the transitions of highest |TD error| (3.5)"))
 
 METHOD_NAMES = tuple(REGISTRY)
 

@@ -1,4 +1,4 @@
-"""The six methods as phases of one learner, and KT-Hybrid's switch at episode E (docs/spec.md section 3)."""
+"""The registered methods as phases of one learner, and KT-Hybrid's switch at episode E (docs/spec.md section 3)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 from agent_node.methods import METHOD_NAMES, REGISTRY, Method, Phase, default_switch_episode, make_method, register
 
 
-def test_the_six_methods():
-    assert set(METHOD_NAMES) == {"idqn", "metl-es", "etl", "kt-hybrid", "adhoc-td", "adhoc-visit"}
+def test_the_paper_s_six_methods_and_super():
+    assert set(METHOD_NAMES) == {"idqn", "metl-es", "etl", "kt-hybrid", "adhoc-td", "adhoc-visit", "super"}
 
 
 @pytest.mark.parametrize(

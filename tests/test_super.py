@@ -1,0 +1,139 @@
+"""SUPER (docs/spec.md section 3.5): the window quantile, the TD error, the share decision by hand, bandwidth 0
+plays I-DQN's episodes, bandwidth 1 shares every transition, its state in checkpoints, and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent_node.config import LearnerConfig, TransferConfig
+from agent_node.learner import BatchedLearner
+from agent_node.methods import make_method
+from agent_node.replay import Transitions
+from agent_node.sharing import SHARING_RULES, window_quantile
+from env_server.mnt_core import scenario_config
+from launch.cli import main as kth
+from launch.sweep.engine import SweepEngine
+
+SUPER = SHARING_RULES["super"]
+
+
+def test_window_quantile_interpolates_like_numpy_over_the_filled_entries():
+    # [1, 2, 3, 4] at 0.9: position 3 * 0.9 = 2.7 between 3 and 4 -> 3.7; the unfilled tail is ignored
+    window = np.array([[4.0, 1.0, 3.0, 2.0, 99.0, 99.0], [5.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    got = window_quantile(window, np.array([4, 1]), 0.9)
+    assert got.tolist() == pytest.approx([3.7, 5.0])
+    rng = np.random.default_rng(0)
+    w = rng.random((5, 50))
+    filled = np.array([1, 2, 17, 49, 50])
+    for p in (0.0, 0.1, 0.5, 0.9, 1.0):
+        want = [np.percentile(w[k, :f], p * 100) for k, f in enumerate(filled)]
+        assert window_quantile(w, filled, p) == pytest.approx(want, abs=1e-12)
+
+
+def _learner(transfer: TransferConfig) -> BatchedLearner:
+    return BatchedLearner(LearnerConfig(), transfer, 4, np.array([3]), np.array([0]), 2, 30, (SUPER,))
+
+
+def _transition(rng, terminal: bool) -> Transitions:
+    mask = np.array([[True, False, True, True, False]])
+    return Transitions(rng.random((1, 4), dtype=np.float32), np.array([2]), np.array([rng.random()], np.float32),
+                       rng.random((1, 4), dtype=np.float32), mask, np.array([terminal]))
+
+
+def test_td_error_is_the_learners_target_minus_q_before_any_update():
+    lr, rng = _learner(TransferConfig()), np.random.default_rng(1)
+    for terminal in (False, True):  # the target network is the online one until the first sync
+        own = _transition(rng, terminal)
+        q = lr.q_values(own.obs)[0, 2].astype(np.float64)
+        best = 0.0 if terminal else lr.q_values(own.next_obs)[0][own.next_mask[0]].max()
+        want = float(own.reward[0]) + lr.cfg.gamma * float(best) - q
+        assert lr.td_errors(own, np.array([q]))[0] == pytest.approx(want, rel=1e-6)
+
+
+def test_shares_above_the_quantile_of_the_window_with_the_current_transition_in_it():
+    window, bandwidth = 5, 0.25
+    lr, rng = _learner(TransferConfig(super_bandwidth=bandwidth, super_window=window)), np.random.default_rng(2)
+    seen: list[float] = []
+    decisions = []
+    for step in range(12):
+        own = _transition(rng, step % 4 == 3)
+        q = lr.q_values(own.obs)[:, 2].astype(np.float64)
+        td = abs(lr.td_errors(own, q)[0])
+        seen.append(td)
+        shared = lr.share(q, np.array([True]), 0, own, rule="super")[0]
+        threshold = np.percentile(seen[-window:], (1 - bandwidth) * 100)
+        assert shared == (td > threshold), step
+        decisions.append(shared)
+    assert any(decisions) and not all(decisions)  # the test can fail both ways
+    assert not lr.share(q, np.array([False]), 0, own, rule="super")[0]  # a done agent shares nothing
+    assert lr.rule_state["super.seen"].tolist() == [12]  # ... and adds nothing to its window
+
+
+def _episodes(name: str, episodes: int, transfer: dict | None = None):
+    cfg = TransferConfig(**(transfer or {}))
+    engine = SweepEngine(scenario_config("3a5m"), make_method(name, episodes, None, cfg), episodes, [4, 5],
+                         transfer_cfg=cfg)
+    results = engine.run_block(0, episodes)
+    return engine, np.stack([r.outcomes for r in results]), np.stack([r.messages for r in results])
+
+
+def test_bandwidth_zero_plays_idqns_episodes_and_one_shares_every_transition():
+    _, idqn, _ = _episodes("idqn", 20)
+    _, none, sent = _episodes("super", 20, {"super_bandwidth": 0.0})
+    assert sent.sum() == 0 and np.array_equal(none, idqn)
+    _, some, sent = _episodes("super", 20)
+    assert sent[..., 0].sum() > 0 and not np.array_equal(some, idqn)  # the default shares, and it changes episodes
+    every = SweepEngine(scenario_config("3a5m"), make_method("super", 6), 6, [4, 5],
+                        transfer_cfg=TransferConfig(super_bandwidth=1.0)).run_block(0, 6)
+    for r in every:  # one broadcast per acting agent and step, nothing else
+        assert r.messages[:, 0].tolist() == r.agent_steps.tolist() and r.messages[:, 1:].sum() == 0
+
+
+def test_the_window_is_in_the_checkpoint_and_a_restored_engine_goes_on_the_same():
+    cfg, method = scenario_config("3a5m"), make_method("super", 12)
+    whole, fresh = SweepEngine(cfg, method, 12, [4, 5]), SweepEngine(cfg, method, 12, [4, 5])
+    whole.run_block(0, 8)
+    state = whole.state_dict()
+    assert state["super.td"].shape == (6, 1500) and (state["super.seen"] > 0).all()
+    fresh.load_state_dict({k: v.copy() for k, v in state.items()})
+    assert np.array_equal(fresh.learner.rule_state["super.td"], state["super.td"])
+    for e in range(8, 12):
+        a, b = whole.run_episode(e), fresh.run_episode(e)
+        assert np.array_equal(a.outcomes, b.outcomes) and np.array_equal(a.messages, b.messages)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--methods", "super", "--super-bandwidth", "1.5"], "--super-bandwidth must be <= 1, got 1.5"),
+    (["--methods", "super", "--super-bandwidth", "-0.1"], "--super-bandwidth must be >= 0"),
+    (["--methods", "super", "--super-bandwidth", "nan"], "--super-bandwidth must be finite"),
+    (["--methods", "super", "--super-window", "0"], "--super-window must be >= 1, got 0"),
+    (["--methods", "idqn,metl-es", "--super-window", "10"], "--super-window applies to SUPER's selective sharing"),
+    (["--methods", "etl", "--super-bandwidth", "0.2"], "--super-bandwidth applies to SUPER's selective sharing"),
+])
+def test_bad_super_options_fail_in_one_line(tmp_path, capsys, argv, needle):
+    out = tmp_path / "out"
+    assert kth(["sweep", "--out", str(out), "--episodes", "10", "--no-progress", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not out.exists()
+
+
+def test_a_super_sweep_runs_from_the_command_line(tmp_path):
+    import json
+
+    out = tmp_path / "sw"
+    assert kth(["sweep", "--methods", "super,idqn", "--seeds", "2", "--episodes", "6", "--block", "3", "--workers",
+                "2", "--no-progress", "--out", str(out), "--super-bandwidth", "0.3", "--super-window", "40"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["methods"]) == {"super", "idqn"}
+    transfer = json.loads((out / "config.json").read_text())["config"]["transfer"]
+    assert (transfer["super_bandwidth"], transfer["super_window"]) == (0.3, 40)
+
+
+def test_kth_run_refuses_super_in_one_line(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert kth(["run", "--method", "super", "--episodes", "4", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "kth run does not run super" in err[0], err
+    assert not out.exists()
