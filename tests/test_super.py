@@ -137,3 +137,12 @@ def test_kth_run_refuses_super_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "kth run does not run super" in err[0], err
     assert not out.exists()
+
+
+def test_kth_scale_leaves_super_out_by_default_and_refuses_it(tmp_path, capsys):
+    out = tmp_path / "scale"
+    assert kth(["scale", "--methods", "super", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 2
+    assert "kth run does not run super" in capsys.readouterr().err
+    from agent_node.methods import wire_methods
+
+    assert "super" not in [s.name for s in wire_methods()] and "metl-es" in [s.name for s in wire_methods()]

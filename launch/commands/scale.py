@@ -48,7 +48,7 @@ def _ints(text: str) -> tuple[int, ...]:
 
 def _study(args: argparse.Namespace):
     """The study of the command line; ValueError naming the first bad option."""
-    from agent_node.methods import METHOD_NAMES, wire_methods
+    from agent_node.methods import METHOD_NAMES, check_wire_method, wire_methods
     from env_server.mnt_core import scenario_config
     from launch.scale.study import Study
 
@@ -57,6 +57,8 @@ def _study(args: argparse.Namespace):
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown or not methods:
         raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none)'}; known: {', '.join(METHOD_NAMES)}")
+    for m in methods:
+        check_wire_method(m)  # the study's real runs are kth run's
     for name, values in (("--n", args.n), ("--engine-n", args.engine_n)):
         if any(n < 2 for n in values):
             raise ValueError(f"{name}: every n must be >= 2 (transfer needs a peer), got {list(values)}")
