@@ -13,17 +13,15 @@ import numpy as np
 
 from agent_node import transfer
 from agent_node.decisions import Answers, Decision
+from agent_node.rule_options import OptionOwner
 from agent_node.visits import VisitCounts
 from protocol.keyed_random import Purpose
 
 
-class AdviceRule:
-    """Who asks, who answers and what the advisee executes; ``options``: TransferConfig fields that only
-    apply to this rule (an error for a run with no method that has it), ``applies_to`` names it there."""
+class AdviceRule(OptionOwner):
+    """Who asks, who answers and what the advisee executes (its TransferConfig fields: :class:`OptionOwner`)."""
 
     kind: str
-    options: tuple[str, ...] = ()
-    applies_to: str = ""
     counts_visits = False  # the learner counts n(s) of every state it acts in
 
     def ask(self, lr: Any, obs: np.ndarray, active: np.ndarray, episode: int, step: int) -> np.ndarray:
@@ -49,6 +47,7 @@ class KTAdvice(AdviceRule):
     kind = "kt"
     options = ("ask_prob",)
     applies_to = "the KT advice rules"
+    readings = ("ask_prob", "etl_mutation")
 
     def ask(self, lr, obs, active, episode, step):
         p = lr.transfer_cfg.ask_prob  # --ask-prob, a keyed draw per acting agent and step (default 1: always)
@@ -78,6 +77,7 @@ class AdHocAdvice(AdviceRule):
     the majority answer while the ask budget lasts; at most one advice per state and episode."""
 
     counts_visits = True
+    parameters = ("adhoc_v_ask", "adhoc_v_give_visit", "adhoc_v_give_td", "adhoc_ask_budget", "adhoc_give_budget")
 
     def __init__(self, kind: str, give_probability: Callable[[Any, np.ndarray, np.ndarray, np.ndarray], np.ndarray]):
         self.kind, self._give_probability = kind, give_probability

@@ -77,11 +77,10 @@ def check_together(learner: LearnerConfig, transfer: TransferConfig) -> None:
 
 
 def readings(mnt, learner: LearnerConfig, transfer: TransferConfig) -> dict:
-    """Every reading of docs/spec.md that a run makes, resolved (defaults included), for config files and reports."""
-    return {"boost_learning": transfer.boost_learning,
-            "boost_window": transfer.boost_window if transfer.boost_learning == "window" else None,
-            "boost_lr": learner.lr if transfer.boost_lr is None else transfer.boost_lr,
-            "boost_advice": transfer.boost_advice, "tau_unit": transfer.tau_unit, "share_a": transfer.share_a,
-            "share_b": transfer.share_b, "scale_form": transfer.scale_form, "ask_prob": transfer.ask_prob,
-            "etl_mutation": transfer.etl_mutation, "collision": mnt.collision, "n_agents": mnt.n_agents,
-            "reward_mode": mnt.reward_mode, "gamma": learner.gamma}
+    """Every reading of docs/spec.md that a run makes, resolved (defaults included), for config files and reports:
+    those the registered rules and schedules declare (``agent_node.methods.transfer_readings``), the task's and
+    the learner's."""
+    from agent_node.methods import transfer_readings  # the registry's rules (they read this module's configs)
+
+    return transfer_readings(learner, transfer) | {"collision": mnt.collision, "n_agents": mnt.n_agents,
+                                                   "reward_mode": mnt.reward_mode, "gamma": learner.gamma}

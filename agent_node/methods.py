@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
 from agent_node.advising import ADVICE_RULES, AdviceRule
-from agent_node.config import TransferConfig
+from agent_node.config import LearnerConfig, TransferConfig
+from agent_node.rule_options import OptionOwner
 from agent_node.sharing import SHARING_RULES, SharingRule
 from protocol.options import flag, option
 
@@ -50,13 +51,10 @@ class Phase:
 
 
 # ---------------------------------------------------------------------------------------------- schedules
-class Schedule:
-    """Which phase is in force in which episode; ``options``: TransferConfig fields that only apply to this
-    schedule, ``applies_to`` names it in the error for a run with no method that has it."""
+class Schedule(OptionOwner):
+    """Which phase is in force in which episode (its TransferConfig fields: :class:`OptionOwner`)."""
 
     switch = False  # the schedule changes phase at a switch episode E (given, or 10 % of the run)
-    options: tuple[str, ...] = ()
-    applies_to = ""
 
     def phases(self, cfg: TransferConfig) -> tuple[Phase, ...]:
         """Every phase of a run with ``cfg``'s readings, in order."""
@@ -81,10 +79,18 @@ class Switch(Schedule):
     after: Callable[[TransferConfig], Phase]
     options: tuple[str, ...] = ()
     applies_to: str = ""
+    readings_of: Callable[[LearnerConfig, TransferConfig], dict] = lambda learner, transfer: {}
     switch = True
 
     def phases(self, cfg: TransferConfig) -> tuple[Phase, ...]:
         return self.before, self.after(cfg)
+
+    @property
+    def readings(self) -> tuple[str, ...]:
+        return tuple(self.readings_of(LearnerConfig(), TransferConfig()))
+
+    def reading_values(self, learner: LearnerConfig, transfer: TransferConfig) -> dict:
+        return self.readings_of(learner, transfer)
 
 
 def boost_phase(cfg: TransferConfig) -> Phase:
@@ -93,8 +99,17 @@ def boost_phase(cfg: TransferConfig) -> Phase:
                  lr=cfg.boost_lr, window=cfg.boost_window if cfg.boost_learning == "window" else None)
 
 
+def boost_readings(learner: LearnerConfig, transfer: TransferConfig) -> dict:
+    """The Boosting phase's readings, resolved: the window only with window learning, the rate the learner's by
+    default."""
+    return {"boost_learning": transfer.boost_learning,
+            "boost_window": transfer.boost_window if transfer.boost_learning == "window" else None,
+            "boost_lr": learner.lr if transfer.boost_lr is None else transfer.boost_lr,
+            "boost_advice": transfer.boost_advice}
+
+
 #: The TransferConfig fields :func:`boost_phase` reads.
-BOOST_OPTIONS = ("boost_learning", "boost_window", "boost_lr", "boost_advice")
+BOOST_OPTIONS = tuple(boost_readings(LearnerConfig(), TransferConfig()))
 
 
 # ---------------------------------------------------------------------------------------------- the registry
@@ -150,7 +165,7 @@ register(MethodSpec("metl-es", OnePhase(Phase(share=True, advice=None, learning=
 register(MethodSpec("etl", OnePhase(Phase(share=None, advice="kt", learning=_REPLAY, mutate=True)),
                     "action advising by Eq. 14-15, adopted advice mutated (3.2)"))
 register(MethodSpec("kt-hybrid", Switch(Phase(share=True, advice=None, learning=_REPLAY), boost_phase, BOOST_OPTIONS,
-                                        "the Boosting phase"),
+                                        "the Boosting phase", boost_readings),
                     "MeTL-ES's sharing before the switch episode E, advice and online learning from E on (3.3)"))
 register(MethodSpec("adhoc-td", OnePhase(Phase(share=None, advice="adhoc-td", learning=_REPLAY)),
                     "AdHocTD action advising (3.4)"))
@@ -265,6 +280,22 @@ def check_transfer_options(methods: Iterable[str], transfer: dict) -> None:
         raise ValueError(why)
     if "boost_window" in transfer and transfer.get("boost_learning") != "window":
         raise ValueError("--boost-window applies to --boost-learning window")
+
+
+def owners() -> list[OptionOwner]:
+    """Every registered method's schedule, then every sharing rule, then every advice rule, each once."""
+    specs = list(REGISTRY.values())
+    found = [s.schedule for s in specs] + [r for s in specs for r in s.sharing_rules()]
+    return list(dict.fromkeys(found + [r for s in specs for r in s.advice_rules()]))
+
+
+def transfer_readings(learner: LearnerConfig, transfer: TransferConfig) -> dict:
+    """The readings of the registered rules and schedules, resolved (the transfer part of
+    :func:`agent_node.config.readings`)."""
+    out: dict = {}
+    for owner in owners():
+        out |= owner.reading_values(learner, transfer)
+    return out
 
 
 def wire_methods() -> list[MethodSpec]:

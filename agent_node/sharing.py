@@ -14,15 +14,13 @@ import numpy as np
 
 from agent_node import transfer
 from agent_node.replay import Transitions
+from agent_node.rule_options import OptionOwner
 
 
-class SharingRule:
-    """Which own experiences a learner broadcasts; ``options``: TransferConfig fields that only apply to this rule
-    (an error for a run with no method that has it), ``applies_to`` names it there."""
+class SharingRule(OptionOwner):
+    """Which own experiences a learner broadcasts (its TransferConfig fields: :class:`OptionOwner`)."""
 
     name: str
-    options: tuple[str, ...] = ()
-    applies_to: str = ""
     after_transition = False
 
     def state(self, batch: int, cfg: Any) -> dict[str, np.ndarray]:
@@ -40,6 +38,7 @@ class QTrigger(SharingRule):
     (--tau-unit) counts the learner's updates, or the episodes before this one."""
 
     name = "q-trigger"
+    readings = ("tau_unit", "share_a", "share_b", "scale_form")
 
     def decide(self, lr, q_executed, own, acted, episode):
         tau = lr.tau if lr.transfer_cfg.tau_unit == "updates" else np.full(len(lr.tau), episode, np.int64)

@@ -135,3 +135,18 @@ def test_the_registry_names_each_method_once_and_every_rule_is_known():
         assert spec.summary
     with pytest.raises(ValueError, match="registered already"):
         register(REGISTRY["idqn"])
+
+
+def test_every_transfer_option_belongs_to_a_registered_rule_or_schedule():
+    """A TransferConfig field no rule or schedule names would escape the checks and the records."""
+    from dataclasses import fields
+
+    from agent_node.config import LearnerConfig, TransferConfig, readings
+    from agent_node.methods import owners
+    from env_server.mnt_core import MNTConfig
+
+    named = {f for o in owners() for f in (*o.options, *o.readings, *o.parameters)}
+    assert named == {f.name for f in fields(TransferConfig)}
+    recorded = readings(MNTConfig(), LearnerConfig(), TransferConfig())
+    assert {f for o in owners() for f in o.readings} <= set(recorded)
+    assert recorded["boost_lr"] == LearnerConfig().lr and recorded["boost_window"] is None  # resolved
