@@ -148,6 +148,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="start every cell anew, overwriting its dir")
     p.add_argument("--checkpoint-minutes", type=float, default=10.0, help="each sweep checkpoints at least this often")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
+                   help="write each block's scalars to DIR/<cell>/<method> as it ends, for tensorboard --logdir DIR "
+                        "(the tensorboard extra)")
     p.set_defaults(func=main)
 
 
@@ -156,8 +159,11 @@ def main(args: argparse.Namespace) -> int:
     from launch.sweep.backends import BackendError, open_backend
     from launch.sweep.grid import check_dirs, grid_report, run_grid
     from launch.sweep.runner import SweepDirError
+    from launch.tensorboard_scalars import check_writer
 
     try:
+        if args.tensorboard is not None:
+            check_writer()
         cells = load_cells(args.grid, args.out)
         check_dirs(cells, args.force)
         backend = open_backend(args.ray, spawn=True)
@@ -167,7 +173,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         print(f"{len(cells)} sweeps ({sum(c.state == 'complete' for c in cells)} complete) on "
               f"{backend.cpus} CPUs ({args.ray and 'ray ' + args.ray or 'local processes'})", file=sys.stderr)
-        status = run_grid(cells, backend, args.checkpoint_minutes, progress=not args.no_progress)
+        status = run_grid(cells, backend, args.checkpoint_minutes, progress=not args.no_progress,
+                          tensorboard=args.tensorboard)
     finally:
         backend.close()
     if status == "failed":

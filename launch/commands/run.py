@@ -82,6 +82,10 @@ def main(args: argparse.Namespace) -> int:
         cfg.validate()
         if args.resume is None:
             say_replaced(args, "kth run")
+        if cfg.tensorboard is not None:
+            from launch.tensorboard_scalars import check_writer
+
+            check_writer()
     except (ConfigError, ValueError, TypeError) as exc:
         print(f"kth run: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -41,6 +41,8 @@ class SweepCommand:
                                        "that starts at or after episode E, e.g. past the last --keep-checkpoints-at",
                                        min=0, metavar="E", default_text="the end")
     progress: bool = option(True, "no progress bar")
+    tensorboard: Path | None = option(None, "write each block's scalars to DIR/<method> as it ends, for tensorboard "
+                                      "--logdir DIR (the tensorboard extra)", metavar="DIR", default_text="none")
 
     def __post_init__(self) -> None:
         check(self)
@@ -81,6 +83,7 @@ def main(args: argparse.Namespace) -> int:
 
     from launch.sweep.backends import BackendError, open_backend
     from launch.sweep.runner import SweepDirError, load_config, prepare_dir, run_sweep
+    from launch.tensorboard_scalars import check_writer
 
     backend = None
     try:
@@ -95,6 +98,8 @@ def main(args: argparse.Namespace) -> int:
         cfg.validate()
         if cmd.resume is None:
             say_replaced(args, "kth sweep")
+        if cmd.tensorboard is not None:
+            check_writer()
         resolve_workers(cmd.workers, cfg.seeds)  # a bad --workers fails before Ray starts
         backend = open_backend(args.ray)
         workers = resolve_workers(cmd.workers, cfg.seeds, backend.cpus)
@@ -110,7 +115,8 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(cmd.threads)
     try:
         result = run_sweep(out, cfg, cmd.checkpoint_minutes, progress=cmd.progress, workers=workers,
-                           threads=cmd.threads, backend=backend, until=cmd.until_episode)
+                           threads=cmd.threads, backend=backend, until=cmd.until_episode,
+                           tensorboard=cmd.tensorboard)
     except SweepDirError as err:
         print(f"kth sweep: error: {err}", file=sys.stderr)
         return EXIT_CONFIG

@@ -52,6 +52,9 @@ class RunConfig:
     eval_every: int | None = evaluation.every_option()
     eval_episodes: int | None = evaluation.episodes_option()
     zenoh_config: str | None = zenoh_config_option()
+    tensorboard: str | None = option(None, "write each block's scalars to DIR/<method> (the success as the block ends, "
+                                     "the messages at the run's end), for tensorboard --logdir DIR (the tensorboard "
+                                     "extra)", metavar="DIR", default_text="none")
     listen_auto: bool = option(False, "--listen was not given: a resumed run takes a new free port", cli=False)
     resume_episode: int = option(0, "this invocation starts here, from checkpoints/ (kth run --resume)", cli=False)
     start_episode: int = option(0, "the run's first episode (K of kth run --from-sweep; its results count from here)",

@@ -24,7 +24,7 @@ from agent_node.node import AgentNodeConfig
 from env_server.mnt_core import scenario_config
 from env_server.node import EnvServerConfig
 from launch.run.config import RUN_CONFIG, RunConfig
-from launch.run.progress import Progress
+from launch.run.progress import Progress, RunScalars
 from launch.run.results import closing_lines, summarize, write_failure
 from launch.run.supervise import Child, failure_text, first_failed, stop_all, tail, wait_agents
 from protocol import messages as m
@@ -55,6 +55,7 @@ class Launcher:
         self._detected_at: float | None = None
         self.t0 = time.perf_counter()
         self.sockets = SocketBytes()  # sampled at every progress message: the router leaves first
+        self.scalars: RunScalars | None = None  # --tensorboard
 
     def _node_options(self, name: str) -> dict:
         """The options every child takes, from the run's config (:class:`protocol.node_cli.NodeOptions` fields)."""
@@ -101,6 +102,18 @@ class Launcher:
 
     # ------------------------------------------------------------------ run
     def run(self) -> int:
+        """Run every process to the end; the exit status (0, or why the run stopped)."""
+        cfg = self.cfg
+        if cfg.tensorboard is not None:
+            self.scalars = RunScalars(cfg.tensorboard, cfg.method, cfg.start_episode, cfg.block, cfg.end,
+                                      max(cfg.start_episode, cfg.resume_episode))
+        try:
+            return self._run()
+        finally:
+            if self.scalars is not None:
+                self.scalars.close()
+
+    def _run(self) -> int:
         cfg = self.cfg
         mnt = scenario_config(cfg.scenario, **cfg.env_overrides)
         self._prepare_dir()
@@ -157,6 +170,8 @@ class Launcher:
         except (OSError, KeyError, ValueError) as exc:
             print(f"kth run: the run finished but its results are incomplete: {exc}", file=sys.stderr)
             return EXIT_FAILED
+        if self.scalars is not None:
+            self.scalars.finish(self.out)
         s = summary
         print(f"kth run: done in {wall:.1f} s: success {s['success_rate']:.3f}, "
               f"{s['env_steps_per_s']:.0f} env-steps/s, transfer messages "
@@ -226,6 +241,8 @@ class Launcher:
                         self.sockets.sample()
                         self._progress_cpu.append(cpu_s())
                         bar.update(msg)
+                        if self.scalars is not None:
+                            self.scalars.update(msg)
                     except m.MessageError:
                         self.rejected["progress"] += 1
                     if len(self.progress) >= 2 and self.progress[-1].env_steps > self.progress[0].env_steps:

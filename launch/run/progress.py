@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -47,3 +48,43 @@ class Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+class RunScalars:
+    """``kth run --tensorboard DIR``: TensorBoard scalars in ``DIR/<method>`` (:mod:`launch.tensorboard_scalars`).
+
+    Each block's success is written as its last episode's progress message arrives (not that of a block this
+    invocation did not see whole, one a resume began inside). The transfer messages and deliveries per block
+    and the greedy evaluation come at the run's end, from ``metrics.parquet`` and ``eval.parquet``: the agents
+    count their messages and report them when they finish. Blocks are numbered from ``first``, the run's first
+    episode, as in ``metrics.parquet``; ``start`` is the first episode this invocation plays. An earlier
+    invocation's point of the block ``start`` falls inside stays (the same episodes: it is not written again).
+    """
+
+    def __init__(self, logdir: Path, method: str, first: int, block: int, end: int, start: int) -> None:
+        from launch.tensorboard_scalars import Scalars
+
+        inside = first + (start - first) // block * block
+        kept = start if inside == start else min(inside + block, end)
+        self.scalars = Scalars(Path(logdir) / method, kept)
+        self.first, self.block, self.end = first, block, end
+        self._rates: dict[int, list[float]] = {}
+
+    def update(self, p: m.Progress) -> None:
+        b = (p.episode - self.first) // self.block
+        rates = self._rates.setdefault(b, [])
+        rates.append(float((p.outcomes == Outcome.TARGET).mean()))
+        start, stop = self.first + b * self.block, min(self.first + (b + 1) * self.block, self.end)
+        if p.episode + 1 == stop and len(rates) == stop - start:
+            self.scalars.add("success", float(np.mean(rates)), stop)
+
+    def finish(self, out: Path) -> None:
+        """The messages and deliveries per block from the run's ``metrics.parquet``, and its greedy evaluation."""
+        import pyarrow.parquet as pq
+
+        self.scalars.blocks(pq.read_table(Path(out) / "metrics.parquet"), ("messages", "deliveries"))
+        if (Path(out) / "eval.parquet").exists():
+            self.scalars.evals(pq.read_table(Path(out) / "eval.parquet"))
+
+    def close(self) -> None:
+        self.scalars.close()

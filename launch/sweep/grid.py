@@ -64,10 +64,11 @@ def check_dirs(cells: list[Cell], force: bool) -> None:
 
 
 def run_grid(cells: list[Cell], backend: Backend, checkpoint_minutes: float = 10.0,
-             progress: bool = True) -> str:
+             progress: bool = True, tensorboard: Path | None = None) -> str:
     """Run every cell not complete; returns ``"complete"``, ``"stopped"`` (Ctrl-C) or ``"failed"``.
 
-    A failed cell (its ``error`` set) does not stop the others.
+    A failed cell (its ``error`` set) does not stop the others. ``tensorboard``: each cell's scalars go to
+    ``tensorboard/<cell name>/<method>`` (:mod:`launch.tensorboard_scalars`).
     """
     todo = [c for c in cells if c.state != "complete"]
     running = max(1, min(backend.cpus, len(todo)))
@@ -87,7 +88,8 @@ def run_grid(cells: list[Cell], backend: Backend, checkpoint_minutes: float = 10
             workers = max(1, min(c.cfg.seeds, backend.cpus // running))
             try:
                 result = run_sweep(c.out, c.cfg, checkpoint_minutes, progress, workers, 1, backend, interrupt,
-                                   {"desc": c.name, "position": position, "leave": False})
+                                   {"desc": c.name, "position": position, "leave": False},
+                                   tensorboard=None if tensorboard is None else Path(tensorboard) / c.name)
             except Exception as err:  # noqa: BLE001 -- one failed cell is reported, the others go on
                 c.error = f"{type(err).__name__}: {err}"
                 tqdm.write(f"failed {c.name}: {c.error}", file=sys.stderr)

@@ -32,6 +32,7 @@ from env_server.mnt_core import scenario_config
 from launch.sweep import metrics, state_file, stats
 from launch.sweep.backends import Backend, LocalBackend
 from launch.sweep.config import SweepConfig
+from launch.tensorboard_scalars import Scalars
 from protocol import evaluation
 from protocol.run_files import write_json
 from protocol.stop_signals import handled
@@ -148,23 +149,24 @@ class SweepResult:
 def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, progress: bool = True,
               workers: int = 1, threads: int = 1, backend: Backend | None = None,
               interrupt: "Interrupt | None" = None, bar_options: dict | None = None,
-              until: int | None = None) -> SweepResult:
+              until: int | None = None, tensorboard: Path | None = None) -> SweepResult:
     """Run (or continue) the sweep in ``out``; returns whether every method finished.
 
     ``workers`` > 1 splits the seeds over that many slices, run by ``backend`` (default: local
     processes; the same results on any, see :mod:`launch.sweep.backends`). ``interrupt`` and
     ``bar_options`` (extra tqdm arguments) are for sweeps run side by side (``kth grid``).
     ``until``: stop each method, checkpointed and resumable, before the block that starts at or after this episode.
+    ``tensorboard``: write each block's scalars to ``tensorboard/<method>`` as it ends (:mod:`launch.tensorboard_scalars`).
     Raises :class:`SweepDirError` when another process is running the sweep in ``out``.
     """
     with dir_lock(out):
         return _run_locked(Path(out), cfg, checkpoint_minutes, progress, workers, threads, backend, interrupt,
-                           bar_options, until)
+                           bar_options, until, tensorboard)
 
 
 def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress: bool, workers: int, threads: int,
                 backend: Backend | None, interrupt: "Interrupt | None", bar_options: dict | None,
-                until: int | None) -> SweepResult:
+                until: int | None, tensorboard: Path | None) -> SweepResult:
     backend = backend or LocalBackend()
     progress_file = out / "progress.json"
     state = json.loads(progress_file.read_text()) if progress_file.exists() else {}
@@ -191,6 +193,7 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
             stream = metrics.BlockStream(out / "metrics" / f"{name}.arrows", keep_blocks=start_block)
             eval_stream = metrics.BlockStream(out / "metrics" / f"{name}.eval.arrows", keep_blocks=start_block,
                                               schema=metrics.EVAL_SCHEMA)
+            board = Scalars(Path(tensorboard) / name, start_block * cfg.block) if tensorboard is not None else None
             last_ckpt = time.monotonic()
             try:
                 for block in range(start_block, n_blocks):
@@ -209,13 +212,19 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
                         results += engine.run_block(a, b, lambda: bar.update(1))
                         if evaluation.follows(b, cfg.eval_every):
                             m = evaluation.size(b, cfg.episodes, cfg.eval_episodes, cfg.eval_final)
-                            eval_stream.write(metrics.eval_table(name, cfg.seed_list, block, b, engine.evaluate(m)))
+                            rows = metrics.eval_table(name, cfg.seed_list, block, b, engine.evaluate(m))
+                            eval_stream.write(rows)
+                            if board is not None:
+                                board.evals(rows)
                     outcomes[:, e0:e1] = np.stack([r.outcomes for r in results], axis=1)
-                    stream.write(metrics.block_table(
+                    rows = metrics.block_table(
                         name, cfg.seed_list, block, e0, outcomes[:, e0:e1],
                         np.stack([r.messages for r in results], axis=1),
                         np.stack([r.deliveries for r in results], axis=1),
-                        np.stack([r.agent_steps for r in results], axis=1)))
+                        np.stack([r.agent_steps for r in results], axis=1))
+                    stream.write(rows)
+                    if board is not None:
+                        board.blocks(rows)
                     agent_steps += int(sum(r.agent_steps.sum() for r in results))
                     bar.set_postfix(method=name, success=f"{np.mean([(r.outcomes == 1).mean() for r in results]):.3f}")
                     finished = block + 1 == n_blocks
@@ -233,6 +242,8 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
                 engine.close()
                 stream.close()
                 eval_stream.close()
+                if board is not None:
+                    board.close()
                 del outcomes
             if interrupt.requested:
                 break
