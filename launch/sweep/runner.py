@@ -156,7 +156,8 @@ def run_sweep(out: Path, cfg: SweepConfig, checkpoint_minutes: float = 10.0, pro
     processes; the same results on any, see :mod:`launch.sweep.backends`). ``interrupt`` and
     ``bar_options`` (extra tqdm arguments) are for sweeps run side by side (``kth grid``).
     ``until``: stop each method, checkpointed and resumable, before the block that starts at or after this episode.
-    ``tensorboard``: write each block's scalars to ``tensorboard/<method>`` as it ends (:mod:`launch.tensorboard_scalars`).
+    ``tensorboard``: write each block's scalars to ``tensorboard/<method>`` as it ends
+    (:mod:`launch.tensorboard_scalars`).
     Raises :class:`SweepDirError` when another process is running the sweep in ``out``.
     """
     with dir_lock(out):
