@@ -113,6 +113,30 @@ def test_messages_png_keeps_a_method_that_sends_nothing(tiny_sweep, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_curve_says_whether_it_has_an_interval(tiny_sweep, tmp_path):
+    """Two seeds: a 95 % CI band per method. One seed (as a kth run): no band, and the axis says so. Both in one
+    figure (kth report --plots of a sweep and a run): bands for the curves that have them, and the axis says that."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from launch.sweep import plots
+
+    table = pq.read_table(tiny_sweep / "metrics.parquet")
+    two = plots.plot_sweep(table, tmp_path, "test")["success.png"]
+    assert (two["ylabel"], two["bands"]) == ("success rate (per block, 95 % CI)", 2)
+    one_seed = table.filter(pc.equal(table["seed"], 0))
+    one = plots.plot_sweep(one_seed, tmp_path, "test")
+    assert (one["success.png"]["ylabel"], one["success.png"]["bands"]) == ("success rate (per block, one seed, no "
+                                                                           "interval)", 0)
+    assert one["messages.png"]["ylabel"] == "transfer messages per episode (one seed, no interval)"
+    mixed = pa.concat_tables([table.filter(pc.equal(table["method"], "idqn")),
+                              one_seed.filter(pc.equal(one_seed["method"], "metl-es"))])
+    shown = plots.plot_sweep(mixed, tmp_path, "test")["success.png"]
+    assert (shown["ylabel"], shown["bands"]) == ("success rate (per block, 95 % CI with 2+ seeds)", 1)
+
+
+@pytest.mark.slow
 def test_report_footer_has_no_python_lists(tiny_sweep, capsys):
     assert kth(["report", str(tiny_sweep), "--no-paper"]) == 0
     footer = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("Mean ± sample std"))
