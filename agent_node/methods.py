@@ -31,7 +31,6 @@ class Phase:
     learning: str  # "replay" (buffer of own and received experiences), "online" (Eq. 21) or "window"
     mutate: bool = False  # eTL's stochastic mutation of adopted advice
     lr: float | None = None  # the SGD rate of this phase; None: the learner's
-    window: int | None = None  # "window" learning: minibatches from the latest this many own transitions
 
     def __post_init__(self) -> None:
         share = PAPER_SHARING if self.share is True else None if self.share is False else self.share
@@ -96,7 +95,7 @@ class Switch(Schedule):
 def boost_phase(cfg: TransferConfig) -> Phase:
     """KT-Hybrid's Boosting phase as the readings in ``cfg`` make it (default: advice, online learning, Eq. 21)."""
     return Phase(share=False, advice="kt" if cfg.boost_advice == "on" else None, learning=cfg.boost_learning,
-                 lr=cfg.boost_lr, window=cfg.boost_window if cfg.boost_learning == "window" else None)
+                 lr=cfg.boost_lr)
 
 
 def boost_readings(learner: LearnerConfig, transfer: TransferConfig) -> dict:

@@ -146,11 +146,6 @@ def target_bearing(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
     return _SIGN_BEARING[np.sign(dx) + 1, np.sign(dy) + 1]
 
 
-def first_bearing(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
-    """Bearing to the target snapped to N or S (NE, NW -> N; SE, SW -> S; E, W kept)."""
-    return _SNAP[target_bearing(dx, dy)]
-
-
 class _Geometry:
     """Tables fixed by the field size alone, indexed [x, y, bearing, ...]."""
 

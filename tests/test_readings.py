@@ -26,11 +26,11 @@ ONLINE = Phase(share=False, advice="kt", learning="online")
 # ------------------------------------------------------------------ --boost-learning, --boost-window, --boost-lr
 def test_boost_phase_follows_the_options():
     default = make_method("kt-hybrid", 100).phase(10)
-    assert (default.advice, default.learning, default.lr, default.window) == ("kt", "online", None, None)
+    assert (default.advice, default.learning, default.lr) == ("kt", "online", None)
     tc = TransferConfig(boost_learning="window", boost_window=64, boost_lr=0.1, boost_advice="off")
     m = make_method("kt-hybrid", 100, 20, tc)
     assert m.phase(19).share and m.phase(19).learning == "replay"  # the Igniting phase is unchanged
-    assert (m.phase(20).advice, m.phase(20).learning, m.phase(20).lr, m.phase(20).window) == (None, "window", 0.1, 64)
+    assert (m.phase(20).advice, m.phase(20).learning, m.phase(20).lr) == (None, "window", 0.1)
     assert make_method("etl", 100, None, tc).phase(50).advice == "kt"  # other methods ignore the Boosting readings
 
 
@@ -43,7 +43,7 @@ def test_boost_lr_scales_the_online_step():
 
 
 def test_window_holds_only_the_latest_own_transitions_and_starts_empty():
-    window = Phase(share=False, advice="kt", learning="window", window=2)
+    window = Phase(share=False, advice="kt", learning="window")
     lr = prepared(1, batch_size=2, transfer_cfg=TransferConfig(boost_learning="window", boost_window=2))
     assert lr.window.size.tolist() == [0]
     online_before = snapshot(lr.online)
@@ -64,7 +64,7 @@ def test_window_holds_only_the_latest_own_transitions_and_starts_empty():
 def test_window_of_one_with_batch_one_is_online_learning():
     tc = TransferConfig(boost_learning="window", boost_window=1)
     a, b = make_learner(1, batch_size=1, transfer_cfg=tc), make_learner(1, batch_size=1)
-    window = Phase(share=False, advice="kt", learning="window", window=1)
+    window = Phase(share=False, advice="kt", learning="window")
     for t, r in enumerate([0.2, 0.7, 0.1]):
         own = transitions([r], [t % 5], [False], next_mask=[NEXT_MASK])
         end(a, window, own, np.array([True]), step=t)
@@ -75,7 +75,7 @@ def test_window_of_one_with_batch_one_is_online_learning():
 def test_window_rides_in_checkpoints_and_shard_slices():
     tc = TransferConfig(boost_learning="window", boost_window=3)
     lr = make_learner(4, batch_size=1, transfer_cfg=tc)
-    window = Phase(share=False, advice="kt", learning="window", window=3)
+    window = Phase(share=False, advice="kt", learning="window")
     end(lr, window, transitions([0.1, 0.2, 0.3, 0.4], [0, 1, 2, 3], [False] * 4), np.ones(4, bool))
     state = lr.state_dict()
     parts = [lr.slice_state(state, 0, 1), lr.slice_state(state, 1, 4)]

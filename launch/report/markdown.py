@@ -107,9 +107,6 @@ def _pct(v: float | None, ci: list[float] | None = None, sign: bool = False) -> 
     text = f"{100 * v:+.2f}" if sign else f"{100 * v:.2f}"
     return text if ci is None else f"{text} [{100 * ci[0]:.2f}, {100 * ci[1]:.2f}]"
 
-def _present(entries, key: str) -> bool:
-    return any(key in e.get("per_seed", {}) for e in entries)
-
 def statistics_markdown(table: dict[str, dict[str, dict]], paired: dict | None, baseline: str | None,
                         across: dict) -> str:
     """Per scenario: mean and IQM with 95 % CIs; paired differences against the baseline; IQM across scenarios."""
