@@ -10,7 +10,7 @@ Two figures, both wall-clock over whole episodes, the policy included:
   ``step()`` per second (each steps every live agent), resets included.
 
 The random policy is uniform over each agent's feasible actions, drawn with
-numpy. Targets (issue 2): >= 1,000,000 agent-steps/s and >= 10,000 env-steps/s
+numpy. Targets: >= 1,000,000 agent-steps/s and >= 10,000 env-steps/s
 on the 2-core development machine. Figures per CPU-second of this process are
 reported too: on a machine shared with other jobs they vary far less than the
 wall-clock ones.
