@@ -1,5 +1,5 @@
 """What a new user meets first: the main job's closing lines and plots, ``kth report`` on a run dir,
-``--version``, progress lines, ``--out`` checks, the README's recipe for reading the metrics, messages.png."""
+``--version``, progress lines, ``--out`` checks, docs/usage.md's recipe for reading the metrics, messages.png."""
 
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def test_run_out_into_a_non_empty_dir_without_a_run_is_refused(tmp_path, capsys)
     RunConfig(method="idqn", episodes=2, out=tmp_path / "new").validate()  # a new or empty dir is fine
 
 
-# ----------------------------------------------------------------------------- a tiny sweep: README recipe, plots
+# ----------------------------------------------------------------------------- a tiny sweep: the usage recipe, plots
 @pytest.fixture(scope="module")
 def tiny_sweep(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny-sweep") / "sw"
@@ -76,17 +76,17 @@ def tiny_sweep(tmp_path_factory) -> Path:
     return out
 
 
-def _readme_recipe() -> str:
-    """The README's Python block that reads ``metrics.parquet``."""
-    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+def _usage_recipe() -> str:
+    """docs/usage.md's Python block that reads ``metrics.parquet``."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "docs" / "usage.md").read_text(), re.S)
     recipe = [b for b in blocks if "metrics.parquet" in b]
-    assert len(recipe) == 1, "the README has one recipe for reading metrics.parquet"
+    assert len(recipe) == 1, "docs/usage.md has one recipe for reading metrics.parquet"
     return recipe[0]
 
 
 @pytest.mark.slow
-def test_the_readmes_recipe_runs_with_the_dependencies_alone(tiny_sweep):
-    recipe = _readme_recipe()
+def test_the_usage_pages_recipe_runs_with_the_dependencies_alone(tiny_sweep):
+    recipe = _usage_recipe()
     assert "pandas" not in recipe  # not a dependency of kth
     code = recipe.replace("runs/3a5m", str(tiny_sweep))
     # a pandas installed by hand is hidden, as on a fresh install (pyarrow asks for it and takes the no)
