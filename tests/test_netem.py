@@ -1,4 +1,4 @@
-"""``kth run``'s nodes, started by hand as the README shows, across two network namespaces over a faulty link.
+"""``kth run``'s nodes, started by hand as docs/usage.md shows, across two network namespaces over a faulty link.
 
 The env server (the Zenoh router) is in one namespace, the agents in another; between them a link
 that loses 5 % of the packets and delays each by 20 ms +- 5 ms (so reorders them), or goes down for

@@ -135,7 +135,7 @@ def per_episode_by_seed(t: pa.Table, columns: Sequence[str]) -> tuple[np.ndarray
 
 
 def summarize(table: pa.Table, n_episodes: int, final_fraction: float = 0.1, evals: pa.Table | None = None) -> dict:
-    """Per-method summary over seeds (see the README's "Outputs").
+    """Per-method summary over seeds (see docs/usage.md, "kth sweep").
 
     ``success_mean``/``success_std``: mean and sample std over seeds of each seed's success rate over
     the whole training; ``final_success_mean``: the same over the last ``final_fraction`` of the episodes.
