@@ -43,12 +43,12 @@ def test_every_option_of_every_command_is_in_the_page():
     assert "(default: 1200)" in usage.options_markdown("run")  # the defaults come from the dataclasses
 
 
-def test_the_readme_is_short_and_its_links_resolve():
-    text = (ROOT / "README.md").read_text()
-    assert len(text.splitlines()) <= 150
-    for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", text):
-        if not target.startswith("http"):
-            assert (ROOT / target).exists(), target
+def test_the_readme_is_short_and_its_links_and_the_usage_pages_resolve():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 150
+    for page in (ROOT / "README.md", usage.OUTPUT):
+        for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", page.read_text()):
+            if not target.startswith("http"):
+                assert (page.parent / target).exists(), (page.name, target)
 
 
 def test_the_module_writes_the_page(tmp_path, monkeypatch):
