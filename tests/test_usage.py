@@ -6,9 +6,11 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 from launch import usage
+from launch.run.config import RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,7 +42,8 @@ def test_every_option_of_every_command_is_in_the_page():
                 if flag.startswith("--") and flag != "--help":
                     assert f"`{flag}" in section, (path, flag)
     assert "`--tensorboard DIR`" in usage.options_markdown("sweep")
-    assert "(default: 1200)" in usage.options_markdown("run")  # the defaults come from the dataclasses
+    episodes = next(f for f in fields(RunConfig) if f.name == "episodes").default
+    assert f"| `--episodes EPISODES` | training episodes (default: {episodes}) |" in usage.options_markdown("run")
 
 
 def test_the_readme_is_short_and_its_links_and_the_usage_pages_resolve():
