@@ -2,7 +2,8 @@
 
 Each node runs in its own session (``start_new_session``), so its raylet, workers and helpers are
 found by session id and ended without touching any other Ray of the user (``ray stop`` would end
-them all). Token authentication with a token file of the test; no dashboard, no usage reporting.
+them all). Token authentication with a token file of the test; no dashboard, no usage reporting;
+the Ray backend's health checks (a lost node is marked dead within seconds).
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from launch.sweep.backends.ray import HEALTH_CHECKS
 
 RAY = str(Path(sys.executable).with_name("ray"))
 
@@ -64,7 +67,8 @@ class TwoNodeCluster:
         token.chmod(0o600)
         # Ray runs its workers at niceness 15 by default; 0 puts the actors on a par with local worker processes.
         self.env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token",
-                    "RAY_AUTH_TOKEN_PATH": str(token), "RAY_worker_niceness": "0"}
+                    "RAY_AUTH_TOKEN_PATH": str(token), "RAY_worker_niceness": "0",
+                    **{f"RAY_{k}": str(v) for k, v in HEALTH_CHECKS.items()}}
         self.env.pop("RAY_AUTH_TOKEN", None)
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"

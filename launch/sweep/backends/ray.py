@@ -5,9 +5,13 @@ config dataclasses as dicts); episodes, learner states and placements come back 
 and plain dicts through Ray's object store. The driver asks every actor for episode ``e`` and
 waits for all of them before counting the episode done, so the runner's block barrier, metrics and
 checkpoints are those of the other backends and the episodes the same for any number of actors or
-nodes. An actor is never restarted (its learners would restart from nothing): a lost node or
-worker is a :class:`BackendError` naming the slice and the node, and the sweep continues from its
-last checkpoint with ``--resume``, on Ray or not.
+nodes. An actor is never restarted and its calls are never retried (its learners would restart
+from nothing), and this driver pins no lineage, so Ray never reconstructs a lost reply: a lost node
+or worker is a :class:`BackendError` naming the slice and the node, and the sweep continues from
+its last checkpoint with ``--resume``, on Ray or not. The driver does not wait on a reply blindly:
+every :data:`POLL_S` it looks up whether the actor's node is still alive in the cluster's node
+table, which Ray's health checks (:data:`HEALTH_CHECKS`, for a cluster started here; ``ray start``
+takes the same settings as ``RAY_<name>`` variables) keep to within seconds of a node's death.
 
 Ray serialises with pickle between the members of one cluster: join only a cluster you run
 yourself (docs/security.md). Started here (``--ray`` with no address), Ray uses a fresh token
@@ -26,6 +30,7 @@ from typing import Callable
 import numpy as np
 import ray
 import ray.exceptions
+import ray.job_config
 import torch
 
 from agent_node.config import LearnerConfig, TransferConfig
@@ -41,9 +46,14 @@ PLACE_TIMEOUT_S = 180.0
 CHUNKS = 10
 #: Seconds to wait for a Ray address to accept a TCP connection before calling it unreachable.
 CONNECT_TIMEOUT_S = 5.0
+#: Seconds between two looks at the actor's node while the driver waits for its reply.
+POLL_S = 1.0
+#: Ray's failure detection of a node (its GCS health-checks every raylet): a check each second, a node dead
+#: after 5 checks in a row that fail or go unanswered for 5 s (Ray's defaults: every 3 s, 5 failures, 10 s).
+HEALTH_CHECKS = {"health_check_period_ms": 1000, "health_check_timeout_ms": 5000, "health_check_failure_threshold": 5}
 
 
-@ray.remote(num_cpus=1, max_restarts=0)
+@ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)
 class _Slice:
     """One seed slice's engine in a Ray worker process."""
 
@@ -100,16 +110,23 @@ class RayEngine:
             raise BackendError(f"a Ray actor of {self.method} did not start: {_first_line(err)}") from None
 
     def _get(self, i: int, ref):
-        """``ray.get`` of actor ``i``'s reply; a lost actor or node is a :class:`BackendError` naming both."""
-        try:
-            return ray.get(ref)
-        except ray.exceptions.RayError as err:
-            part, where = self.slices[i], self.placement[i]
-            lost = "failed" if isinstance(err, ray.exceptions.RayTaskError) else "was lost"
-            raise BackendError(
-                f"the Ray actor of {self.method} seeds {part[0]}..{part[-1]} on node {where.get('node_ip', '?')} "
-                f"({where.get('node_id', '?')[:12]}, pid {where.get('pid', '?')}) {lost}: {_first_line(err)}"
-            ) from None
+        """``ray.get`` of actor ``i``'s reply; a lost actor or node is a :class:`BackendError` naming both, raised
+        as soon as Ray fails the call or marks the actor's node dead."""
+        while True:
+            try:
+                return ray.get(ref, timeout=POLL_S)
+            except ray.exceptions.GetTimeoutError:
+                if not _node_alive(self.placement[i].get("node_id")):
+                    raise self._lost(i, "was lost", "Ray marked its node dead") from None
+            except ray.exceptions.RayError as err:
+                lost = "failed" if isinstance(err, ray.exceptions.RayTaskError) else "was lost"
+                raise self._lost(i, lost, _first_line(err)) from None
+
+    def _lost(self, i: int, what: str, why: str) -> BackendError:
+        part, where = self.slices[i], self.placement[i]
+        return BackendError(
+            f"the Ray actor of {self.method} seeds {part[0]}..{part[-1]} on node {where.get('node_ip', '?')} "
+            f"({where.get('node_id', '?')[:12]}, pid {where.get('pid', '?')}) {what}: {why}")
 
     def run_episode(self, episode: int) -> EpisodeResult:
         """Play and learn one episode in every actor; the results in seed order."""
@@ -171,17 +188,19 @@ class RayBackend:
     def __init__(self, address: str | None = None) -> None:
         os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
         self.address = address or "local"
+        job = ray.job_config.JobConfig(_disable_job_level_lineage_reconstruction=True)
         if address is None:
             os.environ.setdefault("RAY_AUTH_MODE", "token")
             os.environ.setdefault("RAY_worker_niceness", "0")  # Ray's default 15 would yield to any other process
             if not (os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH")):
                 os.environ["RAY_AUTH_TOKEN"] = secrets.token_hex(32)  # this session's, not written to ~/.ray
             ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False, log_to_driver=False,
-                     logging_level=logging.WARNING, object_store_memory=256 << 20)
+                     logging_level=logging.WARNING, object_store_memory=256 << 20, job_config=job,
+                     _system_config=HEALTH_CHECKS)
         else:
             _check_answers(address)
             try:
-                ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+                ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING, job_config=job)
             except Exception as err:  # ConnectionError, AuthenticationError, version mismatch, ...
                 raise BackendError(f"cannot join the Ray cluster at {address}: {_first_line(err)}") from None
         self.cpus = int(ray.cluster_resources().get("CPU", 0))
@@ -214,6 +233,12 @@ def _check_answers(address: str) -> None:
         socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
     except OSError as err:
         raise BackendError(f"no Ray cluster answers at {address}: {err.strerror or err}") from None
+
+
+def _node_alive(node_id: str | None) -> bool:
+    """Whether the cluster's node table holds node ``node_id`` as alive (True when it is not known here)."""
+    alive = {n["NodeID"]: n["Alive"] for n in ray.nodes()}
+    return alive.get(node_id, True)
 
 
 def _from_plain(cls, data: dict):
