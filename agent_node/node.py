@@ -38,7 +38,7 @@ from protocol.node_cli import (NodeOptions, node_parser, query_timeout_option, r
 from protocol.options import REQUIRED, check, given, option
 from protocol.recording import LATE, OK, REJECTED, field_of
 from protocol.run_files import checkpoint_due, write_json
-from protocol.session import QueryItem, Sample, SessionError, TokenChange, node_session
+from protocol.session import QueryItem, Sample, SessionError, TokenChange, Unreachable, node_session
 from protocol.socket_bytes import SocketBytes
 
 #: The prefix of the learner's arrays in a checkpoint.
@@ -322,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     try:
         return node.run()
+    except Unreachable as exc:
+        log.error("%s", exc)
+        return EXIT_NODE_FAILED
     except SessionError as exc:
         log.error("%s", exc)
         return EXIT_CONFIG

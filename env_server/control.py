@@ -1,14 +1,16 @@
-"""The agents' control messages to the env server: each ``ready`` and ``report`` checked, a rejected one answered.
+"""The agents' messages to the env server checked against the run's configuration; a rejected one answered.
 
-protocol/README.md, "Rejected messages": a rejected ``ready`` or ``report`` on a key that names an agent of the
-run is answered with an ``error`` on ``ctl/error/agent_<i>``; it is fatal (the run aborts) when it can only be
-that agent's own message that is missing.
+protocol/README.md, "Rejected messages": every rejected ``ready``, ``report``, ``act`` or ``eval_act`` on a key
+that names an agent of the run is answered with an ``error`` on ``ctl/error/agent_<i>``. A rejected ``ready`` or
+``report`` is fatal (the run aborts) when it can only be that agent's own message that is missing; a rejected
+action is waited out (the agent's action may still come within the action timeout).
 """
 
 from __future__ import annotations
 
 from typing import Any, Callable
 
+from agent_node.methods import Method
 from protocol import messages as m
 from protocol.counters import Traffic
 from protocol.keys import Keys, agent_name, parse_agent
@@ -21,15 +23,21 @@ class RunAborted(RuntimeError):
 class Control:
     """Every agent's accepted ``ready`` (``ready``) and final ``report`` (``reports``), by agent id.
 
-    ``started``: the ready barrier is over (the env server sets it); readies after it are not kept.
+    The run's configuration is the env server's (``cfg``, ``scenario``, ``method``): each ``ready`` is checked
+    against it, before and after the run starts. ``started``: the ready barrier is over (the env server sets it).
+    ``counted(i)``: what the env server itself counted of agent i (``agent_steps``, ``act_tx``, ``obs_rx``), which
+    its report must repeat. ``rejected_act[i]``: why the last action on agent i's key was rejected.
     """
 
     def __init__(self, n: int, ctx: m.Context, keys: Keys, traffic: Traffic, put: Callable[[str, m.Message], None],
-                 cfg: Any, scenario: str) -> None:
+                 cfg: Any, scenario: str, method: Method, counted: Callable[[int], dict[str, int]]) -> None:
         self.n, self.ctx, self.keys, self.traffic, self.put, self.cfg = n, ctx, keys, traffic, put, cfg
         self.scenario = scenario  # the env server's scenario name (with its overrides)
+        self.method = method
+        self.counted = counted
         self.ready: dict[int, m.Ready] = {}
         self.reports: dict[int, m.Report] = {}
+        self.rejected_act: dict[int, str] = {}
         self.started = False
 
     def receive(self, tag: str, key: str, payload: bytes, run_over: bool) -> None:
@@ -48,49 +56,69 @@ class Control:
             self._reject(tag, key, str(exc), run_over)
 
     def _on_ready(self, msg: m.Ready) -> None:
-        """Keep the first ready of each agent; :class:`~protocol.messages.MessageError` if its configuration
-        is not the run's (the env server's scenario, episodes, seed, start and stop episode; the first ready's
-        method)."""
-        i, cfg = msg.agent, self.cfg
-        if self.started or i in self.ready:
-            return  # repeats of a ready that was already accepted, still on their way
+        """Keep the first ready of each agent; :class:`~protocol.messages.MessageError` if its configuration is not
+        the run's (the env server's scenario, episodes, seed, start and stop episode, method and switch episode)."""
+        mismatch = self._mismatch(msg)
+        if mismatch:
+            raise m.MessageError(mismatch)
+        self.ready.setdefault(msg.agent, msg)  # later ones: repeats, still on their way when the run started
+
+    def _mismatch(self, msg: m.Ready) -> str | None:
+        """Why ``msg``'s configuration is not the run's, or None."""
+        i, cfg, method = agent_name(msg.agent), self.cfg, self.method
         if msg.start_episode != cfg.resume_episode:
-            raise m.MessageError(f"{agent_name(i)} starts at episode {msg.start_episode}, the env server at episode "
-                                 f"{cfg.resume_episode} (resumed from different checkpoints)")
+            return (f"{i} starts at episode {msg.start_episode}, the env server at episode {cfg.resume_episode} "
+                    f"(resumed from different checkpoints)")
         if (msg.stop_episode or msg.episodes) != cfg.end:
-            raise m.MessageError(f"{agent_name(i)} stops before episode {msg.stop_episode or msg.episodes}, the env "
-                                 f"server before episode {cfg.end}")
+            return f"{i} stops before episode {msg.stop_episode or msg.episodes}, the env server before episode {cfg.end}"
         if (msg.scenario, msg.episodes, msg.seed) != (self.scenario, cfg.episodes, cfg.seed):
-            raise m.MessageError(
-                f"{agent_name(i)} runs scenario {msg.scenario}, {msg.episodes} episodes, seed {msg.seed}; the env "
-                f"server runs {self.scenario}, {cfg.episodes} episodes, seed {cfg.seed}")
-        first = next(iter(self.ready.values()), None)
-        if first is not None and (msg.method, msg.switch_episode) != (first.method, first.switch_episode):
-            raise m.MessageError(f"{agent_name(i)} runs method {msg.method} (switch {msg.switch_episode}), "
-                                 f"{agent_name(first.agent)} runs {first.method} (switch {first.switch_episode})")
-        self.ready[i] = msg
+            return (f"{i} runs scenario {msg.scenario}, {msg.episodes} episodes, seed {msg.seed}; the env server runs "
+                    f"{self.scenario}, {cfg.episodes} episodes, seed {cfg.seed}")
+        if (msg.method, msg.switch_episode) != (method.name, method.switch_episode):
+            return (f"{i} runs method {msg.method} (switch {msg.switch_episode}); the env server runs {method.name} "
+                    f"(switch {method.switch_episode})")
+        return None
 
     def _on_report(self, msg: m.Report, run_over: bool) -> None:
-        """Keep an agent's report of the whole run, once it is over."""
+        """Keep an agent's report of the whole run, once it is over, if its counters are the env server's."""
+        i = agent_name(msg.agent)
         if not run_over:
-            raise m.MessageError(f"report of {agent_name(msg.agent)} before the last episode is over")
+            raise m.MessageError(f"report of {i} before the last episode is over")
         if msg.agent in self.reports:
-            raise m.MessageError(f"second report of {agent_name(msg.agent)}")
+            raise m.MessageError(f"second report of {i}")
         if msg.episodes != self.cfg.episodes:
-            raise m.MessageError(f"report of {agent_name(msg.agent)} for {msg.episodes} episodes; the run has "
-                                 f"{self.cfg.episodes}")
+            raise m.MessageError(f"report of {i} for {msg.episodes} episodes; the run has {self.cfg.episodes}")
+        got = {"agent_steps": msg.agent_steps} | {k: msg.env_messages.get(k, 0) for k in ("act_tx", "obs_rx")}
+        off = [f"{k} = {got[k]}" + (" (left out)" if k not in msg.env_messages and k != "agent_steps" else "")
+               + f", the env server counted {v}" for k, v in self.counted(msg.agent).items() if got[k] != v]
+        if off:
+            raise m.MessageError(f"report of {i}: " + "; ".join(off))
         self.reports[msg.agent] = msg
+
+    def reject_action(self, kind: str, key: str, reason: str) -> None:
+        """Count a rejected ``act`` or ``eval_act`` and answer the agent its key names (if any): not fatal, the
+        env server goes on waiting for that agent's action (its timeout names this reason)."""
+        i = self._answer(kind, key, reason, fatal=False)
+        if i is not None:
+            self.rejected_act[i] = reason
 
     def _reject(self, kind: str, key: str, reason: str, run_over: bool) -> None:
         """Count a rejected ready or report and tell the agent its key names (if any) why, in an ``error``.
 
         Fatal (the run aborts) when it can only be the agent's own message that is missing: a ready before the
-        run starts, a report after the last episode from an agent whose report is not in."""
+        run starts from an agent whose ready is not in, a report after the last episode from an agent whose
+        report is not in."""
+        i = parse_agent(self.keys.last_chunk(key))
+        missing = i is not None and i not in (self.ready if kind == "ready" else self.reports)
+        fatal = missing and (not self.started if kind == "ready" else run_over)
+        if self._answer(kind, key, reason, fatal) is not None and fatal:
+            raise RunAborted(f"the {kind} of {agent_name(i)} was rejected: {reason[:200]}")
+
+    def _answer(self, kind: str, key: str, reason: str, fatal: bool) -> int | None:
+        """Count a rejected message; an ``error`` to the agent of the run that ``key`` names; that agent's id."""
         self.traffic.reject(kind, f"{reason} on {key}")
         i = parse_agent(self.keys.last_chunk(key))
         if i is None or i >= self.n:
-            return  # no agent of this run to tell
-        fatal = not self.started if kind == "ready" else run_over and i not in self.reports
+            return None  # no agent of this run to tell
         self.put(self.keys.error(i), m.Error(i, kind, reason, fatal))
-        if fatal:
-            raise RunAborted(f"the {kind} of {agent_name(i)} was rejected: {reason[:200]}")
+        return i

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent_node.methods import make_method, switch_episode_option
 from env_server.evaluation import Evaluator, step_text
 from env_server.mnt_core import MNTBatch, scenario_config, scenario_option
 from protocol import evaluation
@@ -35,7 +36,7 @@ from env_server.control import Control, RunAborted
 from env_server.results import write_results
 from protocol.checkpoint import Checkpoints
 from protocol.run_files import ENV_PROCESS, checkpoint_due
-from protocol.session import Inbox, Outlets, Sample, SessionError, TokenChange, node_session
+from protocol.session import Inbox, Outlets, Sample, SessionError, TokenChange, Unreachable, node_session
 from protocol.socket_bytes import SocketBytes
 
 
@@ -43,6 +44,8 @@ from protocol.socket_bytes import SocketBytes
 @dataclass(kw_only=True)
 class EnvServerConfig(NodeOptions):
     scenario: str = scenario_option()
+    method: str = option(REQUIRED, "the transfer method of the run (every agent's ready must name it)")
+    switch_episode: int | None = switch_episode_option()
     episodes: int = option(REQUIRED, "training episodes of the run", min=1)
     seed: int = seed_option()
     run_id: str = run_id_option()
@@ -68,6 +71,7 @@ class EnvServer:
         self.n = self.mnt.n_agents
         self.ctx = m.Context.of(self.mnt)
         self.keys = Keys(cfg.run_id)
+        self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode)
         self.env = MNTBatch(self.mnt, 1)
         self.log = node_logger(ENV_NODE)
         self.traffic = Traffic(self.log)
@@ -76,8 +80,11 @@ class EnvServer:
         self.outcomes = np.zeros((e, n), dtype=np.int8)
         self.steps = np.zeros(e, dtype=np.int64)
         self.agent_steps = np.zeros(e, dtype=np.int64)
+        self.acts = np.zeros(n, dtype=np.int64)  # actions accepted from each agent in training episodes
         self.evals = Evaluator(cfg.eval_every, cfg.eval_episodes, e, n, self.keys)
-        self.control = Control(self.n, self.ctx, self.keys, self.traffic, self._put, cfg, self.mnt.name)
+        self.control = Control(self.n, self.ctx, self.keys, self.traffic, self._put, cfg, self.mnt.name, self.method,
+                               self._counted)
+        self.reason = "not started"  # the stop's reason, once there is one
         self.ready, self.reports = self.control.ready, self.control.reports
         self.alive: set[str] = set()
         self.episodes_done = 0
@@ -115,16 +122,10 @@ class EnvServer:
         self._put(self.keys.state, m.EnvState(episode, step, env.pos[0], env.bearing[0], env.status[0], reward,
                                               env.target[0], env.mines[0], final))
 
-    def _decode(self, kind: type[m.Message], key: str, payload: bytes) -> m.Message | None:
-        msg = self.traffic.parse(kind, payload, self.ctx, key)
-        if msg is None:
-            return None
-        who = parse_agent(self.keys.last_chunk(key))
-        if who is None or who != getattr(msg, "agent"):
-            self.traffic.reject(kind.TYPE, f"key {key} does not name the message's agent {getattr(msg, 'agent')}")
-            return None
-        self.traffic.rx[kind.TYPE] += 1
-        return msg
+    def _counted(self, i: int) -> dict[str, int]:
+        """What agent ``i``'s report must count as the env server did: its actions, and the observations it was
+        sent (every agent gets every training step's)."""
+        return {"agent_steps": int(self.acts[i]), "act_tx": int(self.acts[i]), "obs_rx": self.traffic.tx["obs"] // self.n}
 
     def _handle(self, item: Sample | TokenChange, expect_actions: dict[int, m.Action] | None = None,
                 step_key: tuple | None = None, active: np.ndarray | None = None) -> None:
@@ -157,21 +158,38 @@ class EnvServer:
         """Process one message; actions of ``step_key`` for ``active`` agents go to ``expect_actions``."""
         tag, key, payload = item
         if tag in ("act", "eval_act"):
-            msg = self._decode(m.Action if tag == "act" else m.EvalAction, key, payload)
-            if msg is None:
+            try:
+                msg = m.decode(payload, self.ctx, m.Action if tag == "act" else m.EvalAction)
+                if parse_agent(self.keys.last_chunk(key)) != msg.agent:
+                    raise m.MessageError(f"the key does not name the message's agent {msg.agent}")
+            except m.MessageError as exc:
+                self.control.reject_action(tag, key, str(exc))
                 return
-            got = (msg.episode, msg.step) if tag == "act" else ("eval", msg.after, msg.episode, msg.step)
-            if expect_actions is None or got != step_key:
-                self.traffic.reject(tag, f"action of {agent_name(msg.agent)} for {step_text(got)} when none is "
-                                         f"expected from it")
-            elif not active[msg.agent]:
-                self.traffic.reject(tag, f"{agent_name(msg.agent)} is done and sent an action")
-            elif msg.agent in expect_actions:
-                self.traffic.reject(tag, f"second action of {agent_name(msg.agent)} for {step_text(got)}")
+            self.traffic.rx[tag] += 1
+            misplaced = self._misplaced(msg, expect_actions, step_key, active)
+            if misplaced:
+                self.control.reject_action(tag, key, misplaced)
             else:
                 expect_actions[msg.agent] = msg
-        elif tag in m.ANSWERED_CONTROL:
+        elif tag in ("ready", "report"):
             self.control.receive(tag, key, payload, self.episodes_done == self.cfg.end)
+
+    def _misplaced(self, msg: m.Action | m.EvalAction, expect_actions: dict[int, m.Action] | None,
+                   step_key: tuple | None, active: np.ndarray | None) -> str | None:
+        """Why the action ``msg`` is out of place now (None: it is the one expected)."""
+        who = agent_name(msg.agent)
+        got = (msg.episode, msg.step) if msg.TYPE == "act" else ("eval", msg.after, msg.episode, msg.step)
+        if expect_actions is None or got != step_key:
+            return f"action of {who} for {step_text(got)} when none is expected from it"
+        if not active[msg.agent]:
+            return f"{who} is done and sent an action"
+        if msg.agent in expect_actions:
+            return f"second action of {who} for {step_text(got)}"
+        if msg.TYPE == "act" and msg.shared > int(self.method.phase(msg.episode).share):
+            return (f"act: shared = {msg.shared}; {self.method.name} shares "
+                    f"{'at most 1 experience' if self.method.phase(msg.episode).share else 'nothing'} "
+                    f"in episode {msg.episode}")
+        return None
 
     # ------------------------------------------------------------------ run
     def run(self) -> int:
@@ -204,13 +222,16 @@ class EnvServer:
                 self.loop_cpu_s = cpu_s() - cpu0
                 self._gather_reports()
                 self.sockets.sample()
-                self._put(self.keys.stop, m.Stop(True, "finished"))
+                self.reason = "finished"
+                self._put(self.keys.stop, m.Stop(True, self.reason))
                 code = EXIT_OK
             except RunAborted as exc:
+                self.reason = str(exc)
                 self.log.error("run aborted: %s", exc)
-                self._put(self.keys.stop, m.Stop(False, str(exc)))
+                self._put(self.keys.stop, m.Stop(False, self.reason))
             except KeyboardInterrupt:
-                self._put(self.keys.stop, m.Stop(False, "env server interrupted"))
+                self.reason = "env server interrupted"
+                self._put(self.keys.stop, m.Stop(False, self.reason))
                 raise
             finally:
                 if t_loop is not None and not self.loop_s:
@@ -237,7 +258,7 @@ class EnvServer:
                 self._handle(item)
         self.control.started = True
         self.log.info("all %d agents ready after %.2f s; method %s", self.n, time.perf_counter() - self.t_start,
-                      self.ready[0].method)
+                      self.method.name)
 
     def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool, shared: np.ndarray) -> None:
         """Every agent's observation of ``step`` (with ``shared``, the counts of step - 1 relayed), then the state."""
@@ -262,6 +283,7 @@ class EnvServer:
             for i, a in actions.items():
                 act[0, i], shared[i] = a.action, a.shared
             self.agent_steps[episode] += int(active.sum())
+            self.acts += active
             reward = env.step(act)[0]
             step += 1
             self._publish(episode, step, reward, bool(env.field_done[0]), shared)
@@ -275,13 +297,17 @@ class EnvServer:
         """The action of every ``active`` agent for ``step_key``: (episode, step), or ("eval", after, j, step)."""
         actions: dict[int, m.Message] = {}
         want = int(active.sum())
+        rejected = self.control.rejected_act
+        rejected.clear()  # the rejections of this step's wait
         deadline = time.monotonic() + self.cfg.action_timeout
         while len(actions) < want:
             left = deadline - time.monotonic()
             if left <= 0:
-                missing = [agent_name(i) for i in np.flatnonzero(active) if i not in actions]
-                raise RunAborted(f"no action from {', '.join(missing)} for {step_text(step_key)} "
-                                 f"within {self.cfg.action_timeout:g} s")
+                missing = [i for i in np.flatnonzero(active).tolist() if i not in actions]
+                why = "".join(f"; the last action on {agent_name(i)}'s key was rejected: {rejected[i]}"
+                              for i in missing if i in rejected)
+                raise RunAborted(f"no action from {', '.join(map(agent_name, missing))} for {step_text(step_key)} "
+                                 f"within {self.cfg.action_timeout:g} s{why}")
             item = self.inbox.get(left)
             if item is not None:
                 self._handle(item, actions, step_key, active)
@@ -303,7 +329,7 @@ class EnvServer:
         """Outcomes, step counts and message counters of the episodes so far, as plain arrays (one .npz)."""
         e = episodes_done
         self.checkpoints.save(e, {"episodes_done": np.array(e), "outcomes": self.outcomes[:e], "steps": self.steps[:e],
-                                  "agent_steps": self.agent_steps[:e],
+                                  "agent_steps": self.agent_steps[:e], "acts": self.acts,
                                   "counters": np.array(json.dumps(self.traffic.state()))} | self.evals.state())
 
     def _load_checkpoint(self, episodes_done: int) -> None:
@@ -313,6 +339,7 @@ class EnvServer:
             if state["outcomes"].shape != (e, self.n):
                 raise ValueError(f"it holds outcomes of {state['outcomes'].shape[1]} agents, expected {self.n}")
             self.outcomes[:e], self.steps[:e], self.agent_steps[:e] = state["outcomes"], state["steps"], state["agent_steps"]
+            self.acts[:] = state["acts"]
             self.traffic.restore(json.loads(str(state["counters"])))
             self.evals.restore(state, e)
 
@@ -340,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     try:
         return server.run()
+    except Unreachable as exc:
+        log.error("%s", exc)
+        return EXIT_NODE_FAILED
     except SessionError as exc:
         log.error("%s", exc)
         return EXIT_CONFIG

@@ -18,20 +18,20 @@ from protocol.run_files import write_json
 
 
 def results(server: Any, ok: bool) -> dict:
-    """``env_results.json`` of :class:`env_server.node.EnvServer` ``server``: outcomes, throughput, counters,
-    and every agent's report."""
+    """``env_results.json`` of :class:`env_server.node.EnvServer` ``server``: outcome and the stop's reason,
+    throughput, counters, and every accepted report."""
     cfg, done = server.cfg, server.episodes_done
-    first = server.ready.get(0)
     return {
         "ok": ok,
+        "reason": server.reason,
         "run_id": cfg.run_id,
         "scenario": server.mnt.name,
         "n_agents": server.n,
         "episodes": cfg.episodes,
         "episodes_done": done,
         "seed": cfg.seed,
-        "method": first.method if first else None,
-        "switch_episode": first.switch_episode if first else None,
+        "method": server.method.name,
+        "switch_episode": server.method.switch_episode,
         "env_steps": int(server.steps[:done].sum()),
         "agent_steps": int(server.agent_steps[:done].sum()),
         "startup_s": server.startup_s,

@@ -43,8 +43,8 @@ AGENT_RECEIVES = ("obs", "exp", "query", "reply", "stop", "error", "eval_obs")
 REPORT_MESSAGE_KEYS = frozenset([f"{t}_tx" for t in AGENT_SENDS] + [f"{t}_rx" for t in AGENT_RECEIVES])
 #: ``timings`` keys of a report: ``<latency>_<statistic>``, in ms.
 REPORT_TIMING_KEYS = frozenset(f"{lat}_{stat}" for lat in ("get_rtt_ms", "answer_ms") for stat in ("p50", "p90", "max"))
-#: The control messages of an agent that the env server answers with an :class:`Error` when it rejects them.
-ANSWERED_CONTROL = ("ready", "report")
+#: The messages of an agent to the env server, each answered with an :class:`Error` when the env server rejects it.
+ANSWERED = ("ready", "report", "act", "eval_act")
 _MAX_REASON = 512  # characters of a rejection reason that an Error carries
 _MAX_INT = 2**63 - 1
 _MAX_STEP = 2**31 - 1
@@ -551,8 +551,11 @@ class Report(Message):
         episodes = _int(d["episodes"], "episodes", 0, _MAX_STEP)
         per = d["sent_per_episode"]
         k = len(TRANSFER_KINDS)
-        if type(per) is not bytes or len(per) != 8 * k * episodes:
-            raise MessageError(f"sent_per_episode must be bin of {episodes} x {k} little-endian int64")
+        if type(per) is not bytes:
+            raise MessageError(f"sent_per_episode must be bin (little-endian int64), got {type(per).__name__}")
+        if len(per) != 8 * k * episodes:
+            raise MessageError(f"sent_per_episode holds {len(per)} bytes, {len(per) / (8 * k):g} rows of {k} int64; "
+                               f"episodes = {episodes} needs {episodes} rows ({8 * k * episodes} bytes)")
         per_ep = np.frombuffer(per, dtype="<i8").astype(np.int64).reshape(episodes, k)
         if (per_ep < 0).any():
             raise MessageError("sent_per_episode holds a negative count")
@@ -588,10 +591,11 @@ class Stop(Message):
 
 @dataclass(eq=False)
 class Error(Message):
-    """Env server -> agent ``agent``: a control message on that agent's key (``about``: its type) was rejected.
+    """Env server -> agent ``agent``: a message on that agent's key (``about``: its type) was rejected.
 
-    ``fatal``: the env server aborts the run because of it (a ``stop`` with ``ok`` false follows);
-    the agent then exits. Otherwise the run goes on (the message was out of place, e.g. not the agent's own).
+    ``fatal``: the env server aborts the run because of it (it also publishes a ``stop`` with ``ok`` false,
+    on another key: the two may arrive in either order); the agent then exits. Otherwise the run goes on (the
+    message was out of place, e.g. not the agent's own, or an action the env server waits out).
     """
 
     TYPE: ClassVar[str] = "error"
@@ -606,7 +610,7 @@ class Error(Message):
 
     @classmethod
     def parse(cls, d, ctx):
-        return cls(_agent(d["agent"], "agent", ctx), _str(d["about"], "about", ANSWERED_CONTROL),
+        return cls(_agent(d["agent"], "agent", ctx), _str(d["about"], "about", ANSWERED),
                    _str(d["reason"], "reason"), _bool(d["fatal"], "fatal"))
 
 

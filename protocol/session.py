@@ -48,7 +48,12 @@ OWNED_KEYS = ("mode", "listen/endpoints", "connect/endpoints", "scouting/multica
 
 
 class SessionError(RuntimeError):
-    """A session that cannot be opened as configured (bad endpoint, port in use, nothing to connect to)."""
+    """A session that cannot be opened as configured (bad endpoint, port in use, a bad Zenoh config file)."""
+
+
+class Unreachable(SessionError):
+    """Nothing listened at a node's ``--connect`` endpoints within its connect timeout (a wait that timed out,
+    not a bad configuration: the nodes exit 3)."""
 
 
 def check_endpoint(endpoint: str) -> str:
@@ -201,8 +206,10 @@ def node_session(listen: Iterable[str] = (), connect: Iterable[str] = (), mode: 
         try:
             return open_session(mode, listen, connect, config_file)
         except SessionError as exc:
-            if listen or "Unable to connect" not in str(exc) or time.monotonic() > deadline:
+            if listen or "Unable to connect" not in str(exc):
                 raise
+            if time.monotonic() > deadline:
+                raise Unreachable(f"{exc} (retried for {connect_timeout:g} s)") from None
             time.sleep(0.25)
 
 

@@ -30,7 +30,8 @@ import conformance_agent  # noqa: E402
 
 
 def _env_server(out: Path, port: int, run_id: str, episodes: int, seed: int, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "env_server", "--scenario", "3a5m", "--episodes", str(episodes),
+    return subprocess.Popen([sys.executable, "-m", "env_server", "--scenario", "3a5m", "--method", "idqn",
+                             "--episodes", str(episodes),
                              "--seed", str(seed), "--run-id", run_id, "--listen", f"tcp/127.0.0.1:{port}", "--out",
                              str(out), *extra], cwd=ROOT, stderr=subprocess.PIPE, text=True)
 

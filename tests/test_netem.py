@@ -63,16 +63,16 @@ def faulty_hosts(loss: float = 0.0, delay_ms: float = 0.0, jitter_ms: float = 0.
 
 
 def start_nodes(ns_env: str, ns_agents: str, out: Path, method: str, episodes: int, seed: int,
-                *extra: str, agent_extra: tuple[str, ...] = ()) -> list[subprocess.Popen]:
+                *extra: str) -> list[subprocess.Popen]:
     """The env server in ``ns_env`` listening on its link address, the agents in ``ns_agents``: by hand."""
     endpoint = f"tcp/{ENV_IP}:7447"
     common = ["--scenario", "3a5m", "--episodes", str(episodes), "--seed", str(seed), "--run-id", "faulty",
               "--out", str(out), *extra]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     procs = [subprocess.Popen(["ip", "netns", "exec", ns_env, sys.executable, "-m", "env_server", *common,
-                               "--listen", endpoint], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)]
+                               "--method", method, "--listen", endpoint], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)]
     procs += [subprocess.Popen(["ip", "netns", "exec", ns_agents, sys.executable, "-m", "agent_node", "--agent", str(i),
-                                "--method", method, *common, *agent_extra, "--connect", endpoint],
+                                "--method", method, *common, "--connect", endpoint],
                                cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True) for i in range(N)]
     return procs
 
@@ -101,8 +101,7 @@ def test_a_lossy_delayed_reordering_link_gives_the_engine_episodes_and_message_c
     for name, link in (("clean", {}), ("faulty", {"loss": 0.05, "delay_ms": 20, "jitter_ms": 5})):
         out = tmp_path / name
         with faulty_hosts(**link) as (ns_env, ns_agents, _):
-            ends = wait_all(start_nodes(ns_env, ns_agents, out, method, episodes, seed,
-                                         agent_extra=("--switch-episode", str(switch))))
+            ends = wait_all(start_nodes(ns_env, ns_agents, out, method, episodes, seed, "--switch-episode", str(switch)))
         assert [c for c, _ in ends] == [0] * (N + 1), "\n".join(f"--- exit {c}\n{e[-2000:]}" for c, e in ends)
         assert_matches_engine(out, method, episodes, seed, switch)
         rates[name] = _rate(out)

@@ -327,7 +327,8 @@ def test_nodes_started_by_hand(tmp_path):
                                 "--connect", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path)],
                                cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True) for i in range(3)]
     time.sleep(1.0)  # agents first: they retry until the env server listens
-    server = subprocess.Popen([sys.executable, "-m", "env_server", *common, "--listen", f"tcp/127.0.0.1:{port}",
+    server = subprocess.Popen([sys.executable, "-m", "env_server", *common, "--method", "etl",
+                               "--listen", f"tcp/127.0.0.1:{port}",
                                "--out", str(tmp_path)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         assert server.wait(180) == 0, server.stderr.read()

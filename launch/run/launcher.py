@@ -73,7 +73,8 @@ class Launcher:
         """(name, config) of every child: the env server first, then agent 0 .. n-1."""
         cfg = self.cfg
         out: list[tuple[str, EnvServerConfig | AgentNodeConfig]] = [(ENV_PROCESS, EnvServerConfig(
-            listen=[cfg.listen], eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes,
+            listen=[cfg.listen], method=cfg.method, switch_episode=cfg.switch_episode, eval_every=cfg.eval_every,
+            eval_episodes=cfg.eval_episodes,
             **self._node_options(ENV_PROCESS)))]
         unused = unused_transfer_options([cfg.method], cfg.transfer)  # a reading set's, for another method
         transfer = {k: v for k, v in cfg.transfer.items() if k not in unused}
