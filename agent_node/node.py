@@ -146,6 +146,8 @@ class AgentNode:
                     self.log.info("run finished; %.1f s", time.perf_counter() - self.counters.t_start)
                     return EXIT_OK
                 self._drain(0.5)  # an error answer sent before the stop may come in after it (another subscriber)
+                if m.rejected_agent(self.stop.reason) == self.i:  # its error has not come: the stop says it all
+                    raise NodeRejected(f"the env server rejected this node's message: {self.stop.reason}")
                 self.log.error("the env server stopped the run: %s", self.stop.reason)
                 return EXIT_STOPPED
             now = time.monotonic()

@@ -112,7 +112,7 @@ class Control:
         missing = i is not None and i not in (self.ready if kind == "ready" else self.reports)
         fatal = missing and (not self.started if kind == "ready" else run_over)
         if self._answer(kind, key, reason, fatal) is not None and fatal:
-            raise RunAborted(f"the {kind} of {agent_name(i)} was rejected: {reason[:200]}")
+            raise RunAborted(m.rejection(kind, i, reason[:200]))
 
     def _answer(self, kind: str, key: str, reason: str, fatal: bool) -> int | None:
         """Count a rejected message; an ``error`` to the agent of the run that ``key`` names; that agent's id."""

@@ -19,6 +19,7 @@ Value encodings:
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
@@ -573,9 +574,24 @@ class Report(Message):
                    _keyed_map(d["timings"], "timings", REPORT_TIMING_KEYS, _nonneg_f64, "float (ms)"))
 
 
+def rejection(kind: str, agent: int, reason: str) -> str:
+    """The reason of a ``stop`` after a fatal ``error`` to ``agent`` about its ``kind`` (protocol/README.md)."""
+    return f"the {kind} of agent_{agent} was rejected: {reason}"
+
+
+_REJECTION = re.compile(r"^the (ready|report) of agent_(0|[1-9][0-9]{0,5}) was rejected: ")
+
+
+def rejected_agent(reason: str) -> int | None:
+    """The agent whose fatally rejected message a ``stop``'s ``reason`` names (:func:`rejection`), or None."""
+    hit = _REJECTION.match(reason)
+    return int(hit.group(2)) if hit else None
+
+
 @dataclass(eq=False)
 class Stop(Message):
-    """Env server -> everyone: the run is over (``ok``) or aborted, with the reason."""
+    """Env server -> everyone: the run is over (``ok``) or aborted, with the reason (:func:`rejection`'s when a
+    fatal ``error`` to an agent caused it)."""
 
     TYPE: ClassVar[str] = "stop"
     ok: bool
