@@ -4,7 +4,7 @@ It joins a run as one agent beside other agents and leaves after the env server'
 no transfer messages, so it needs no queryable and no ``exp`` subscription; everything else is here: the session,
 the ready barrier, the step loop, the report and the error answer. Try it beside two agent nodes::
 
-    python -m env_server --episodes 5 --run-id demo --listen tcp/127.0.0.1:7447 &
+    python -m env_server --method idqn --episodes 5 --run-id demo --listen tcp/127.0.0.1:7447 &
     python -m agent_node --agent 0 --method idqn --episodes 5 --run-id demo --connect tcp/127.0.0.1:7447 &
     python -m agent_node --agent 1 --method idqn --episodes 5 --run-id demo --connect tcp/127.0.0.1:7447 &
     python tests/conformance_agent.py --agent 2 --episodes 5 --run-id demo --connect tcp/127.0.0.1:7447

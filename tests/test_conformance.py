@@ -146,7 +146,7 @@ def test_an_agent_node_whose_ready_is_rejected_says_why_and_exits_non_zero(tmp_p
     reason = "agent_2 runs scenario 3a5m, 4 episodes, seed 99; the env server runs 3a5m, 4 episodes, seed 0"
     assert c2 == 5 and f"the env server rejected this node's ready: {reason}" in e2, e2
     assert env_code == 3 and f"the ready of agent_2 was rejected: {reason}" in env_err, env_err
-    assert (c0, c1) == (1, 1) and "stop, ok False: the ready of agent_2 was rejected" in e0, e0
+    assert (c0, c1) == (4, 4) and "stop, ok False: the ready of agent_2 was rejected" in e0, e0
     res = json.loads((tmp_path / "env_results.json").read_text())
     assert res["ok"] is False and res["episodes_done"] == 0 and res["rejected_messages"] == {"ready": 1}
 
@@ -169,9 +169,9 @@ def test_a_malformed_report_is_rejected_counted_and_answered(tmp_path, edit, nee
     finally:
         results = _finish(procs)
     (env_code, env_err), (c0, e0), (c1, _) = results
-    assert own == 1
+    assert own == 5
     assert env_code == 3 and "the report of agent_2 was rejected" in env_err and needle in env_err, env_err
-    assert (c0, c1) == (1, 1) and "stop, ok False" in e0
+    assert (c0, c1) == (4, 4) and "stop, ok False" in e0
     res = json.loads((tmp_path / "env_results.json").read_text())
     assert res["episodes_done"] == episodes and "agent_2" not in res["agents"]
     assert res["rejected_messages"] == {"report": 1} and res["env_messages"]["error_tx"] == 1

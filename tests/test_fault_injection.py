@@ -82,3 +82,14 @@ def test_a_faulty_agent_is_reported_attributed_and_survived(tmp_path, fault):
     if fault in ANSWERS:  # the rejection was answered at once (not fatal: the action is waited out)
         assert f"agent_2: the env server rejected a {ANSWERS[fault]}" in e2, e2
     assert ("agent_2" in res["agents"]) is (env_code == 0)  # ... and its report counts only in a run that finished
+
+
+def test_a_node_that_reaches_no_router_gives_up_as_a_wait_that_timed_out():
+    """Nothing listens at --connect: the session retries, then raises Unreachable (the nodes exit 3, not 2)."""
+    from protocol.session import SessionError, Unreachable, node_session
+
+    with pytest.raises(Unreachable, match=r"retried for 1 s"):
+        node_session(connect=[f"tcp/127.0.0.1:{free_port()}"], connect_timeout=1.0)
+    with pytest.raises(SessionError) as bad:  # a bad endpoint stays a configuration error
+        node_session(connect=["tcp/127.0.0.1:0"], connect_timeout=1.0)
+    assert not isinstance(bad.value, Unreachable)
