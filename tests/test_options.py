@@ -53,8 +53,8 @@ def test_node_parsers_round_trip():
                           env_overrides={"max_steps": 9}, query_timeout=2.5, record=Path("/tmp/a.mcap"))
     back = AgentNodeConfig(**given(agent_parser().parse_args(to_argv(cfg)), AgentNodeConfig))
     assert back == cfg
-    env = EnvServerConfig(episodes=4, run_id="r1", listen=["tcp/127.0.0.1:7447"], checkpoint_every=2,
-                          checkpoint_dir=Path("/tmp/c"), resume_episode=2)
+    env = EnvServerConfig(method="kt-hybrid", switch_episode=3, episodes=4, run_id="r1", listen=["tcp/127.0.0.1:7447"],
+                          checkpoint_every=2, checkpoint_dir=Path("/tmp/c"), resume_episode=2)
     assert EnvServerConfig(**given(env_parser().parse_args(to_argv(env)), EnvServerConfig)) == env
 
 
