@@ -115,7 +115,8 @@ def test_a_lost_node_is_named_checkpoints_survive_and_resume_ends_with_the_same_
     seeds = "{0}..{1}".format(*lost["seeds"])
     assert f"the Ray actor of metl-es seeds {seeds} on node" in line and f"pid {lost['pid']})" in line, err
     assert "kth sweep --resume" in err
-    print(f"lost node detected after {detected_s:.1f} s")
+    assert "Attempting to recover" not in err  # no reconstruction of the lost node's replies was tried
+    print(f"lost node detected after {detected_s:.1f} s: {line}")
     kept = json.loads((out / "progress.json").read_text())["metl-es"]["checkpoint_block"]
     assert 3 <= kept < 30
     state = torch.load(out / "checkpoints" / "metl-es.pt", weights_only=True)
