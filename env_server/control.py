@@ -25,8 +25,8 @@ class Control:
 
     The run's configuration is the env server's (``cfg``, ``scenario``, ``method``): each ``ready`` is checked
     against it, before and after the run starts. ``started``: the ready barrier is over (the env server sets it).
-    ``counted(i)``: what the env server itself counted of agent i (``agent_steps``, ``act_tx``, ``obs_rx``), which
-    its report must repeat. ``rejected_act[i]``: why the last action on agent i's key was rejected.
+    ``counted(i)``: what the env server itself counted of agent i (``agent_steps``, ``act_tx``), which its report
+    must repeat. ``rejected_act[i]``: why the last action on agent i's key was rejected.
     """
 
     def __init__(self, n: int, ctx: m.Context, keys: Keys, traffic: Traffic, put: Callable[[str, m.Message], None],
@@ -88,7 +88,7 @@ class Control:
             raise m.MessageError(f"second report of {i}")
         if msg.episodes != self.cfg.episodes:
             raise m.MessageError(f"report of {i} for {msg.episodes} episodes; the run has {self.cfg.episodes}")
-        got = {"agent_steps": msg.agent_steps} | {k: msg.env_messages.get(k, 0) for k in ("act_tx", "obs_rx")}
+        got = {"agent_steps": msg.agent_steps, "act_tx": msg.env_messages.get("act_tx", 0)}
         off = [f"{k} = {got[k]}" + (" (left out)" if k not in msg.env_messages and k != "agent_steps" else "")
                + f", the env server counted {v}" for k, v in self.counted(msg.agent).items() if got[k] != v]
         if off:

@@ -123,9 +123,8 @@ class EnvServer:
                                               env.target[0], env.mines[0], final))
 
     def _counted(self, i: int) -> dict[str, int]:
-        """What agent ``i``'s report must count as the env server did: its actions, and the observations it was
-        sent (every agent gets every training step's)."""
-        return {"agent_steps": int(self.acts[i]), "act_tx": int(self.acts[i]), "obs_rx": self.traffic.tx["obs"] // self.n}
+        """What agent ``i``'s report must count as the env server did: the actions it accepted from it."""
+        return {"agent_steps": int(self.acts[i]), "act_tx": int(self.acts[i])}
 
     def _handle(self, item: Sample | TokenChange, expect_actions: dict[int, m.Action] | None = None,
                 step_key: tuple | None = None, active: np.ndarray | None = None) -> None:

@@ -463,7 +463,7 @@ def test_a_run_across_two_network_namespaces(tmp_path):
                                    str(i), "--method", "etl", *common, "--connect", endpoint],
                                   cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True) for i in range(N)]
         procs.insert(0, subprocess.Popen(["ip", "netns", "exec", ns_env, sys.executable, "-m", "env_server", *common,
-                                          "--listen", endpoint], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True))
+                                          "--method", "etl", "--listen", endpoint], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True))
         codes = [p.wait(240) for p in procs]
         assert codes == [0] * (N + 1), "\n".join(f"--- exit {c}\n{p.stderr.read()}" for c, p in zip(codes, procs))
     finally:
