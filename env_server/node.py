@@ -184,10 +184,10 @@ class EnvServer:
             return f"{who} is done and sent an action"
         if msg.agent in expect_actions:
             return f"second action of {who} for {step_text(got)}"
-        if msg.TYPE == "act" and msg.shared > int(self.method.phase(msg.episode).share):
+        shares = self.method.phase(msg.episode).share is not None  # then its own transition of the step, or not
+        if msg.TYPE == "act" and msg.shared > int(shares):
             return (f"act: shared = {msg.shared}; {self.method.name} shares "
-                    f"{'at most 1 experience' if self.method.phase(msg.episode).share else 'nothing'} "
-                    f"in episode {msg.episode}")
+                    f"{'at most 1 experience' if shares else 'nothing'} in episode {msg.episode}")
         return None
 
     # ------------------------------------------------------------------ run
