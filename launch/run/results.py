@@ -131,9 +131,13 @@ def record_bytes(out: Path) -> dict | None:
 
 
 def _flags(cfg: RunConfig) -> list[str]:
-    """The command-line options of the run's overrides (``--size 10``, ``--lr 0.1``, ``--no-agent-sonar``)."""
-    out = []
-    for key, value in {**cfg.env_overrides, **cfg.learner, **cfg.transfer}.items():
+    """The command-line options of the run's reading set and the overrides beyond it (``--reading-set immediate``,
+    ``--size 10``, ``--lr 0.1``, ``--no-agent-sonar``)."""
+    from launch.reading_sets import DEFAULT, beyond
+
+    out = [] if cfg.reading_set == DEFAULT else ["--reading-set", cfg.reading_set]
+    given = {k: v for d in (cfg.env_overrides, cfg.learner, cfg.transfer) for k, v in beyond(cfg.reading_set, d).items()}
+    for key, value in given.items():
         name = key.replace("_", "-")
         if isinstance(value, bool):  # a bool option is a flag that flips its default (protocol/options.py)
             out.append(f"--{name}" if value else f"--no-{name}")
