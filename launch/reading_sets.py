@@ -13,8 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any
 
-from agent_node.config import LearnerConfig, TransferConfig
-from env_server.mnt_core import MNTConfig
+from agent_node.config import LearnerConfig, TransferConfig, readings
+from env_server.mnt_core import MNTConfig, scenario_config
+from protocol.options import option
 
 
 @dataclass(frozen=True)
@@ -93,31 +94,30 @@ def replaced(name: str, overrides: dict[str, dict]) -> list[str]:
 
 def resolved(name: str, scenario: str = "3a5m") -> dict:
     """Every reading (``agent_node.config.readings``) of set ``name`` with nothing else given."""
-    from agent_node.config import readings
-    from env_server.mnt_core import scenario_config
-
     o = apply(name, {})
     return readings(scenario_config(scenario, **o["env_overrides"]), LearnerConfig(**o["learner"]),
                     TransferConfig(**o["transfer"]))
 
 
-def _off(name: str, readings: dict, scenario: str) -> dict:
+def _off(name: str, got: dict, scenario: str) -> dict:
     base = resolved(name, scenario)
-    return {k: v for k, v in readings.items() if k in base and v != base[k]}
+    return {k: v for k, v in got.items() if k in base and v != base[k]}
 
 
-def describe(readings: dict, name: str | None = None, scenario: str = "3a5m") -> str:
-    """A result's readings by set: ``name`` (or, when none was recorded, the set that leaves the fewest
-    readings off), followed by each reading off the set, e.g. ``immediate + reward_mode sparse``."""
-    if name is None:
-        name = min(NAMES, key=lambda n: len(_off(n, readings, scenario)))
-    return name + "".join(f" + {k} {v}" for k, v in _off(name, readings, scenario).items())
+def closest(got: dict, scenario: str = "3a5m") -> str:
+    """The set that leaves the fewest of the readings ``got`` off (the first such in :data:`SETS`)."""
+    return min(NAMES, key=lambda n: len(_off(n, got, scenario)))
+
+
+def describe(got: dict, name: str | None = None, scenario: str = "3a5m") -> str:
+    """A result's readings by set: ``name`` (or, when none was recorded, the :func:`closest` set), followed by
+    each reading off the set, e.g. ``immediate + reward_mode sparse``."""
+    name = name or closest(got, scenario)
+    return name + "".join(f" + {k} {v}" for k, v in _off(name, got, scenario).items())
 
 
 def option_field():
     """The ``--reading-set NAME`` field of a sweep's or a run's config (checked by :func:`get`)."""
-    from protocol.options import option
-
     return option(DEFAULT, help_text(), metavar="{" + ",".join(NAMES) + "}")
 
 

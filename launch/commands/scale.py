@@ -306,8 +306,8 @@ def _work(study, out: Path, args: argparse.Namespace) -> int:
     saved = out / "study.json"
     write_json(saved, study.to_json())
     command = ("kth scale --scenario {scenario} --methods {m} --n {ns} --engine-n {ens} --stages {st} --schedule "
-               "{schedule} --seeds {seeds} --seed {seed} --episodes {episodes} --block {block} --reading-set {reading_set} "
-               "--out {out}").format(
+               "{schedule} --seeds {seeds} --seed {seed} --episodes {episodes} --block {block} "
+               "--reading-set {reading_set} --out {out}").format(
         m=",".join(study.methods), ns=",".join(map(str, study.ns)), ens=",".join(map(str, study.engine_ns)),
         st=",".join(map(str, study.stages)), out=out, **{k: v for k, v in study.to_json().items()
                                                           if k in ("scenario", "schedule", "seeds", "seed",

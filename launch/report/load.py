@@ -120,32 +120,37 @@ def load_partial(dirs: list[Path]):
         table.setdefault(cfg["scenario"], {}).update(metrics.summarize(t, episodes, evals=ev))
     return table, pa.concat_tables(kept), pa.concat_tables(kept_evals), episodes
 
+def _recorded(d: Path) -> tuple[dict | None, str | None, str]:
+    """(the readings dir ``d`` recorded or None, its reading set's name or None, its scenario's name)."""
+    path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
+    saved = json.loads(path.read_text())
+    config = saved.get("config", {})
+    if "reading_set" not in config and path.name == "summary.json" and (Path(d) / "config.json").exists():
+        config = json.loads((Path(d) / "config.json").read_text()).get("config", {})
+    scenario = (saved.get("scenario") or config.get("scenario", "3a5m")).split("+")[0]  # a run's: "3a5m+n_mines=3"
+    return saved.get("readings"), config.get("reading_set"), scenario
+
+
 def readings_of(d: Path) -> tuple[dict, dict, str | None, bool]:
     """(the readings of dir ``d``, those of its reading set for its scenario, the set's name as recorded (None for
     a dir of a version that recorded none), whether the dir recorded its readings at all)."""
     from launch import reading_sets
 
-    path = Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json")
-    saved = json.loads(path.read_text())
-    config = saved.get("config", {})
-    scenario = (saved.get("scenario") or config.get("scenario", "3a5m")).split("+")[0]  # a run's: "3a5m+n_mines=3"
-    name = saved.get("reading_set") or config.get("reading_set")
-    if name is None and (Path(d) / "config.json").exists():
-        name = json.loads((Path(d) / "config.json").read_text()).get("config", {}).get("reading_set")
-    got = saved.get("readings", reading_sets.resolved(name or reading_sets.DEFAULT, scenario))
-    label = reading_sets.describe(got, name, scenario).split(" + ")[0]
-    return got, reading_sets.resolved(label, scenario), name, "readings" in saved
+    got, name, scenario = _recorded(d)
+    recorded = got is not None
+    if got is None:
+        got = reading_sets.resolved(name or reading_sets.DEFAULT, scenario)
+    base = reading_sets.resolved(name or reading_sets.closest(got, scenario), scenario)
+    return got, base, name, recorded
 
 
 def reading_label(d: Path) -> str:
     """Dir ``d``'s readings by set: ``immediate``, ``sparse-combination + etl_mutation 0``, ..."""
     from launch import reading_sets
 
-    got, base, name, _ = readings_of(d)
-    saved = json.loads((Path(d) / ("summary.json" if (Path(d) / "summary.json").exists() else "config.json"))
-                       .read_text())
-    scenario = (saved.get("scenario") or saved.get("config", {}).get("scenario", "3a5m")).split("+")[0]
-    return reading_sets.describe(got, name, scenario)
+    got, name, scenario = _recorded(d)
+    return reading_sets.describe(got if got is not None else reading_sets.resolved(name or reading_sets.DEFAULT,
+                                                                                   scenario), name, scenario)
 
 
 def switch_episode(dirs: list[Path]) -> int | None:

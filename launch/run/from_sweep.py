@@ -99,7 +99,8 @@ def from_sweep_config(sweep_dir: Path, at_episode: int, given: dict, env: dict, 
         raise ConfigError(f"--from-sweep {sweep_dir}: differs from the sweep's configuration: {'; '.join(diff)}")
     rest = {"block": sweep.block} | {k: v for k, v in given.items() if k not in FROM_SWEEP}  # blocks as the sweep's
     return RunConfig(**rest, scenario=sweep.scenario, method=method, episodes=sweep.episodes, seed=seed,
-                     switch_episode=switch, reading_set=sweep.reading_set, env_overrides=dict(sweep.env_overrides), learner=dict(sweep.learner),
+                     switch_episode=switch, reading_set=sweep.reading_set, env_overrides=dict(sweep.env_overrides),
+                     learner=dict(sweep.learner),
                      transfer=dict(sweep.transfer), resume_episode=at_episode, start_episode=at_episode,
                      stop_episode=at_episode + m, from_sweep=str(Path(sweep_dir).resolve()))
 
