@@ -80,7 +80,7 @@ class AgentNode:
 
     def __init__(self, cfg: AgentNodeConfig) -> None:
         from agent_node.learner import BatchedLearner, LearnerConfig
-        from agent_node.methods import check_transfer_options, check_wire_method, make_method
+        from agent_node.methods import check_transfer_options, make_method
         from agent_node.transfer import TransferConfig
 
         self.cfg = cfg
@@ -96,7 +96,6 @@ class AgentNode:
             raise ValueError(f"--learner / --transfer: {exc}") from None
         self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode, transfer_cfg)
         check_transfer_options([cfg.method], cfg.transfer)
-        check_wire_method(cfg.method)
         self.counters = Counters(cfg.episodes)
         self.learner = TimedLearner(BatchedLearner(
             self.learner_cfg, transfer_cfg, self.mnt.obs_dim, np.array([cfg.seed], dtype=np.int64),
@@ -178,8 +177,8 @@ class AgentNode:
                                   f"finished ({waited:.0f} s)")
         elif steps.ending is not None:
             if waited > cfg.step_timeout:
-                own, obs = steps.ending
-                raise NodeFailure(f"waited {waited:.0f} s for {steps.missing(own.episode, own.step, obs.shared)} of "
+                own, obs, _ = steps.ending
+                raise NodeFailure(f"waited {waited:.0f} s for {steps.missing(own, obs)} of "
                                   f"episode {own.episode} step {own.step}")
         elif not steps.started:
             if waited > cfg.start_timeout:
@@ -236,7 +235,7 @@ class AgentNode:
                         self.wire.traffic.reject("obs", f"observation of agent_{msg.agent} on {item.key}")
                     else:
                         self.steps.observations.append(msg)
-            case Sample(tag="exp"):
+            case Sample(tag="exp" | "skip"):
                 self.steps.on_experience(item)
             case Sample(tag="eval_obs"):
                 self.evaluator.on_sample(item)

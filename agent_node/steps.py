@@ -9,13 +9,17 @@ that both runtimes give the same episodes. Step t of episode e, for this agent i
    experience if it decided to share it, waits until the experiences of step t - 1 that the
    observation's ``shared`` counts announce (each agent's count, relayed by the env server from its
    action) are in, then calls ``end_step`` with its own transition and the received ones by sender
-   id. Only then may it answer queries for step t.
+   id. Only then may it answer queries for step t. With a sharing rule that decides after the
+   transition, it calls ``share`` with its transition here and, if it acted, publishes its experience
+   or a ``skip``; it waits for an ``exp`` or a ``skip`` from every other agent that acted
+   (``Observation.acted``).
 2. If the observation is final the episode is over. Otherwise it calls ``decide``; with an
    advice rule ``ask``, and when asking one Zenoh ``get`` on ``advice/*`` whose replies
    (one per qualifying advisor, on the advisor's own key) come back through a callback; the
    main thread keeps answering other agents' queries while it waits. Then ``adopt``, ``share``
-   (the broadcast count of step t is known now: it depends only on the end-of-(t-1) state), and
-   the action with that count to the env server (active agents only; a done agent shares nothing).
+   for a rule that decides before the transition (the broadcast count of step t is known now: it
+   depends only on the end-of-(t-1) state), and the action with that count to the env server (active
+   agents only; a done agent shares nothing).
 
 Queries for a step this node has not reached (it has not ended the previous step yet) are kept
 and answered as soon as it has: every answer of step t uses the state as it stood at the end
@@ -58,6 +62,13 @@ class _Own:
     q_exec: np.ndarray | None = None  # (1,) float64, when the phase shares
     shared: int = 0
 
+    @property
+    def decides_late(self) -> bool:
+        """The phase's sharing rule decides once the transition is complete (its decision goes out after the
+        observation, as an ``exp`` or a ``skip``, not in the action)."""
+        rule = self.phase.sharing_rule
+        return rule is not None and rule.after_transition
+
 
 class Steps:
     """Agent ``wire.i``'s steps: ends each step with the experiences it announces and decides the next.
@@ -76,30 +87,49 @@ class Steps:
         self.waiting_since = time.monotonic()  # when the node last got something it waited for
         self.observations: deque[m.Observation] = deque()
         self.own: _Own | None = None  # decided, waiting for the next observation
-        self.ending: tuple[_Own, m.Observation] | None = None  # next observation in, waiting for experiences
+        self.ending: tuple[_Own, m.Observation, Any] | None = None  # next observation in, waiting for experiences
         self.experiences: dict[tuple[int, int], dict[int, list[m.Experience]]] = defaultdict(lambda: defaultdict(list))
+        self.skips: dict[tuple[int, int], set[int]] = defaultdict(set)  # senders of a skip, by step
 
     def progress(self) -> None:
         """Something the node waited for came: its wait timers start again."""
         self.waiting_since = time.monotonic()
 
     def on_experience(self, item: Sample) -> None:
-        wire = self.wire
-        msg = wire.decode(m.Experience, item.key, item.payload)
-        if msg is None or not wire.sender_ok("exp", item.key, msg.sender):
+        """An ``exp`` or a ``skip`` (``item.tag``) of another agent: kept for the step it ends."""
+        wire, kind = self.wire, item.tag
+        msg = wire.decode(m.Experience if kind == "exp" else m.Skip, item.key, item.payload)
+        if msg is None or not wire.sender_ok(kind, item.key, msg.sender):
             return
         k = (msg.episode, msg.step)
-        if wire.out_of_reach("exp", msg.sender, k):
+        if wire.out_of_reach(kind, msg.sender, k):
             return
         if k < wire.cursor:
-            wire.traffic.reject("exp", f"experience of agent_{msg.sender} for a step already ended {k}")
-        else:
+            wire.traffic.reject(kind, f"{kind} of agent_{msg.sender} for a step already ended {k}")
+        elif kind == "exp":
             self.experiences[k][msg.sender].append(msg)
+        elif msg.sender in self.skips[k]:
+            wire.traffic.reject(kind, f"second skip of agent_{msg.sender} for {k}")
+        else:
+            self.skips[k].add(msg.sender)
 
-    def missing(self, episode: int, step: int, shared: np.ndarray) -> str:
-        exps = self.experiences.get((episode, step), {})
-        missing = [f"{agent_name(j)} experience(s)" for j in range(self.n)
-                   if j != self.i and len(exps.get(j, ())) < shared[j]]
+    def _announced(self, own: _Own, obs: m.Observation) -> list[int | None]:
+        """Per agent j, the experiences of step t - 1 it announced (None: its announcement has not come yet):
+        ``obs.shared[j]``, or with a rule that decides after the transition 1 for its ``exp``, 0 for its ``skip``
+        (0 for an agent that did not act, and for this one)."""
+        k = (own.episode, own.step)
+        if not own.decides_late:
+            return [0 if j == self.i else int(c) for j, c in enumerate(obs.shared.tolist())]
+        exps, skips = self.experiences.get(k, {}), self.skips.get(k, ())
+        return [0 if j == self.i or not acted else 1 if j in exps else 0 if j in skips else None
+                for j, acted in enumerate(obs.acted.tolist())]
+
+    def missing(self, own: _Own, obs: m.Observation) -> str:
+        """What the end of step ``own`` waits for, named."""
+        exps = self.experiences.get((own.episode, own.step), {})
+        what = "an exp or a skip" if own.decides_late else "experience(s)"
+        missing = [f"{agent_name(j)} {what}" for j, c in enumerate(self._announced(own, obs))
+                   if c is None or len(exps.get(j, ())) < c]
         return ", ".join(missing) or "nothing"
 
     def advance(self) -> None:
@@ -113,7 +143,7 @@ class Steps:
                 self.progress()
                 continue
             if self.ending is not None:
-                if not self._inputs_complete(*self.ending):
+                if not self._inputs_complete(*self.ending[:2]):
                     return
                 self._end_step()
                 continue
@@ -132,36 +162,43 @@ class Steps:
         self.started = True
         self.progress()
         if own is not None:
+            from agent_node.replay import Transitions
+
             self.own = None
+            mine = Transitions(own.obs, own.executed, np.array([obs.reward], dtype=np.float32), obs.obs[None],
+                               obs.feasible[None], np.array([obs.outcome in self.terminal]))
+            if own.decides_late:  # the rule decides now, with the transition complete; an acting agent says so
+                own.shared = int(order.share(self.learner, own.phase, own.q_exec, own.active, own.episode, mine)[0])
+                if own.active[0] and not own.shared:
+                    self.wire.put(self.wire.skip_key, m.Skip(own.episode, own.step, self.i))
             if own.shared:
                 exp = m.Experience(own.episode, own.step, self.i, own.obs[0], int(own.executed[0]), obs.reward,
                                    obs.obs, obs.feasible, obs.outcome in self.terminal, float(own.q_exec[0]))
                 self.wire.put(self.wire.exp_key, exp)
                 self.counters.sent[own.episode, KIND["experience"]] += 1
-            self.ending = (own, obs)
+            self.ending = (own, obs, mine)
             return  # _advance ends the step once the experiences the observation announces are in
         self._begin_step(obs)
 
     def _inputs_complete(self, own: _Own, obs: m.Observation) -> bool:
-        """Every experience of step t - 1 that ``obs.shared`` announces has arrived."""
+        """Every experience of step t - 1 that the others announced has arrived (and every announcement)."""
         exps = self.experiences.get((own.episode, own.step), {})
-        return all(len(exps.get(j, ())) >= c for j, c in enumerate(obs.shared.tolist()) if j != self.i)
+        return all(c is not None and len(exps.get(j, ())) >= c for j, c in enumerate(self._announced(own, obs)))
 
     def _end_step(self) -> None:
         from agent_node.learner import Incoming
         from agent_node.replay import Transitions
 
-        own, obs = self.ending
+        own, obs, mine = self.ending
         self.ending = None
         self.progress()
+        counts = self._announced(own, obs)
         exps = self.experiences.pop((own.episode, own.step), {})
-        reward = np.array([obs.reward], dtype=np.float32)
-        mine = Transitions(own.obs, own.executed, reward, obs.obs[None], obs.feasible[None],
-                           np.array([obs.outcome in self.terminal]))
+        self.skips.pop((own.episode, own.step), None)
         incoming = []
         for j in range(self.n):  # by sender id, as the engine
             got = exps.get(j, [])
-            count = 0 if j == self.i else int(obs.shared[j])
+            count = counts[j]
             if len(got) > count:
                 self.wire.traffic.reject("exp", f"{len(got) - count} more experience(s) from agent_{j} than announced")
             for e in got[:count]:
@@ -212,7 +249,8 @@ class Steps:
         executed = order.adopt(self.learner, phase, own.decision, own.obs, own.mask, answers, own.episode, own.step)
         own.executed = executed
         own.q_exec = order.executed_q(phase, own.decision, executed)
-        if own.q_exec is not None:  # a rule decided before the transition: its count rides in the action
+        if own.q_exec is not None and not own.decides_late:  # a rule decided before the transition: its count
+            # rides in the action
             own.shared = int(order.share(self.learner, phase, own.q_exec, own.active, own.episode, None)[0])
         if own.active[0]:  # the count rides in the action; the env server relays it to every agent
             self.wire.put(self.wire.act_key, m.Action(own.episode, own.step, self.i, int(executed[0]), own.shared))

@@ -35,6 +35,7 @@ class Wiring:
         self.session: zenoh.Session | None = None
         self.cursor = (0, 0)
         self.act_key, self.exp_key, self.advice_key = keys.act(agent), keys.exp(agent), keys.advice(agent)
+        self.skip_key = keys.skip(agent)
         self.eval_act_key = keys.eval_act(agent)
         self._outlets: Outlets | None = None
         self._declared: list = []
@@ -42,12 +43,13 @@ class Wiring:
     def open(self, session: zenoh.Session, record, run_id: str, config: dict[str, Any], field: dict[str, int]) -> None:
         """Declare publishers, then subscriptions, the queryable and the token (all before the first ``ready``)."""
         self.session = session
-        self._outlets = Outlets(session, [self.act_key, self.exp_key, self.eval_act_key])
+        self._outlets = Outlets(session, [self.act_key, self.exp_key, self.skip_key, self.eval_act_key])
         ib, keys = self.inbox, self.keys
         self._declared = [
             ib.subscribe(session, keys.obs(self.i), "obs"),
             ib.subscribe(session, keys.eval_obs(self.i), "eval_obs"),
             ib.subscribe(session, keys.exp(), "exp", remote_only=True),
+            ib.subscribe(session, keys.skip(), "skip", remote_only=True),
             ib.subscribe(session, keys.stop, "stop"),
             ib.subscribe(session, keys.error(self.i), "error"),
             ib.liveliness(session, keys.alive(ENV_NODE), "alive"),

@@ -184,10 +184,12 @@ class EnvServer:
             return f"{who} is done and sent an action"
         if msg.agent in expect_actions:
             return f"second action of {who} for {step_text(got)}"
-        shares = self.method.phase(msg.episode).share is not None  # then its own transition of the step, or not
-        if msg.TYPE == "act" and msg.shared > int(shares):
-            return (f"act: shared = {msg.shared}; {self.method.name} shares "
-                    f"{'at most 1 experience' if shares else 'nothing'} in episode {msg.episode}")
+        rule = self.method.phase(msg.episode).sharing_rule  # it shares its own transition of the step, or not
+        announces = rule is not None and not rule.after_transition  # else it says so after the observation (skip)
+        if msg.TYPE == "act" and msg.shared > int(announces):
+            why = ("at most 1 experience" if announces else "nothing" if rule is None
+                   else "after the observation (an exp or a skip), so its action announces nothing")
+            return f"act: shared = {msg.shared}; {self.method.name} shares {why} in episode {msg.episode}"
         return None
 
     # ------------------------------------------------------------------ run
@@ -259,21 +261,23 @@ class EnvServer:
         self.log.info("all %d agents ready after %.2f s; method %s", self.n, time.perf_counter() - self.t_start,
                       self.method.name)
 
-    def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool, shared: np.ndarray) -> None:
-        """Every agent's observation of ``step`` (with ``shared``, the counts of step - 1 relayed), then the state."""
+    def _publish(self, episode: int, step: int, reward: np.ndarray, final: bool, shared: np.ndarray,
+                 acted: np.ndarray) -> None:
+        """Every agent's observation of ``step`` (with ``shared``, the counts of step - 1 relayed, and ``acted``, who
+        acted in it), then the state."""
         env = self.env
         obs, mask, feasible = env.observe()[0], env.action_mask()[0], env.feasible_mask()[0]
         status = env.status[0]
         for i, s in enumerate(status.tolist()):
             self._put(self._obs_keys[i], m.Observation(episode, step, i, obs[i], mask[i], feasible[i],
-                                                       s == 0, final, reward[i], s, shared))
+                                                       s == 0, final, reward[i], s, shared, acted))
         self._put_state(episode, step, reward, final)
 
     def _play(self, episode: int) -> None:
         env, n = self.env, self.n
         env.reset([self.cfg.seed], episode)
         step = 0
-        self._publish(episode, step, np.zeros(n, np.float32), False, np.zeros(n, np.int64))
+        self._publish(episode, step, np.zeros(n, np.float32), False, np.zeros(n, np.int64), np.zeros(n, bool))
         while not env.field_done[0]:
             active = env.active[0].copy()
             actions = self._wait_actions((episode, step), active)
@@ -285,7 +289,7 @@ class EnvServer:
             self.acts += active
             reward = env.step(act)[0]
             step += 1
-            self._publish(episode, step, reward, bool(env.field_done[0]), shared)
+            self._publish(episode, step, reward, bool(env.field_done[0]), shared, active)
         self.outcomes[episode] = env.status[0]
         self.steps[episode] = step
         self.episodes_done = episode + 1

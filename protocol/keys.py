@@ -78,6 +78,10 @@ class Keys:
         """Agent -> other agents: an experience broadcast (publisher's id in the key)."""
         return f"{self.root}/exp/{_who(agent)}"
 
+    def skip(self, agent: int | str = "*") -> str:
+        """Agent -> other agents: no experience of a step from it (a rule that decides after the transition)."""
+        return f"{self.root}/skip/{_who(agent)}"
+
     def advice(self, agent: int | str = "*") -> str:
         """An agent's advice queryable; advisees ``get`` on ``advice/*``, advisors reply on their own key."""
         return f"{self.root}/advice/{_who(agent)}"

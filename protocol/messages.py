@@ -32,14 +32,16 @@ from protocol.constants import N_ACTIONS, N_OUTCOMES, TRANSFER_KINDS
 #: every ``obs`` of the next step (``shared``), instead of a ``step`` announcement from every agent to
 #: every other (version 1). The greedy evaluation's ``eval_obs`` and ``eval_act`` are two more types of
 #: version 2, on keys of their own: the other types are unchanged, so a node that never evaluates
-#: never sees them.
-SCHEMA_VERSION = 2
+#: never sees them. 3: a rule that decides to share once the transition is complete (SUPER) announces its
+#: decision after the observation instead: every agent that acted in step t - 1 sends its ``exp`` or a ``skip``
+#: for it (``obs`` says who acted: ``acted``), and its ``act`` announces nothing (``shared`` 0).
+SCHEMA_VERSION = 3
 _MAX_SHARED = 1024
 N_BEARINGS = 8
 ADVICE_KINDS = ("kt", "adhoc-td", "adhoc-visit")
 #: The message types an agent sends and receives: the only ones its report may count.
-AGENT_SENDS = ("ready", "act", "exp", "query", "reply", "report", "eval_act")
-AGENT_RECEIVES = ("obs", "exp", "query", "reply", "stop", "error", "eval_obs")
+AGENT_SENDS = ("ready", "act", "exp", "skip", "query", "reply", "report", "eval_act")
+AGENT_RECEIVES = ("obs", "exp", "skip", "query", "reply", "stop", "error", "eval_obs")
 #: ``env_messages`` keys of a report: ``<type>_tx`` of what an agent sends, ``<type>_rx`` of what it receives.
 REPORT_MESSAGE_KEYS = frozenset([f"{t}_tx" for t in AGENT_SENDS] + [f"{t}_rx" for t in AGENT_RECEIVES])
 #: ``timings`` keys of a report: ``<latency>_<statistic>``, in ms.
@@ -220,6 +222,8 @@ class Observation(Message):
     ``mask`` = ``feasible`` and ``active``. ``final``: the field is done, no action is expected.
     ``shared[j]``: the experiences agent j broadcast for step t - 1, as its action said (0 for an agent
     that did not act; all 0 at t = 0). It is every agent's announcement of docs/spec.md section 4, relayed.
+    ``acted[j]``: agent j acted in step t - 1 (all False at t = 0); with a sharing rule that decides after the
+    transition, each of them announces its decision itself (an ``exp`` or a :class:`Skip`).
     """
 
     TYPE: ClassVar[str] = "obs"
@@ -234,12 +238,13 @@ class Observation(Message):
     reward: float  # float32 value
     outcome: int
     shared: np.ndarray  # (n,) int64
+    acted: np.ndarray  # (n,) bool
 
     def wire(self):
         return {"episode": int(self.episode), "step": int(self.step), "agent": int(self.agent),
                 "obs": _f32bytes(self.obs), "mask": _bools(self.mask), "feasible": _bools(self.feasible),
                 "active": bool(self.active), "final": bool(self.final), "reward": float(np.float32(self.reward)),
-                "outcome": int(self.outcome), "shared": _ints(self.shared)}
+                "outcome": int(self.outcome), "shared": _ints(self.shared), "acted": _bools(self.acted)}
 
     @classmethod
     def parse(cls, d, ctx):
@@ -248,11 +253,14 @@ class Observation(Message):
                 _boolvec(d["mask"], "mask", N_ACTIONS), _boolvec(d["feasible"], "feasible", N_ACTIONS),
                 _bool(d["active"], "active"), _bool(d["final"], "final"), _f32(d["reward"], "reward"),
                 _int(d["outcome"], "outcome", 0, N_OUTCOMES - 1),
-                _intvec(d["shared"], "shared", ctx.n_agents, 0, _MAX_SHARED))
+                _intvec(d["shared"], "shared", ctx.n_agents, 0, _MAX_SHARED),
+                _boolvec(d["acted"], "acted", ctx.n_agents))
         if d["mask"] != (d["feasible"] if m.active else _NO_ACTION):
             raise MessageError("mask must equal feasible AND active")
-        if m.step == 0 and any(d["shared"]):
-            raise MessageError("no experience is shared before step 0")
+        if m.step == 0 and (any(d["shared"]) or any(d["acted"])):
+            raise MessageError("no agent acted or shared before step 0")
+        if (m.shared[~m.acted] > 0).any():
+            raise MessageError("an agent that did not act shares nothing")
         if m.active and m.outcome != 0:
             raise MessageError("an active agent has outcome 0 (active)")
         if m.final and m.active:
@@ -265,7 +273,8 @@ class Action(Message):
     """Agent -> env server: its action in step ``step`` (only agents that are active send one).
 
     ``shared``: how many experiences of this step the agent broadcasts (0 in a phase that does not
-    share); the env server relays it to every agent in the next observation.
+    share, and in one whose rule decides after the transition: :class:`Skip`); the env server relays it
+    to every agent in the next observation.
     """
 
     TYPE: ClassVar[str] = "act"
@@ -400,6 +409,25 @@ class Experience(Message):
                    _int(d["action"], "action", 0, N_ACTIONS - 1), _f32(d["reward"], "reward"),
                    _f32vec(d["next_obs"], "next_obs", ctx.obs_dim), _boolvec(d["next_mask"], "next_mask", N_ACTIONS),
                    _bool(d["terminal"], "terminal"), _f64(d["q"], "q"))
+
+
+@dataclass(eq=False)
+class Skip(Message):
+    """Agent -> other agents, in a phase whose sharing rule decides after the transition: the sender, which acted
+    in step ``step``, broadcasts no experience for it (else it sends its :class:`Experience`)."""
+
+    TYPE: ClassVar[str] = "skip"
+    episode: int
+    step: int
+    sender: int
+
+    def wire(self):
+        return {"episode": int(self.episode), "step": int(self.step), "sender": int(self.sender)}
+
+    @classmethod
+    def parse(cls, d, ctx):
+        return cls(_int(d["episode"], "episode", 0, _MAX_STEP), _int(d["step"], "step", 0, _MAX_STEP),
+                   _agent(d["sender"], "sender", ctx))
 
 
 @dataclass(eq=False)
@@ -631,7 +659,7 @@ class Error(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    m.TYPE: m for m in (Observation, Action, EvalObservation, EvalAction, EnvState, Experience, AdviceQuery,
+    m.TYPE: m for m in (Observation, Action, EvalObservation, EvalAction, EnvState, Experience, Skip, AdviceQuery,
                         AdviceReply, Ready, Progress, Report, Stop, Error)
 }
 _FIELDS = {t: frozenset(f.name for f in fields(m)) for t, m in MESSAGE_TYPES.items()}

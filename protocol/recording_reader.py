@@ -17,7 +17,7 @@ from protocol.recording_writer import MAGIC, OK, PROFILE, RECORD_VERSION, TX
 
 #: The name of a message type in counts: the transfer kinds by their counter names, the others by their tag.
 ENVIRONMENT_KINDS = ("obs", "act", "state")
-CONTROL_KINDS = ("ready", "report", "progress", "stop", "error")
+CONTROL_KINDS = ("skip", "ready", "report", "progress", "stop", "error")
 
 
 def kind_name(msg_type: str) -> str:

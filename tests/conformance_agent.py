@@ -32,7 +32,7 @@ from typing import Callable
 import msgpack
 import zenoh
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 BLOCK = zenoh.CongestionControl.BLOCK
 #: Ways to misbehave: the step (episode 0, step FAULT_STEP) whose action goes wrong, readies, reports.
 FAULTS = ("stall", "action-true", "action-7", "shared-1", "wrong-step", "conflicting-ready", "late-ready",

@@ -81,7 +81,8 @@ def valid_samples(agent: int, episodes: int, seed: int) -> dict:
     feas = np.array([True, True, False, True, True])
     other = (agent + 1) % N
     return {
-        "obs": m.Observation(0, 0, agent, z, feas, feas, True, False, np.float32(0.0), 0, np.zeros(N, np.int64)),
+        "obs": m.Observation(0, 0, agent, z, feas, feas, True, False, np.float32(0.0), 0, np.zeros(N, np.int64),
+                              np.zeros(N, bool)),
         "act": m.Action(0, 0, agent, 1),
         "exp": m.Experience(0, 0, agent, z, 1, np.float32(-0.5), z, feas, False, 0.25),
         "query": m.AdviceQuery(0, 0, agent, "kt", z, feas, 3, 0.5),
@@ -194,7 +195,7 @@ def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tup
             puts.append((key, m.encode(impostor), f"{kind} of agent_{(i + 1) % N} on {key}"))
         o = s["obs"]
         puts.append((keys.obs(i), m.encode(m.Observation(far, 0, i, o.obs, o.mask, o.feasible, True, False,
-                                                         np.float32(0.0), 0, np.zeros(N, np.int64))),
+                                                         np.float32(0.0), 0, np.zeros(N, np.int64), np.zeros(N, bool))),
                      "obs of an episode that never comes"))
         puts.append((keys.act(i), m.encode(m.Action(far, 0, i, 1)), "act when none is expected"))
         puts.append((keys.exp(i), m.encode(s["exp"]), "exp of a step that has ended"))  # its own key names i

@@ -29,12 +29,15 @@ def samples() -> list[m.Message]:
     obs[0], obs[1], obs[2] = np.float32(1e-45), np.float32(-0.0), np.float32(1 / 3)
     feas = np.array([True, True, False, True, False])
     return [
-        m.Observation(4, 7, 2, obs, feas.copy(), feas, True, False, np.float32(1 / 7), 0, np.array([1, 0, 2])),
-        m.Observation(4, 9, 1, obs, np.zeros(5, bool), feas, False, True, np.float32(0.0), 4, np.zeros(3, np.int64)),
+        m.Observation(4, 7, 2, obs, feas.copy(), feas, True, False, np.float32(1 / 7), 0, np.array([1, 0, 2]),
+                      np.array([True, False, True])),
+        m.Observation(4, 9, 1, obs, np.zeros(5, bool), feas, False, True, np.float32(0.0), 4, np.zeros(3, np.int64),
+                      np.array([True, True, False])),
         m.Action(4, 7, 2, 3, 1),
         m.EnvState(1, 3, np.array([[0, 1], [15, 15], [3, 4]]), np.array([0, 7, 2]), np.array([0, 1, 3]),
                    np.array([0.5, 1.0, 0.0], np.float32), np.array([5, 6]), RNG.integers(0, 16, (5, 2)), False),
         m.Experience(4, 7, 1, obs, 2, np.float32(1 / 3), f32(28), feas, False, 0.123456789012345678),
+        m.Skip(4, 7, 0),
         m.AdviceQuery(4, 7, 2, "kt", obs, feas, 12, 0.987654321),
         m.AdviceReply(4, 7, 0, 2, 4, 13, 1.0),
         m.Ready(1, "3a5m", "kt-hybrid", 10, 100, -5, 1234, "host-a"),
@@ -110,8 +113,8 @@ def mutated(msg: m.Message, **changes) -> bytes:
     return pack(d)
 
 
-OBS, ACT, STATE, EXP, QUERY, REPLY = (samples()[i] for i in (0, 2, 3, 4, 5, 6))
-EVAL_OBS, EVAL_ACT = (s for s in samples() if s.TYPE in ("eval_obs", "eval_act"))
+OBS, ACT, STATE, EXP, QUERY, REPLY = (samples()[i] for i in (0, 2, 3, 4, 6, 7))
+EVAL_OBS, EVAL_ACT, SKIP = (s for s in samples() if s.TYPE in ("eval_obs", "eval_act", "skip"))
 
 REJECTIONS = {
     "not msgpack": b"\xc1\xff\x00garbage",
@@ -164,6 +167,12 @@ REJECTIONS = {
     "shared negative": mutated(OBS, shared=[0, -1, 0]),
     "shared as bools": mutated(OBS, shared=[False, False, True]),
     "shared before step 0": mutated(OBS, step=0, shared=[0, 1, 0]),
+    "acted before step 0": mutated(OBS, step=0, shared=[0, 0, 0]),
+    "shared by an agent that did not act": mutated(OBS, shared=[1, 1, 2]),
+    "acted of too few agents": mutated(OBS, acted=[True, True]),
+    "acted as ints": mutated(OBS, acted=[1, 0, 1]),
+    "skip of no agent": mutated(SKIP, sender=3),
+    "skip with a shared count": mutated(SKIP, shared=0),
     "action shared negative": mutated(ACT, shared=-1),
     "action shared as float": mutated(ACT, shared=1.0),
     "position off the field": mutated(STATE, positions=[[0, 1], [16, 15], [3, 4]]),
@@ -232,8 +241,8 @@ def test_report_fields_are_checked_one_by_one(change, needle):
 
 
 def test_error_messages_name_the_problem():
-    with pytest.raises(m.MessageError, match="schema version 1, expected 2"):  # a node of before the relayed counts
-        m.decode(mutated(OBS, v=1), CTX)
+    with pytest.raises(m.MessageError, match="schema version 2, expected 3"):  # a node of before the skips
+        m.decode(mutated(OBS, v=2), CTX)
     with pytest.raises(m.MessageError, match="agent_|agent = 3"):
         m.decode(mutated(ACT, agent=3), CTX)
     with pytest.raises(m.MessageError, match="missing field.*reward"):

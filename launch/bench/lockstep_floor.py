@@ -47,7 +47,7 @@ def _observation(n: int, i: int, k: int) -> m.Observation:
     feasible = np.array([True, True, k % 2 == 0, True, True])
     obs = np.linspace(0.0, 1.0, _OBS_DIM, dtype=np.float32) * np.float32(1 + k % 7)
     return m.Observation(k // _STEPS, k % _STEPS, i, obs, feasible, feasible, True, False, np.float32(0.25), 0,
-                         np.zeros(n, dtype=np.int64))
+                         np.zeros(n, dtype=np.int64), np.full(n, k % _STEPS > 0))
 
 
 def _agent(endpoint: str, prefix: str, i: int, work_us: float, n: int = 0) -> None:
