@@ -296,15 +296,3 @@ def transfer_readings(learner: LearnerConfig, transfer: TransferConfig) -> dict:
         out |= owner.reading_values(learner, transfer)
     return out
 
-
-def wire_methods() -> list[MethodSpec]:
-    """The registered methods ``kth run`` runs: every sharing rule of theirs is decided before the action is sent
-    (the wire announces a step's shares with its actions)."""
-    return [s for s in REGISTRY.values() if not any(r.after_transition for r in s.sharing_rules())]
-
-
-def check_wire_method(name: str) -> None:
-    """ValueError unless ``kth run`` runs method ``name`` (see :func:`wire_methods`)."""
-    if spec_of(name) not in wire_methods():
-        raise ValueError(f"kth run does not run {name}: its sharing rule decides after the transition, which this "
-                         f"wire cannot announce (kth sweep runs it)")

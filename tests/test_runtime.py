@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from agent_node.accounting import TRANSFER_KINDS, receivers
-from agent_node.methods import make_method
+from agent_node.methods import REGISTRY, make_method
 from env_server.mnt_core import Outcome, scenario_config
 from launch.reading_sets import beyond
 from launch.sweep.engine import SweepEngine
@@ -94,8 +94,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-CASES = [("idqn", 20, None), ("metl-es", 20, None), ("etl", 15, None), ("kt-hybrid", 24, 8),
-         ("adhoc-td", 20, None), ("adhoc-visit", 20, None)]
+#: Every registered method: 20 episodes (eTL 15, the shortest run that shows its advice; a switching method 24 with its
+#: switch at 8, so that both phases play).
+CASES = [(name, 24 if spec.schedule.switch else 15 if name == "etl" else 20, 8 if spec.schedule.switch else None)
+         for name, spec in REGISTRY.items()]
 
 
 @pytest.mark.slow
@@ -127,8 +129,12 @@ def test_run_matches_engine(tmp_path, method, episodes, switch):
     if method == "kt-hybrid":  # Igniting (sharing) before the switch, Boosting (advice) from it on
         assert messages[:switch, 0].sum() > 0 and messages[:switch, 1:].sum() == 0
         assert messages[switch:, 0].sum() == 0 and messages[switch:, 1].sum() > 0
-    if method in ("etl", "adhoc-td", "adhoc-visit"):
-        assert messages[:, 1].sum() > 0
+    # it sends what the registry says it sends (a reply needs a qualified advisor, which a short run may not have)
+    for i, kind in enumerate(TRANSFER_KINDS):
+        if kind not in REGISTRY[method].sends():
+            assert messages[:, i].sum() == 0, kind
+        elif kind != "advice_reply":
+            assert messages[:, i].sum() > 0, kind
     if (tmp_path / "metrics.parquet").exists():
         import pyarrow.parquet as pq
 

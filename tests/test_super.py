@@ -131,18 +131,46 @@ def test_a_super_sweep_runs_from_the_command_line(tmp_path):
     assert (transfer["super_bandwidth"], transfer["super_window"]) == (0.3, 40)
 
 
-def test_kth_run_refuses_super_in_one_line(tmp_path, capsys):
+@pytest.mark.parametrize("argv,needle", [
+    (["--method", "super", "--super-bandwidth", "1.5"], "--super-bandwidth must be <= 1, got 1.5"),
+    (["--method", "super", "--super-bandwidth", "-0.1"], "--super-bandwidth must be >= 0"),
+    (["--method", "super", "--super-window", "0"], "--super-window must be >= 1, got 0"),
+    (["--method", "etl", "--super-bandwidth", "0.2"], "--super-bandwidth applies to SUPER's selective sharing"),
+    (["--method", "idqn", "--super-window", "10"], "--super-window applies to SUPER's selective sharing"),
+])
+def test_bad_super_options_of_kth_run_fail_in_one_line_before_any_process(tmp_path, capsys, argv, needle):
     out = tmp_path / "run"
-    assert kth(["run", "--method", "super", "--episodes", "4", "--out", str(out), "--no-progress"]) == 2
+    assert kth(["run", "--episodes", "4", "--out", str(out), "--no-progress", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "kth run does not run super" in err[0], err
+    assert len(err) == 1 and needle in err[0], err
     assert not out.exists()
 
 
-def test_kth_scale_leaves_super_out_by_default_and_refuses_it(tmp_path, capsys):
-    out = tmp_path / "scale"
-    assert kth(["scale", "--methods", "super", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 2
-    assert "kth run does not run super" in capsys.readouterr().err
-    from agent_node.methods import wire_methods
+@pytest.mark.slow
+def test_kth_run_plays_the_engines_super_episodes_and_bandwidth_zero_plays_idqns(tmp_path):
+    """Real processes: with --super-bandwidth 0.3 --super-window 40 the engine's episodes and counts, every exp and
+    skip recorded (one of the two per acted step and agent); with 0 I-DQN's episodes, a skip per acted step."""
+    import json
 
-    assert "super" not in [s.name for s in wire_methods()] and "metl-es" in [s.name for s in wire_methods()]
+    from protocol.recording import open_record
+    from test_runtime import engine, kth_run
+
+    episodes, seed = 10, 3
+    for bandwidth, window in ((0.3, 40), (0.0, 1500)):
+        out = tmp_path / f"b{bandwidth}"
+        proc = kth_run(out, "super", episodes, seed, "--super-bandwidth", str(bandwidth), "--super-window",
+                       str(window), cli=False)
+        assert proc.returncode == 0, proc.stderr
+        ep = np.load(out / "episodes.npz")
+        want = engine("super", episodes, seed, transfer={"super_bandwidth": bandwidth, "super_window": window})
+        assert np.array_equal(ep["outcomes"], want[0]) and np.array_equal(ep["messages"], want[1])
+        summary = json.loads((out / "summary.json").read_text())
+        shared = int(want[1][:, 0].sum())
+        assert summary["transfer_messages"]["experience"] == shared and summary["rejected_messages"] == {}
+        assert summary["received_messages"]["experience"] == 2 * shared
+        sent = open_record(out).counts()
+        assert sent.get("experience", 0) == shared and sent["skip"] == summary["agent_steps"] - shared
+        if bandwidth == 0.0:
+            assert shared == 0 and np.array_equal(ep["outcomes"], engine("idqn", episodes, seed)[0])
+        else:
+            assert shared > 0

@@ -48,17 +48,16 @@ def _ints(text: str) -> tuple[int, ...]:
 
 def _study(args: argparse.Namespace):
     """The study of the command line; ValueError naming the first bad option."""
-    from agent_node.methods import METHOD_NAMES, check_wire_method, wire_methods
+    from agent_node.methods import METHOD_NAMES, REGISTRY
     from env_server.mnt_core import scenario_config
     from launch.scale.study import Study
 
-    text = args.methods if args.methods is not None else ",".join(s.name for s in wire_methods() if s.sends())
+    text = args.methods if args.methods is not None else ",".join(s.name for s in REGISTRY.values() if s.sends())
     methods = tuple(m for m in text.split(",") if m)
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown or not methods:
         raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none)'}; known: {', '.join(METHOD_NAMES)}")
-    for m in methods:
-        check_wire_method(m)  # the study's real runs are kth run's
+    
     for name, values in (("--n", args.n), ("--engine-n", args.engine_n)):
         if any(n < 2 for n in values):
             raise ValueError(f"{name}: every n must be >= 2 (transfer needs a peer), got {list(values)}")
@@ -340,7 +339,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "scale", help="messages, deliveries and bytes vs the number of agents, at stages of training (real runs)",
         description=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--methods", default=None,
-                   help="comma-separated (default: every method that sends transfer messages and kth run runs)")
+                   help="comma-separated (default: every registered method that sends transfer messages)")
     p.add_argument("--scenario", default="3a5m", help="the field and mine count of every n (its n_agents overridden)")
     p.add_argument("--n", type=_ints, default=(2, 3, 5, 8, 10, 15, 20), help="agent counts of the real runs")
     p.add_argument("--engine-n", type=_ints, default=(30, 40, 50),

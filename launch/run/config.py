@@ -9,8 +9,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
-from agent_node.methods import (METHOD_NAMES, check_transfer_options, check_wire_method, make_method,
-                                switch_episode_option)
+from agent_node.methods import METHOD_NAMES, check_transfer_options, make_method, switch_episode_option
 from env_server.mnt_core import scenario_config, scenario_option
 from launch import reading_sets
 from protocol import evaluation
@@ -84,7 +83,6 @@ class RunConfig:
             raise ConfigError(str(exc)) from None
         try:
             method = make_method(self.method, self.episodes, self.switch_episode)
-            check_wire_method(self.method)
             check_transfer_options([self.method], reading_sets.beyond(self.reading_set, self.transfer))
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
