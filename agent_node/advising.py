@@ -23,6 +23,7 @@ class AdviceRule(OptionOwner):
 
     kind: str
     counts_visits = False  # the learner counts n(s) of every state it acts in
+    grows = {"advice_query": (1.0, "one get per asking agent"), "advice_reply": (2.0, "Eq. 18: p_ask n p_ans (n-1)")}
 
     def ask(self, lr: Any, obs: np.ndarray, active: np.ndarray, episode: int, step: int) -> np.ndarray:
         """(B,) bool: the learner queries the others this step."""

@@ -15,6 +15,7 @@ from typing import Callable, Iterable
 from agent_node.advising import ADVICE_RULES, AdviceRule
 from agent_node.config import LearnerConfig, TransferConfig
 from agent_node.rule_options import OptionOwner
+from protocol.constants import TRANSFER_KINDS
 from agent_node.sharing import SHARING_RULES, SharingRule
 from protocol.options import flag, option
 
@@ -136,13 +137,19 @@ class MethodSpec:
         """Its schedule and the rules of its phases: the owners of the options it takes."""
         return (self.schedule, *self.sharing_rules(), *self.advice_rules())
 
+    def growth(self, phase: Phase | None = None) -> dict[str, tuple[float, str]]:
+        """The transfer kinds it sends (in ``phase``, or in any phase by default readings), in the order of
+        :data:`agent_node.accounting.TRANSFER_KINDS`, each with its rule's power of n and its source
+        (:attr:`agent_node.rule_options.OptionOwner.grows`)."""
+        phases = self.phases() if phase is None else (phase,)
+        rules = [r for p in phases for r in (p.sharing_rule, p.advice_rule) if r is not None]
+        grows = {kind: g for r in rules for kind, g in r.grows.items()}
+        return {kind: grows[kind] for kind in TRANSFER_KINDS if kind in grows}
+
     def sends(self, phase: Phase | None = None) -> tuple[str, ...]:
         """The transfer message kinds it sends (in ``phase``, or in any phase by default readings), in the order of
         :data:`agent_node.accounting.TRANSFER_KINDS`."""
-        phases = self.phases() if phase is None else (phase,)
-        share = any(p.share is not None for p in phases)
-        advice = any(p.advice is not None for p in phases)
-        return ("experience",) * share + ("advice_query", "advice_reply") * advice
+        return tuple(self.growth(phase))
 
 
 REGISTRY: dict[str, MethodSpec] = {}
@@ -295,4 +302,3 @@ def transfer_readings(learner: LearnerConfig, transfer: TransferConfig) -> dict:
     for owner in owners():
         out |= owner.reading_values(learner, transfer)
     return out
-

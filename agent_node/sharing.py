@@ -22,6 +22,7 @@ class SharingRule(OptionOwner):
 
     name: str
     after_transition = False
+    grows = {"experience": (1.0, "Eq. 17: n broadcasts per step")}
 
     def state(self, batch: int, cfg: Any) -> dict[str, np.ndarray]:
         """The rule's own (batch, ...) arrays, kept by the learner and saved in its checkpoints."""
@@ -52,7 +53,9 @@ class SelectiveSharing(SharingRule):
 
     name = "super"
     options = ("super_bandwidth", "super_window")
+    readings = ("super_bandwidth", "super_window")
     applies_to = "SUPER's selective sharing"
+    grows = {"experience": (1.0, "Eq. 17's form: a share B of n agents' transitions per step")}
     after_transition = True
 
     def state(self, batch, cfg):

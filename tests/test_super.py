@@ -119,16 +119,30 @@ def test_bad_super_options_fail_in_one_line(tmp_path, capsys, argv, needle):
     assert not out.exists()
 
 
-def test_a_super_sweep_runs_from_the_command_line(tmp_path):
+def test_a_super_sweep_runs_from_the_command_line_and_kth_report_has_its_rows(tmp_path, capsys):
     import json
 
     out = tmp_path / "sw"
-    assert kth(["sweep", "--methods", "super,idqn", "--seeds", "2", "--episodes", "6", "--block", "3", "--workers",
+    assert kth(["sweep", "--methods", "super,idqn", "--seeds", "2", "--episodes", "20", "--block", "2", "--workers",
                 "2", "--no-progress", "--out", str(out), "--super-bandwidth", "0.3", "--super-window", "40"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["methods"]) == {"super", "idqn"}
-    transfer = json.loads((out / "config.json").read_text())["config"]["transfer"]
+    config = json.loads((out / "config.json").read_text())
+    transfer = config["config"]["transfer"]
     assert (transfer["super_bandwidth"], transfer["super_window"]) == (0.3, 40)
+    for readings in (summary["readings"], config["readings"]):  # recorded as every rule's readings are
+        assert (readings["super_bandwidth"], readings["super_window"]) == (0.3, 40)
+    capsys.readouterr()
+    assert kth(["report", str(out), "--messages", "--baseline", "idqn"]) == 0
+    text = capsys.readouterr().out
+    row = next(line for line in text.splitlines() if line.startswith("| super | ") and "%" in line)
+    assert row.endswith("| - |")  # not in the paper's Table 1
+    assert "*reference + super_bandwidth 0.3 + super_window 40*" in text
+    assert "**super_bandwidth 0.3**, **super_window 40**" in text
+    paired = next(line for line in text.splitlines() if line.startswith("| super | ") and "/2 |" in line)
+    assert paired.count("/2") == 2
+    messages = next(line for line in text.splitlines() if line.startswith(f"| {out} | super |"))
+    assert float(messages.split("|")[3].split()[0]) > 0  # experiences per episode in the first 10 %
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -168,9 +182,26 @@ def test_kth_run_plays_the_engines_super_episodes_and_bandwidth_zero_plays_idqns
         shared = int(want[1][:, 0].sum())
         assert summary["transfer_messages"]["experience"] == shared and summary["rejected_messages"] == {}
         assert summary["received_messages"]["experience"] == 2 * shared
+        readings = summary["readings"]
+        assert (readings["super_bandwidth"], readings["super_window"]) == (bandwidth, window)
+        assert json.loads((out / "run_config.json").read_text())["readings"] == readings
         sent = open_record(out).counts()
         assert sent.get("experience", 0) == shared and sent["skip"] == summary["agent_steps"] - shared
         if bandwidth == 0.0:
             assert shared == 0 and np.array_equal(ep["outcomes"], engine("idqn", episodes, seed)[0])
         else:
             assert shared > 0
+
+
+def test_kth_scale_takes_super_and_predicts_its_slopes_from_its_rule(tmp_path):
+    import json
+
+    from launch.scale.fit import predicted
+
+    grows = SUPER.grows["experience"]
+    assert predicted("sent_experience", "super") == grows and grows[0] == 1.0
+    assert predicted("sent_total", "super") == (1.0, "Eq. 17's form")
+    assert predicted("sent_advice_reply", "super") == (None, "")  # a kind it does not send
+    out = tmp_path / "scale"
+    assert kth(["scale", "--methods", "super", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 0
+    assert json.loads((out / "study.json").read_text())["methods"] == ["super"]

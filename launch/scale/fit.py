@@ -15,37 +15,36 @@ import numpy as np
 
 from launch.sweep.stats import mean_ci95
 
-#: Predicted slope per quantity, and the equation it comes from (None: no prediction).
-PREDICTED = {
-    "sent_experience": (1.0, "Eq. 17: n broadcasts per step"),
-    "sent_advice_query": (1.0, "one get per asking agent"),
-    "sent_advice_reply": (2.0, "Eq. 18: p_ask n p_ans (n-1)"),
-    "delivered_total": (2.0, "n - 1 receivers per broadcast or get"),
-}
+#: The predicted slope of deliveries, and where it comes from: every broadcast and get reaches n - 1 agents.
+DELIVERIES = (2.0, "n - 1 receivers per broadcast or get")
 
 
-def _total(kinds: tuple[str, ...]) -> tuple[float | None, str]:
-    """The slope of all transfer messages of a phase that sends ``kinds``: replies dominate (Eq. 18), else
-    broadcasts (Eq. 17)."""
-    if "advice_reply" in kinds:
-        return 2.0, "Eq. 18"
-    return (1.0, "Eq. 17") if kinds else (None, "")
+def _total(growth: dict[str, tuple[float, str]]) -> tuple[float | None, str]:
+    """The slope of all transfer messages of a phase whose kinds grow as ``growth`` says: the fastest kind's (its
+    source's equation)."""
+    if not growth:
+        return None, ""
+    power, source = max(growth.values(), key=lambda g: g[0])
+    return power, source.split(":")[0]
 
 
 def predicted(quantity: str, method: str, phase=None) -> tuple[float | None, str]:
-    """The paper's slope for ``quantity`` of the registered ``method``; a method whose schedule switches is
-    predicted by the phase of the window (``phase``, a :class:`~agent_node.methods.Phase`; Eq. 19)."""
+    """The slope for ``quantity`` of the registered ``method``, from the growth its rules declare
+    (:meth:`~agent_node.methods.MethodSpec.growth`); a method whose schedule switches is predicted by the phase of
+    the window (``phase``, a :class:`~agent_node.methods.Phase`; Eq. 19)."""
     from agent_node.methods import spec_of
 
-    if quantity != "sent_total":
-        return PREDICTED.get(quantity, (None, ""))
     spec = spec_of(method)
+    if quantity == "delivered_total":
+        return DELIVERIES if spec.sends() else (None, "")
+    if quantity != "sent_total":
+        return spec.growth().get(quantity.removeprefix("sent_"), (None, ""))
     if not spec.schedule.switch:
-        return _total(spec.sends())
+        return _total(spec.growth())
     if phase is None:
         return None, "Eq. 19: Eq. 17 before E, Eq. 18 after"
     first = phase == spec.phases()[0]
-    slope, eq = _total(spec.sends(phase))
+    slope, eq = _total(spec.growth(phase))
     return slope, f"Eq. 19, {'before' if first else 'after'} E ({eq})"
 
 
