@@ -164,4 +164,9 @@ def test_every_published_cell_is_the_config_of_its_grid(study, tmp_path):
     for c in published:
         saved = json.loads((ROOT / "docs/results" / study / c.name / "config.json").read_text())
         again = SweepConfig.from_json(saved["config"])  # fields added since (at their defaults) included
-        assert (c.cfg.to_json(), c.cfg.readings()) == (again.to_json(), saved["readings"]), c.name
+        assert c.cfg.to_json() == again.to_json(), c.name
+        got = c.cfg.readings()  # with the readings of rules registered since (SUPER's), at their defaults
+        assert {k: got[k] for k in saved["readings"]} == saved["readings"], c.name
+        assert {k: got[k] for k in got.keys() - saved["readings"]} == {k: v for k, v in again.readings().items()
+                                                                      if k not in saved["readings"]}
+        assert set(got) - set(saved["readings"]) <= {"super_bandwidth", "super_window"}, c.name
