@@ -1,5 +1,6 @@
 """SUPER (docs/spec.md section 3.5): the window quantile, the TD error, the share decision by hand, bandwidth 0
-plays I-DQN's episodes, bandwidth 1 shares every transition, its state in checkpoints, and bad input."""
+plays I-DQN's episodes, bandwidth 1 shares every transition, its state in checkpoints, kth run equal to the engine,
+its readings, kth report and kth scale, and bad input in every command that takes its options."""
 
 from __future__ import annotations
 
@@ -205,3 +206,36 @@ def test_kth_scale_takes_super_and_predicts_its_slopes_from_its_rule(tmp_path):
     out = tmp_path / "scale"
     assert kth(["scale", "--methods", "super", "--n", "2,3", "--steps", "report", "--out", str(out)]) == 0
     assert json.loads((out / "study.json").read_text())["methods"] == ["super"]
+
+
+@pytest.mark.parametrize("cell,needle", [
+    ('methods = ["super"]\n[options]\nepisodes = 4\n[readings.wide]\nsuper-bandwidth = 2.0\n',
+     "cell 3a5m / wide / super / 0-1: --super-bandwidth must be <= 1, got 2"),
+    ('methods = ["super"]\n[options]\nepisodes = 4\n[readings.short]\nsuper-window = 0\n',
+     "--super-window must be >= 1, got 0"),
+    ('methods = ["etl"]\n[options]\nepisodes = 4\n[readings.short]\nsuper-window = 10\n',
+     "--super-window applies to SUPER's selective sharing"),
+])
+def test_bad_super_options_of_a_grid_cell_fail_in_one_line_before_any_work(tmp_path, capsys, cell, needle):
+    grid = tmp_path / "grid.toml"
+    grid.write_text('scenarios = ["3a5m"]\nseed-ranges = ["0-1"]\n' + cell)
+    out = tmp_path / "out"
+    assert kth(["grid", str(grid), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("method,transfer,needle", [
+    ("super", '{"super_bandwidth": 2.0}', "configuration error: --super-bandwidth must be <= 1, got 2"),
+    ("etl", '{"super_window": 5}', "--super-window applies to SUPER's selective sharing"),
+])
+def test_bad_super_options_of_an_agent_node_fail_at_its_start(method, transfer, needle):
+    """The node refuses them before it opens a session (nothing listens at the endpoint it is given)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "agent_node", "--agent", "0", "--method", method, "--episodes", "3",
+                           "--run-id", "bad", "--transfer", transfer, "--connect", "tcp/127.0.0.1:9"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and needle in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
