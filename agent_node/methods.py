@@ -181,6 +181,9 @@ register(MethodSpec("super", OnePhase(Phase(share="super", advice=None, learning
                     "SUPER: sharing the transitions of highest |TD error| (3.5)"))
 
 METHOD_NAMES = tuple(REGISTRY)
+#: The methods of the paper's Table 1, in its order: ``kth sweep``'s default methods.
+PAPER_METHODS = ("idqn", "metl-es", "etl", "kt-hybrid")
+
 
 
 def spec_of(name: str) -> MethodSpec:

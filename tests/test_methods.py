@@ -126,7 +126,9 @@ def test_every_option_of_a_rule_is_refused_without_a_method_that_has_it(name):
 
 def test_the_registry_names_each_method_once_and_every_rule_is_known():
     from agent_node.advising import ADVICE_RULES
+    from agent_node.methods import PAPER_METHODS
     from agent_node.sharing import SHARING_RULES
+    from launch.report.markdown import PAPER_TABLE_1
     from protocol.messages import ADVICE_KINDS
 
     assert set(ADVICE_RULES) == set(ADVICE_KINDS)  # the wire knows every advice rule's kind
@@ -135,6 +137,7 @@ def test_the_registry_names_each_method_once_and_every_rule_is_known():
         assert spec.summary
     with pytest.raises(ValueError, match="registered already"):
         register(REGISTRY["idqn"])
+    assert all(set(PAPER_METHODS) == set(t) for t in PAPER_TABLE_1.values()) and set(PAPER_METHODS) <= set(REGISTRY)
 
 
 def test_every_transfer_option_belongs_to_a_registered_rule_or_schedule():

@@ -7,14 +7,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
-from agent_node.methods import (METHOD_NAMES, check_transfer_options, make_method, spec_of, switch_episode_option,
-                                switching_methods)
+from agent_node.methods import (METHOD_NAMES, PAPER_METHODS, check_transfer_options, make_method, spec_of,
+                                switch_episode_option, switching_methods)
 from env_server.mnt_core import scenario_config, scenario_option
 from launch import reading_sets
 from protocol import evaluation
 from protocol.options import check, option
 
-DEFAULT_METHODS = ("idqn", "metl-es", "etl", "kt-hybrid")
+DEFAULT_METHODS = PAPER_METHODS
 
 
 def method_list(text: str) -> list[str]:
