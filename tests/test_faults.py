@@ -85,6 +85,7 @@ def valid_samples(agent: int, episodes: int, seed: int) -> dict:
                               np.zeros(N, bool)),
         "act": m.Action(0, 0, agent, 1),
         "exp": m.Experience(0, 0, agent, z, 1, np.float32(-0.5), z, feas, False, 0.25),
+        "skip": m.Skip(0, 0, agent),
         "query": m.AdviceQuery(0, 0, agent, "kt", z, feas, 3, 0.5),
         "reply": m.AdviceReply(0, 0, other, agent, 2, 4, 0.75),
         # switch_episode None: its wrong-type mutants are all invalid (an int one would be a valid switch)
@@ -163,8 +164,8 @@ def receivers(key: str, root: str) -> list[tuple[str, str]]:
         return [(rest[2], "obs")] if rest[2] in AGENTS else []
     if rest[:2] == ["env", "act"] and len(rest) == 3:
         return [("env_server", "act")]
-    if rest[:1] == ["exp"] and len(rest) == 2:
-        return [(a, "exp") for a in AGENTS]
+    if rest[:1] in (["exp"], ["skip"]) and len(rest) == 2:
+        return [(a, rest[0]) for a in AGENTS]
     if rest[:2] in (["ctl", "ready"], ["ctl", "report"]) and len(rest) == 3:
         return [("env_server", rest[1])]
     if rest[:2] == ["ctl", "error"] and len(rest) == 3:
@@ -182,7 +183,7 @@ def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tup
 
     far = 10**6  # an episode that never comes
     puts: list[tuple[str, bytes, str]] = []
-    per_key = {"obs": keys.obs, "act": keys.act, "exp": keys.exp, "ready": keys.ready,
+    per_key = {"obs": keys.obs, "act": keys.act, "exp": keys.exp, "skip": keys.skip, "ready": keys.ready,
                "report": keys.report, "error": keys.error}
     for i in range(N):
         s = valid_samples(i, episodes, seed)
@@ -199,6 +200,8 @@ def hostile_puts(keys, rng: random.Random, episodes: int, seed: int) -> list[tup
                      "obs of an episode that never comes"))
         puts.append((keys.act(i), m.encode(m.Action(far, 0, i, 1)), "act when none is expected"))
         puts.append((keys.exp(i), m.encode(s["exp"]), "exp of a step that has ended"))  # its own key names i
+        puts.append((keys.skip(i), m.encode(s["skip"]), "skip of a step that has ended"))
+        puts.append((keys.skip(i), m.encode(m.Skip(far, 0, i)), "skip of an episode that never comes"))
         e = s["exp"]
         puts.append((keys.exp(i), m.encode(m.Experience(far, 0, i, e.obs, 1, e.reward, e.next_obs, e.next_mask, False,
                                                         0.5)), "exp of an episode that never comes"))
