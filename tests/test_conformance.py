@@ -107,7 +107,7 @@ def test_a_ready_of_another_schema_version_is_answered_with_a_fatal_error(tmp_pa
             def keep(name):
                 def on_sample(s):
                     got[name] = msgpack.unpackb(s.payload.to_bytes())
-                    if "stop" in got:
+                    if "stop" in got and "error" in got:  # on two keys: they may come in either order
                         done.set()
                 return on_sample
 
