@@ -239,3 +239,17 @@ def test_bad_super_options_of_an_agent_node_fail_at_its_start(method, transfer, 
                            "--run-id", "bad", "--transfer", transfer, "--connect", "tcp/127.0.0.1:9"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and needle in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+
+
+def test_the_env_server_takes_no_share_count_in_a_super_action(tmp_path):
+    """SUPER's decision comes after the observation (an exp or a skip): its actions announce nothing, so an act with
+    shared 1 is out of place; a MeTL-ES act may carry 1."""
+    from env_server.node import EnvServer, EnvServerConfig
+    from protocol.messages import Action
+
+    active, step = np.ones(3, bool), (0, 0)
+    for method, why in (("super", "super shares after the observation"), ("metl-es", None)):
+        server = EnvServer(EnvServerConfig(method=method, episodes=3, run_id="x", out=str(tmp_path / method)))
+        got = server._misplaced(Action(0, 0, 1, 2, 1), {}, step, active)
+        assert (got is None) if why is None else why in got, got
+        assert server._misplaced(Action(0, 0, 1, 2, 0), {}, step, active) is None
