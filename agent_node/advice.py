@@ -170,7 +170,7 @@ class Advisor:
         cursor, keep, ready = self.wire.cursor, [], []
         for msg, item in self.queries:
             k = (msg.episode, msg.step)
-            rule = self.method.phase(msg.episode).advice
+            rule = self.method.advice_kind(msg.episode)
             if k > cursor:
                 keep.append((msg, item))
             elif k < cursor:

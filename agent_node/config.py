@@ -14,6 +14,7 @@ SCALE_FORMS = ("text", "printed")
 BOOST_LEARNING = ("online", "replay", "window")
 ON_OFF = ("on", "off")
 TAU_UNITS = ("updates", "episodes")
+SWITCH_RULES = ("page-hinkley", "plateau")  # agent_node/switching.py
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,17 @@ class TransferConfig:
     super_bandwidth: float = option(0.1, "SUPER: share a transition whose |TD error| is above the (1 - B) quantile of "
                                     "the window (0 shares nothing, 1 every transition)", min=0, max=1, finite=True)
     super_window: int = option(1500, "SUPER: own transitions whose |TD error| the quantile is taken over", min=1)
+    # --switch-episode auto (agent_node/switching.py): each agent's own switch to the Boosting phase
+    switch_rule: str = option("page-hinkley", "--switch-episode auto: 'page-hinkley' switches when the agent's success "
+                              "per episode has clearly risen (Page-Hinkley), 'plateau' when its success rate stops "
+                              "rising from one --switch-window to the next", choices=SWITCH_RULES)
+    switch_delta: float = option(0.005, "--switch-episode auto, page-hinkley: the drift of the success per episode "
+                                 "the test tolerates (delta)", min=0, finite=True)
+    switch_lambda: float = option(20.0, "--switch-episode auto, page-hinkley: the threshold (lambda) of the "
+                                  "cumulated rise", above=0, finite=True)
+    switch_window: int = option(500, "--switch-episode auto, plateau: episodes per window", min=1)
+    switch_gain: float = option(0.01, "--switch-episode auto, plateau: the smallest rise of the success rate from one "
+                                "window to the next that is still learning", finite=True)
 
     def __post_init__(self) -> None:
         check(self)

@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from agent_node import kernel, transfer
+from agent_node import kernel, switching, transfer
 from agent_node.advising import advice_rule
 from agent_node.config import LearnerConfig, check_together
 from agent_node.decisions import Answers, Decision
@@ -28,6 +28,7 @@ from agent_node.policy import epsilon_greedy, greedy
 from agent_node.qnet import QNet, init_qnet
 from agent_node.replay import ReplayBuffer, Transitions
 from agent_node.sharing import SharingRule, sharing_rule
+from agent_node.switching import SwitchRule
 from agent_node.visits import VisitCounts
 from protocol.keyed_random import Purpose, uniforms
 
@@ -57,6 +58,7 @@ class BatchedLearner:
         n_agents: int,
         steps_per_episode: int = 30,
         sharing_rules: Sequence[SharingRule] = (),
+        switch_rule: SwitchRule | None = None,
     ) -> None:
         check_together(cfg, transfer_cfg)
         self.cfg, self.transfer_cfg = cfg, transfer_cfg
@@ -96,6 +98,8 @@ class BatchedLearner:
         self.rule_state: dict[str, np.ndarray] = {}
         for rule in sharing_rules:
             self.rule_state |= {f"{rule.name}.{k}": v for k, v in rule.state(b, transfer_cfg).items()}
+        if switch_rule is not None:  # --switch-episode auto: each row's own switch (agent_node/switching.py)
+            self.rule_state |= switching.initial_state(switch_rule, b)
 
     # ------------------------------------------------------------- checkpoints
     _ARRAYS = ("tau", "successes", "max_q", "q_slots", "ask_budget", "give_budget")
@@ -271,23 +275,29 @@ class BatchedLearner:
 
     def end_step(self, phase: Phase, own: Transitions, acted: np.ndarray, incoming: Sequence[Incoming],
                  reached_target: np.ndarray, obs: np.ndarray, episode: int, step: int) -> None:
-        """Store own then received experiences, learn, and commit the step's staged state."""
-        if phase.learning == "replay":
-            self.buffer.add(acted, own)
-            for inc in incoming:
-                self.buffer.add(inc.valid, inc.transitions)
-        elif phase.learning == "window":
-            self.window.add(acted, own)
+        """Store own then received experiences, learn, and commit the step's staged state; ``phase`` a
+        :class:`~agent_node.methods.Phase` or the :class:`~agent_node.methods.RowPhases` of rows that differ."""
+        groups = phase.groups()
+        for ph, rows in groups:
+            mine = acted if rows is None else acted & rows
+            if ph.learning == "replay":
+                self.buffer.add(mine, own)
+                for inc in incoming:
+                    self.buffer.add(inc.valid if rows is None else inc.valid & rows, inc.transitions)
+            elif ph.learning == "window":
+                self.window.add(mine, own)
         for inc in incoming:
             rows = np.flatnonzero(inc.valid)
             self.q_slots[rows, inc.sender[rows]] = inc.q[rows]
-        self._learn(phase, own, acted, episode, step)
+        for ph, rows in groups:
+            self._learn(ph, own, acted if rows is None else acted & rows, episode, step)
         self.successes += reached_target
         self.max_q = self._pending_max_q
         self.give_budget = np.maximum(self.give_budget - self._pending_given, 0)
         self._pending_given = np.zeros_like(self._pending_given)
-        if phase.advice is not None and advice_rule(phase.advice).counts_visits:
-            self.visits.add(acted, self.state_keys(obs))
+        for ph, rows in groups:
+            if ph.advice is not None and advice_rule(ph.advice).counts_visits:
+                self.visits.add(acted if rows is None else acted & rows, self.state_keys(obs))
 
     def _learn(self, phase: Phase, own: Transitions, acted: np.ndarray, episode: int, step: int) -> None:
         """One SGD step for every learner that acted: a minibatch of the replay buffer (or of the Boosting window),

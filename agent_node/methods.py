@@ -12,6 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
+import numpy as np
+
+from agent_node import switching
 from agent_node.advising import ADVICE_RULES, AdviceRule
 from agent_node.config import LearnerConfig, TransferConfig
 from agent_node.rule_options import OptionOwner
@@ -48,6 +51,60 @@ class Phase:
     @property
     def advice_rule(self) -> AdviceRule | None:
         return None if self.advice is None else ADVICE_RULES[self.advice]
+
+    #: Every row plays this phase (see :class:`RowPhases`): no row is left out of its advice or sharing rule.
+    advice_rows = None
+    share_rows = None
+
+    def groups(self) -> list[tuple["Phase", np.ndarray | None]]:
+        """(phase, rows) of the episode: this phase, on every row."""
+        return [(self, None)]
+
+
+@dataclass(frozen=True, eq=False)
+class RowPhases:
+    """The phases of one episode when rows differ (``--switch-episode auto``): row b plays ``after`` where
+    ``boost[b]``, else ``before``. The two may not name different advice or sharing rules; ``advice`` and
+    ``share`` are the one each names, ``advice_rows`` and ``share_rows`` the (B,) rows whose phase has it."""
+
+    before: Phase
+    after: Phase
+    boost: np.ndarray
+
+    def __post_init__(self) -> None:
+        for attr in ("advice", "share"):
+            if len({getattr(p, attr) for p in (self.before, self.after)} - {None}) > 1:
+                raise ValueError(f"the phases of a switch name two {attr} rules")
+
+    def _with(self, attr: str) -> Phase:
+        return self.before if getattr(self.before, attr) is not None else self.after
+
+    @property
+    def advice(self) -> str | None:
+        return self._with("advice").advice
+
+    @property
+    def share(self) -> str | None:
+        return self._with("share").share
+
+    @property
+    def mutate(self) -> bool:
+        return self._with("advice").mutate
+
+    def _rows(self, attr: str) -> np.ndarray:
+        return np.where(self.boost, getattr(self.after, attr) is not None, getattr(self.before, attr) is not None)
+
+    @property
+    def advice_rows(self) -> np.ndarray:
+        return self._rows("advice")
+
+    @property
+    def share_rows(self) -> np.ndarray:
+        return self._rows("share")
+
+    def groups(self) -> list[tuple[Phase, np.ndarray]]:
+        """(phase, rows) of the episode: each phase with the (B,) rows that play it."""
+        return [(self.before, ~self.boost), (self.after, self.boost)]
 
 
 # ---------------------------------------------------------------------------------------------- schedules
@@ -170,8 +227,9 @@ register(MethodSpec("metl-es", OnePhase(Phase(share=True, advice=None, learning=
                     "experience sharing by the Eq. 11-13 trigger (3.1)"))
 register(MethodSpec("etl", OnePhase(Phase(share=None, advice="kt", learning=_REPLAY, mutate=True)),
                     "action advising by Eq. 14-15, adopted advice mutated (3.2)"))
-register(MethodSpec("kt-hybrid", Switch(Phase(share=True, advice=None, learning=_REPLAY), boost_phase, BOOST_OPTIONS,
-                                        "the Boosting phase", boost_readings),
+register(MethodSpec("kt-hybrid", Switch(Phase(share=True, advice=None, learning=_REPLAY), boost_phase,
+                                        BOOST_OPTIONS + switching.AUTO_OPTIONS, "the Boosting phase and its switch",
+                                        boost_readings),
                     "MeTL-ES's sharing before the switch episode E, advice and online learning from E on (3.3)"))
 register(MethodSpec("adhoc-td", OnePhase(Phase(share=None, advice="adhoc-td", learning=_REPLAY)),
                     "AdHocTD action advising (3.4)"))
@@ -194,14 +252,20 @@ def spec_of(name: str) -> MethodSpec:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}") from None
 
 
+#: ``--switch-episode auto``: each agent chooses its own switch (agent_node/switching.py).
+AUTO = "auto"
+
+
 @dataclass(frozen=True)
 class Method:
     """A named method of a run; ``switch_episode`` is a switching schedule's E (KT-Hybrid: Igniting before it,
-    Boosting from it on), ``boost`` the phase from E on (the run's readings)."""
+    Boosting from it on), or ``"auto"``: each agent switches when ``rule`` says so; ``boost`` the phase from E on
+    (the run's readings)."""
 
     name: str
-    switch_episode: int | None = None
+    switch_episode: int | str | None = None
     boost: Phase = field(default=boost_phase(TransferConfig()), compare=False)
+    rule: switching.SwitchRule | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         has_switch = spec_of(self.name).schedule.switch
@@ -209,19 +273,66 @@ class Method:
             raise ValueError(f"method {self.name!r} needs a switch episode")
         if not has_switch and self.switch_episode is not None:
             raise ValueError(f"method {self.name!r} has no phase switch; do not give a switch episode")
-        if self.switch_episode is not None and self.switch_episode < 0:
-            raise ValueError(f"switch episode must be >= 0, got {self.switch_episode}")
+        if self.auto:
+            if self.rule is None:
+                raise ValueError("--switch-episode auto needs a switch rule")
+        elif self.switch_episode is not None and (isinstance(self.switch_episode, str) or self.switch_episode < 0):
+            raise ValueError(f"switch episode must be >= 0 or 'auto', got {self.switch_episode!r}")
 
     @property
     def spec(self) -> MethodSpec:
         return REGISTRY[self.name]
 
+    @property
+    def auto(self) -> bool:
+        """Each agent chooses its own switch (``--switch-episode auto``)."""
+        return self.switch_episode == AUTO
+
     def phase(self, episode: int) -> Phase:
-        """The rules in force in ``episode`` (0-based)."""
+        """The rules in force in ``episode`` (0-based); with ``auto``, see :meth:`episode_phase`."""
+        if self.auto:
+            raise ValueError("with --switch-episode auto the phase of an episode is each agent's own")
         first = self.spec.phases()[0]
         if self.spec.schedule.switch and episode >= self.switch_episode:
             return self.boost
         return first
+
+    def episode_phase(self, rule_state: dict[str, np.ndarray], episode: int) -> Phase | RowPhases:
+        """The rules in force in ``episode`` for the rows of a learner whose ``rule_state`` it is: one phase
+        where every row plays it, else the :class:`RowPhases` of the rows' own switches."""
+        if not self.auto:
+            return self.phase(episode)
+        boost = switching.boosting(rule_state, episode)
+        first = self.spec.phases()[0]
+        if boost.all() or not boost.any():
+            return self.boost if boost.all() else first
+        return RowPhases(first, self.boost, boost)
+
+    def boosting(self, rule_state: dict[str, np.ndarray], episode: int, batch: int) -> np.ndarray:
+        """(B,) bool: the rows of a learner (its ``rule_state``, ``batch`` rows) that play ``episode`` in the
+        phase after the switch."""
+        if self.auto:
+            return switching.boosting(rule_state, episode)
+        return np.full(batch, self.spec.schedule.switch and episode >= self.switch_episode)
+
+    @property
+    def announced_switch(self) -> int | None:
+        """The switch episode a ``ready`` announces: E, or nil for ``auto`` (every agent its own) and for a method
+        without a switch."""
+        return None if self.auto else self.switch_episode
+
+    def sharing_rule_at(self, episode: int) -> SharingRule | None:
+        """The sharing rule of an agent's phase in ``episode`` (with ``auto``: the one of its phases that has one),
+        what the env server lets an action announce."""
+        if self.auto:
+            return next((p.sharing_rule for p in self.phases if p.sharing_rule is not None), None)
+        return self.phase(episode).sharing_rule
+
+    def advice_kind(self, episode: int) -> str | None:
+        """The advice rule a query of ``episode`` may name (an advisor answers it in any phase of its own)."""
+        if self.auto:
+            return next((p.advice for p in self.phases if p.advice is not None), None)
+        return self.phase(episode).advice
 
     @property
     def phases(self) -> tuple[Phase, ...]:
@@ -240,9 +351,22 @@ class Method:
         return any(p.advice is not None for p in self.phases)
 
 
+def parse_switch_episode(text: str) -> int | str:
+    """``--switch-episode``: an episode number or ``auto`` (argparse type)."""
+    import argparse
+
+    if text == AUTO:
+        return AUTO
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an episode number or 'auto', got {text!r}") from None
+
+
 def switch_episode_option():
     """KT-Hybrid's E as an option (kth sweep, kth run and the agent node)."""
-    return option(None, "KT-Hybrid's E, the first episode of the Boosting phase", min=0,
+    return option(None, "KT-Hybrid's E, the first episode of the Boosting phase; 'auto': each agent switches by "
+                  "--switch-rule (docs/spec.md section 3.6)", parse=parse_switch_episode, metavar="{E,auto}",
                   default_text="10% of --episodes")
 
 
@@ -251,17 +375,28 @@ def default_switch_episode(n_episodes: int) -> int:
     return n_episodes // 10
 
 
-def make_method(name: str, n_episodes: int, switch_episode: int | None = None,
+def make_method(name: str, n_episodes: int, switch_episode: int | str | None = None,
                 transfer: TransferConfig | None = None) -> Method:
     """The method ``name`` for a run of ``n_episodes``, with E defaulted for methods that switch, and the
-    phase after the switch of ``transfer``'s readings."""
+    phase after the switch of ``transfer``'s readings (and, with ``auto``, its switch rule)."""
     spec = spec_of(name)
     if not spec.schedule.switch:
         return Method(name, switch_episode)  # rejects a switch episode for a method without a switch
+    transfer = transfer or TransferConfig()
+    if switch_episode == AUTO:
+        return Method(name, AUTO, spec.phases(transfer)[-1], switching.SWITCH_RULES[transfer.switch_rule])
     e = default_switch_episode(n_episodes) if switch_episode is None else switch_episode
-    if e > n_episodes:
+    if isinstance(e, int) and e > n_episodes:
         raise ValueError(f"switch episode {e} is beyond the {n_episodes} episodes of the run")
     return Method(name, e, spec.phases(transfer)[-1])
+
+
+def check_auto_options(switch_episode: int | str | None, transfer: dict) -> None:
+    """ValueError for an option of the automatic switch (a key of the ``transfer`` overrides) without
+    ``--switch-episode auto``."""
+    for name in switching.AUTO_OPTIONS:
+        if name in transfer and switch_episode != AUTO:
+            raise ValueError(f"{flag(name)} applies to --switch-episode auto")
 
 
 def switching_methods(methods: Iterable[str]) -> list[str]:

@@ -61,7 +61,7 @@ class AgentNodeConfig(NodeOptions):
     episodes: int = option(REQUIRED, "training episodes of the run", min=1)
     seed: int = seed_option()
     run_id: str = run_id_option()
-    switch_episode: int | None = switch_episode_option()
+    switch_episode: int | str | None = switch_episode_option()
     query_timeout: float = query_timeout_option()
     step_timeout: float = step_timeout_option()
     start_timeout: float = option(300.0, "seconds to wait for the env server to start the run", above=0)
@@ -80,7 +80,7 @@ class AgentNode:
 
     def __init__(self, cfg: AgentNodeConfig) -> None:
         from agent_node.learner import BatchedLearner, LearnerConfig
-        from agent_node.methods import check_transfer_options, make_method
+        from agent_node.methods import check_auto_options, check_transfer_options, make_method
         from agent_node.transfer import TransferConfig
 
         self.cfg = cfg
@@ -95,11 +95,13 @@ class AgentNode:
         except TypeError as exc:
             raise ValueError(f"--learner / --transfer: {exc}") from None
         self.method = make_method(cfg.method, cfg.episodes, cfg.switch_episode, transfer_cfg)
+        check_auto_options(cfg.switch_episode, cfg.transfer)
         check_transfer_options([cfg.method], cfg.transfer)
         self.counters = Counters(cfg.episodes)
         self.learner = TimedLearner(BatchedLearner(
             self.learner_cfg, transfer_cfg, self.mnt.obs_dim, np.array([cfg.seed], dtype=np.int64),
-            np.array([cfg.agent], dtype=np.int64), self.n, self.mnt.max_steps, self.method.sharing_rules), self.counters)
+            np.array([cfg.agent], dtype=np.int64), self.n, self.mnt.max_steps, self.method.sharing_rules,
+            self.method.rule), self.counters)
         if self.learner.path == "torch":  # only then is torch imported (agent_node/qnet_torch.py)
             import torch
 
@@ -153,7 +155,7 @@ class AgentNode:
             if not self.steps.started and now - last_ready >= 0.5:
                 self.wire.put(self.wire.keys.ready(self.i), m.Ready(
                     agent=self.i, scenario=self.mnt.name, method=self.method.name,
-                    switch_episode=self.method.switch_episode, episodes=self.cfg.episodes, seed=self.cfg.seed,
+                    switch_episode=self.method.announced_switch, episodes=self.cfg.episodes, seed=self.cfg.seed,
                     pid=os.getpid(), host=socket.gethostname(), start_episode=self.cfg.resume_episode,
                     stop_episode=self.cfg.stop_episode))
                 last_ready = now
@@ -303,7 +305,17 @@ class AgentNode:
             out.mkdir(parents=True, exist_ok=True)
             write_json(out / f"{self.name}.json", report_dict(rep) | {
                 "agent": self.name, "pid": os.getpid(), "learner_path": self.learner.path,
-                "torch_imported": "torch" in sys.modules})
+                "torch_imported": "torch" in sys.modules} | self._switch())
+
+    def _switch(self) -> dict:
+        """With ``--switch-episode auto``: this agent's first episode of the Boosting phase (None: it never
+        switched)."""
+        if not self.method.auto:
+            return {}
+        from agent_node import switching
+
+        e = int(switching.switch_episodes(self.learner.rule_state)[0])
+        return {"switch_episode": e if e >= 0 else None}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -34,12 +34,19 @@ def decide_and_ask(learner: Any, phase: Any, obs: np.ndarray, mask: np.ndarray, 
     decision = learner.decide(obs=obs, mask=mask, active=active, episode=episode, step=step, eps=eps)
     if phase.advice is None:
         return decision, None
-    return decision, learner.ask(kind=phase.advice, obs=obs, active=active, episode=episode, step=step)
+    return decision, learner.ask(kind=phase.advice, obs=obs, active=_of(active, phase.advice_rows), episode=episode,
+                                 step=step)
+
+
+def _of(rows: np.ndarray, phase_rows: np.ndarray | None) -> np.ndarray:
+    """``rows`` of a phase's rule, of only the rows whose phase has it (``phase_rows``; None: every row)."""
+    return rows if phase_rows is None else rows & phase_rows
 
 
 def adopt(learner: Any, phase: Any, decision: Decision, obs: np.ndarray, mask: np.ndarray, answers: Answers | None,
           episode: int, step: int) -> np.ndarray:
-    """*adopt*: the executed action (B,); ``answers`` gathered per advisee (B, K), or None without advice."""
+    """*adopt*: the executed action (B,); ``answers`` gathered per advisee (B, K), or None without advice (a row
+    that did not ask has no answers and executes its own choice)."""
     if phase.advice is None:
         return decision.action
     return learner.adopt(kind=phase.advice, decision=decision, obs=obs, mask=mask, answers=answers,
@@ -58,7 +65,8 @@ def share(learner: Any, phase: Any, q_exec: np.ndarray, acted: np.ndarray, episo
           own: Transitions | None) -> np.ndarray:
     """*share*: (B,) bool, the rows that broadcast their transition ``own`` (None before *observe*, for a rule
     whose decision does not need it)."""
-    return learner.share(q_executed=q_exec, acted=acted, episode=episode, own=own, rule=phase.share)
+    return learner.share(q_executed=q_exec, acted=_of(acted, phase.share_rows), episode=episode, own=own,
+                         rule=phase.share)
 
 
 def learn(learner: Any, phase: Any, own: Transitions, acted: np.ndarray, incoming: list, reached_target: np.ndarray,

@@ -36,6 +36,7 @@ from typing import Any, Callable
 import numpy as np
 
 from agent_node import step_order as order
+from agent_node import switching
 from agent_node.advice import Advisor, Asker
 from agent_node.counters import KIND, Counters
 from agent_node.wiring import Wiring
@@ -210,6 +211,8 @@ class Steps:
         reached = own.active & (obs.outcome == int(Outcome.TARGET))
         order.learn(self.learner, own.phase, mine, own.active, incoming, reached, own.obs, own.episode, own.step)
         if obs.final:
+            if self.method.auto:  # this agent's own switch, after the episode's last step (as the engine)
+                switching.end_episode(self.method.rule, self.learner, own.episode)
             self.wire.cursor = (own.episode + 1, 0)
             self.on_episode_end(own.episode + 1)
         else:
@@ -222,7 +225,7 @@ class Steps:
         e, t = obs.episode, obs.step
         if t == 0:
             self.learner.start_episode()
-        phase = self.method.phase(e)
+        phase = self.method.episode_phase(self.learner.rule_state, e)
         lc = self.learner_cfg
         eps = epsilon(e, self.episodes, lc.eps_start, lc.eps_end)
         own = _Own(e, t, phase, obs.obs[None], obs.mask[None], np.array([obs.active]))

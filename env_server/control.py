@@ -74,7 +74,7 @@ class Control:
         if (msg.scenario, msg.episodes, msg.seed) != (self.scenario, cfg.episodes, cfg.seed):
             return (f"{i} runs scenario {msg.scenario}, {msg.episodes} episodes, seed {msg.seed}; the env server runs "
                     f"{self.scenario}, {cfg.episodes} episodes, seed {cfg.seed}")
-        if (msg.method, msg.switch_episode) != (method.name, method.switch_episode):
+        if (msg.method, msg.switch_episode) != (method.name, method.announced_switch):
             return (f"{i} runs method {msg.method} (switch {msg.switch_episode}); the env server runs {method.name} "
                     f"(switch {method.switch_episode})")
         return None

@@ -45,7 +45,7 @@ from protocol.socket_bytes import SocketBytes
 class EnvServerConfig(NodeOptions):
     scenario: str = scenario_option()
     method: str = option(REQUIRED, "the transfer method of the run (every agent's ready must name it)")
-    switch_episode: int | None = switch_episode_option()
+    switch_episode: int | str | None = switch_episode_option()
     episodes: int = option(REQUIRED, "training episodes of the run", min=1)
     seed: int = seed_option()
     run_id: str = run_id_option()
@@ -184,7 +184,7 @@ class EnvServer:
             return f"{who} is done and sent an action"
         if msg.agent in expect_actions:
             return f"second action of {who} for {step_text(got)}"
-        rule = self.method.phase(msg.episode).sharing_rule  # it shares its own transition of the step, or not
+        rule = self.method.sharing_rule_at(msg.episode)  # it shares its own transition of the step, or not
         announces = rule is not None and not rule.after_transition  # else it says so after the observation (skip)
         if msg.TYPE == "act" and msg.shared > int(announces):
             why = ("at most 1 experience" if announces else "nothing" if rule is None

@@ -430,3 +430,35 @@ def test_previous_run_needs_force(tmp_path, capsys):
     (tmp_path / "summary.json").write_text("{}")
     code, err = _run_cli(tmp_path, capsys, "--method", "idqn")
     assert code == 2 and "--force" in err
+
+
+@pytest.mark.slow
+def test_run_matches_engine_with_each_agents_own_switch(tmp_path):
+    """--switch-episode auto: each agent switches by its own Page-Hinkley test (here at its first success, lambda
+    0.5), so the engine plays agents of one field in different phases; kth run gives the same episodes, messages
+    and switch episodes."""
+    from agent_node import switching
+    from agent_node.learner import LearnerConfig
+    from agent_node.transfer import TransferConfig
+
+    seed, episodes = 3, 40
+    proc = kth_run(tmp_path, "kt-hybrid", episodes, seed, "--switch-episode", "auto", "--switch-lambda", "0.5",
+                   cli=False)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    ep = np.load(tmp_path / "episodes.npz")
+    tc = TransferConfig(switch_lambda=0.5)
+    eng = SweepEngine(scenario_config("3a5m"), make_method("kt-hybrid", episodes, "auto", tc), episodes, seeds=[seed],
+                      learner_cfg=LearnerConfig(), transfer_cfg=tc)
+    results = [eng.run_episode(e) for e in range(episodes)]
+    first = switching.switch_episodes(eng.learner.rule_state)
+    boosting = np.array([r.boosting[0] for r in results])
+    assert len(set(first.tolist())) > 1 and (first > 0).all(), "the agents should switch at different episodes"
+    assert (boosting.argmax(0) == first).all()
+    assert summary["switch_episodes"] == {f"agent_{i}": int(e) for i, e in enumerate(first)}
+    assert np.array_equal(ep["outcomes"], np.array([r.outcomes[0] for r in results]))
+    assert np.array_equal(ep["messages"], np.array([r.messages[0] for r in results]))
+    mixed = boosting.any(1) & ~boosting.all(1)  # episodes with both phases in the field: sharing and advice
+    messages = np.array([r.messages[0] for r in results])
+    assert messages[mixed, 0].sum() > 0 and messages[mixed, 1].sum() > 0
+    assert summary["rejected_messages"] == {} and summary["advice_timeouts"] == 0

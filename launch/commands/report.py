@@ -12,9 +12,9 @@ from pathlib import Path
 
 from launch.report.figures import (across_scenarios, against_figures, holm_family, messages_figures, paired_figures,
                                    report_json)
-from launch.report.load import load_partial, load_summaries, name_curves, switch_episode
+from launch.report.load import auto_switches, load_partial, load_summaries, name_curves, switch_episode
 from launch.report.markdown import (against_markdown, holm_markdown, markdown_table, messages_markdown,
-                                    readings_text, statistics_markdown)
+                                    readings_text, statistics_markdown, switches_markdown)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -58,6 +58,7 @@ def main(args: argparse.Namespace) -> int:
         against = against_figures(args.dirs, args.against) if args.against is not None else None
         messages = messages_figures(args.dirs) if args.messages else None
         holm = holm_family(paired, against) if args.holm else None
+        switches = auto_switches(args.dirs)
     except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
         print(f"kth report: error: {err}", file=sys.stderr)
         return 2
@@ -69,11 +70,15 @@ def main(args: argparse.Namespace) -> int:
             doc["against"] = {"reference": str(args.against), "dirs": against}
         if messages is not None:
             doc["messages_by_phase"] = messages
+        if switches:
+            doc["switch_episodes"] = switches
         if holm is not None:
             doc["holm"] = holm
         text = json.dumps(doc, indent=2)
     else:
         text = markdown_table(table, with_paper=not args.no_paper) + "\n\n" + readings_text(args.dirs)
+        if switches:
+            text += "\n" + switches_markdown(switches)
         text += "\n" + statistics_markdown(table, paired, args.baseline, across)
         if against is not None:
             text += "\n" + against_markdown(against, args.against)

@@ -153,6 +153,23 @@ def reading_label(d: Path) -> str:
                                                                                    scenario), name, scenario)
 
 
+def auto_switches(dirs: list[Path]) -> dict[str, dict[str, dict[str, list]]]:
+    """dir -> method -> seed -> each agent's switch episode, for the methods of complete sweeps that switched by
+    ``--switch-episode auto`` (their summary.json's ``switch_episodes``)."""
+    out: dict[str, dict[str, dict[str, list]]] = {}
+    for d in dirs:
+        path = Path(d) / "summary.json"
+        if not path.exists():
+            continue
+        summary = json.loads(path.read_text())
+        if summary.get("config", {}).get("switch_episode") != "auto":
+            continue
+        for method, entry in summary["methods"].items():
+            if "switch_episodes" in entry:
+                out.setdefault(str(d), {})[method] = entry["switch_episodes"]
+    return out
+
+
 def switch_episode(dirs: list[Path]) -> int | None:
     """KT-Hybrid's E from the dirs' config.json, when they agree on one (None if none has one, or several)."""
     found = set()
@@ -160,7 +177,7 @@ def switch_episode(dirs: list[Path]) -> int | None:
         cfg_file = Path(d) / "config.json"
         if cfg_file.exists():
             e = json.loads(cfg_file.read_text())["config"].get("switch_episode")
-            if e is not None:
+            if isinstance(e, int):  # not "auto": each agent's own (auto_switches)
                 found.add(e)
     return found.pop() if len(found) == 1 else None
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from launch.report.figures import FIGURES
 from launch.report.load import reading_label, readings_of
 
@@ -55,6 +57,20 @@ def readings_text(dirs: list[Path]) -> str:
         cells = [f"**{k} {v}**" if v != base.get(k) else f"{k} {v}" for k, v in got.items() if v is not None]
         lines.append(f"- {d}: *{reading_label(d)}*" + ("" if name else " (set inferred)") + ": " + ", ".join(cells)
                      + ("" if recorded else " (not recorded: the defaults)"))
+    return "\n".join(lines)
+
+def switches_markdown(switches: dict[str, dict[str, dict[str, list]]]) -> str:
+    """One line per (dir, method) of an automatic switch: the agents' switch episodes over seeds (median, range,
+    those that never switched), then each seed's, agent by agent."""
+    lines = ["", "### Switch episodes (--switch-episode auto: each agent's first episode of the Boosting phase)", ""]
+    for d, methods in switches.items():
+        for method, seeds in methods.items():
+            found = [e for row in seeds.values() for e in row]
+            done = sorted(e for e in found if e is not None)
+            spread = (f"median {int(np.median(done)):,}, range {done[0]:,}-{done[-1]:,}" if done else "none switched")
+            lines.append(f"- {d}, {method}: {spread}; never switched: {len(found) - len(done)} of {len(found)} agents. "
+                         "By seed: " + "; ".join(f"{seed}: " + ", ".join("-" if e is None else f"{e}" for e in row)
+                                                 for seed, row in seeds.items()))
     return "\n".join(lines)
 
 def against_markdown(against: dict[str, dict[str, dict]], reference: Path) -> str:

@@ -9,7 +9,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
-from agent_node.methods import METHOD_NAMES, check_transfer_options, make_method, switch_episode_option
+from agent_node.methods import (METHOD_NAMES, check_auto_options, check_transfer_options, make_method,
+                                switch_episode_option)
 from env_server.mnt_core import scenario_config, scenario_option
 from launch import reading_sets
 from protocol import evaluation
@@ -36,7 +37,7 @@ class RunConfig:
     episodes: int = option(3000, "training episodes", min=1)
     seed: int = seed_option()
     out: Path | None = option(None, "run directory (required unless --resume)", default_text="none")
-    switch_episode: int | None = switch_episode_option()
+    switch_episode: int | str | None = switch_episode_option()
     run_id: str | None = run_id_option(None, "from the config and time")
     listen: str | None = option(None, "the env server's (the router's) endpoint", metavar="ENDPOINT",
                                 default_text="tcp/127.0.0.1:<a free port>")
@@ -83,6 +84,7 @@ class RunConfig:
             raise ConfigError(str(exc)) from None
         try:
             method = make_method(self.method, self.episodes, self.switch_episode)
+            check_auto_options(self.switch_episode, self.transfer)
             check_transfer_options([self.method], reading_sets.beyond(self.reading_set, self.transfer))
         except ValueError as exc:
             raise ConfigError(str(exc)) from None

@@ -27,6 +27,12 @@ from protocol.socket_bytes import read_tcp_bytes
 from protocol.versions import versions
 
 
+def _switches(out: Path, names) -> dict[str, int | None]:
+    """With ``--switch-episode auto``: each agent's first episode of the Boosting phase, from its ``<name>.json``
+    (None: it never switched)."""
+    return {name: json.loads((out / f"{name}.json").read_text())["switch_episode"] for name in names}
+
+
 def _learner(out: Path, name: str) -> dict:
     """An agent's learner step (``c`` or ``torch``) and whether its process imported torch, from its ``<name>.json``."""
     a = json.loads((out / f"{name}.json").read_text())
@@ -59,6 +65,7 @@ def summarize(cfg: RunConfig, children: list[Child], wall: float, launcher_rejec
         "scenario": res["scenario"],
         "method": cfg.method,
         "switch_episode": cfg.switch_episode,
+        **({"switch_episodes": _switches(out, agents)} if cfg.switch_episode == "auto" else {}),
         "n_agents": n,
         "episodes": n_ep,
         "first_episode": cfg.start_episode,

@@ -7,8 +7,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from agent_node.config import LearnerConfig, TransferConfig, check_together, readings
-from agent_node.methods import (METHOD_NAMES, PAPER_METHODS, check_transfer_options, make_method, spec_of,
-                                switch_episode_option, switching_methods)
+from agent_node.methods import (METHOD_NAMES, PAPER_METHODS, check_auto_options, check_transfer_options, make_method,
+                                spec_of, switch_episode_option, switching_methods)
 from env_server.mnt_core import scenario_config, scenario_option
 from launch import reading_sets
 from protocol import evaluation
@@ -42,7 +42,7 @@ class SweepConfig:
     seeds: int = option(30, "number of independent runs", min=1)
     seed: int = option(0, "first seed; runs use seeds S .. S+seeds-1", min=0)
     episodes: int = option(100_000, "training episodes per run", min=1)
-    switch_episode: int | None = switch_episode_option()
+    switch_episode: int | str | None = switch_episode_option()
     block: int = option(100, "episodes per metrics block", min=1)
     eval_every: int | None = evaluation.every_option()
     eval_episodes: int | None = evaluation.episodes_option()
@@ -81,6 +81,7 @@ class SweepConfig:
             raise ValueError(f"--switch-episode applies to a method with a phase switch "
                              f"({', '.join(switching_methods(METHOD_NAMES))}), and none is among the methods")
         check_together(LearnerConfig(**self.learner), TransferConfig(**self.transfer))
+        check_auto_options(self.switch_episode, self.transfer)
         check_transfer_options(self.methods, reading_sets.beyond(self.reading_set, self.transfer))
         for m in self.methods:
             self.method(m)

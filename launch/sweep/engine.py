@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from agent_node import step_order as order
+from agent_node import switching
 from agent_node.accounting import TRANSFER_KINDS, receivers
 from agent_node.learner import Answers, BatchedLearner, Incoming, LearnerConfig
 from agent_node.methods import Method
@@ -35,6 +36,7 @@ class EpisodeResult:
     messages: np.ndarray  # (S, 3) int64 transfer messages by kind (TRANSFER_KINDS order)
     deliveries: np.ndarray  # (S,) int64
     agent_steps: np.ndarray  # (S,) int64 steps of acting agents
+    boosting: np.ndarray  # (S, n) bool: the agent played the episode in a switching method's second phase
 
 
 class SweepEngine:
@@ -50,6 +52,7 @@ class SweepEngine:
         self.learner = BatchedLearner(
             self.learner_cfg, transfer_cfg or TransferConfig(), env_cfg.obs_dim,
             np.repeat(self.seeds, n), np.tile(np.arange(n), s), n, env_cfg.max_steps, method.sharing_rules,
+            method.rule,
         )
         rows = np.arange(s * n)
         #: _peer[j][b]: the row of agent j in row b's seed.
@@ -86,7 +89,8 @@ class SweepEngine:
         env, learner, cfg = self.env, self.learner, self.learner_cfg
         s, n, dim = len(self.seeds), self.env_cfg.n_agents, self.env_cfg.obs_dim
         b = s * n
-        phase = self.method.phase(episode)
+        phase = self.method.episode_phase(learner.rule_state, episode)
+        boosting = self.method.boosting(learner.rule_state, episode, b)
         eps = epsilon(episode, self.n_episodes, cfg.eps_start, cfg.eps_end)
         env.reset(self.seeds, episode)
         learner.start_episode()
@@ -120,7 +124,10 @@ class SweepEngine:
             order.learn(learner, phase, own, active, incoming, active & (status == _TARGET), obs, episode, step)
             obs = next_obs  # the state does not change between the end of a step and the next observation
             step += 1
-        return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps)
+        if self.method.auto:
+            switching.end_episode(self.method.rule, learner, episode)
+        return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps,
+                             boosting.reshape(s, n))
 
     def evaluate(self, n_episodes: int) -> np.ndarray:
         """(S, M, n) int8 outcomes of M greedy episodes on the evaluation layouts 0 .. M - 1.

@@ -67,7 +67,7 @@ def _colors(names: list[str]) -> dict[str, tuple]:
 
 
 def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: bool = False,
-          switch_episode: int | None = None, marker: str | None = None) -> dict:
+          switch_episode: int | str | None = None, marker: str | None = None) -> dict:
     """One curve per method, a band where it has two seeds or more; ``ylabel`` gets ``(<what>, <interval_note>)``
     with ``{}`` standing for it. ``log``: a symmetric-log axis (linear near 0), on which a method that sends
     nothing stays visible as a line at 0, with "(none)" in the legend. Returns the legend's labels, the y-axis
@@ -86,7 +86,7 @@ def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: boo
                 ax.fill_between(x, np.maximum(lo, 0.0) if log else lo, hi, color=color, alpha=0.2, lw=0)
                 bands += 1
         switching = [m for m in curves if m.split(" [")[0] in SWITCHING]
-        if switch_episode is not None and switching:
+        if isinstance(switch_episode, int) and switching:  # not "auto": each agent's E is its own
             ax.axvline(switch_episode, color=COLORS[switching[0].split(" [")[0]], ls="--", lw=1,
                        label=f"E = {switch_episode}")
         ax.set_xlabel("episode")
@@ -105,7 +105,7 @@ def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: boo
         return shown
 
 
-def plot_sweep(table: pa.Table, out: Path, title: str, switch_episode: int | None = None,
+def plot_sweep(table: pa.Table, out: Path, title: str, switch_episode: int | str | None = None,
                evals: pa.Table | None = None) -> dict[str, dict]:
     """Write ``success.png`` and ``messages.png`` into ``out`` (and ``eval.png`` from ``evals``, the greedy
     evaluation rows); ``switch_episode`` is KT-Hybrid's E. File name -> what :func:`_plot` returns."""

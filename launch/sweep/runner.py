@@ -6,6 +6,7 @@ Layout of a sweep directory::
     metrics/<m>.arrows    per-block rows of method m, appended as blocks finish
     metrics/<m>.eval.arrows  greedy evaluation rows of method m (with --eval-every), likewise
     outcomes/<m>.npy      (seeds, episodes, agents) int8 outcome of every agent-episode
+    outcomes/<m>.boosting.npy  the same shape, of a switching method: 1 where the agent played after its switch
     checkpoints/<m>.pt    learner state at the last checkpointed block (tensors only)
     checkpoints/<m>.ep<K>.pt   learner state before episode K, kept (--keep-checkpoints-at; kth run --from-sweep)
     progress.json         blocks finished and checkpointed per method
@@ -28,6 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agent_node.config import LearnerConfig, TransferConfig
+from agent_node.methods import switching_methods
 from env_server.mnt_core import scenario_config
 from launch.sweep import metrics, state_file, stats
 from launch.sweep.backends import Backend, LocalBackend
@@ -191,6 +193,7 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
             if start_block:
                 engine.load_state_dict(state_file.load(ckpt))
             outcomes = _outcomes_file(out / "outcomes" / f"{name}.npy", (cfg.seeds, cfg.episodes, env_cfg.n_agents))
+            phases = _outcomes_file(boosting_file(out, name), outcomes.shape) if switching_methods([name]) else None
             stream = metrics.BlockStream(out / "metrics" / f"{name}.arrows", keep_blocks=start_block)
             eval_stream = metrics.BlockStream(out / "metrics" / f"{name}.eval.arrows", keep_blocks=start_block,
                                               schema=metrics.EVAL_SCHEMA)
@@ -204,6 +207,8 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
                     if until is not None and e0 >= until:
                         if block > entry["checkpoint_block"]:
                             outcomes.flush()
+                            if phases is not None:
+                                phases.flush()
                             _save_checkpoint(ckpt, engine)
                             entry.update(checkpoint_block=block)
                             write_json(progress_file, state)
@@ -218,6 +223,8 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
                             if board is not None:
                                 board.evals(rows)
                     outcomes[:, e0:e1] = np.stack([r.outcomes for r in results], axis=1)
+                    if phases is not None:
+                        phases[:, e0:e1] = np.stack([r.boosting for r in results], axis=1)
                     rows = metrics.block_table(
                         name, cfg.seed_list, block, e0, outcomes[:, e0:e1],
                         np.stack([r.messages for r in results], axis=1),
@@ -232,6 +239,8 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
                     due = time.monotonic() - last_ckpt > 60 * checkpoint_minutes
                     if finished or due or interrupt.requested:
                         outcomes.flush()
+                        if phases is not None:
+                            phases.flush()
                         if not finished:
                             _save_checkpoint(ckpt, engine)
                         entry.update(checkpoint_block=block + 1, complete=finished)
@@ -245,7 +254,7 @@ def _run_locked(out: Path, cfg: SweepConfig, checkpoint_minutes: float, progress
                 eval_stream.close()
                 if board is not None:
                     board.close()
-                del outcomes
+                del outcomes, phases
             if interrupt.requested:
                 break
             if entry["complete"]:
@@ -269,6 +278,23 @@ def _segments(first: int, stop: int, every: int | None) -> list[tuple[int, int]]
 def kept_checkpoint(out: Path, method: str, episode: int) -> Path:
     """The learners' state of ``method`` before ``episode``, kept by ``--keep-checkpoints-at``."""
     return Path(out) / "checkpoints" / f"{method}.ep{episode}.pt"
+
+
+def boosting_file(out: Path, method: str) -> Path:
+    """(seeds, episodes, agents) int8 of a switching method: 1 where the agent played the episode in the phase after
+    its switch."""
+    return Path(out) / "outcomes" / f"{method}.boosting.npy"
+
+
+def switch_episodes(out: Path, cfg: SweepConfig) -> dict[str, dict[str, list[int | None]]]:
+    """Per switching method of a complete sweep: seed -> each agent's first episode after its switch (None: it never
+    switched), from :func:`boosting_file`."""
+    found = {}
+    for name in switching_methods(cfg.methods):
+        phases = np.load(boosting_file(out, name), mmap_mode="r").astype(bool)
+        first = np.where(phases.any(1), phases.argmax(1), -1)
+        found[name] = {str(seed): [int(e) if e >= 0 else None for e in row] for seed, row in zip(cfg.seed_list, first)}
+    return found
 
 
 def _outcomes_file(path: Path, shape: tuple[int, int, int]) -> np.memmap:
@@ -295,9 +321,12 @@ def finish(out: Path, cfg: SweepConfig, agent_steps: int, wall_s: float, backend
         evals = metrics.write_parquet(
             [metrics.read_stream(out / "metrics" / f"{m}.eval.arrows", metrics.EVAL_SCHEMA) for m in cfg.methods],
             out / "eval.parquet", metrics.EVAL_SCHEMA)
+    methods = metrics.summarize(table, cfg.episodes, evals=evals)
+    for name, episodes in switch_episodes(out, cfg).items():
+        methods[name]["switch_episodes"] = episodes
     summary = {
         "scenario": cfg.scenario,
-        "methods": metrics.summarize(table, cfg.episodes, evals=evals),
+        "methods": methods,
         "agent_steps": int(np.asarray(table["agent_steps"]).sum()),
         "wall_s": wall_s,
         "agent_steps_per_s": agent_steps / wall_s if wall_s > 0 else None,

@@ -25,7 +25,7 @@ from launch.sweep.backends.base import BackendError, join_states, seed_slices, s
 from launch.sweep.engine import EpisodeResult, SweepEngine
 from protocol.stop_signals import STOP_SIGNALS
 
-_RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps")
+_RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps", "boosting")
 
 
 def _pack(arrays: dict[str, np.ndarray]) -> bytes:

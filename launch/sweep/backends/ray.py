@@ -39,7 +39,7 @@ from env_server.mnt_core import MNTConfig
 from launch.sweep.backends.base import BackendError, join_states, seed_slices, split_state
 from launch.sweep.engine import EpisodeResult, SweepEngine
 
-_RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps")
+_RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps", "boosting")
 #: Seconds to wait for the actors of one method to start (a worker process importing torch on a busy node).
 PLACE_TIMEOUT_S = 180.0
 #: Calls per actor and block of episodes (so progress moves ten times per block).
