@@ -403,6 +403,8 @@ def _run_cli(tmp_path, capsys, *argv):
     (("--listen", "tcp/127.0.0.1:70000"), "outside 1..65535"),
     (("--method", "kt-hybrid", "--episodes", "10", "--switch-episode", "20"), "beyond"),
     (("--method", "idqn", "--switch-episode", "5"), "switch"),
+    (("--method", "etl", "--switch-episode", "auto"), "etl' has no phase switch"),
+    (("--method", "kt-hybrid", "--switch-delta", "0.1"), "--switch-delta applies to --switch-episode auto"),
     (("--episodes", "0"), "episodes"),
     (("--run-id", "a/b"), "run id"),
     (("--lr", "0"), "lr must be > 0"),
