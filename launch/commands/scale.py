@@ -32,6 +32,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+from agent_node.methods import parse_switch_episode
 from launch import reading_sets
 from protocol.constants import EXIT_INTERRUPTED
 from protocol.stop_signals import handled
@@ -48,7 +49,7 @@ def _ints(text: str) -> tuple[int, ...]:
 
 def _study(args: argparse.Namespace):
     """The study of the command line; ValueError naming the first bad option."""
-    from agent_node.methods import METHOD_NAMES, REGISTRY
+    from agent_node.methods import METHOD_NAMES, REGISTRY, switching_methods
     from env_server.mnt_core import scenario_config
     from launch.scale.study import Study
 
@@ -73,7 +74,10 @@ def _study(args: argparse.Namespace):
     reading_sets.get(args.reading_set)
     study = Study(args.scenario, tuple(sorted(set(args.n))), tuple(sorted(set(args.engine_n) - set(args.n))), methods,
                   tuple(sorted(set(args.stages))), args.schedule, args.seeds, args.seed, args.episodes, args.block,
-                  args.reading_set)
+                  args.reading_set, args.switch_episode)
+    if args.switch_episode is not None and not switching_methods(methods):
+        raise ValueError(f"--switch-episode applies to a method with a phase switch "
+                         f"({', '.join(switching_methods(METHOD_NAMES))}), and none is among the methods")
     if max(study.starts.values()) + study.episodes > study.schedule:
         raise ValueError(f"the last stage's window ends beyond the schedule's {study.schedule} episodes")
     steps = [s for s in args.steps.split(",") if s]
@@ -306,7 +310,8 @@ def _work(study, out: Path, args: argparse.Namespace) -> int:
     write_json(saved, study.to_json())
     command = ("kth scale --scenario {scenario} --methods {m} --n {ns} --engine-n {ens} --stages {st} --schedule "
                "{schedule} --seeds {seeds} --seed {seed} --episodes {episodes} --block {block} "
-               "--reading-set {reading_set} --out {out}").format(
+               "--reading-set {reading_set}{switch} --out {out}").format(
+        switch="" if study.switch_episode is None else f" --switch-episode {study.switch_episode}",
         m=",".join(study.methods), ns=",".join(map(str, study.ns)), ens=",".join(map(str, study.engine_ns)),
         st=",".join(map(str, study.stages)), out=out, **{k: v for k, v in study.to_json().items()
                                                           if k in ("scenario", "schedule", "seeds", "seed",
@@ -352,6 +357,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--block", type=int, default=10, help="the sweeps' metrics block (stage starts are rounded to it)")
     p.add_argument("--reading-set", default=reading_sets.DEFAULT, metavar="{" + ",".join(reading_sets.NAMES) + "}",
                    help="the named set of readings of every sweep and run (see kth sweep --help)")
+    p.add_argument("--switch-episode", type=parse_switch_episode, default=None, metavar="{E,auto}",
+                   help="KT-Hybrid's switch episode in every sweep (and so every run), or 'auto' (see kth sweep "
+                        "--help) (default: 10%% of --schedule)")
     p.add_argument("--steps", default=",".join(STEPS), help=f"pieces to work on now, among {','.join(STEPS)}")
     p.add_argument("--max-minutes", type=float, default=None, help="start no new piece after this many minutes")
     p.add_argument("--workers", type=int, default=1,

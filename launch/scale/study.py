@@ -40,6 +40,7 @@ class Study:
     episodes: int  # M, per real run and engine window
     block: int
     reading_set: str = "reference"  # kth sweep --reading-set (the real runs take the sweep's)
+    switch_episode: int | str | None = None  # kth sweep --switch-episode (None: its default), the runs take the sweep's
 
     @property
     def starts(self) -> dict[int, int]:
@@ -68,6 +69,8 @@ def engine_file(out: Path, n: int, method: str, k: int) -> Path:
 
 def sweep_command(study: Study, out: Path, n: int, method: str) -> list[str]:
     """The ``kth sweep`` of (n, method): new, or ``--resume`` of the one begun."""
+    from agent_node.methods import switching_methods
+
     d = sweep_dir(out, n, method)
     last = max(study.starts.values())
     head = [sys.executable, "-m", "launch", "sweep"]
@@ -76,6 +79,8 @@ def sweep_command(study: Study, out: Path, n: int, method: str) -> list[str]:
     return head + ["--scenario", study.scenario, "--n-agents", str(n), "--methods", method, "--seeds",
                    str(study.seeds), "--seed", str(study.seed), "--episodes", str(study.schedule), "--block",
                    str(study.block), "--reading-set", study.reading_set, "--keep-checkpoints-at", ",".join(map(str, sorted(study.starts.values()))),
+                   *(["--switch-episode", str(study.switch_episode)] if study.switch_episode is not None
+                     and switching_methods([method]) else []),
                    "--until-episode", str(last), "--workers", "1", "--out", str(d), "--no-progress"]
 
 
