@@ -71,7 +71,7 @@ class TransferConfig:
                               "rising from one --switch-window to the next", choices=SWITCH_RULES)
     switch_delta: float = option(0.005, "--switch-episode auto, page-hinkley: the drift of the success per episode "
                                  "the test tolerates (delta)", min=0, finite=True)
-    switch_lambda: float = option(20.0, "--switch-episode auto, page-hinkley: the threshold (lambda) of the "
+    switch_lambda: float = option(5.0, "--switch-episode auto, page-hinkley: the threshold (lambda) of the "
                                   "cumulated rise", above=0, finite=True)
     switch_window: int = option(500, "--switch-episode auto, plateau: episodes per window", min=1)
     switch_gain: float = option(0.01, "--switch-episode auto, plateau: the smallest rise of the success rate from one "

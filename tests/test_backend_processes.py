@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 import pytest
 
 from agent_node.learner import BatchedLearner
 from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
-from launch.sweep.engine import SweepEngine
+from launch.sweep.engine import EpisodeResult, SweepEngine
 from launch.sweep.backends.processes import ShardedEngine
+
+RESULT_FIELDS = [f.name for f in fields(EpisodeResult)]
 
 
 def _assert_same(a, b) -> None:
-    for field in ("outcomes", "messages", "deliveries", "agent_steps"):
+    for field in RESULT_FIELDS:
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
 
 
@@ -35,8 +39,7 @@ def test_state_slices_concatenate_back_and_continue_as_the_whole():
     rest.load_state_dict(pieces[1])
     for e in range(6, 12):
         r, a, b = whole.run_episode(e), first.run_episode(e), rest.run_episode(e)
-        _assert_same(r, type(r)(*(np.concatenate([getattr(a, f), getattr(b, f)])
-                                  for f in ("outcomes", "messages", "deliveries", "agent_steps"))))
+        _assert_same(r, type(r)(*(np.concatenate([getattr(a, f), getattr(b, f)]) for f in RESULT_FIELDS)))
 
 
 @pytest.mark.slow
