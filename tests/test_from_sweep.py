@@ -142,3 +142,29 @@ def test_from_sweep_plays_the_sweeps_episodes(sweep, tmp_path, capsys, method, s
     text = capsys.readouterr().out
     assert f"payload bytes sent (tx):             experience {payload['sent']['experience']}" in text
     assert f"env_server: {sockets['env_server']['sent']} / {sockets['env_server']['received']}" in text
+
+
+@pytest.mark.slow
+def test_from_sweep_continues_each_agents_own_switch(tmp_path, capsys):
+    """--switch-episode auto: the sweep's state before episode 5 carries each agent's switch test; kth run from it
+    plays the sweep's episodes 5..14 and finds the switches the sweep found there."""
+    from launch.cli import main
+    from launch.sweep.runner import prepare_dir, run_sweep
+
+    sweep_dir = tmp_path / "sweep"
+    cfg = SweepConfig(scenario="3a5m", methods=["kt-hybrid"], seeds=2, episodes=30, block=5, switch_episode="auto",
+                      transfer={"switch_lambda": 0.5}, keep_checkpoints_at=[5], env_overrides={"max_steps": 15})
+    cfg.validate()
+    prepare_dir(sweep_dir, cfg, force=False)
+    assert run_sweep(sweep_dir, cfg, progress=False).complete
+    out = tmp_path / "run"
+    assert main(["run", "--from-sweep", str(sweep_dir), "--method", "kt-hybrid", "--seed", "1", "--at-episode", "5",
+                 "--episodes", "10", "--out", str(out), "--no-progress"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    sweep_outcomes = np.load(sweep_dir / "outcomes" / "kt-hybrid.npy")[1, 5:15]
+    assert np.array_equal(np.load(out / "episodes.npz")["outcomes"][5:15], sweep_outcomes)
+    found = json.loads((sweep_dir / "summary.json").read_text())["methods"]["kt-hybrid"]["switch_episodes"]["1"]
+    assert any(e is not None and 5 < e <= 15 for e in found), "some agent should switch inside the run's window"
+    assert s["switch_episodes"] == {f"agent_{i}": e if e is not None and e <= 15 else None
+                                    for i, e in enumerate(found)}
+    capsys.readouterr()
