@@ -248,15 +248,16 @@ def collect(study, out: Path) -> tuple[list[dict], list[dict], list[str]]:
 
 
 def report(study, out: Path, command: str) -> dict:
-    from agent_node.methods import make_method
+    from agent_node.methods import make_method, switching_methods
     from launch.scale import report as rep
     from protocol.run_files import write_json
 
     real, engine, todo = collect(study, out)
     rep.engine_equals_real(real, engine)
 
-    def phase_at(method: str, k: int):
-        return make_method(method, study.schedule, None).phase(k)
+    def phase_at(method: str, k: int):  # None with auto: each agent's own phase, no one slope to predict
+        switch = study.switch_episode if switching_methods([method]) else None
+        return None if switch == "auto" else make_method(method, study.schedule, switch).phase(k)
 
     n_runs = len(study.ns) * len(study.methods) * len(study.starts) * study.seeds
     status = [f"real runs: {len(real)} of {n_runs} complete ({study.episodes} episodes each)",
