@@ -125,7 +125,8 @@ class AgentNode:
     def run(self) -> int:
         cfg = self.cfg
         self.log.info("%s of run %s: %s, %s, %d episodes, seed %d", self.name, cfg.run_id, self.mnt.name,
-                      self.method.name + (f" (switch at episode {self.method.switch_episode})"
+                      self.method.name + (f" (its own switch, {self.method.rule.name})" if self.method.auto
+                                          else f" (switch at episode {self.method.switch_episode})"
                                           if self.method.switch_episode is not None else ""), cfg.episodes, cfg.seed)
         with node_session(cfg.listen, cfg.connect, cfg.mode, config_file=cfg.zenoh_config) as session:
             try:
