@@ -14,6 +14,7 @@ import pytest
 import torch
 
 pytest.importorskip("ray")
+pytestmark = pytest.mark.xdist_group("ray")  # one cluster at a time: every test here on one worker
 
 from launch.bench.ray_cluster import TwoNodeCluster, free_port  # noqa: E402
 
