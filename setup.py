@@ -14,4 +14,5 @@ from setuptools import Extension, setup
 _FLAGS = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
 
 setup(ext_modules=[Extension("agent_node._kernel", ["agent_node/_kernel.c"], extra_compile_args=_FLAGS,
-                             depends=["agent_node/_kernel_body.h", "agent_node/_kernel_math.h", "agent_node/_kernel_avx512.h"], optional=True)])
+                             depends=["agent_node/_kernel_body.h", "agent_node/_kernel_math.h", "agent_node/_kernel_avx512.h",
+                                      "agent_node/_kernel_avx2.h"], optional=True)])

@@ -3,9 +3,9 @@
  *
  * Plain C with the CPython C API; arrays arrive through the buffer protocol (numpy arrays,
  * torch tensors' .numpy() views), so the build needs no numpy headers. The per-row work in
- * _kernel_body.h is compiled once per instruction set (AVX-512, AVX2+FMA, baseline) and the
- * fastest one the CPU has is picked at import; all give the same bits (IEEE operations and
- * fmaf only, -ffp-contract=off). */
+ * _kernel_body.h is compiled once per instruction set (AVX-512, AVX2+FMA, baseline; the K = 32
+ * loops hand-vectorised in _kernel_avx512.h and _kernel_avx2.h) and the fastest one the CPU has
+ * is picked at import; all give the same bits (IEEE operations and fmaf only, -ffp-contract=off). */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <stddef.h>
@@ -25,6 +25,7 @@ typedef struct {
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #define KTH_X86 1
+#include <immintrin.h> /* outside the target regions: each intrinsic carries its own target */
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512vl,avx512dq,avx2,fma")
 #define KTH_SUFFIX avx512
@@ -37,7 +38,10 @@ typedef struct {
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
 #define KTH_SUFFIX avx2
+#define KTH_AVX2 1
+#include "_kernel_avx2.h"
 #include "_kernel_body.h"
+#undef KTH_AVX2
 #undef KTH_SUFFIX
 #pragma GCC pop_options
 #endif

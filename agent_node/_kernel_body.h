@@ -13,6 +13,12 @@
 #define KTH_SIG_N kth_sigmoid_n
 #define KTH_GRAD36 kth_grad36
 #define KTH_GRAD5 kth_grad5
+#elif defined(KTH_AVX2)
+#define KTH_MM36 kth2_layer36
+#define KTH_MM5 kth2_layer5
+#define KTH_SIG_N kth2_sigmoid_n
+#define KTH_GRAD36 kth2_grad36
+#define KTH_GRAD5 kth2_grad5
 #else
 /* y[k] = chain_d fma(x[k][d], w[d]) (+ b) for 32 samples, 36 outputs: a K = 32 product (MKL's
  * batched gemm: one sequential fma per contraction index from +0, the bias added last). */
