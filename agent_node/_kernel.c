@@ -53,10 +53,20 @@ typedef int (*update32_fn)(Net *, const Net *, int, const float *, int, const in
 typedef int (*update1_fn)(Net *, const Net *, int, const float *, float, float);
 typedef void (*forward1_fn)(const Net *, int, const float *, float *, float *, float *);
 
-static update32_fn k_update32 = update32_generic;
-static update1_fn k_update1 = update1_generic;
-static forward1_fn k_forward1 = forward1_generic;
-static const char *k_isa = "generic";
+/* One build's entry points. */
+typedef struct {
+    const char *name;
+    update32_fn update32;
+    update1_fn update1;
+    forward1_fn forward1;
+} Isa;
+
+static const Isa ISA_GENERIC = {"generic", update32_generic, update1_generic, forward1_generic};
+#ifdef KTH_X86
+static const Isa ISA_AVX2 = {"avx2", update32_avx2, update1_avx2, forward1_avx2};
+static const Isa ISA_AVX512 = {"avx512", update32_avx512, update1_avx512, forward1_avx512};
+#endif
+static Isa isa = {"generic", update32_generic, update1_generic, forward1_generic};
 
 /* ---------------------------------------------------------------- buffers */
 
@@ -73,7 +83,8 @@ static void release(Buf *bufs, int n) {
         }
 }
 
-/* A C-contiguous buffer of items of `itemsize` bytes and numpy kind `kind` ('f' float, 'i' int, 'b' bool). */
+/* A C-contiguous buffer of items of `itemsize` bytes and numpy kind `kind` ('f' float32, 'd' float64, 'i' int,
+ * 'b' bool). */
 static int get(PyObject *obj, Buf *buf, Py_ssize_t itemsize, char kind, int writable, const char *name) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(obj, &buf->view, flags) < 0) {
@@ -84,11 +95,12 @@ static int get(PyObject *obj, Buf *buf, Py_ssize_t itemsize, char kind, int writ
     const char *f = buf->view.format ? buf->view.format : "B";
     if (*f == '<' || *f == '=' || *f == '@') f++;
     int ok = buf->view.itemsize == itemsize &&
-             ((kind == 'f' && *f == 'f') || (kind == 'i' && strchr("lqLQ", *f) != NULL) ||
+             ((kind == 'f' && *f == 'f') || (kind == 'd' && *f == 'd') ||
+              (kind == 'i' && strchr("lqLQ", *f) != NULL) ||
               (kind == 'b' && strchr("?bB", *f) != NULL));
     if (!ok) {
         PyErr_Format(PyExc_TypeError, "%s: expected %s items, got format '%s'", name,
-                     kind == 'f' ? "float32" : kind == 'i' ? "int64" : "bool", buf->view.format);
+                     kind == 'f' ? "float32" : kind == 'd' ? "float64" : kind == 'i' ? "int64" : "bool", buf->view.format);
         return -1;
     }
     return 0;
@@ -203,9 +215,9 @@ static PyObject *py_update(PyObject *self, PyObject *const *args, Py_ssize_t nar
     for (Py_ssize_t i = 0; i < n && !bad; i++) {
         Net o = net_row(on, rw[i], d), t = net_row(tg, rw[i], d);
         if (k == KTH_K)
-            bad = k_update32(&o, &t, (int)d, dp, (int)row_len, ix + i * k, lp[i], (float)gamma);
+            bad = isa.update32(&o, &t, (int)d, dp, (int)row_len, ix + i * k, lp[i], (float)gamma);
         else
-            bad = k_update1(&o, &t, (int)d, dp + ix[i] * row_len, lp[i], (float)gamma);
+            bad = isa.update1(&o, &t, (int)d, dp + ix[i] * row_len, lp[i], (float)gamma);
         if (!bad && sp[i]) copy_row(tg, on, rw[i]);
     }
     Py_END_ALLOW_THREADS
@@ -255,13 +267,238 @@ static PyObject *py_forward(PyObject *self, PyObject *const *args, Py_ssize_t na
     for (Py_ssize_t i = 0; i < n; i++) {
         float h1[KTH_H], h2[KTH_H];
         Net r = net_row(net, rw[i], d);
-        k_forward1(&r, (int)d, x + i * d, h1, h2, q + i * KTH_A);
+        isa.forward1(&r, (int)d, x + i * d, h1, h2, q + i * KTH_A);
     }
     Py_END_ALLOW_THREADS
     result = Py_NewRef(Py_None);
 done:
     release(net, 6);
     release(other, 3);
+    return result;
+}
+
+/* ---------------------------------------------------------------- the step around the update
+ * The learner's per-step numpy work, row by row in one call each (agent_node/learner.py keeps the
+ * numpy version beside it: the torch path runs that one, and the tests compare the two). */
+
+/* policy.greedy for one row: the first largest of q over the feasible actions (np.argmax: the
+ * first NaN wins), 0 when none is feasible. */
+static int64_t greedy_row(const float *q, const unsigned char *mask) {
+    float v[KTH_A];
+    for (int a = 0; a < KTH_A; a++) v[a] = mask[a] ? q[a] : -INFINITY;
+    int64_t best = 0;
+    if (v[0] != v[0]) return 0;
+    for (int a = 1; a < KTH_A; a++) {
+        if (v[a] != v[a]) return a;
+        if (v[a] > v[best]) best = a;
+    }
+    return best;
+}
+
+/* policy.random_feasible for one row: the floor(u * k)-th of the k feasible actions, 0 with none. */
+static int64_t random_feasible_row(const unsigned char *mask, double u) {
+    int64_t n = 0;
+    for (int a = 0; a < KTH_A; a++) n += mask[a] != 0;
+    if (n == 0) return 0;
+    int64_t pick = (int64_t)floor(u * (double)n);
+    if (pick > n - 1) pick = n - 1;
+    for (int a = 0; a < KTH_A; a++)
+        if (mask[a] && pick-- == 0) return a;
+    return 0;
+}
+
+PyDoc_STRVAR(act_doc,
+"act(net, obs, mask, active, u, eps, max_q, q, action, new_max_q, significance)\n\n"
+"BatchedLearner.decide for every row b: q[b] = Q(obs[b], .) by network b; action[b] epsilon-greedy over\n"
+"mask[b] (explore when u[b, 0] < eps, the random feasible action by u[b, 1]); new_max_q[b] =\n"
+"max(max_q[b], Q of it) where active[b], else max_q[b]; significance[b] = Q of it / new_max_q[b] (0 where\n"
+"that is not > 0).");
+
+static PyObject *py_act(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "act() takes 11 arguments");
+        return NULL;
+    }
+    Buf net[6] = {0}, o[9] = {0};
+    Buf *obs = &o[0], *mask = &o[1], *active = &o[2], *u = &o[3], *max_q = &o[4], *q = &o[5], *action = &o[6],
+        *new_max = &o[7], *sig = &o[8];
+    PyObject *result = NULL;
+    Py_ssize_t b = -1, d = -1;
+    double eps = PyFloat_AsDouble(args[5]);
+    if (eps == -1.0 && PyErr_Occurred()) goto done;
+    if (get_net(args[0], net, 0, "net", &b, &d) < 0 || get(args[1], obs, 4, 'f', 0, "obs") < 0 ||
+        get(args[2], mask, 1, 'b', 0, "mask") < 0 || get(args[3], active, 1, 'b', 0, "active") < 0 ||
+        get(args[4], u, 8, 'd', 0, "u") < 0 || get(args[6], max_q, 8, 'd', 0, "max_q") < 0 ||
+        get(args[7], q, 4, 'f', 1, "q") < 0 || get(args[8], action, 8, 'i', 1, "action") < 0 ||
+        get(args[9], new_max, 8, 'd', 1, "new_max_q") < 0 || get(args[10], sig, 8, 'd', 1, "significance") < 0)
+        goto done;
+    if (count(obs) != b * d || count(mask) != b * KTH_A || count(active) != b || count(u) != 2 * b ||
+        count(max_q) != b || count(q) != b * KTH_A || count(action) != b || count(new_max) != b || count(sig) != b) {
+        PyErr_Format(PyExc_ValueError, "act: arrays of %zd rows (obs of %zd) expected", b, d);
+        goto done;
+    }
+    const float *x = (const float *)obs->view.buf;
+    const unsigned char *m = (const unsigned char *)mask->view.buf, *on = (const unsigned char *)active->view.buf;
+    const double *uu = (const double *)u->view.buf, *mq = (const double *)max_q->view.buf;
+    float *qq = (float *)q->view.buf;
+    int64_t *aa = (int64_t *)action->view.buf;
+    double *nm = (double *)new_max->view.buf, *ss = (double *)sig->view.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < b; i++) {
+        float h1[KTH_H], h2[KTH_H];
+        Net r = net_row(net, i, d);
+        float *qi = qq + i * KTH_A;
+        isa.forward1(&r, (int)d, x + i * d, h1, h2, qi);
+        const unsigned char *mi = m + i * KTH_A;
+        const int64_t a = uu[2 * i] < eps ? random_feasible_row(mi, uu[2 * i + 1]) : greedy_row(qi, mi);
+        aa[i] = a;
+        const double q_own = (double)qi[a];
+        const double top = on[i] ? (q_own > mq[i] || q_own != q_own ? q_own : mq[i]) : mq[i];
+        nm[i] = top;
+        ss[i] = top > 0.0 ? q_own / top : 0.0;
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_NewRef(Py_None);
+done:
+    release(net, 6);
+    release(o, 9);
+    return result;
+}
+
+PyDoc_STRVAR(store_doc,
+"store(data, capacity, size, ptr, rows, obs, next_obs, action, reward, next_mask, terminal)\n\n"
+"ReplayBuffer.add: for every b with rows[b], transition b packed as Transitions.pack into\n"
+"data[b * capacity + ptr[b]]; then ptr[b] = (ptr[b] + 1) % capacity, size[b] = min(size[b] + 1, capacity).");
+
+static PyObject *py_store(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "store() takes 11 arguments");
+        return NULL;
+    }
+    Buf o[10] = {0};
+    Buf *data = &o[0], *size = &o[1], *ptr = &o[2], *rows = &o[3], *obs = &o[4], *nobs = &o[5], *action = &o[6],
+        *reward = &o[7], *nmask = &o[8], *term = &o[9];
+    PyObject *result = NULL;
+    const Py_ssize_t cap = PyLong_AsSsize_t(args[1]);
+    if (cap == -1 && PyErr_Occurred()) goto done;
+    if (get(args[0], data, 4, 'f', 1, "data") < 0 || get(args[2], size, 8, 'i', 1, "size") < 0 ||
+        get(args[3], ptr, 8, 'i', 1, "ptr") < 0 || get(args[4], rows, 1, 'b', 0, "rows") < 0 ||
+        get(args[5], obs, 4, 'f', 0, "obs") < 0 || get(args[6], nobs, 4, 'f', 0, "next_obs") < 0 ||
+        get(args[7], action, 8, 'i', 0, "action") < 0 || get(args[8], reward, 4, 'f', 0, "reward") < 0 ||
+        get(args[9], nmask, 1, 'b', 0, "next_mask") < 0 || get(args[10], term, 1, 'b', 0, "terminal") < 0)
+        goto done;
+    const Py_ssize_t b = count(rows);
+    const Py_ssize_t d = b ? count(obs) / b : 0;
+    if (cap < 1 || data->view.ndim != 2 || data->view.shape[0] != b * cap || data->view.shape[1] != 2 * d + 8 ||
+        count(obs) != b * d || count(nobs) != b * d || count(size) != b || count(ptr) != b || count(action) != b ||
+        count(reward) != b || count(nmask) != b * KTH_A || count(term) != b) {
+        PyErr_Format(PyExc_ValueError, "store: %zd buffers of %zd, rows of %zd floats, expected", b, cap, 2 * d + 8);
+        goto done;
+    }
+    int64_t *sz = (int64_t *)size->view.buf, *pt = (int64_t *)ptr->view.buf;
+    for (Py_ssize_t i = 0; i < b; i++)
+        if (pt[i] < 0 || pt[i] >= cap) {
+            PyErr_SetString(PyExc_IndexError, "ptr: a position outside the buffer");
+            goto done;
+        }
+    const unsigned char *on = (const unsigned char *)rows->view.buf, *nm = (const unsigned char *)nmask->view.buf,
+                        *te = (const unsigned char *)term->view.buf;
+    const float *x = (const float *)obs->view.buf, *nx = (const float *)nobs->view.buf,
+                *rw = (const float *)reward->view.buf;
+    const int64_t *ac = (const int64_t *)action->view.buf;
+    const Py_ssize_t row_len = 2 * d + 8;
+    for (Py_ssize_t i = 0; i < b; i++) {
+        if (!on[i]) continue;
+        float *dst = (float *)data->view.buf + (i * cap + pt[i]) * row_len;
+        memcpy(dst, x + i * d, sizeof(float) * d);
+        memcpy(dst + d, nx + i * d, sizeof(float) * d);
+        dst[2 * d] = (float)ac[i];
+        dst[2 * d + 1] = rw[i];
+        for (int a = 0; a < KTH_A; a++) dst[2 * d + 2 + a] = nm[i * KTH_A + a] ? 1.0f : 0.0f;
+        dst[2 * d + 7] = te[i] ? 1.0f : 0.0f;
+        pt[i] = (pt[i] + 1) % cap;
+        sz[i] = sz[i] + 1 < cap ? sz[i] + 1 : cap;
+    }
+    result = Py_NewRef(Py_None);
+done:
+    release(o, 10);
+    return result;
+}
+
+PyDoc_STRVAR(learn_doc,
+"learn(online, target, data, capacity, size, acted, u, tau, lr, gamma, target_sync) -> rows learnt\n\n"
+"BatchedLearner._learn from a replay store: every b with acted[b] and size[b] >= 32 takes one SGD step\n"
+"(as update) on data[b * capacity + floor(u[b, k] * size[b])], k < 32, at rate lr[b]; tau[b] += 1, and\n"
+"the online network b is copied to the target where tau[b] % target_sync == 0.");
+
+static PyObject *py_learn(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "learn() takes 11 arguments");
+        return NULL;
+    }
+    Buf on[6] = {0}, tg[6] = {0}, o[6] = {0};
+    Buf *data = &o[0], *size = &o[1], *acted = &o[2], *u = &o[3], *tau = &o[4], *lr = &o[5];
+    PyObject *result = NULL;
+    Py_ssize_t b = -1, d = -1, learnt = 0;
+    const Py_ssize_t cap = PyLong_AsSsize_t(args[3]);
+    if (cap == -1 && PyErr_Occurred()) goto done;
+    const double gamma = PyFloat_AsDouble(args[9]);
+    if (gamma == -1.0 && PyErr_Occurred()) goto done;
+    const long sync_every = PyLong_AsLong(args[10]);
+    if (sync_every == -1 && PyErr_Occurred()) goto done;
+    if (get_net(args[0], on, 1, "online", &b, &d) < 0 || get_net(args[1], tg, 1, "target", &b, &d) < 0 ||
+        get(args[2], data, 4, 'f', 0, "data") < 0 || get(args[4], size, 8, 'i', 0, "size") < 0 ||
+        get(args[5], acted, 1, 'b', 0, "acted") < 0 || get(args[6], u, 8, 'd', 0, "u") < 0 ||
+        get(args[7], tau, 8, 'i', 1, "tau") < 0 || get(args[8], lr, 4, 'f', 0, "lr") < 0)
+        goto done;
+    const Py_ssize_t row_len = 2 * d + 8;
+    if (cap < 1 || sync_every < 1 || data->view.ndim != 2 || data->view.shape[0] != b * cap ||
+        data->view.shape[1] != row_len || count(size) != b || count(acted) != b || count(u) != b * KTH_K ||
+        count(tau) != b || count(lr) != b) {
+        PyErr_Format(PyExc_ValueError, "learn: %zd networks, buffers of %zd rows of %zd floats, (%zd, %d) draws "
+                     "expected", b, cap, row_len, b, KTH_K);
+        goto done;
+    }
+    const int64_t *sz = (const int64_t *)size->view.buf;
+    const unsigned char *ac = (const unsigned char *)acted->view.buf;
+    for (Py_ssize_t i = 0; i < b; i++)
+        if (sz[i] < 0 || sz[i] > cap) {
+            PyErr_SetString(PyExc_IndexError, "size: a buffer size outside 0..capacity");
+            goto done;
+        }
+    const double *uu = (const double *)u->view.buf;
+    const float *dp = (const float *)data->view.buf, *lp = (const float *)lr->view.buf;
+    int64_t *tp = (int64_t *)tau->view.buf;
+    int bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < b && !bad; i++) {
+        if (!ac[i] || sz[i] < KTH_K) continue;
+        int64_t index[KTH_K];
+        for (int j = 0; j < KTH_K; j++) {
+            const int64_t e = (int64_t)floor(uu[i * KTH_K + j] * (double)sz[i]);
+            bad |= e < 0 || e >= sz[i]; /* a draw outside [0, 1) */
+            index[j] = i * cap + e;
+        }
+        if (bad) break;
+        Net onr = net_row(on, i, d), tgr = net_row(tg, i, d);
+        bad = isa.update32(&onr, &tgr, (int)d, dp, (int)row_len, index, lp[i], (float)gamma);
+        tp[i] += 1;
+        if (!bad && tp[i] % sync_every == 0) copy_row(tg, on, i);
+        learnt++;
+    }
+    Py_END_ALLOW_THREADS
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "u outside [0, 1) or data: an action outside 0..4");
+        goto done;
+    }
+    result = PyLong_FromSsize_t(learnt);
+done:
+    release(on, 6);
+    release(tg, 6);
+    release(o, 6);
     return result;
 }
 
@@ -295,25 +532,18 @@ static PyObject *py_use_isa(PyObject *self, PyObject *arg) {
     const char *name = PyUnicode_AsUTF8(arg);
     if (name == NULL) return NULL;
     if (strcmp(name, "generic") == 0) {
-        k_update32 = update32_generic;
-        k_update1 = update1_generic;
-        k_forward1 = forward1_generic;
+        isa = ISA_GENERIC;
 #ifdef KTH_X86
     } else if (strcmp(name, "avx2") == 0 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
-        k_update32 = update32_avx2;
-        k_update1 = update1_avx2;
-        k_forward1 = forward1_avx2;
+        isa = ISA_AVX2;
     } else if (strcmp(name, "avx512") == 0 && __builtin_cpu_supports("avx512f") &&
                __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq")) {
-        k_update32 = update32_avx512;
-        k_update1 = update1_avx512;
-        k_forward1 = forward1_avx512;
+        isa = ISA_AVX512;
 #endif
     } else {
         PyErr_Format(PyExc_ValueError, "instruction set %s is not available here", name);
         return NULL;
     }
-    k_isa = name;
     return Py_NewRef(Py_None);
 }
 
@@ -321,6 +551,9 @@ static PyMethodDef methods[] = {
     {"use_isa", py_use_isa, METH_O, isa_doc},
     {"update", (PyCFunction)(void (*)(void))py_update, METH_FASTCALL, update_doc},
     {"forward", (PyCFunction)(void (*)(void))py_forward, METH_FASTCALL, forward_doc},
+    {"act", (PyCFunction)(void (*)(void))py_act, METH_FASTCALL, act_doc},
+    {"store", (PyCFunction)(void (*)(void))py_store, METH_FASTCALL, store_doc},
+    {"learn", (PyCFunction)(void (*)(void))py_learn, METH_FASTCALL, learn_doc},
     {"expf", (PyCFunction)(void (*)(void))py_expf, METH_FASTCALL, exp_doc},
     {NULL, NULL, 0, NULL},
 };
@@ -331,21 +564,14 @@ PyMODINIT_FUNC PyInit__kernel(void) {
 #ifdef KTH_X86
     __builtin_cpu_init();
     if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
-        __builtin_cpu_supports("avx512dq")) {
-        k_update32 = update32_avx512;
-        k_update1 = update1_avx512;
-        k_forward1 = forward1_avx512;
-        k_isa = "avx512";
-    } else if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
-        k_update32 = update32_avx2;
-        k_update1 = update1_avx2;
-        k_forward1 = forward1_avx2;
-        k_isa = "avx2";
-    }
+        __builtin_cpu_supports("avx512dq"))
+        isa = ISA_AVX512;
+    else if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"))
+        isa = ISA_AVX2;
 #endif
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    if (PyModule_AddStringConstant(m, "BEST_ISA", k_isa) < 0 || PyModule_AddIntConstant(m, "HIDDEN", KTH_H) < 0 ||
+    if (PyModule_AddStringConstant(m, "BEST_ISA", isa.name) < 0 || PyModule_AddIntConstant(m, "HIDDEN", KTH_H) < 0 ||
         PyModule_AddIntConstant(m, "BATCH", KTH_K) < 0 || PyModule_AddIntConstant(m, "MAX_INPUT", KTH_MAXD) < 0) {
         Py_DECREF(m);
         return NULL;

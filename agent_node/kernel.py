@@ -2,7 +2,11 @@
 
 The kernel does a learner's whole SGD step in one C call per engine or node step (gather its
 minibatch from the buffer, target forward, online forward, loss, backward, SGD, target copy)
-over the learning rows only, and the one-row forwards of decide/answer. It reproduces the
+over the learning rows only, and the one-row forwards of decide/answer. The learner's numpy work
+around it is compiled too, one call each per step over every row (``act``: forward, epsilon-greedy
+with its keyed draws, M and h; ``store``: the replay writes; ``learn``: which rows learn, their
+minibatch indices, tau and the target sync, and the updates); learner.py keeps the numpy version
+beside each (the torch path's, and the oracle of ``use("c-update")``). It reproduces the
 torch path bit for bit by computing every sum in the order torch, MKL and numpy compute it on
 the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found by probing:
 
@@ -65,6 +69,7 @@ def _choose() -> tuple[object | None, str]:
 
 KERNEL, PATH = _choose()
 _active = KERNEL
+_step = True  # learners take the compiled step around the update too (not only the update)
 
 
 def for_shape(hidden: int, batch_size: int, obs_dim: int):
@@ -77,18 +82,28 @@ def for_shape(hidden: int, batch_size: int, obs_dim: int):
     return k if ok else None
 
 
+def step_for(k) -> object | None:
+    """The kernel module ``k`` (of :func:`for_shape`) when learners made now also take its compiled step around
+    the update (decide, replay writes, minibatch rows), else None: that step in numpy, the oracle the tests
+    compare the compiled one against."""
+    return k if _step else None
+
+
 @contextmanager
 def use(path: str) -> Iterator[None]:
-    """Learners made inside take ``path`` (``"c"``: needs the built kernel, ``"torch"``); for tests and benchmarks."""
-    global _active
-    if path not in ("c", "torch"):
-        raise ValueError(f"path must be 'c' or 'torch', got {path!r}")
-    if path == "c":
+    """Learners made inside take ``path``; for tests and benchmarks. ``"c"`` (needs the built kernel): the
+    compiled step; ``"c-update"``: the kernel's update and forwards with the numpy step around them (the
+    compiled step's oracle, the same bits); ``"torch"``: the torch path."""
+    global _active, _step
+    if path not in ("c", "c-update", "torch"):
+        raise ValueError(f"path must be 'c', 'c-update' or 'torch', got {path!r}")
+    if path != "torch":
         from agent_node import _kernel as chosen
     else:
         chosen = None
-    before, _active = _active, chosen
+    before = _active, _step
+    _active, _step = chosen, path != "c-update"
     try:
         yield
     finally:
-        _active = before
+        _active, _step = before

@@ -69,12 +69,13 @@ class BatchedLearner:
         b = len(self.seeds)
         self.online: QNet = init_qnet(self.seeds, self.agents, obs_dim, cfg.hidden)
         self.target: QNet = self.online.clone()
-        self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim)
-        #: The Boosting window (--boost-learning window): own transitions from the switch episode on.
-        self.window = ReplayBuffer(b, transfer_cfg.boost_window, obs_dim) if transfer_cfg.boost_learning == "window" \
-            else None
-        self._all_rows = np.arange(b, dtype=np.int64)
         self._kernel = kernel.for_shape(cfg.hidden, cfg.batch_size, obs_dim)
+        self._step = kernel.step_for(self._kernel)  # the kernel's compiled step around the update, or None
+        self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim, self._step)
+        #: The Boosting window (--boost-learning window): own transitions from the switch episode on.
+        self.window = ReplayBuffer(b, transfer_cfg.boost_window, obs_dim, self._step) \
+            if transfer_cfg.boost_learning == "window" else None
+        self._all_rows = np.arange(b, dtype=np.int64)
         self._torch = None
         if self._kernel is None:  # the torch path; importing it imports torch, which the kernel path never does
             from agent_node import qnet_torch
@@ -93,7 +94,7 @@ class BatchedLearner:
         self._pending_max_q = self.max_q.copy()
         self._pending_given = np.zeros(b, dtype=np.int64)
         self._keys: list[bytes] | None = None
-        self._draws: dict[int, object] = {}  # purpose -> (B, T, count) draws of episode self._draws[-1]
+        self._draws: dict[int, object] = {}  # purpose -> (T, B, count) draws of episode self._draws[-1]
         #: The state of the run's sharing rules, "<rule>.<name>" -> (B, ...) array (saved in checkpoints).
         self.rule_state: dict[str, np.ndarray] = {}
         for rule in sharing_rules:
@@ -205,21 +206,28 @@ class BatchedLearner:
         if table is None or table.shape[-1] != count or self._draws.get(-1) != episode:
             if self._draws.get(-1) != episode:
                 self._draws = {-1: episode}
-            steps = np.arange(self.steps_per_episode)[None, :]
-            table = uniforms(self.seeds[:, None], self.agents[:, None], episode, steps, purpose, count)
+            steps = np.arange(self.steps_per_episode)[:, None]
+            table = uniforms(self.seeds[None, :], self.agents[None, :], episode, steps, purpose, count)
             self._draws[purpose] = table
-        return table[:, step]
+        return table[step]
 
     def decide(self, obs: np.ndarray, mask: np.ndarray, active: np.ndarray, episode: int, step: int,
                eps: float) -> Decision:
         """Own epsilon-greedy choice; stages ``M = max(M, Q(o, a_own))`` and ``h = Q(o, a_own) / M``."""
-        q = self.q_values(obs)
         u = self.draw(Purpose.EXPLORE, episode, step, 2)
+        self._keys = None
+        if self._step is not None:  # the same, row by row in one call
+            b = len(self.tau)
+            d = Decision(np.empty((b, 5), np.float32), np.empty(b, np.int64), np.empty(b), np.empty(b))
+            self._step.act(self.online.arrays(), np.ascontiguousarray(obs, np.float32), np.ascontiguousarray(mask),
+                           np.ascontiguousarray(active), u, eps, self.max_q, d.q, d.action, d.max_q, d.significance)
+            self._pending_max_q = d.max_q
+            return d
+        q = self.q_values(obs)
         action = epsilon_greedy(q, mask, eps, u)
         q_own = q[np.arange(len(action)), action].astype(np.float64)
         max_q = np.where(active, np.maximum(self.max_q, q_own), self.max_q)
         self._pending_max_q = max_q
-        self._keys = None
         return Decision(q, action, max_q, transfer.self_significance(q_own, max_q))
 
     def state_keys(self, obs: np.ndarray) -> list[bytes]:
@@ -309,11 +317,16 @@ class BatchedLearner:
         cfg = self.cfg
         store = self.buffer if phase.learning == "replay" else self.window if phase.learning == "window" else None
         replay = store is not None
+        lr = cfg.lr if phase.lr is None else phase.lr
+        if replay and self._step is not None:  # rows, minibatch indices and updates in one call
+            self._step.learn(self.online.arrays(), self.target.arrays(), store.data, store.capacity, store.size,
+                             np.ascontiguousarray(acted), self.draw(Purpose.REPLAY, episode, step, cfg.batch_size),
+                             self.tau, np.full(len(acted), lr, np.float32), cfg.gamma, cfg.target_sync)
+            return
         learning = acted & (store.size >= cfg.batch_size) if replay else acted
         rows = learning.nonzero()[0]
         if rows.size == 0:
             return
-        lr = cfg.lr if phase.lr is None else phase.lr
         if self._kernel is not None:
             self._learn_compiled(store, own, rows, lr, episode, step)
         else:
@@ -349,8 +362,9 @@ class BatchedLearner:
 
     def _learn_compiled(self, store: ReplayBuffer | None, own: Transitions, rows: np.ndarray, lr: float, episode: int,
                         step: int) -> None:
-        """:meth:`_learn` for ``rows`` (learning rows, int64) in one call of the compiled kernel (the same bits):
-        a minibatch of ``store`` (the replay buffer or the Boosting window), or the latest transition without one."""
+        """:meth:`_learn` for ``rows`` (learning rows, int64) in one call of the kernel's update (the same bits): a
+        minibatch of ``store`` (the replay buffer or the Boosting window; with the compiled step the kernel's
+        ``learn`` does this part too), or the latest transition without one."""
         cfg = self.cfg
         if store is not None:
             data = store.data

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -35,17 +36,24 @@ class ReplayBuffer:
     """B ring buffers of ``capacity`` transitions; the oldest is overwritten first.
 
     Storage is one float32 array :attr:`data` (B * capacity, 2D + 8), 64-byte aligned, so that a minibatch
-    is one gather (the compiled kernel gathers from it directly); it is only ever changed in place.
+    is one gather (the compiled kernel gathers from it directly); it is only ever changed in place. With
+    ``kernel`` (the compiled learner step's module) :meth:`add` is its ``store``, the same writes in one call.
     """
 
-    def __init__(self, batch: int, capacity: int, obs_dim: int) -> None:
-        self.capacity, self.obs_dim = capacity, obs_dim
+    def __init__(self, batch: int, capacity: int, obs_dim: int, kernel: Any = None) -> None:
+        self.capacity, self.obs_dim, self._kernel = capacity, obs_dim, kernel
         self.data = aligned.zeros((batch * capacity, 2 * obs_dim + 8), np.float32)
         self.size = np.zeros(batch, dtype=np.int64)
         self.ptr = np.zeros(batch, dtype=np.int64)
 
     def add(self, rows: np.ndarray, tr: Transitions) -> None:
         """Append row b of ``tr`` to buffer b for every b with ``rows[b]``."""
+        if self._kernel is not None:
+            c = np.ascontiguousarray
+            self._kernel.store(self.data, self.capacity, self.size, self.ptr, c(rows, bool), c(tr.obs, np.float32),
+                               c(tr.next_obs, np.float32), c(tr.action, np.int64), c(tr.reward, np.float32),
+                               c(tr.next_mask, bool), c(tr.terminal, bool))
+            return
         idx = rows.nonzero()[0]
         if idx.size == 0:
             return

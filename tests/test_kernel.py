@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from agent_node import kernel
-from agent_node.methods import make_method
+from agent_node.methods import REGISTRY, make_method
 from agent_node.qnet import init_qnet
 
 _kernel = pytest.importorskip("agent_node._kernel", reason="the compiled kernel is not built here")
@@ -120,6 +120,79 @@ def test_many_episodes_equal_state_by_state(name, scenario, episodes, switch):
     _run_both(name, scenario, episodes, [0, 1, 2], switch)
 
 
+def _builds() -> list[str]:
+    """The kernel's builds this CPU can run, the fastest first."""
+    return {"avx512": ["avx512", "avx2", "generic"], "avx2": ["avx2", "generic"]}.get(_kernel.BEST_ISA, ["generic"])
+
+
+_STEP_CASES = [(name, None) for name in REGISTRY] + [
+    ("kt-hybrid", {"boost_learning": "replay"}), ("kt-hybrid", {"boost_learning": "window", "boost_window": 40})]
+
+
+@pytest.mark.parametrize("name,transfer", _STEP_CASES,
+                         ids=[n + ("" if t is None else "-" + t["boost_learning"]) for n, t in _STEP_CASES])
+def test_compiled_step_equals_the_numpy_step_on_every_build(name, transfer):
+    """The compiled step (act, store, learn) against the numpy step around the same update (``"c-update"``), bit
+    for bit after every episode, for every registered method (KT-Hybrid across its switch, each Boosting learning),
+    on every build this CPU runs; and every build ends in the same state."""
+    from agent_node.config import TransferConfig
+    from env_server.mnt_core import scenario_config
+    from launch.sweep.engine import SweepEngine
+
+    cfg = TransferConfig(**(transfer or {}))
+    n_episodes = 5
+    method = make_method(name, n_episodes, 2 if name == "kt-hybrid" else None, cfg)
+    finals = {}
+    try:
+        for isa in _builds():
+            _kernel.use_isa(isa)
+            engines = {}
+            for path in ("c", "c-update"):
+                with kernel.use(path):
+                    engines[path] = SweepEngine(scenario_config("3a5m"), method, n_episodes, [0, 1], transfer_cfg=cfg)
+            assert engines["c"].learner._step is not None and engines["c-update"].learner._step is None
+            for episode in range(n_episodes):
+                rc, ru = (engines[p].run_episode(episode) for p in ("c", "c-update"))
+                assert rc.outcomes.tolist() == ru.outcomes.tolist(), f"{isa} episode {episode}"
+                assert rc.messages.tolist() == ru.messages.tolist(), f"{isa} episode {episode}"
+                differ = _states_equal(engines["c"].state_dict(), engines["c-update"].state_dict())
+                assert not differ, f"{isa} episode {episode}: {differ} differ"
+            assert engines["c"].learner.tau.min() > 0
+            finals[isa] = b"".join(a.tobytes() for a in engines["c"].state_dict().values())
+    finally:
+        _kernel.use_isa(_kernel.BEST_ISA)
+    assert len(set(finals.values())) == 1, f"builds differ: {list(finals)}"
+
+
+def test_act_explores_and_exploits_as_epsilon_greedy():
+    """``act`` against policy.epsilon_greedy on rows that explore, exploit, have no feasible action or are done."""
+    from agent_node.policy import epsilon_greedy
+
+    b, dim = 8, 28
+    rng = np.random.default_rng(3)
+    net = init_qnet(np.arange(b), np.zeros(b, np.int64), dim, 36)
+    obs = (rng.random((b, dim)) < 0.3).astype(np.float32)
+    mask = rng.random((b, 5)) < 0.6
+    mask[0] = False  # nothing feasible: action 0
+    active = np.ones(b, bool)
+    active[1] = False
+    u = rng.random((b, 2))
+    max_q = np.array([0.0, 0.9, 0.1, 0.7, 0.0, 0.3, 0.95, 0.5])
+    q = np.empty((b, 5), np.float32)
+    action, new_max, sig = np.empty(b, np.int64), np.empty(b), np.empty(b)
+    for eps in (0.0, 0.5, 1.0):
+        _kernel.act(net.arrays(), obs, mask, active, u, eps, max_q, q, action, new_max, sig)
+        want_q = np.empty_like(q)
+        _kernel.forward(net.arrays(), np.arange(b), obs, want_q)
+        want = epsilon_greedy(want_q, mask, eps, u)
+        q_own = want_q[np.arange(b), want].astype(np.float64)
+        want_max = np.where(active, np.maximum(max_q, q_own), max_q)
+        assert q.tobytes() == want_q.tobytes() and action.tolist() == want.tolist()
+        assert new_max.tobytes() == want_max.tobytes()
+        assert sig.tobytes() == np.divide(q_own, want_max, out=np.zeros(b), where=want_max > 0).tobytes()
+    assert action[0] == 0
+
+
 def _random_problem(obs_dim: int = 28, b: int = 6, k: int = 32):
     rng = np.random.default_rng(11)
     online = init_qnet(np.arange(b), np.zeros(b, np.int64), obs_dim, 36)
@@ -135,10 +208,8 @@ def _random_problem(obs_dim: int = 28, b: int = 6, k: int = 32):
 def test_every_build_gives_the_same_bits(obs_dim):
     """The AVX-512, AVX2 and baseline builds (those this CPU can run) agree on updates and forwards."""
     results = {}
-    best = _kernel.BEST_ISA
-    isas = {"avx512": ["avx512", "avx2", "generic"], "avx2": ["avx2", "generic"]}.get(best, ["generic"])
     try:
-        for isa in isas:
+        for isa in _builds():
             _kernel.use_isa(isa)
             online, target, data, index = _random_problem(obs_dim)
             rows = np.array([0, 2, 3, 5])
@@ -151,7 +222,7 @@ def test_every_build_gives_the_same_bits(obs_dim):
             _kernel.forward(online.arrays(), np.arange(6), data[:6, :obs_dim].copy(), q)
             results[isa] = b"".join(a.tobytes() for a in online.arrays() + target.arrays()) + q.tobytes()
     finally:
-        _kernel.use_isa(best)
+        _kernel.use_isa(_kernel.BEST_ISA)
     assert len(set(results.values())) == 1, f"builds differ: {list(results)}"
 
 
