@@ -11,6 +11,7 @@
 #include <stddef.h>
 #include <stdint.h>
 #include <string.h>
+#include <time.h>
 
 #include "_kernel_math.h"
 
@@ -525,6 +526,55 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------- CPU accounting (kth bench) */
+
+static int counting = 0;
+static long long counted_ns = 0;
+
+static long long thread_ns(void) {
+#ifdef CLOCK_THREAD_CPUTIME_ID
+    struct timespec t;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+    return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
+#else
+    return 0;
+#endif
+}
+
+/* name_counted: the entry point `name`, its thread CPU time added to counted_ns while counting. */
+#define KTH_COUNTED(name)                                                                        \
+    static PyObject *name##_counted(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {  \
+        if (!counting) return name(self, args, nargs);                                           \
+        const long long t0 = thread_ns();                                                        \
+        PyObject *r = name(self, args, nargs);                                                   \
+        counted_ns += thread_ns() - t0;                                                          \
+        return r;                                                                                \
+    }
+KTH_COUNTED(py_update)
+KTH_COUNTED(py_forward)
+KTH_COUNTED(py_act)
+KTH_COUNTED(py_store)
+KTH_COUNTED(py_learn)
+
+PyDoc_STRVAR(count_doc, "count_cpu(on)\n\nFrom now on add (on) or not the thread CPU time of every call of update, forward, act,\n"
+             "store and learn to cpu_ns() (for kth bench; Linux).");
+
+static PyObject *py_count_cpu(PyObject *self, PyObject *arg) {
+    (void)self;
+    const int on = PyObject_IsTrue(arg);
+    if (on < 0) return NULL;
+    counting = on;
+    return Py_NewRef(Py_None);
+}
+
+PyDoc_STRVAR(cpu_doc, "cpu_ns()\n\nThread CPU nanoseconds counted inside the kernel's calls (see count_cpu).");
+
+static PyObject *py_cpu_ns(PyObject *self, PyObject *unused) {
+    (void)self;
+    (void)unused;
+    return PyLong_FromLongLong(counted_ns);
+}
+
 PyDoc_STRVAR(isa_doc, "use_isa(name)\n\nRun the build for `name` ('avx512', 'avx2', 'generic'), for tests; the CPU must have it.");
 
 static PyObject *py_use_isa(PyObject *self, PyObject *arg) {
@@ -549,11 +599,13 @@ static PyObject *py_use_isa(PyObject *self, PyObject *arg) {
 
 static PyMethodDef methods[] = {
     {"use_isa", py_use_isa, METH_O, isa_doc},
-    {"update", (PyCFunction)(void (*)(void))py_update, METH_FASTCALL, update_doc},
-    {"forward", (PyCFunction)(void (*)(void))py_forward, METH_FASTCALL, forward_doc},
-    {"act", (PyCFunction)(void (*)(void))py_act, METH_FASTCALL, act_doc},
-    {"store", (PyCFunction)(void (*)(void))py_store, METH_FASTCALL, store_doc},
-    {"learn", (PyCFunction)(void (*)(void))py_learn, METH_FASTCALL, learn_doc},
+    {"count_cpu", py_count_cpu, METH_O, count_doc},
+    {"cpu_ns", py_cpu_ns, METH_NOARGS, cpu_doc},
+    {"update", (PyCFunction)(void (*)(void))py_update_counted, METH_FASTCALL, update_doc},
+    {"forward", (PyCFunction)(void (*)(void))py_forward_counted, METH_FASTCALL, forward_doc},
+    {"act", (PyCFunction)(void (*)(void))py_act_counted, METH_FASTCALL, act_doc},
+    {"store", (PyCFunction)(void (*)(void))py_store_counted, METH_FASTCALL, store_doc},
+    {"learn", (PyCFunction)(void (*)(void))py_learn_counted, METH_FASTCALL, learn_doc},
     {"expf", (PyCFunction)(void (*)(void))py_expf, METH_FASTCALL, exp_doc},
     {NULL, NULL, 0, NULL},
 };

@@ -26,6 +26,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-memory", action="store_true", help="skip the 15a3m, 30-seed peak-RSS child")
     p.add_argument("--no-15a3m", action="store_true",
                    help="skip the one-worker engine rate at 15a3m (the same seeds and episodes)")
+    p.add_argument("--no-methods", action="store_true",
+                   help="skip the one-worker rates of the cell's methods (and so the cell estimate)")
+    p.add_argument("--cell-methods", default="idqn,metl-es,etl,kt-hybrid",
+                   help="the methods of the cell whose time is estimated (each measured with one worker)")
+    p.add_argument("--cell-episodes", type=int, default=100_000, help="episodes of the estimated cell")
+    p.add_argument("--cell-steps", type=float, default=None,
+                   help="agent-steps per seed-episode of the estimated cell (default: for 3a5m the published "
+                        "sweep's at 100,000 episodes, 27.6; else the measured early episodes', an upper bound)")
     p.add_argument("--json", type=Path, help="write the figures here")
     p.set_defaults(func=main)
 
@@ -36,13 +44,15 @@ def main(args: argparse.Namespace) -> int:
 
     from protocol.run_files import write_json
     from protocol.versions import versions
-    from launch.bench.sweep_throughput import engine_rate, peak_rss, plain_loop_rate
+    from launch.bench.sweep_throughput import (PAPER_3A5M_STEPS_PER_SEED_EPISODE, cell_estimate, engine_rate,
+                                               host_isa, peak_rss, plain_loop_rate)
 
     from launch.commands.sweep import resolve_workers
     from agent_node.kernel import PATH
 
     torch.set_num_threads(args.threads)
-    print(f"learner step: {PATH}")
+    isa = host_isa()
+    print(f"learner step: {PATH}; host: {isa}")
     try:
         workers = resolve_workers(args.workers, args.seeds)
     except ValueError as err:
@@ -51,12 +61,22 @@ def main(args: argparse.Namespace) -> int:
                for w in sorted({1, workers})]
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
-              f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps'] / e['cpu_s']:.0f} per CPU-s; "
+              f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "
               f"host steal {100 * e['host_steal_share']:.0f} %)")
+    by_method = {}
+    if not args.no_methods:
+        cases = [(m, None) for m in args.cell_methods.split(",")] + [("kt-hybrid", {"boost_learning": "replay"})]
+        for m, transfer in cases:
+            r = engine_rate(args.scenario, m, args.seeds, args.episodes, transfer=transfer)
+            label = m + ("" if transfer is None else " --boost-learning replay")
+            by_method[label] = r
+            print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
+                  f" ({r['agent_steps_per_seed_episode']:.1f} per seed-episode; "
+                  f"host steal {100 * r['host_steal_share']:.0f} %)")
     if not args.no_15a3m and args.scenario != "15a3m":
         big = engine_rate("15a3m", args.method, args.seeds, args.episodes, workers=1)
         print(f"engine     15a3m {args.method} x{args.seeds} seeds, 1 worker(s): {big['agent_steps_per_s']:9.0f} "
-              f"agent-steps/s ({big['agent_steps'] / big['cpu_s']:.0f} per CPU-s; "
+              f"agent-steps/s ({big['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(big)}; "
               f"host steal {100 * big['host_steal_share']:.0f} %)")
     else:
         big = None
@@ -69,7 +89,23 @@ def main(args: argparse.Namespace) -> int:
     cpu_ratio = (engine["agent_steps"] / engine["cpu_s"]) / (plain["agent_steps"] / plain["cpu_s"])
     print(f"ratio engine ({engine['workers']} worker(s)) / plain loop: {ratio:.1f}x wall-clock, "
           f"{cpu_ratio:.1f}x per CPU-second")
-    out = {"learner_kernel": PATH, "engine": engine, "engine_by_workers": engines, "engine_15a3m": big,
+    plain_cpu = plain["agent_steps"] / plain["cpu_s"]
+    for label, r in by_method.items():
+        print(f"  {label:<34} / plain loop, per CPU-second: {r['agent_steps_per_cpu_s'] / plain_cpu:.1f}x")
+    estimate = None
+    cell = {m: by_method[m] for m in args.cell_methods.split(",") if m in by_method}
+    if cell:
+        speedup = engines[-1]["agent_steps_per_s"] / engines[0]["agent_steps_per_s"]
+        per = args.cell_steps or (PAPER_3A5M_STEPS_PER_SEED_EPISODE if args.scenario == "3a5m" else None)
+        estimate = cell_estimate(cell, args.seeds, args.cell_episodes, speedup, per)
+        basis = "the measured early episodes': an upper bound" if per is None else f"{per} per seed-episode"
+        print(f"cell estimate: {args.scenario} {'+'.join(cell)} x{args.seeds} seeds x {args.cell_episodes} episodes: "
+              f"{estimate['agent_steps'] / 1e6:.0f} M agent-steps ({basis}), "
+              f"{estimate['cpu_s'] / 3600:.1f} CPU-hours: {estimate['wall_s_one_worker'] / 3600:.1f} h with 1 worker, "
+              f"{estimate['wall_s_workers'] / 3600:.1f} h with {engines[-1]['workers']} "
+              f"(their measured {speedup:.2f}x wall-clock)")
+    out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
+           "engine_15a3m": big, "engine_by_method": by_method, "cell_estimate": estimate,
            "plain_loop": plain, "ratio": ratio,
            "ratio_per_cpu_s": cpu_ratio,
            "engine_agent_steps_per_s": engine["agent_steps_per_s"],
@@ -82,3 +118,8 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, out)
     return 0
+
+
+def _share(r: dict) -> str:
+    """``, N % compiled`` when the share of CPU in the kernel's calls was measured."""
+    return "" if r.get("compiled_share") is None else f", {100 * r['compiled_share']:.0f} % in compiled code"

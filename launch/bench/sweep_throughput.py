@@ -12,14 +12,18 @@ from __future__ import annotations
 import copy
 import multiprocessing as mp
 import os
+import platform
 import queue as queue_module
 import random
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from agent_node import kernel
+from agent_node.config import TransferConfig
 from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.sweep.engine import SweepEngine
@@ -27,26 +31,83 @@ from launch.sweep.backends.processes import open_engine
 from protocol.counters import cpu_s_of, host_cpu_ticks, peak_rss_kib, steal_share
 
 
-def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3, workers: int = 1) -> dict:
-    """Agent-steps per second of the engine (split over ``workers`` processes) over ``episodes`` after ``warmup``.
+def host_isa() -> str:
+    """The host CPU's model and the widest instruction set the kernel has a build for (from /proc/cpuinfo)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.machine()
+    flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
+    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "")
+    isa = ("AVX-512" if {"avx512f", "avx512vl", "avx512dq"} <= flags else "AVX2+FMA" if {"avx2", "fma"} <= flags
+           else "x86-64 baseline" if "sse2" in flags else platform.machine())
+    return f"{isa} ({model}, {os.cpu_count()} CPUs)"
 
-    ``cpu_s`` is the CPU time of every process doing the work: this one and its workers.
+
+def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3, workers: int = 1,
+                transfer: dict | None = None) -> dict:
+    """Agent-steps per second of the engine (split over ``workers`` processes) over ``episodes`` after ``warmup``
+    (KT-Hybrid switches at 10 % of them, so the measured episodes are past its switch), with ``transfer``'s
+    TransferConfig overrides.
+
+    ``cpu_s`` is the CPU time of every process doing the work: this one and its workers. With one worker on the
+    compiled path, ``compiled_share`` is the share of it spent inside the kernel's calls (else None).
     """
     n_total = warmup + episodes
-    engine = open_engine(scenario_config(scenario), make_method(method, n_total), n_total, np.arange(seeds),
-                         workers=workers)
+    tc = TransferConfig(**(transfer or {}))
+    engine = open_engine(scenario_config(scenario), make_method(method, n_total, transfer=tc), n_total,
+                         np.arange(seeds), transfer_cfg=tc, workers=workers)
+    counted = kernel.KERNEL if workers == 1 and engine.learner.path == "c" else None
     try:
         for e in range(warmup):
             engine.run_episode(e)
         pids = [os.getpid(), *engine.worker_pids()]
+        if counted is not None:
+            counted.count_cpu(True)
+            k0 = counted.cpu_ns()
         host0, t0, c0 = host_cpu_ticks(), time.perf_counter(), cpu_s_of(pids)
         steps = sum(int(r.agent_steps.sum()) for r in engine.run_block(warmup, n_total))
         wall, cpu = time.perf_counter() - t0, cpu_s_of(pids) - c0
         steal = steal_share(host0, host_cpu_ticks())
+        share = None if counted is None else (counted.cpu_ns() - k0) / 1e9 / cpu
     finally:
+        if counted is not None:
+            counted.count_cpu(False)
         engine.close()
-    return {"workers": workers, "agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall,
+    return {"method": method, "transfer": transfer or {}, "workers": workers, "agent_steps": steps,
+            "agent_steps_per_seed_episode": steps / (seeds * episodes), "wall_s": wall, "cpu_s": cpu,
+            "agent_steps_per_s": steps / wall, "agent_steps_per_cpu_s": steps / cpu, "compiled_share": share,
             "host_steal_share": steal}
+
+
+#: Agent-steps per seed-episode of a 3a5m sweep of the paper's length (100,000 episodes), any of the four methods:
+#: docs/results/headline's 3a5m sweep (30 seeds x 20,000 episodes, its blocks' ``agent_steps``) has 33.4-33.8
+#: over its 20,000 episodes and 25.2-26.6 over its last 1,000; continued at that rate to 100,000: 80.6-82.9 M
+#: agent-steps per method, 27.6 per seed-episode (docs/usage.md, "kth sweep").
+PAPER_3A5M_STEPS_PER_SEED_EPISODE = 27.6
+
+
+def cell_estimate(rates: dict[str, dict], seeds: int, episodes: int, speedup: float,
+                  steps_per_seed_episode: float | None = None) -> dict:
+    """The time of one sweep cell (every method of ``rates``, ``seeds`` x ``episodes``) from measured engine rates.
+
+    Each method's agent-steps are ``steps_per_seed_episode`` times seeds x episodes, or with None its measured
+    agent-steps per seed-episode (early training's: an upper bound, about twice the paper-length mean, as episodes
+    shorten while agents learn). KT-Hybrid's Igniting phase (10 %) is taken at MeTL-ES's rate when that was
+    measured. ``speedup``: the wall-clock gain of the worker count used.
+    """
+    cpu_s, steps = 0.0, 0.0
+    for name, r in rates.items():
+        n = (steps_per_seed_episode or r["agent_steps_per_seed_episode"]) * seeds * episodes
+        rate = r["agent_steps_per_cpu_s"]
+        if name == "kt-hybrid" and "metl-es" in rates:
+            cpu_s += 0.1 * n / rates["metl-es"]["agent_steps_per_cpu_s"] + 0.9 * n / rate
+        else:
+            cpu_s += n / rate
+        steps += n
+    return {"methods": list(rates), "seeds": seeds, "episodes": episodes, "agent_steps": steps,
+            "steps_per_seed_episode": steps_per_seed_episode, "cpu_s": cpu_s,
+            "wall_s_one_worker": cpu_s, "wall_s_workers": cpu_s / speedup, "speedup": speedup}
 
 
 def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -> dict:
