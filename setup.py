@@ -15,4 +15,4 @@ _FLAGS = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off", "-fno-f
 
 setup(ext_modules=[Extension("agent_node._kernel", ["agent_node/_kernel.c"], extra_compile_args=_FLAGS,
                              depends=["agent_node/_kernel_body.h", "agent_node/_kernel_math.h", "agent_node/_kernel_avx512.h",
-                                      "agent_node/_kernel_avx2.h"], optional=True)])
+                                      "agent_node/_kernel_avx2.h", "agent_node/_kernel_mnt.h"], optional=True)])

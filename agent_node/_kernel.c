@@ -526,6 +526,8 @@ done:
     return result;
 }
 
+#include "_kernel_mnt.h"
+
 /* ---------------------------------------------------------------- CPU accounting (kth bench) */
 
 static int counting = 0;
@@ -555,9 +557,11 @@ KTH_COUNTED(py_forward)
 KTH_COUNTED(py_act)
 KTH_COUNTED(py_store)
 KTH_COUNTED(py_learn)
+KTH_COUNTED(py_mnt_step)
+KTH_COUNTED(py_mnt_observe)
 
 PyDoc_STRVAR(count_doc, "count_cpu(on)\n\nFrom now on add (on) or not the thread CPU time of every call of update, forward, act,\n"
-             "store and learn to cpu_ns() (for kth bench; Linux).");
+             "store, learn, mnt_step and mnt_observe to cpu_ns() (for kth bench; Linux).");
 
 static PyObject *py_count_cpu(PyObject *self, PyObject *arg) {
     (void)self;
@@ -606,6 +610,8 @@ static PyMethodDef methods[] = {
     {"act", (PyCFunction)(void (*)(void))py_act_counted, METH_FASTCALL, act_doc},
     {"store", (PyCFunction)(void (*)(void))py_store_counted, METH_FASTCALL, store_doc},
     {"learn", (PyCFunction)(void (*)(void))py_learn_counted, METH_FASTCALL, learn_doc},
+    {"mnt_step", (PyCFunction)(void (*)(void))py_mnt_step_counted, METH_FASTCALL, mnt_step_doc},
+    {"mnt_observe", (PyCFunction)(void (*)(void))py_mnt_observe_counted, METH_FASTCALL, mnt_observe_doc},
     {"expf", (PyCFunction)(void (*)(void))py_expf, METH_FASTCALL, exp_doc},
     {NULL, NULL, 0, NULL},
 };

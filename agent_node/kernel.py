@@ -82,6 +82,12 @@ def for_shape(hidden: int, batch_size: int, obs_dim: int):
     return k if ok else None
 
 
+def step_module() -> object | None:
+    """The kernel module when learners and environments made now take the compiled step (``"c"``), else None
+    (``"c-update"``, ``"torch"``, or not built): :class:`env_server.mnt_core.MNTBatch` steps and observes by it."""
+    return _active if _step else None
+
+
 def step_for(k) -> object | None:
     """The kernel module ``k`` (of :func:`for_shape`) when learners made now also take its compiled step around
     the update (decide, replay writes, minibatch rows), else None: that step in numpy, the oracle the tests

@@ -336,7 +336,9 @@ class MNTBatch:
     runs over the long field axis.
     """
 
-    def __init__(self, config: MNTConfig, n_fields: int) -> None:
+    def __init__(self, config: MNTConfig, n_fields: int, compiled: bool = True) -> None:
+        """``compiled``: step and observe by the compiled kernel where learners take its compiled step
+        (agent_node.kernel.step_module; the same bits); False: always by the numpy code here, the reference."""
         if not _is_int(n_fields) or n_fields < 1:
             raise ValueError(f"n_fields must be an integer >= 1, got {n_fields!r}")
         if config.size > MAX_SIZE:
@@ -377,6 +379,9 @@ class MNTBatch:
         #: (n, R): the cell of an agent stopped by a collision, else its non-cell.
         self._stopped = np.repeat(self._off_field, r, axis=1)
         self._not_self = ~np.eye(n, dtype=bool)[:, :, None]
+        from agent_node import kernel  # the compiled step, when in use (agent_node/_kernel_mnt.h)
+
+        self._c = kernel.step_module() if compiled and n <= 256 and tab.obs_dim <= 64 else None
 
     def _xyb_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._xyb is None:
@@ -459,7 +464,7 @@ class MNTBatch:
         cells = agents.T  # (n, R)
         codes = cells % size * w + cells // size
         first = tab.first[self._target_code - codes + tab.maxcode]
-        self._s = tab.unstuck[cells * N_DIRECTIONS + first]
+        self._s = np.ascontiguousarray(tab.unstuck[cells * N_DIRECTIONS + first])  # changed in place when compiled
         self._codes[:m] = (self.mines[..., 0] * w + self.mines[..., 1]).T + tab.part_mine
         self._codes[m] = self._target_code + tab.part_target
         self._kind.fill(0)
@@ -500,6 +505,12 @@ class MNTBatch:
         Sonar readings are left, front-left, front, front-right, right of the bearing.
         """
         tab, cfg = self._tab, self.config
+        if self._c is not None:
+            out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
+            self._c.mnt_observe(self._s, self._status, self._codes, tab.base, tab.rows,
+                                tab.agent_code if cfg.agent_sonar else None, tab.agent_sentinel, cfg.n_mines,
+                                _STANDING, tab.numerator, tab.offset, out)
+            return out
         s, codes, rows, lanes = self._s, self._codes, self._rows, self._lanes
         if cfg.agent_sonar:
             # Agents standing in the field (active or collided) are obstacles; others are not.
@@ -558,6 +569,8 @@ class MNTBatch:
             raise ValueError(f"actions must have shape {self.status.shape}, got {act.shape}")
         if act.dtype.kind not in "iu":
             raise TypeError(f"actions must be integers, got dtype {act.dtype}")
+        if self._c is not None:
+            return self._advance_compiled(np.ascontiguousarray(act, dtype=np.int64))
         act = act.T
         # One test for both ends: as unsigned, negative actions are huge.
         if act.size and act.view(f"u{act.dtype.itemsize}").max() >= N_ACTIONS:
@@ -569,6 +582,18 @@ class MNTBatch:
         if act.dtype != np.int64:
             act = act.astype(np.int64)  # e.g. uint64 + int64 would give float indices
         return self._advance(act)
+
+    def _advance_compiled(self, act: np.ndarray) -> np.ndarray:
+        """``step`` by the compiled kernel: ``_advance`` and ``_publish`` in one call, actions (R, n) int64."""
+        cfg, tab = self.config, self._tab
+        self._steps += 1
+        reward = np.empty((self.n_fields, cfg.n_agents), dtype=np.float32)
+        self._c.mnt_step(act, self._s, self._status, self.t, self._any_active, self._stopped, self._kind, self._pay,
+                         tab.next, tab.unstuck, cfg.size * cfg.size, self._collision_pays,
+                         cfg.max_steps if self._steps >= cfg.max_steps else 0,
+                         (int(Outcome.ACTIVE), int(Outcome.COLLISION), int(Outcome.TIMEOUT)), self.status, reward)
+        self._xyb = None
+        return reward
 
     def _advance(self, act: np.ndarray) -> np.ndarray:
         """``step`` on checked actions, agent-major (n, R), every entry in 0..4."""

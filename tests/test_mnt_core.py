@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agent_node import kernel
+
 from env_server.mnt_core import (
     OUTCOME_NAMES,
     SCENARIOS,
@@ -566,11 +568,13 @@ class Reference:
     [("3a5m", {}), ("15a3m", {"size": 6}), ("10a5m", {"agent_sonar": False, "size": 8}),
      ("5a10m", {"reward_mode": "sparse", "size": 7, "max_steps": 12})],
 )
-def test_core_matches_a_plain_python_reference(scenario, overrides):
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_core_matches_a_plain_python_reference(scenario, overrides, compiled):
     cfg = scenario_config(scenario, **overrides)
     rng = np.random.default_rng(11)
     r, n = 8, cfg.n_agents
-    b = MNTBatch(cfg, r)
+    b = MNTBatch(cfg, r, compiled=compiled)
+    assert (b._c is not None) == (compiled and kernel.step_module() is not None)
     for episode in range(2):
         b.reset(np.arange(r) + 100, episode)
         refs = [Reference(cfg, b.pos[f].tolist(), b.target[f].tolist(), b.mines[f].tolist()) for f in range(r)]
@@ -592,6 +596,38 @@ def test_core_matches_a_plain_python_reference(scenario, overrides):
             expected = [ref.step(actions[f].tolist()) for f, ref in enumerate(refs)]
             np.testing.assert_allclose(reward, expected, rtol=0, atol=1e-7)
             assert b.t.tolist() == [ref.t for ref in refs]
+
+
+@pytest.mark.parametrize(
+    "scenario, overrides",
+    [("3a5m", {}), ("15a3m", {}), ("10a5m", {"agent_sonar": False}), ("5a10m", {"collision": "terminal"}),
+     ("3a5m", {"reward_mode": "immediate", "size": 5, "max_steps": 9})],
+)
+def test_compiled_step_equals_the_numpy_step(scenario, overrides):
+    """The compiled step and observation (agent_node/_kernel_mnt.h) against the numpy ones, bit for bit: every
+    array of the state, the rewards, observations and masks after every step of 40 fields' episodes."""
+    if kernel.step_module() is None:
+        pytest.skip("the compiled step is not in use here")
+    cfg = scenario_config(scenario, **overrides)
+    r = 40
+    fields = {c: MNTBatch(cfg, r, compiled=c) for c in (True, False)}
+    rng = np.random.default_rng(5)
+    for episode in range(3):
+        for b in fields.values():
+            b.reset(np.arange(r), episode)
+        while True:
+            views = {c: (b.observe(), b.feasible_mask(), b.action_mask(), b.status.copy(), b.t.copy(), b._s.copy(),
+                         b._stopped.copy(), b._any_active.copy(), b._codes.copy(), b.pos)
+                     for c, b in fields.items()}
+            for x, y in zip(views[True], views[False]):
+                assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+            if fields[True].field_done.all():
+                break
+            mask = fields[True].action_mask()
+            actions = np.where(rng.random((r, cfg.n_agents)) < 0.3, rng.integers(0, 5, (r, cfg.n_agents)),
+                               (rng.random(mask.shape) * mask).argmax(-1))
+            rewards = [b.step(actions) for b in fields.values()]
+            assert rewards[0].dtype == rewards[1].dtype and rewards[0].tobytes() == rewards[1].tobytes()
 
 
 # ----------------------------------------------------------------------------- bad input
