@@ -2,12 +2,14 @@
 
 The kernel does a learner's whole SGD step in one C call per engine or node step (gather its
 minibatch from the buffer, target forward, online forward, loss, backward, SGD, target copy)
-over the learning rows only, and the one-row forwards of decide/answer. The learner's numpy work
-around it is compiled too, one call each per step over every row (``act``: forward, epsilon-greedy
-with its keyed draws, M and h; ``store``: the replay writes; ``learn``: which rows learn, their
-minibatch indices, tau and the target sync, and the updates); learner.py keeps the numpy version
-beside each (the torch path's, and the oracle of ``use("c-update")``). It reproduces the
-torch path bit for bit by computing every sum in the order torch, MKL and numpy compute it on
+over the learning rows only, and the one-row forwards of decide/answer. The step around it is
+compiled too, one call each per step over every row: ``act`` (forward, epsilon-greedy with its
+keyed draws, M and h), ``store`` (the replay writes), ``learn`` (which rows learn, their
+minibatch indices, tau, the target sync and the updates), and the environment's ``mnt_step`` and
+``mnt_observe`` (env_server/mnt_core.py). The numpy version of each stays beside it (learner.py,
+replay.py, mnt_core.py): the torch path runs it, and ``use("c-update")`` runs it around the
+kernel's update, the oracle the tests compare the compiled step against bit for bit. The
+transfer rules' own work (advice, sharing) stays numpy. The kernel reproduces the torch path bit for bit by computing every sum in the order torch, MKL and numpy compute it on
 the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found by probing:
 
 - K = 32 products (``torch.bmm``/``baddbmm`` on 32 samples, MKL's batched gemm): one
@@ -22,7 +24,9 @@ the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found 
   2**32 float32 inputs); the elementwise steps in the order qnet_torch.py writes them.
 
 The kernel uses IEEE operations and ``fmaf`` only and is compiled with ``-ffp-contract=off``,
-so its bits are the same on every CPU and for each of its builds (AVX-512, AVX2, baseline).
+so its bits are the same on every CPU and for each of its builds (AVX-512 and AVX2+FMA, their
+K = 32 loops written with intrinsics, the same operations per element; baseline x86-64, whose
+``fmaf`` is a libm call: ~30x slower than AVX2).
 Whether torch's are the same depends on the CPU: hence the choice below.
 
 ``KTH_KERNEL`` (environment, read at import) picks the path: ``auto`` (default) the kernel when
