@@ -486,8 +486,9 @@ static PyObject *py_learn(PyObject *self, PyObject *const *args, Py_ssize_t narg
         if (bad) break;
         Net onr = net_row(on, i, d), tgr = net_row(tg, i, d);
         bad = isa.update32(&onr, &tgr, (int)d, dp, (int)row_len, index, lp[i], (float)gamma);
+        if (bad) break;
         tp[i] += 1;
-        if (!bad && tp[i] % sync_every == 0) copy_row(tg, on, i);
+        if (tp[i] % sync_every == 0) copy_row(tg, on, i);
         learnt++;
     }
     Py_END_ALLOW_THREADS

@@ -6,10 +6,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from agent_node.qnet import init_qnet
 from launch.bench.lockstep_floor import lockstep_floor
-from launch.bench.sweep_throughput import engine_rate, peak_rss
+from launch.bench.sweep_throughput import cell_estimate, engine_rate, peak_rss
 
 
 def test_engine_rate_counts_the_same_agent_steps_for_one_and_two_workers():
@@ -17,6 +19,37 @@ def test_engine_rate_counts_the_same_agent_steps_for_one_and_two_workers():
     two = engine_rate("3a5m", "idqn", seeds=2, episodes=3, warmup=1, workers=2)
     assert one["agent_steps"] == two["agent_steps"] > 0  # the same episodes, so the same agent-steps
     assert two["cpu_s"] > 0 and 0.0 <= two["host_steal_share"] <= 1.0
+
+
+def test_compiled_share_is_a_share_of_the_engines_cpu():
+    from agent_node import kernel
+
+    r = engine_rate("3a5m", "idqn", seeds=6, episodes=4, warmup=1, workers=1)
+    if kernel.KERNEL is None:
+        assert r["compiled_share"] is None
+    else:
+        assert 0.0 < r["compiled_share"] <= 1.0  # the kernel's calls are part of this process's CPU
+        before = kernel.KERNEL.cpu_ns()
+        engine_rate("3a5m", "idqn", seeds=2, episodes=1, warmup=1, workers=1)
+        assert kernel.KERNEL.cpu_ns() > before  # counted while measuring ...
+        after = kernel.KERNEL.cpu_ns()
+        q = np.empty((1, 5), np.float32)
+        net = init_qnet(np.zeros(1, np.int64), np.zeros(1, np.int64), 28, 36)
+        kernel.KERNEL.forward(net.arrays(), np.zeros(1, np.int64), np.zeros((1, 28), np.float32), q)
+        assert kernel.KERNEL.cpu_ns() == after  # ... and not after
+
+
+def test_cell_estimate_adds_each_methods_cpu_time():
+    """Hand-computed: 2 seeds x 10 episodes of 30 agent-steps = 600 per method; idqn at 300 per CPU-s is 2 s,
+    metl-es at 100 is 6 s, kt-hybrid 10 % at metl-es's rate (0.6 s) and 90 % at 200 (2.7 s)."""
+    rates = {"idqn": {"agent_steps_per_cpu_s": 300.0, "agent_steps_per_seed_episode": 50.0},
+             "metl-es": {"agent_steps_per_cpu_s": 100.0, "agent_steps_per_seed_episode": 50.0},
+             "kt-hybrid": {"agent_steps_per_cpu_s": 200.0, "agent_steps_per_seed_episode": 50.0}}
+    e = cell_estimate(rates, seeds=2, episodes=10, speedup=2.0, steps_per_seed_episode=30.0)
+    assert e["agent_steps"] == 1800 and e["cpu_s"] == pytest.approx(2.0 + 6.0 + 0.6 + 2.7)
+    assert e["wall_s_workers"] == pytest.approx(e["cpu_s"] / 2.0)
+    measured = cell_estimate({"idqn": rates["idqn"]}, seeds=2, episodes=10, speedup=1.0)
+    assert measured["agent_steps"] == 1000 and measured["cpu_s"] == pytest.approx(1000 / 300)
 
 
 @pytest.mark.slow

@@ -258,6 +258,36 @@ def test_bad_input_is_an_error_not_memory_corruption():
         _kernel.update(*args, data[:, :-1].copy(), index[:2], rows, lr, 0.5, sync)
 
 
+def test_bad_step_input_is_an_error_not_memory_corruption():
+    """``store`` and ``learn`` check positions, sizes, draws and shapes before writing."""
+    b, dim, cap = 2, 28, 40
+    online = init_qnet(np.arange(b), np.zeros(b, np.int64), dim, 36)
+    target = online.clone()
+    data = np.zeros((b * cap, 2 * dim + 8), np.float32)
+    size, ptr = np.array([cap, cap]), np.array([0, 3])
+    rows, obs = np.ones(b, bool), np.zeros((b, dim), np.float32)
+    tr = (obs, obs, np.array([1, 7]), np.zeros(b, np.float32), np.zeros((b, 5), bool), np.zeros(b, bool))
+    _kernel.store(data, cap, size, ptr, rows, *tr)
+    assert ptr.tolist() == [1, 4] and data[0, 2 * dim] == 1.0 and data[cap + 3, 2 * dim] == 7.0
+    with pytest.raises(IndexError, match="position"):
+        _kernel.store(data, cap, size, np.array([0, cap]), rows, *tr)
+    with pytest.raises(ValueError, match="store"):
+        _kernel.store(data[:-1], cap, size, ptr, rows, *tr)
+    tau, lr, before = np.zeros(b, np.int64), np.full(b, 0.5, np.float32), online.w1.copy()
+    args = (online.arrays(), target.arrays(), data, cap)
+    with pytest.raises(ValueError, match="action outside"):  # row 1 draws the action 7 stored above
+        _kernel.learn(*args, size, np.array([False, True]), np.full((b, 32), 3.5 / cap), tau, lr, 0.5, 100)
+    with pytest.raises(ValueError, match="u outside"):
+        _kernel.learn(*args, size, rows, np.full((b, 32), 1.0), tau, lr, 0.5, 100)
+    with pytest.raises(IndexError, match="buffer size"):
+        _kernel.learn(*args, np.array([cap + 1, 0]), rows, np.zeros((b, 32)), tau, lr, 0.5, 100)
+    with pytest.raises(ValueError, match="draws"):
+        _kernel.learn(*args, size, rows, np.zeros((b, 16)), tau, lr, 0.5, 100)
+    assert np.array_equal(online.w1, before) and tau.tolist() == [0, 0]  # nothing was changed
+    assert _kernel.learn(*args, np.array([cap, 31]), rows, np.zeros((b, 32)), tau, lr, 0.5, 1) == 1
+    assert tau.tolist() == [1, 0] and np.array_equal(online.w1[0], target.w1[0])  # row 0 learnt and synced
+
+
 def test_unsupported_shapes_take_the_torch_path():
     with kernel.use("c"):
         assert kernel.for_shape(36, 32, 28) is not None

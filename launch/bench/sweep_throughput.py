@@ -51,7 +51,8 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
     TransferConfig overrides.
 
     ``cpu_s`` is the CPU time of every process doing the work: this one and its workers. With one worker on the
-    compiled path, ``compiled_share`` is the share of it spent inside the kernel's calls (else None).
+    compiled path, ``compiled_share`` is the share of it spent inside the kernel's calls (else None; None too, and
+    the rate per CPU-second NaN, when the run was too short for the CPU clock's ticks).
     """
     n_total = warmup + episodes
     tc = TransferConfig(**(transfer or {}))
@@ -69,14 +70,15 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
         steps = sum(int(r.agent_steps.sum()) for r in engine.run_block(warmup, n_total))
         wall, cpu = time.perf_counter() - t0, cpu_s_of(pids) - c0
         steal = steal_share(host0, host_cpu_ticks())
-        share = None if counted is None else (counted.cpu_ns() - k0) / 1e9 / cpu
+        share = None if counted is None or cpu <= 0 else (counted.cpu_ns() - k0) / 1e9 / cpu
     finally:
         if counted is not None:
             counted.count_cpu(False)
         engine.close()
     return {"method": method, "transfer": transfer or {}, "workers": workers, "agent_steps": steps,
             "agent_steps_per_seed_episode": steps / (seeds * episodes), "wall_s": wall, "cpu_s": cpu,
-            "agent_steps_per_s": steps / wall, "agent_steps_per_cpu_s": steps / cpu, "compiled_share": share,
+            "agent_steps_per_s": steps / wall, "agent_steps_per_cpu_s": steps / cpu if cpu > 0 else float("nan"),
+            "compiled_share": share,
             "host_steal_share": steal}
 
 
