@@ -219,6 +219,15 @@ def _lockstep_row(n: int, method: str, learner_ms: float, run_step_ms: float) ->
             "with_learner_compute_and_messages": wire, "run_step_ms": run_step_ms, **ratios}
 
 
+def _engine_beside(n: int, method: str) -> dict:
+    """The sweep engine's CPU per agent-step for the run's scenario and method (one worker, 30 seeds, 5 episodes
+    after 3 of warm-up; the same learner step as the nodes')."""
+    from launch.bench.sweep_throughput import engine_rate
+
+    e = engine_rate(SCENARIO_OF_N[n], method, seeds=30, episodes=5)
+    return e | {"cpu_us_per_agent_step": 1e6 * e["cpu_s"] / e["agent_steps"]}
+
+
 def run(args: argparse.Namespace) -> int:
     ns = [int(x) for x in args.n.split(",")]
     methods = [x for x in args.methods.split(",") if x]
@@ -256,6 +265,10 @@ def run(args: argparse.Namespace) -> int:
                       f" timeouts {r['advice_timeouts']};"
                       f" agent RSS {r['max_agent_rss_mib']:.0f} MiB (learner {r['agent_learner']}, torch"
                       f" {'imported' if r['agent_torch_imported'] else 'not imported'}); host steal {100 * r['host_steal_share']:.0f} %", flush=True)
+                if not any(x.get("engine") for x in rows if (x["n"], x["method"]) == (n, meth)):
+                    r["engine"] = _engine_beside(n, meth)
+                    print(f"        the sweep engine, same scenario and method, 30 seeds in one process: "
+                          f"{r['engine']['cpu_us_per_agent_step']:.1f} us CPU per agent-step", flush=True)
                 if args.lockstep_floor and not any((x["n"], x["method"]) == (n, meth) for x in lockstep):
                     lockstep.append(_lockstep_row(n, meth, r["learner_ms_per_step_sum"] / n, r["step_ms"]))
             else:
