@@ -32,8 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the methods of the cell whose time is estimated (each measured with one worker)")
     p.add_argument("--cell-episodes", type=int, default=100_000, help="episodes of the estimated cell")
     p.add_argument("--cell-steps", type=float, default=None,
-                   help="agent-steps per seed-episode of the estimated cell (default: for 3a5m the published "
-                        "sweep's at 100,000 episodes, 27.6; else the measured early episodes', an upper bound)")
+                   help="agent-steps per seed-episode of the estimated cell (default: a range from the measured "
+                        "early episodes' (an upper bound) down to, for 3a5m, the published sweep's late ones, 23.5)")
     p.add_argument("--json", type=Path, help="write the figures here")
     p.set_defaults(func=main)
 
@@ -44,7 +44,7 @@ def main(args: argparse.Namespace) -> int:
 
     from protocol.run_files import write_json
     from protocol.versions import versions
-    from launch.bench.sweep_throughput import (PAPER_3A5M_STEPS_PER_SEED_EPISODE, cell_estimate, engine_rate,
+    from launch.bench.sweep_throughput import (LATE_3A5M_STEPS_PER_SEED_EPISODE, cell_estimate, engine_rate,
                                                host_isa, peak_rss, plain_loop_rate)
 
     from launch.commands.sweep import resolve_workers
@@ -96,14 +96,26 @@ def main(args: argparse.Namespace) -> int:
     cell = {m: by_method[m] for m in args.cell_methods.split(",") if m in by_method}
     if cell:
         speedup = engines[-1]["agent_steps_per_s"] / engines[0]["agent_steps_per_s"]
-        per = args.cell_steps or (PAPER_3A5M_STEPS_PER_SEED_EPISODE if args.scenario == "3a5m" else None)
-        estimate = cell_estimate(cell, args.seeds, args.cell_episodes, speedup, per)
-        basis = "the measured early episodes': an upper bound" if per is None else f"{per} per seed-episode"
+        lows = [args.cell_steps] if args.cell_steps else [None] + [LATE_3A5M_STEPS_PER_SEED_EPISODE] * (
+            args.scenario == "3a5m")
+        estimate = [cell_estimate(cell, args.seeds, args.cell_episodes, speedup, per) for per in lows]
+        hi, lo = estimate[0], estimate[-1]
+
+        def span(key: str, unit: float) -> str:
+            return f"{lo[key] / unit:.1f}" + ("" if lo is hi else f"-{hi[key] / unit:.1f}")
+
+        if args.cell_steps:
+            basis = f"{args.cell_steps} per seed-episode"
+        elif lo is hi:
+            basis = "the measured early episodes' length: an upper bound"
+        else:
+            early = max(r["agent_steps_per_seed_episode"] for r in cell.values())
+            basis = (f"{LATE_3A5M_STEPS_PER_SEED_EPISODE}-{early:.1f} per seed-episode: the published sweep's late "
+                     "episodes to the measured early ones")
         print(f"cell estimate: {args.scenario} {'+'.join(cell)} x{args.seeds} seeds x {args.cell_episodes} episodes: "
-              f"{estimate['agent_steps'] / 1e6:.0f} M agent-steps ({basis}), "
-              f"{estimate['cpu_s'] / 3600:.1f} CPU-hours: {estimate['wall_s_one_worker'] / 3600:.1f} h with 1 worker, "
-              f"{estimate['wall_s_workers'] / 3600:.1f} h with {engines[-1]['workers']} "
-              f"(their measured {speedup:.2f}x wall-clock)")
+              f"{span('agent_steps', 1e6)} M agent-steps ({basis}), {span('cpu_s', 3600)} CPU-hours: "
+              f"{span('wall_s_one_worker', 3600)} h with 1 worker, {span('wall_s_workers', 3600)} h with "
+              f"{engines[-1]['workers']} (their measured {speedup:.2f}x wall-clock)")
     out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
            "engine_15a3m": big, "engine_by_method": by_method, "cell_estimate": estimate,
            "plain_loop": plain, "ratio": ratio,

@@ -82,11 +82,11 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
             "host_steal_share": steal}
 
 
-#: Agent-steps per seed-episode of a 3a5m sweep of the paper's length (100,000 episodes), any of the four methods:
-#: docs/results/headline's 3a5m sweep (30 seeds x 20,000 episodes, its blocks' ``agent_steps``) has 33.4-33.8
-#: over its 20,000 episodes and 25.2-26.6 over its last 1,000; continued at that rate to 100,000: 80.6-82.9 M
-#: agent-steps per method, 27.6 per seed-episode (docs/usage.md, "kth sweep").
-PAPER_3A5M_STEPS_PER_SEED_EPISODE = 27.6
+#: Agent-steps per seed-episode of 3a5m late in training, any of the four methods: 23.3-24.3 in the last block
+#: (episodes 19,900-19,999) of docs/results/headline/3a5m/sparse-combination's 30 seeds (its ``agent_steps``),
+#: against 61.3-64.0 in its first. A cell of the paper's length spends the same share of its episodes in each
+#: regime (exploration anneals over the run's own length), so its mean lies between the two.
+LATE_3A5M_STEPS_PER_SEED_EPISODE = 23.5
 
 
 def cell_estimate(rates: dict[str, dict], seeds: int, episodes: int, speedup: float,
@@ -94,8 +94,8 @@ def cell_estimate(rates: dict[str, dict], seeds: int, episodes: int, speedup: fl
     """The time of one sweep cell (every method of ``rates``, ``seeds`` x ``episodes``) from measured engine rates.
 
     Each method's agent-steps are ``steps_per_seed_episode`` times seeds x episodes, or with None its measured
-    agent-steps per seed-episode (early training's: an upper bound, about twice the paper-length mean, as episodes
-    shorten while agents learn). KT-Hybrid's Igniting phase (10 %) is taken at MeTL-ES's rate when that was
+    agent-steps per seed-episode (early training's: an upper bound, as episodes shorten while agents learn; with
+    :data:`LATE_3A5M_STEPS_PER_SEED_EPISODE` the lower bound of a 3a5m cell). KT-Hybrid's Igniting phase (10 %) is taken at MeTL-ES's rate when that was
     measured. ``speedup``: the wall-clock gain of the worker count used.
     """
     cpu_s, steps = 0.0, 0.0
