@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -48,12 +49,15 @@ def _assert_same_sweep(a: Path, b: Path, methods: list[str]) -> None:
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory):
-    c = TwoNodeCluster(tmp_path_factory.mktemp("ray"))
-    try:
-        yield c.start()
-    finally:
-        c.stop()
+def cluster():
+    # A short dir of its own: Ray's AF_UNIX sockets (at most 107 bytes) live under it, and pytest's tmp dirs
+    # (with pytest-xdist's popen-gwN level) are too deep for them.
+    with tempfile.TemporaryDirectory(prefix="kth-ray-") as tmp:
+        c = TwoNodeCluster(Path(tmp))
+        try:
+            yield c.start()
+        finally:
+            c.stop()
 
 
 def test_an_address_that_does_not_answer_is_a_one_line_error(tmp_path):

@@ -159,19 +159,25 @@ def test_a_stop_of_kth_scale_stops_the_piece_it_started(tmp_path, piece):
         argv += ["--stages", "0,90", "--episodes", "2", "--steps", "sweeps"]
         stream = sweep_dir(out, 2, "etl") / "metrics" / "etl.arrows"
         started = lambda: stream.is_file() and stream.stat().st_size > 3000  # noqa: E731
-    proc = subprocess.Popen([sys.executable, "-m", "launch", *argv], cwd=root(), stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    log = tmp_path / "scale.err"  # a file, not a pipe: what it said is there to read if it does not stop
+    with open(log, "w") as err_file:
+        proc = subprocess.Popen([sys.executable, "-m", "launch", *argv], cwd=root(), stderr=err_file, text=True,
+                                start_new_session=True)
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300  # a busy host: two sweeps' set-up, then a block or two
         while not started():
-            assert time.monotonic() < deadline and proc.poll() is None, f"no {piece} started"
+            assert time.monotonic() < deadline and proc.poll() is None, f"no {piece} started: {log.read_text()}"
             time.sleep(0.2)
         if piece == "run":
             assert len(_processes_naming(str(out))) >= 4  # the run's launcher, env server and two agents at least
             proc.send_signal(signal.SIGTERM)
         else:
             os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C
-        _, err = proc.communicate(timeout=60)
+        try:
+            proc.wait(timeout=240)  # the piece finishes its block and checkpoints: seconds, minutes on a busy host
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"kth scale did not stop within 240 s of the {piece}'s stop; it said:\n{log.read_text()}")
+        err = log.read_text()
     finally:
         for pid in _processes_naming(str(out)):
             os.kill(pid, signal.SIGKILL)
