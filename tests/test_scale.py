@@ -156,6 +156,9 @@ def test_a_stop_of_kth_scale_stops_the_piece_it_started(tmp_path, piece):
         argv += ["--stages", "0", "--episodes", "4000", "--steps", "sweeps,runs"]
         started = lambda: any("agents ready" in p.read_text() for p in out.glob("runs/**/logs/env_server.log"))  # noqa: E731
     else:
+        # a schedule long enough (1,800 blocks to its 90 % stage) that on a busy host the stop still lands while
+        # the first sweep trains, not after the study's last piece
+        argv[argv.index("--schedule") + 1] = "20000"
         argv += ["--stages", "0,90", "--episodes", "2", "--steps", "sweeps"]
         stream = sweep_dir(out, 2, "etl") / "metrics" / "etl.arrows"
         started = lambda: stream.is_file() and stream.stat().st_size > 3000  # noqa: E731
@@ -188,4 +191,4 @@ def test_a_stop_of_kth_scale_stops_the_piece_it_started(tmp_path, piece):
     assert _processes_naming(str(out)) == []
     if piece == "sweep":
         progress = json.loads((sweep_dir(out, 2, "etl") / "progress.json").read_text())["etl"]
-        assert 0 < progress["checkpoint_block"] < 450 and not progress["complete"]  # its block finished and kept
+        assert 0 < progress["checkpoint_block"] < 1800 and not progress["complete"]  # its block finished and kept
