@@ -53,13 +53,15 @@ class Counters:
                         f"{name}_max": float(v.max())}
         return out
 
-    def report(self, agent: int, traffic: Traffic) -> m.Report:
-        """The ``report`` message of this node, now."""
+    def report(self, agent: int, traffic: Traffic, auto_switch: bool = False,
+               switch_episode: int | None = None) -> m.Report:
+        """The ``report`` message of this node, now (``switch_episode``: its own, under ``--switch-episode auto``)."""
         return m.Report(agent=agent, episodes=self.episodes, sent=self.sent.sum(0), sent_per_episode=self.sent,
                         received=self.received, rejected=dict(traffic.rejected), advice_timeouts=self.advice_timeouts,
                         late_replies=self.late_replies, env_messages=traffic.counts(), peak_rss_kib=peak_rss_kib(),
                         wall_s=time.perf_counter() - self.t_start, agent_steps=self.agent_steps,
-                        learner_s=self.learner_s, cpu_s=cpu_s() - self.cpu0, timings=self.timings())
+                        learner_s=self.learner_s, cpu_s=cpu_s() - self.cpu0, timings=self.timings(),
+                        auto_switch=auto_switch, switch_episode=switch_episode)
 
     def state(self, episodes_done: int) -> dict:
         """The run counters after ``episodes_done`` episodes, as arrays and ints (for a checkpoint)."""

@@ -292,7 +292,7 @@ class AgentNode:
             self._save_checkpoint(episodes_done)
 
     def report(self) -> m.Report:
-        return self.counters.report(self.i, self.wire.traffic)
+        return self.counters.report(self.i, self.wire.traffic, self.method.auto, self._switch_episode())
 
     def _finish(self) -> None:
         self.finished = True
@@ -306,17 +306,17 @@ class AgentNode:
             out.mkdir(parents=True, exist_ok=True)
             write_json(out / f"{self.name}.json", report_dict(rep) | {
                 "agent": self.name, "pid": os.getpid(), "learner_path": self.learner.path,
-                "torch_imported": "torch" in sys.modules} | self._switch())
+                "torch_imported": "torch" in sys.modules})
 
-    def _switch(self) -> dict:
+    def _switch_episode(self) -> int | None:
         """With ``--switch-episode auto``: this agent's first episode of the Boosting phase (None: it never
-        switched)."""
+        switched, or the switch is fixed)."""
         if not self.method.auto:
-            return {}
+            return None
         from agent_node import switching
 
         e = int(switching.switch_episodes(self.learner.rule_state)[0])
-        return {"switch_episode": e if e >= 0 else None}
+        return e if e >= 0 else None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -88,6 +88,9 @@ class Control:
             raise m.MessageError(f"second report of {i}")
         if msg.episodes != self.cfg.episodes:
             raise m.MessageError(f"report of {i} for {msg.episodes} episodes; the run has {self.cfg.episodes}")
+        if msg.auto_switch != self.method.auto:
+            raise m.MessageError(f"report of {i} {'has' if msg.auto_switch else 'lacks'} a switch episode; the run's "
+                                 f"switch episode is {self.method.switch_episode}")
         got = {"agent_steps": msg.agent_steps, "act_tx": msg.env_messages.get("act_tx", 0)}
         off = [f"{k} = {got[k]}" + (" (left out)" if k not in msg.env_messages and k != "agent_steps" else "")
                + f", the env server counted {v}" for k, v in self.counted(msg.agent).items() if got[k] != v]

@@ -81,4 +81,4 @@ def report_dict(r: m.Report) -> dict:
         "cpu_s": r.cpu_s,
         "timings": dict(r.timings),
         "episodes": r.episodes,
-    }
+    } | ({"switch_episode": r.switch_episode} if r.auto_switch else {})

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 import msgpack
@@ -564,9 +564,12 @@ class Report(Message):
     learner_s: float  # CPU time of the node's main thread inside the learner's calls (its own compute)
     cpu_s: float  # user + system CPU time of the process from its first observation to the report
     timings: dict[str, float]  # latency percentiles in ms (advice get round trip, query arrival to answer)
+    # --switch-episode auto: ``switch_episode`` is on the wire (nil: it never switched); not a field of its own
+    auto_switch: bool = field(default=False, metadata={"wire": False})
+    switch_episode: int | None = None  # with ``auto_switch``: the agent's first episode of the Boosting phase
 
     def wire(self):
-        return {"agent": int(self.agent), "episodes": int(self.episodes), "sent": _ints(self.sent),
+        d = {"agent": int(self.agent), "episodes": int(self.episodes), "sent": _ints(self.sent),
                 "sent_per_episode": np.ascontiguousarray(self.sent_per_episode, dtype="<i8").tobytes(),
                 "received": _ints(self.received), "rejected": {str(k): int(v) for k, v in self.rejected.items()},
                 "advice_timeouts": int(self.advice_timeouts), "late_replies": int(self.late_replies),
@@ -574,6 +577,9 @@ class Report(Message):
                 "peak_rss_kib": int(self.peak_rss_kib), "wall_s": float(self.wall_s),
                 "agent_steps": int(self.agent_steps), "learner_s": float(self.learner_s),
                 "cpu_s": float(self.cpu_s), "timings": {str(k): float(v) for k, v in self.timings.items()}}
+        if self.auto_switch:
+            d["switch_episode"] = None if self.switch_episode is None else int(self.switch_episode)
+        return d
 
     @classmethod
     def parse(cls, d, ctx):
@@ -599,7 +605,10 @@ class Report(Message):
                    _int(d["peak_rss_kib"], "peak_rss_kib"), _nonneg_f64(d["wall_s"], "wall_s"),
                    _int(d["agent_steps"], "agent_steps"), _nonneg_f64(d["learner_s"], "learner_s"),
                    _nonneg_f64(d["cpu_s"], "cpu_s"),
-                   _keyed_map(d["timings"], "timings", REPORT_TIMING_KEYS, _nonneg_f64, "float (ms)"))
+                   _keyed_map(d["timings"], "timings", REPORT_TIMING_KEYS, _nonneg_f64, "float (ms)"),
+                   "switch_episode" in d,
+                   None if d.get("switch_episode") is None else _int(d["switch_episode"], "switch_episode", 0,
+                                                                      episodes - 1))
 
 
 def rejection(kind: str, agent: int, reason: str) -> str:
@@ -662,10 +671,10 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     m.TYPE: m for m in (Observation, Action, EvalObservation, EvalAction, EnvState, Experience, Skip, AdviceQuery,
                         AdviceReply, Ready, Progress, Report, Stop, Error)
 }
-_FIELDS = {t: frozenset(f.name for f in fields(m)) for t, m in MESSAGE_TYPES.items()}
+_FIELDS = {t: frozenset(f.name for f in fields(m) if f.metadata.get("wire", True)) for t, m in MESSAGE_TYPES.items()}
 _KEYS = {t: names | {"v", "t"} for t, names in _FIELDS.items()}  # a map's keys when every field is there
 #: Fields a sender may leave out (later additions: an older or outside implementation does not send them).
-_OPTIONAL = {"ready": frozenset({"stop_episode"})}
+_OPTIONAL = {"ready": frozenset({"stop_episode"}), "report": frozenset({"switch_episode"})}
 
 
 def encode(msg: Message) -> bytes:

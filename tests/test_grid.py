@@ -80,7 +80,7 @@ def test_a_bad_grid_is_a_one_line_error_before_any_work(tmp_path, capsys, text, 
 
 def test_a_ray_address_that_does_not_answer_stops_the_grid_before_any_work(tmp_path):
     pytest.importorskip("ray")
-    from launch.bench.ray_cluster import free_port
+    from protocol.session import free_port
 
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "launch", "grid", str(_grid(tmp_path, GRID)), "--out", str(out),

@@ -46,6 +46,10 @@ def samples() -> list[m.Message]:
         m.EvalObservation(100, 2, 5, 1, obs, feas.copy()),
         m.EvalAction(100, 2, 5, 1, 4),
         m.Error(2, "ready", "ready: schema version 1, expected 2", True),
+        m.Report(0, 2, np.zeros(3, np.int64), np.zeros((2, 3), np.int64), np.zeros(3, np.int64), {}, 0, 0, {}, 1,
+                 0.5, 4, 0.0, 0.5, {}, True, 1),  # --switch-episode auto: switched at episode 1
+        m.Report(0, 2, np.zeros(3, np.int64), np.zeros((2, 3), np.int64), np.zeros(3, np.int64), {}, 0, 0, {}, 1,
+                 0.5, 4, 0.0, 0.5, {}, True, None),  # --switch-episode auto: never switched
         m.Report(1, 2, np.array([3, 2, 1]), np.array([[1, 1, 0], [2, 1, 1]]), np.array([4, 0, 5]),
                  {"exp": 2}, 0, 1, {"obs_rx": 10, "act_tx": 9}, 250_000, 3.25, 40, 1.5, 2.75,
                  {"get_rtt_ms_p50": 0.4}),
@@ -231,6 +235,8 @@ def test_report_counters_are_checked():
     ({"rejected": {"act": 1}}, "rejected key 'act'"),  # agents never receive actions
     ({"sent": [3, 2, 0]}, "not the sum of sent_per_episode"),
     ({"wall_s": -0.5}, "wall_s = -0.5 is negative"),
+    ({"switch_episode": 2}, "switch_episode = 2 is outside 0..1"),  # the first Boosting episode of a 2-episode run
+    ({"switch_episode": 1.0}, "switch_episode must be an integer"),
 ])
 def test_report_fields_are_checked_one_by_one(change, needle):
     """A report's maps have a fixed key scheme and its numbers agree with each other (protocol/README.md)."""

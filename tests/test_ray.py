@@ -17,7 +17,8 @@ import torch
 pytest.importorskip("ray")
 pytestmark = pytest.mark.xdist_group("ray")  # one cluster at a time: every test here on one worker
 
-from launch.bench.ray_cluster import TwoNodeCluster, free_port  # noqa: E402
+from launch.bench.ray_cluster import TwoNodeCluster  # noqa: E402
+from protocol.session import free_port  # noqa: E402
 
 from launch.sweep.config import SweepConfig  # noqa: E402
 from launch.sweep.runner import prepare_dir, run_sweep  # noqa: E402
@@ -69,16 +70,22 @@ def test_an_address_that_does_not_answer_is_a_one_line_error(tmp_path):
 
 @pytest.mark.slow
 def test_slices_on_both_nodes_give_the_episodes_of_one_process(cluster, tmp_path):
-    cfg = dict(scenario="3a5m", methods=["kt-hybrid"], seeds=3, seed=4, episodes=12, switch_episode=5, block=4,
-               eval_every=6, eval_episodes=2)
+    """KT-Hybrid with each agent's own switch (``--switch-episode auto``, a low lambda: the agents switch within the
+    run): the actors' episodes, evaluations and switch episodes are those of one process."""
+    cfg = dict(scenario="3a5m", methods=["kt-hybrid"], seeds=3, seed=4, episodes=24, switch_episode="auto", block=4,
+               eval_every=12, eval_episodes=2, transfer={"switch_lambda": 0.5})
     ref = _reference(tmp_path, **cfg)
     out = tmp_path / "ray"
     r = _kth("sweep", "--ray", cluster.address, "--workers", "2", "--scenario", "3a5m", "--methods", "kt-hybrid",
-             "--seeds", "3", "--seed", "4", "--episodes", "12", "--switch-episode", "5", "--block", "4",
-             "--eval-every", "6", "--eval-episodes", "2", "--no-progress", "--out", str(out), env=cluster.env)
+             "--seeds", "3", "--seed", "4", "--episodes", "24", "--switch-episode", "auto", "--switch-lambda", "0.5",
+             "--block", "4", "--eval-every", "12", "--eval-episodes", "2", "--no-progress", "--out", str(out),
+             env=cluster.env)
     assert r.returncode == 0, r.stderr
     _assert_same_sweep(ref, out, cfg["methods"])
     assert (out / "eval.parquet").exists()  # the greedy evaluations ran on the actors too
+    switches = [json.loads((d / "summary.json").read_text())["methods"]["kt-hybrid"]["switch_episodes"]
+                for d in (ref, out)]
+    assert switches[0] == switches[1] and any(e is not None for row in switches[0].values() for e in row)
     placed = json.loads((out / "summary.json").read_text())["backend"]["kt-hybrid"]
     assert placed["backend"] == "ray" and placed["address"] == cluster.address
     assert [s["seeds"] for s in placed["slices"]] == [[4, 5], [6, 6]]

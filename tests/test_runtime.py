@@ -27,6 +27,7 @@ from agent_node.methods import REGISTRY, make_method
 from env_server.mnt_core import Outcome, scenario_config
 from launch.reading_sets import beyond
 from launch.sweep.engine import SweepEngine
+from protocol.session import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -86,12 +87,6 @@ def connect(port: int, timeout: float = 120.0):
             if time.monotonic() > deadline:
                 pytest.fail("the run's router never came up")
             time.sleep(0.2)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 #: Every registered method: 20 episodes (eTL 15, the shortest run that shows its advice; a switching method 24 with its
@@ -458,6 +453,11 @@ def test_run_matches_engine_with_each_agents_own_switch(tmp_path):
     assert len(set(first.tolist())) > 1 and (first > 0).all(), "the agents should switch at different episodes"
     assert (boosting.argmax(0) == first).all()
     assert summary["switch_episodes"] == {f"agent_{i}": int(e) for i, e in enumerate(first)}
+    from protocol import messages as m
+    from protocol.recording import TX, open_record
+    ctx = m.Context.of(scenario_config("3a5m"))
+    reports = [m.decode(r.data, ctx, m.Report) for r in open_record(tmp_path).messages(["report"], TX)]
+    assert {f"agent_{r.agent}": r.switch_episode for r in reports} == summary["switch_episodes"]  # in the record
     assert np.array_equal(ep["outcomes"], np.array([r.outcomes[0] for r in results]))
     assert np.array_equal(ep["messages"], np.array([r.messages[0] for r in results]))
     mixed = boosting.any(1) & ~boosting.all(1)  # episodes with both phases in the field: sharing and advice

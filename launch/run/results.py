@@ -165,6 +165,7 @@ def closing_lines(cfg: RunConfig) -> list[str]:
                        *(["--switch-episode", str(cfg.switch_episode)] if cfg.switch_episode is not None else []),
                        *_flags(cfg)])
     sweep_out = f"runs/sweep-{cfg.scenario}-{cfg.episodes}"
+    methods = list(dict.fromkeys([*DEFAULT_METHODS, cfg.method]))  # the paper's four, and this run's
     replay = [
         f"  kth replay {out}                # the MCAP record: messages by kind, per episode, a timeline",
         f"  kth replay {out} --episode {cfg.episodes - 1} --render last.gif   # re-play and draw the last episode",
@@ -176,10 +177,11 @@ def closing_lines(cfg: RunConfig) -> list[str]:
         f"kth run: plots {out / 'success.png'}, {out / 'messages.png'}; table: kth report {out}",
         "next:",
         *replay,
-        f"  kth scale --method {cfg.method} --n 3,5,10 --episodes 20 --out runs/scale   # messages vs agents, real runs",
-        f"  kth sweep --methods {','.join(DEFAULT_METHODS)} --seeds 3 {same} --out {sweep_out}"
-        f"   # the same config in the batched engine, {len(DEFAULT_METHODS)} methods x 3 seeds",
+        f"  kth scale --methods {cfg.method} --n 3,5,10 --episodes 20 --out runs/scale   # messages vs agents, real runs",
+        f"  kth sweep --methods {','.join(methods)} --seeds 3 {same} --out {sweep_out}"
+        f"   # the same config in the batched engine, {len(methods)} methods x 3 seeds",
     ]
+
 
 def cpu_per_step(res: dict, agents: dict, launcher_cpu_ms: float | None) -> dict:
     """CPU milliseconds per env step during the episodes: every node's (the env server's includes the

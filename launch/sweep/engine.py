@@ -8,7 +8,7 @@ order an agent node receives them (own experience first, then by sender id).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable
 
 import numpy as np
@@ -37,6 +37,10 @@ class EpisodeResult:
     deliveries: np.ndarray  # (S,) int64
     agent_steps: np.ndarray  # (S,) int64 steps of acting agents
     boosting: np.ndarray  # (S, n) bool: the agent played the episode in a switching method's second phase
+
+
+#: The fields of :class:`EpisodeResult`, in order: what a backend's worker sends back per episode.
+RESULT_FIELDS = tuple(f.name for f in fields(EpisodeResult))
 
 
 class SweepEngine:

@@ -22,10 +22,8 @@ import numpy as np
 import torch
 
 from launch.sweep.backends.base import BackendError, join_states, seed_slices, split_state
-from launch.sweep.engine import EpisodeResult, SweepEngine
+from launch.sweep.engine import RESULT_FIELDS, EpisodeResult, SweepEngine
 from protocol.stop_signals import STOP_SIGNALS
-
-_RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps", "boosting")
 
 
 def _pack(arrays: dict[str, np.ndarray]) -> bytes:
@@ -55,7 +53,7 @@ def _worker(conn, engine_args: tuple, engine_kwargs: dict, threads: int) -> None
                 for e in range(first, stop):
                     results.append(engine.run_episode(e))
                     conn.send_bytes(b".")  # one episode done (progress)
-                conn.send_bytes(_pack({f: np.stack([getattr(r, f) for r in results]) for f in _RESULT_FIELDS}))
+                conn.send_bytes(_pack({f: np.stack([getattr(r, f) for r in results]) for f in RESULT_FIELDS}))
             elif op == b"eval":
                 conn.send_bytes(_pack({"outcomes": engine.evaluate(int(arg))}))
             elif op == b"state":
@@ -143,7 +141,7 @@ class ShardedEngine:
             for _ in range(min(done) - shown):
                 on_episode()
             shown = min(done)
-        return [EpisodeResult(*(np.concatenate([p[f][k] for p in parts]) for f in _RESULT_FIELDS))
+        return [EpisodeResult(*(np.concatenate([p[f][k] for p in parts]) for f in RESULT_FIELDS))
                 for k in range(stop - first)]
 
     def evaluate(self, n_episodes: int) -> np.ndarray:

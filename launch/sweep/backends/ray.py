@@ -37,9 +37,8 @@ from agent_node.config import LearnerConfig, TransferConfig
 from agent_node.methods import Method
 from env_server.mnt_core import MNTConfig
 from launch.sweep.backends.base import BackendError, join_states, seed_slices, split_state
-from launch.sweep.engine import EpisodeResult, SweepEngine
+from launch.sweep.engine import RESULT_FIELDS, EpisodeResult, SweepEngine
 
-_RESULT_FIELDS = ("outcomes", "messages", "deliveries", "agent_steps", "boosting")
 #: Seconds to wait for the actors of one method to start (a worker process importing torch on a busy node).
 PLACE_TIMEOUT_S = 180.0
 #: Calls per actor and block of episodes (so progress moves ten times per block).
@@ -71,7 +70,7 @@ class _Slice:
     def episodes(self, first: int, stop: int) -> dict[str, np.ndarray]:
         """Play and learn episodes ``first .. stop - 1`` of the slice's seeds; each field stacked over them."""
         results = self.engine.run_block(first, stop)
-        return {f: np.stack([getattr(r, f) for r in results]) for f in _RESULT_FIELDS}
+        return {f: np.stack([getattr(r, f) for r in results]) for f in RESULT_FIELDS}
 
     def evaluate(self, n_episodes: int) -> np.ndarray:
         """(S, M, n) outcomes of M greedy episodes of the slice's seeds (see :meth:`SweepEngine.evaluate`)."""
@@ -143,7 +142,7 @@ class RayEngine:
         for k, (a0, a1) in enumerate(bounds):
             parts = [self._get(i, refs[i][k]) for i in range(len(self._actors))]
             for j in range(a1 - a0):
-                results.append(EpisodeResult(*(np.concatenate([p[f][j] for p in parts]) for f in _RESULT_FIELDS)))
+                results.append(EpisodeResult(*(np.concatenate([p[f][j] for p in parts]) for f in RESULT_FIELDS)))
                 on_episode()
         return results
 
