@@ -24,8 +24,8 @@ def _rows(rows: list[tuple]) -> pa.Table:
 
 def test_windows_of_a_run():
     assert phases.windows(5000, 500) == {"first 10%": (0, 500), "last 10%": (4500, 5000),
-                                         "before E": (0, 500), "from E": (500, 5000)}
-    assert phases.windows(30, None) == {"first 10%": (0, 3), "last 10%": (27, 30)}
+                                         "before E": (0, 500), "from E": (500, 5000), "all": (0, 5000)}
+    assert phases.windows(30, None) == {"first 10%": (0, 3), "last 10%": (27, 30), "all": (0, 30)}
 
 
 def test_messages_per_episode_by_hand():

@@ -85,6 +85,7 @@ def against_markdown(against: dict[str, dict[str, dict]], reference: Path) -> st
 def messages_markdown(figures: dict[str, dict[str, dict]]) -> str:
     """One row per (dir, method): transfer messages per episode in each window, mean [95 % CI] over seeds."""
     names = list(dict.fromkeys(w for ms in figures.values() for m in ms.values() for w in m))
+    names.sort(key=lambda w: w == "all")  # the whole run last
     rows = ["", "### Transfer messages per episode by phase (all kinds, mean over seeds [95 % CI])", "",
             "| dir | method | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for d, methods in figures.items():
@@ -95,9 +96,8 @@ def messages_markdown(figures: dict[str, dict[str, dict]]) -> str:
                 ci = f and f["ci95"]
                 cells.append("-" if f is None else f"{f['mean']:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""))
             rows.append(f"| {d} | {method} | " + " | ".join(cells) + " |")
-    rows += ["", "E: the sweep's KT-Hybrid switch episode (every method of the sweep over the same episodes); a "
-                 "window holds the blocks that start in it "
-                 "(launch/sweep/phases.py)."]
+    rows += ["", "E: the sweep's KT-Hybrid switch episode (every method of the sweep over the same episodes); all: "
+                 "every episode of the run; a window holds the blocks that start in it (launch/sweep/phases.py)."]
     return "\n".join(rows)
 
 def _paired_header(keys) -> str:

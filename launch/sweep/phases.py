@@ -18,13 +18,14 @@ from launch.sweep import metrics, stats
 
 
 def windows(episodes: int, switch_episode: int | str | None, fraction: float = 0.1) -> dict[str, tuple[int, int]]:
-    """name -> [first, stop) episode range of block starts: ``first 10 %``, ``last 10 %``, and with a
-    switch episode E ``before E`` and ``from E`` (not with ``auto``: each agent's E is its own)."""
+    """name -> [first, stop) episode range of block starts: ``first 10 %``, ``last 10 %``, with a
+    switch episode E ``before E`` and ``from E`` (not with ``auto``: each agent's E is its own), and
+    ``all`` (the whole run: what a run costs)."""
     edge = max(1, int(round(episodes * fraction)))
     out = {f"first {fraction:.0%}": (0, edge), f"last {fraction:.0%}": (episodes - edge, episodes)}
     if isinstance(switch_episode, int):
         out |= {"before E": (0, switch_episode), "from E": (switch_episode, episodes)}
-    return out
+    return out | {"all": (0, episodes)}
 
 
 def messages_per_episode(table: pa.Table, method: str, first: int, stop: int) -> dict:
