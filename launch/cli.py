@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import signal
 import sys
 
 #: Subcommand modules; each has ``register(subparsers)`` that adds its parser and sets ``func``.
@@ -45,13 +44,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``kth`` console script; returns the exit status. SIGTERM and SIGHUP stop a command as a
-    Ctrl-C that cannot wait does (a sweep goes on from its last checkpoint with ``--resume``)."""
+    """Entry point of the ``kth`` console script; returns the exit status. Ctrl-C, SIGTERM and SIGHUP stop a
+    command the same way (a sweep goes on from its last checkpoint with ``--resume``), also where SIGINT was
+    inherited ignored (``kth scale &`` in a script), as the nodes and ``kth run`` do."""
     from protocol.stop_signals import handled, interrupt
 
     args = build_parser().parse_args(argv)
     try:
-        with handled(interrupt, (signal.SIGTERM, signal.SIGHUP)):
+        with handled(interrupt):
             return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -119,6 +119,12 @@ def test_a_small_study_counts_real_runs_equal_to_the_engine(tmp_path, capsys):
     assert json.loads((out / "scale.json").read_text())["real"] == res["real"]
 
 
+def _sigint_ignored() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _processes_naming(text: str) -> list[int]:
     """The pids of every process whose command line names ``text``."""
     from pathlib import Path
@@ -138,9 +144,9 @@ def _processes_naming(text: str) -> list[int]:
 @pytest.mark.parametrize("piece", ["run", "sweep"])
 def test_a_stop_of_kth_scale_stops_the_piece_it_started(tmp_path, piece):
     """``kill`` of ``kth scale`` alone while a real run plays: the run's launcher and its nodes (in sessions of their
-    own) stop with it. Ctrl-C at its terminal (its whole process group) while a sweep trains: the sweep gets one
-    stop, so it finishes its block and checkpoints. Either way ``kth scale`` exits 130 and no process of the study
-    is left."""
+    own) stop with it. Ctrl-C at its terminal (its whole process group) while a sweep trains, ``kth scale`` started
+    with SIGINT inherited ignored (``&`` in a script): the sweep gets one stop, so it finishes its block and
+    checkpoints. Either way ``kth scale`` exits 130 and no process of the study is left."""
     import json
     import signal
     import subprocess
@@ -165,7 +171,7 @@ def test_a_stop_of_kth_scale_stops_the_piece_it_started(tmp_path, piece):
     log = tmp_path / "scale.err"  # a file, not a pipe: what it said is there to read if it does not stop
     with open(log, "w") as err_file:
         proc = subprocess.Popen([sys.executable, "-m", "launch", *argv], cwd=root(), stderr=err_file, text=True,
-                                start_new_session=True)
+                                start_new_session=True, preexec_fn=_sigint_ignored if piece == "sweep" else None)
     try:
         deadline = time.monotonic() + 300  # a busy host: two sweeps' set-up, then a block or two
         while not started():
