@@ -281,8 +281,8 @@ def test_transfer_options_need_a_method_that_uses_them():
 
 
 def test_plots_of_one_method_at_several_e_draw_a_named_curve_per_dir(tmp_path):
-    """``kth report A B --plots``: KT-Hybrid in two dirs (another E) is two curves named by their dirs, coloured
-    apart from each other and from I-DQN's own colour, and no single E line is drawn for the two."""
+    """``kth report A B --plots``: KT-Hybrid in two dirs (another E) is two curves named by their readings and E,
+    coloured apart from each other and from I-DQN's own colour, and no single E line is drawn for the two."""
     import pyarrow.parquet as pq
 
     from launch.report.load import switch_episode
@@ -296,7 +296,7 @@ def test_plots_of_one_method_at_several_e_draw_a_named_curve_per_dir(tmp_path):
     assert switch_episode(dirs[:1]) == 1 and switch_episode(dirs) is None
     assert kth(["report", *map(str, dirs), "--plots", str(tmp_path / "plots")]) == 0
     names = set(pq.read_table(tmp_path / "plots" / "metrics.parquet").column("method").to_pylist())
-    assert names == {"idqn", f"kt-hybrid [{dirs[0]}]", f"kt-hybrid [{dirs[1]}]"}
+    assert names == {"idqn", "kt-hybrid [reference, E = 1]", "kt-hybrid [reference, E = 3]"}
     assert (tmp_path / "plots" / "success.png").stat().st_size > 0
     colors = _colors(sorted(names))
     assert colors["idqn"] == COLORS["idqn"] and len(set(colors.values())) == 3

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from launch.report.figures import (across_scenarios, against_figures, holm_family, messages_figures, paired_figures,
                                    report_json)
-from launch.report.load import auto_switches, load_partial, load_summaries, name_curves, switch_episode
+from launch.report.load import (auto_switches, curve_switches, load_partial, load_summaries, name_curves,
+                                switch_episode)
 from launch.report.markdown import (against_markdown, holm_markdown, markdown_table, messages_markdown,
                                     readings_text, statistics_markdown, switches_markdown)
 
@@ -113,5 +114,6 @@ def main(args: argparse.Namespace) -> int:
         scenario = next(iter(table))
         seeds = sorted({e["seeds"] for e in table[scenario].values()})
         plots.plot_sweep(merged, args.plots, title=f"{scenario}, {'/'.join(map(str, seeds))} seeds",
-                         switch_episode=switch_episode(args.dirs), evals=evals)
+                         switch_episode=switch_episode(args.dirs), evals=evals,
+                         switches=None if partial is not None else curve_switches(args.dirs))
     return 0

@@ -35,19 +35,29 @@ def load_summaries(dirs: list[Path]) -> dict[str, dict[str, dict]]:
 
 def row_names(rows: list[tuple[Path, str, str]]) -> dict[tuple[Path, str], str]:
     """(dir, method) -> the name of its row (and curve): ``method``, or for a method run in several dirs of
-    one scenario ``method [reading value, ...]`` by the readings off their defaults, ``method [dir]`` when
-    the dirs share them (another E, say). ``rows``: (dir, scenario, method) of every method of every dir."""
+    one scenario ``method [reading value, ...]`` by the readings off their defaults, with ``E = ...`` when
+    their switch episodes differ, ``method [dir]`` when the dirs share both. ``rows``: (dir, scenario, method)
+    of every method of every dir."""
     names = {}
     for d, scenario, method in rows:
         twins = [other for other, s, m in rows if (s, m) == (scenario, method)]
         name = method
         if len(twins) > 1:
             labels = [reading_label(t) for t in twins]
+            switches = [_switch_of(t) for t in twins]
+            if len(set(labels)) < len(labels) and len(set(switches)) > 1:
+                labels = [f"{label}, E = {e}" for label, e in zip(labels, switches)]
             if len(set(labels)) < len(labels):
                 labels = [str(t) for t in twins]
             name = f"{method} [{labels[twins.index(d)]}]"
         names[d, method] = name
     return names
+
+def _switch_of(d: Path) -> int | str | None:
+    """A dir's switch episode E from its config.json (an int, ``auto``, or None)."""
+    cfg_file = Path(d) / "config.json"
+    return json.loads(cfg_file.read_text())["config"].get("switch_episode") if cfg_file.exists() else None
+
 
 def _methods(d: Path, summary: dict) -> dict[str, dict]:
     """method -> summary entry of a sweep dir's summary.json, or of a ``kth run`` dir (one method, one
@@ -172,14 +182,18 @@ def auto_switches(dirs: list[Path]) -> dict[str, dict[str, dict[str, list]]]:
 
 def switch_episode(dirs: list[Path]) -> int | None:
     """KT-Hybrid's E from the dirs' config.json, when they agree on one (None if none has one, or several)."""
-    found = set()
-    for d in dirs:
-        cfg_file = Path(d) / "config.json"
-        if cfg_file.exists():
-            e = json.loads(cfg_file.read_text())["config"].get("switch_episode")
-            if isinstance(e, int):  # not "auto": each agent's own (auto_switches)
-                found.add(e)
+    found = {e for e in map(_switch_of, dirs) if isinstance(e, int)}  # not "auto": each agent's own (auto_switches)
     return found.pop() if len(found) == 1 else None
+
+
+def curve_switches(dirs: list[Path]) -> dict[str, list[int]]:
+    """Curve name (as :func:`name_curves` names it) -> the switch episode of every agent of every seed, for the
+    methods that switched by ``--switch-episode auto``; agents that never switched are left out."""
+    auto = auto_switches(dirs)
+    summaries = {Path(d): json.loads((Path(d) / "summary.json").read_text()) for d in dirs}
+    names = row_names([(d, s["scenario"], m) for d, s in summaries.items() for m in _methods(d, s)])
+    return {names[Path(d), m]: sorted(e for row in seeds.values() for e in row if e is not None)
+            for d, methods in auto.items() for m, seeds in methods.items()}
 
 
 def name_curves(dirs: list[Path], tables: list) -> list:

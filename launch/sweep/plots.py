@@ -67,11 +67,14 @@ def _colors(names: list[str]) -> dict[str, tuple]:
 
 
 def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: bool = False,
-          switch_episode: int | str | None = None, marker: str | None = None) -> dict:
+          switch_episode: int | str | None = None, marker: str | None = None,
+          switches: dict[str, list[int]] | None = None) -> dict:
     """One curve per method, a band where it has two seeds or more; ``ylabel`` gets ``(<what>, <interval_note>)``
     with ``{}`` standing for it. ``log``: a symmetric-log axis (linear near 0), on which a method that sends
-    nothing stays visible as a line at 0, with "(none)" in the legend. Returns the legend's labels, the y-axis
-    label, scale and limits, and the number of bands (what a reader of the picture sees)."""
+    nothing stays visible as a line at 0, with "(none)" in the legend. ``switches``: curve -> each agent's own
+    switch episode (``--switch-episode auto``), drawn as ticks along the bottom in the curve's colour. Returns the
+    legend's labels, the y-axis label, scale and limits, and the number of bands (what a reader of the picture
+    sees)."""
     with _DRAWING:  # matplotlib is not thread-safe; kth grid finishes sweeps in threads
         fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
         curves = {m: _curves(table, m, values) for m in dict.fromkeys(table.column("method").to_pylist())}
@@ -89,6 +92,11 @@ def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: boo
         if isinstance(switch_episode, int) and switching:  # not "auto": each agent's E is its own
             ax.axvline(switch_episode, color=COLORS[switching[0].split(" [")[0]], ls="--", lw=1,
                        label=f"E = {switch_episode}")
+        for method, episodes in (switches or {}).items():
+            if method in curves and episodes:
+                ax.plot(episodes, np.zeros(len(episodes)), ls="none", marker="|", ms=12, alpha=0.6,
+                        color=colors[method], clip_on=False,
+                        label=f"{method}: switch of each agent (median {int(np.median(episodes)):,})")
         ax.set_xlabel("episode")
         ax.set_ylabel(ylabel.format(interval_note([c[4] for c in curves.values()])))
         if log:
@@ -106,23 +114,26 @@ def _plot(table: pa.Table, path: Path, values, ylabel: str, title: str, log: boo
 
 
 def plot_sweep(table: pa.Table, out: Path, title: str, switch_episode: int | str | None = None,
-               evals: pa.Table | None = None) -> dict[str, dict]:
+               evals: pa.Table | None = None, switches: dict[str, list[int]] | None = None) -> dict[str, dict]:
     """Write ``success.png`` and ``messages.png`` into ``out`` (and ``eval.png`` from ``evals``, the greedy
-    evaluation rows); ``switch_episode`` is KT-Hybrid's E. File name -> what :func:`_plot` returns."""
+    evaluation rows); ``switch_episode`` is KT-Hybrid's E, ``switches`` each agent's own under ``auto``
+    (:func:`_plot`). File name -> what :func:`_plot` returns."""
     out = Path(out)
     shown = {}
     if evals is not None and evals.num_rows:
         m = int(np.asarray(evals["episodes"])[0])
         shown["eval.png"] = _plot(evals, out / "eval.png", lambda t: np.asarray(t["eval_success"]),
                                   f"greedy success rate ({m} episodes, {{}})", f"Greedy evaluation, {title}",
-                                  switch_episode=switch_episode, marker="o")
+                                  switch_episode=switch_episode, marker="o", switches=switches)
     shown["success.png"] = _plot(table, out / "success.png", lambda t: np.asarray(t["success"]),
-                                 "success rate (per block, {})", f"Success rate, {title}", switch_episode=switch_episode)
+                                 "success rate (per block, {})", f"Success rate, {title}",
+                                 switch_episode=switch_episode, switches=switches)
 
     def per_episode(t: pa.Table) -> np.ndarray:
         total = sum(np.asarray(t[k], dtype=np.float64) for k in TRANSFER_KINDS)
         return total / np.asarray(t["episodes"])
 
     shown["messages.png"] = _plot(table, out / "messages.png", per_episode, "transfer messages per episode ({})",
-                                  f"Transfer messages (all kinds), {title}", log=True, switch_episode=switch_episode)
+                                  f"Transfer messages (all kinds), {title}", log=True, switch_episode=switch_episode,
+                                  switches=switches)
     return shown
