@@ -58,22 +58,24 @@ def test_some_results_are_published():
 
 
 SCALE = ROOT / "docs/results/scale/scale.json"
+#: Every published scaling study: the paper's methods' (``SCALE``) and the studies of methods added later.
+SCALES = sorted((ROOT / "docs/results/scale").rglob("scale.json"))
 
 
-def _published_study(stages: tuple[int, ...]):
-    """The published scaling study, with only these stages."""
+def _published_study(stages: tuple[int, ...], path: Path = SCALE):
+    """The published scaling study of ``path``, with only these stages."""
     from launch.scale.study import Study
 
-    res = json.loads(SCALE.read_text())
+    res = json.loads(path.read_text())
     study = Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["study"].items() if k != "starts"})
     return replace(study, stages=stages)
 
 
-def _assert_published_windows(study, out: Path, n: int, method: str) -> None:
+def _assert_published_windows(study, out: Path, n: int, method: str, path: Path = SCALE) -> None:
     """The engine's count of each of the study's windows of (n, method), every seed, equals the published one."""
     from launch.scale.measure import engine_window
 
-    engine = json.loads(SCALE.read_text())["engine"]
+    engine = json.loads(path.read_text())["engine"]
     for k in study.starts.values():
         want = sorted((e["seed"], e["per_episode"]) for e in engine if (e["n"], e["method"], e["k"]) == (n, method, k))
         got = sorted((r["seed"], r["per_episode"]) for r in engine_window(study, out, n, method, k))
@@ -81,25 +83,41 @@ def _assert_published_windows(study, out: Path, n: int, method: str) -> None:
 
 
 @pytest.mark.slow
-def test_published_scale_engine_counts_of_stage_zero_recompute_exactly(tmp_path):
-    """The scaling study's stage-0 windows start from the learners' initial state, so no sweep is needed to count
+@pytest.mark.parametrize("path", SCALES, ids=[str(p.parent.relative_to(ROOT / "docs/results")) for p in SCALES])
+def test_published_scale_engine_counts_of_stage_zero_recompute_exactly(tmp_path, path):
+    """The scaling studies' stage-0 windows start from the learners' initial state, so no sweep is needed to count
     them again: n = 2 and 3, every method and seed, every per-episode count equal to the published one."""
-    study = _published_study(stages=(0,))
+    study = _published_study((0,), path)
     for n in (2, 3):
         for method in study.methods:
-            _assert_published_windows(study, tmp_path, n, method)
+            _assert_published_windows(study, tmp_path, n, method, path)
+
+
+def _trained_cases() -> list[tuple[Path, str]]:
+    """Per published scaling study, the method whose later windows the suite trains again: one with a switch
+    where there is one (both of its phases in the windows), else its first."""
+    from agent_node.methods import switching_methods
+
+    out = []
+    for path in SCALES:
+        methods = json.loads(path.read_text())["study"]["methods"]
+        out.append((path, (switching_methods(methods) or methods)[0]))
+    return out
 
 
 @pytest.mark.slow
-def test_published_scale_engine_counts_of_later_stages_recompute_exactly(tmp_path):
-    """The later stages start from a trained state, so the study's own sweep command trains it again: KT-Hybrid at
-    n = 2 (sharing before E, advice after it) from the initial state to the states kept before episodes 1,250 and
-    4,500; both windows' counts, every seed, equal the published ones (and so the real runs', which equal them)."""
+@pytest.mark.parametrize("path,method", _trained_cases(),
+                         ids=[f"{p.parent.relative_to(ROOT / 'docs/results')}-{m}" for p, m in _trained_cases()])
+def test_published_scale_engine_counts_of_later_stages_recompute_exactly(tmp_path, path, method):
+    """The later stages start from a trained state, so the study's own sweep command trains it again (KT-Hybrid in
+    the paper's methods' study: sharing before E, advice after it) at n = 2, from the initial state to the states
+    kept before episodes 1,250 and 4,500; both windows' counts, every seed, equal the published ones (and so the
+    real runs', which equal them)."""
     import subprocess
 
     from launch.scale.study import root, sweep_command
 
-    published = json.loads(SCALE.read_text())["study"]["stages"]
-    study = _published_study(stages=tuple(p for p in published if p))
-    subprocess.run(sweep_command(study, tmp_path, 2, "kt-hybrid"), cwd=root(), check=True, capture_output=True)
-    _assert_published_windows(study, tmp_path, 2, "kt-hybrid")
+    published = json.loads(path.read_text())["study"]["stages"]
+    study = _published_study(tuple(p for p in published if p), path)
+    subprocess.run(sweep_command(study, tmp_path, 2, method), cwd=root(), check=True, capture_output=True)
+    _assert_published_windows(study, tmp_path, 2, method, path)
