@@ -110,6 +110,10 @@ def test_a_small_study_counts_real_runs_equal_to_the_engine(tmp_path, capsys):
     assert "| metl-es | 0 % | 3 | 2 |" in (out / "scale.md").read_text()
     assert (out / "scale.png").stat().st_size > 0
     capsys.readouterr()
+    # the real runs do not wait for an engine-only sweep: n = 4's is set up after the last of them
+    from launch.scale.study import sweep_dir
+    last_run = max(p.stat().st_mtime_ns for p in out.glob("runs/*/*/summary.json"))
+    assert (sweep_dir(out, 4, "metl-es") / "config.json").stat().st_mtime_ns > last_run
     points = sorted(out.glob("runs/*/*/scale_point.json"))
     assert len(points) == 4  # every run measured once, cached beside its summary
     mtimes = [p.stat().st_mtime_ns for p in points]

@@ -8,8 +8,9 @@ counters; the engine counts the same windows (and, for ``--engine-n``, more agen
 It writes ``scale.json``, ``scale.md`` and ``scale.png`` with log-log slopes per kind, a 95 % interval
 over the seeds, beside the paper's Eq. 16-19.
 
-Every piece (a sweep, a run, an engine window) is kept in ``--out`` and skipped once complete: the study
-goes on where it stopped, ``--steps`` picks which pieces to work on now and ``--max-minutes`` stops
+Every piece (a sweep, a run, an engine window) is kept in ``--out`` and skipped once complete, in this
+order: the sweeps of the real runs' n, the real runs, the sweeps of ``--engine-n``, the engine windows (so
+the real runs do not wait for the engine-only sweeps, the longest). The study goes on where it stopped, ``--steps`` picks which pieces to work on now and ``--max-minutes`` stops
 starting new ones after that long. ``--workers W`` runs W sweeps, or W real runs, at a time (each is
 a process of its own, or a group of them). One ``kth scale`` works on a directory at a time (a lock
 file). Ctrl-C or SIGTERM stops the pieces running (a sweep checkpoints, a run starts again next time)
@@ -159,12 +160,14 @@ def _each(pieces: Iterable, workers: int, work_on: _Pieces, work: Callable) -> N
             raise
 
 
-def do_sweeps(study, out: Path, work_on: _Pieces, workers: int = 1) -> None:
-    """First every sweep's directory and initial state (seconds each: stage-0 runs can start at once), then
-    the sweeps, smallest n first, ``workers`` at a time."""
+def do_sweeps(study, out: Path, work_on: _Pieces, workers: int = 1, ns: tuple[int, ...] | None = None) -> None:
+    """The sweeps of the agent counts ``ns`` (default: every n of the study): first every sweep's directory and
+    initial state (seconds each: stage-0 runs can start at once), then the sweeps, smallest n first, ``workers``
+    at a time."""
     from launch.scale.study import sweep_command, sweep_dir, sweep_done
 
-    for n in (*study.ns, *study.engine_ns):
+    ns = (*study.ns, *study.engine_ns) if ns is None else ns
+    for n in ns:
         for method in study.methods:
             if not (sweep_dir(out, n, method) / "config.json").is_file():
                 cmd = sweep_command(study, out, n, method)
@@ -180,8 +183,7 @@ def do_sweeps(study, out: Path, work_on: _Pieces, workers: int = 1) -> None:
         _log(f"  sweep n={n} {method} exit {proc.returncode} in {time.perf_counter() - t0:.0f} s"
              + (f": {tail[0][:300]}" if tail else ""))
 
-    _each([(n, m) for n in (*study.ns, *study.engine_ns) for m in study.methods
-           if not sweep_done(study, out, n, m)], workers, work_on, sweep)
+    _each([(n, m) for n in ns for m in study.methods if not sweep_done(study, out, n, m)], workers, work_on, sweep)
 
 
 def do_runs(study, out: Path, work_on: _Pieces, workers: int = 1) -> None:
@@ -319,10 +321,12 @@ def _work(study, out: Path, args: argparse.Namespace) -> int:
                                                                    "episodes", "block", "reading_set")})
     work_on = _Pieces(args.max_minutes)
     steps = args.steps.split(",")
-    if "sweeps" in steps:
-        do_sweeps(study, out, work_on, args.workers)
+    if "sweeps" in steps:  # the real runs' sweeps first: their runs do not wait for the engine-only ones
+        do_sweeps(study, out, work_on, args.workers, study.ns)
     if "runs" in steps:
         do_runs(study, out, work_on, args.workers)
+    if "sweeps" in steps:
+        do_sweeps(study, out, work_on, args.workers, study.engine_ns)
     if "engine" in steps:
         do_engine(study, out, work_on)
     if "report" in steps:
