@@ -10,8 +10,8 @@ over the seeds, beside the paper's Eq. 16-19.
 
 Every piece (a sweep, a run, an engine window) is kept in ``--out`` and skipped once complete, in this
 order: the sweeps of the real runs' n, the real runs, the sweeps of ``--engine-n``, the engine windows (so
-the real runs do not wait for the engine-only sweeps, the longest). The study goes on where it stopped, ``--steps`` picks which pieces to work on now and ``--max-minutes`` stops
-starting new ones after that long. ``--workers W`` runs W sweeps, or W real runs, at a time (each is
+the real runs do not wait for the engine-only sweeps, the longest). The study goes on where it stopped,
+``--steps`` picks which pieces to work on now and ``--max-minutes`` stops starting new ones after that long. ``--workers W`` runs W sweeps, or W real runs, at a time (each is
 a process of its own, or a group of them). One ``kth scale`` works on a directory at a time (a lock
 file). Ctrl-C or SIGTERM stops the pieces running (a sweep checkpoints, a run starts again next time)
 and exits 130. The tables say what is complete and what is not.
