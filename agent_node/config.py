@@ -8,13 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from agent_node.switching import SWITCH_RULES
 from protocol.options import check, option
 
 SCALE_FORMS = ("text", "printed")
 BOOST_LEARNING = ("online", "replay", "window")
 ON_OFF = ("on", "off")
 TAU_UNITS = ("updates", "episodes")
-SWITCH_RULES = ("page-hinkley", "plateau")  # agent_node/switching.py
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class TransferConfig:
     # --switch-episode auto (agent_node/switching.py): each agent's own switch to the Boosting phase
     switch_rule: str = option("page-hinkley", "--switch-episode auto: 'page-hinkley' switches when the agent's success "
                               "per episode has clearly risen (Page-Hinkley), 'plateau' when its success rate stops "
-                              "rising from one --switch-window to the next", choices=SWITCH_RULES)
+                              "rising from one --switch-window to the next", choices=tuple(SWITCH_RULES))
     switch_delta: float = option(0.005, "--switch-episode auto, page-hinkley: the drift of the success per episode "
                                  "the test tolerates (delta)", min=0, finite=True)
     switch_lambda: float = option(5.0, "--switch-episode auto, page-hinkley: the threshold (lambda) of the "
