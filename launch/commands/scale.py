@@ -250,7 +250,7 @@ def collect(study, out: Path) -> tuple[list[dict], list[dict], list[str]]:
 
 
 def report(study, out: Path, command: str) -> dict:
-    from agent_node.methods import make_method, switching_methods
+    from agent_node.methods import make_method
     from launch.scale import report as rep
     from protocol.run_files import write_json
 
@@ -258,7 +258,7 @@ def report(study, out: Path, command: str) -> dict:
     rep.engine_equals_real(real, engine)
 
     def phase_at(method: str, k: int):  # None with auto: each agent's own phase, no one slope to predict
-        switch = study.switch_episode if switching_methods([method]) else None
+        switch = study.switch_episode_of(method)
         return None if switch == "auto" else make_method(method, study.schedule, switch).phase(k)
 
     n_runs = len(study.ns) * len(study.methods) * len(study.starts) * study.seeds

@@ -77,7 +77,6 @@ def engine_window(study, out: Path, n: int, method: str, k: int) -> list[dict]:
     from agent_node.config import LearnerConfig, TransferConfig
     from env_server.mnt_core import scenario_config
     from launch.scale.study import sweep_dir
-    from agent_node.methods import switching_methods
     from launch.sweep.config import SweepConfig
     from launch.sweep import state_file
     from launch.sweep.engine import SweepEngine
@@ -87,7 +86,7 @@ def engine_window(study, out: Path, n: int, method: str, k: int) -> list[dict]:
     cfg = load_config(sd) if (sd / "config.json").is_file() else SweepConfig(
         scenario=study.scenario, methods=[method], seeds=study.seeds, seed=study.seed, episodes=study.schedule,
         block=study.block, reading_set=study.reading_set, env_overrides={"n_agents": n},
-        switch_episode=study.switch_episode if switching_methods([method]) else None)
+        switch_episode=study.switch_episode_of(method))
     engine = SweepEngine(scenario_config(cfg.scenario, **cfg.env_overrides), cfg.method(method), cfg.episodes,
                          cfg.seed_list, LearnerConfig(**cfg.learner), TransferConfig(**cfg.transfer))
     if k:

@@ -51,6 +51,12 @@ class Study:
     def seed_list(self) -> list[int]:
         return list(range(self.seed, self.seed + self.seeds))
 
+    def switch_episode_of(self, method: str) -> int | str | None:
+        """``switch_episode`` for ``method``'s sweep: the study's, for a method with a phase switch; None else."""
+        from agent_node.methods import switching_methods
+
+        return self.switch_episode if switching_methods([method]) else None
+
     def to_json(self) -> dict:
         return asdict(self)
 
@@ -69,8 +75,6 @@ def engine_file(out: Path, n: int, method: str, k: int) -> Path:
 
 def sweep_command(study: Study, out: Path, n: int, method: str) -> list[str]:
     """The ``kth sweep`` of (n, method): new, or ``--resume`` of the one begun."""
-    from agent_node.methods import switching_methods
-
     d = sweep_dir(out, n, method)
     last = max(study.starts.values())
     head = [sys.executable, "-m", "launch", "sweep"]
@@ -79,8 +83,8 @@ def sweep_command(study: Study, out: Path, n: int, method: str) -> list[str]:
     return head + ["--scenario", study.scenario, "--n-agents", str(n), "--methods", method, "--seeds",
                    str(study.seeds), "--seed", str(study.seed), "--episodes", str(study.schedule), "--block",
                    str(study.block), "--reading-set", study.reading_set, "--keep-checkpoints-at", ",".join(map(str, sorted(study.starts.values()))),
-                   *(["--switch-episode", str(study.switch_episode)] if study.switch_episode is not None
-                     and switching_methods([method]) else []),
+                   *(["--switch-episode", str(study.switch_episode_of(method))]
+                     if study.switch_episode_of(method) is not None else []),
                    "--until-episode", str(last), "--workers", "1", "--out", str(d), "--no-progress"]
 
 
