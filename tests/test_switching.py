@@ -88,15 +88,16 @@ def test_sweep_records_each_agents_switch_the_same_over_workers_and_a_resume(tmp
     cfg_e = SweepConfig(methods=["kt-hybrid"], seeds=2, episodes=40, block=10, switch_episode=4)
     prepare_dir(fixed, cfg_e, force=False)
     run_sweep(fixed, cfg_e, progress=False)
-    from launch.report.load import curve_switches
+    from launch.report.load import auto_switches, curve_switches
     from launch.sweep import plots
 
     auto_row = "kt-hybrid [reference, E = auto]"
-    assert curve_switches([fixed, whole]) == {auto_row: sorted(e for e in found if e is not None)}
+    drawn = curve_switches([fixed, whole], auto_switches([fixed, whole]))
+    assert drawn == {auto_row: sorted(e for e in found if e is not None)}
     assert kth(["report", str(fixed), str(whole), "--out", str(report), "--plots", str(tmp_path / "plots")]) == 0
     assert "kt-hybrid [reference, E = 4]" in report.read_text() and auto_row in report.read_text()
     table = pq.read_table(tmp_path / "plots" / "metrics.parquet")
-    shown = plots.plot_sweep(table, tmp_path / "plots", "test", switches=curve_switches([fixed, whole]))
+    shown = plots.plot_sweep(table, tmp_path / "plots", "test", switches=drawn)
     median = int(np.median([e for e in found if e is not None]))
     assert shown["success.png"]["labels"][-1] == f"{auto_row}: switch of each agent (median {median:,})"
 

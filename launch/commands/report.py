@@ -115,5 +115,5 @@ def main(args: argparse.Namespace) -> int:
         seeds = sorted({e["seeds"] for e in table[scenario].values()})
         plots.plot_sweep(merged, args.plots, title=f"{scenario}, {'/'.join(map(str, seeds))} seeds",
                          switch_episode=switch_episode(args.dirs), evals=evals,
-                         switches=None if partial is not None else curve_switches(args.dirs))
+                         switches=None if partial is not None else curve_switches(args.dirs, switches))
     return 0

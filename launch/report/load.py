@@ -169,12 +169,9 @@ def auto_switches(dirs: list[Path]) -> dict[str, dict[str, dict[str, list]]]:
     out: dict[str, dict[str, dict[str, list]]] = {}
     for d in dirs:
         path = Path(d) / "summary.json"
-        if not path.exists():
+        if not path.exists() or _switch_of(d) != "auto":
             continue
-        summary = json.loads(path.read_text())
-        if summary.get("config", {}).get("switch_episode") != "auto":
-            continue
-        for method, entry in summary["methods"].items():
+        for method, entry in json.loads(path.read_text())["methods"].items():
             if "switch_episodes" in entry:
                 out.setdefault(str(d), {})[method] = entry["switch_episodes"]
     return out
@@ -186,10 +183,9 @@ def switch_episode(dirs: list[Path]) -> int | None:
     return found.pop() if len(found) == 1 else None
 
 
-def curve_switches(dirs: list[Path]) -> dict[str, list[int]]:
-    """Curve name (as :func:`name_curves` names it) -> the switch episode of every agent of every seed, for the
-    methods that switched by ``--switch-episode auto``; agents that never switched are left out."""
-    auto = auto_switches(dirs)
+def curve_switches(dirs: list[Path], auto: dict[str, dict[str, dict[str, list]]]) -> dict[str, list[int]]:
+    """Curve name (as :func:`name_curves` names it) -> the switch episode of every agent of every seed, of
+    :func:`auto_switches` of ``dirs`` (``auto``); agents that never switched are left out."""
     summaries = {Path(d): json.loads((Path(d) / "summary.json").read_text()) for d in dirs}
     names = row_names([(d, s["scenario"], m) for d, s in summaries.items() for m in _methods(d, s)])
     return {names[Path(d), m]: sorted(e for row in seeds.values() for e in row if e is not None)
