@@ -1,16 +1,16 @@
 """Which learner step runs: the compiled kernel (``agent_node._kernel``) or the torch path of qnet_torch.py.
 
-The kernel does a learner's whole SGD step in one C call per engine or node step (gather its
-minibatch from the buffer, target forward, online forward, loss, backward, SGD, target copy)
-over the learning rows only, and the one-row forwards of decide/answer. The step around it is
-compiled too, one call each per step over every row: ``act`` (forward, epsilon-greedy with its
-keyed draws, M and h), ``store`` (the replay writes), ``learn`` (which rows learn, their
-minibatch indices, tau, the target sync and the updates), and the environment's ``mnt_step`` and
-``mnt_observe`` (env_server/mnt_core.py). The numpy version of each stays beside it (learner.py,
-replay.py, mnt_core.py): the torch path runs it, and ``use("c-update")`` runs it around the
-kernel's update, the oracle the tests compare the compiled step against bit for bit. The
-transfer rules' own work (advice, sharing) stays numpy. The kernel reproduces the torch path bit for bit by computing every sum in the order torch, MKL and numpy compute it on
-the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found by probing:
+The kernel does a learner's whole SGD step in one C call per engine or node step (gather its minibatch from
+the buffer, target forward, online forward, loss, backward, SGD, target copy) over the learning rows only, and
+the one-row forwards of decide/answer. The step around it is compiled too, one call each per step over every
+row: ``act`` (forward, epsilon-greedy with its keyed draws, M and h), ``store`` (the replay writes), ``learn``
+(which rows learn, their minibatch indices, tau, the target sync and the updates), and the environment's
+``mnt_step`` and ``mnt_observe`` (env_server/mnt_core.py). The numpy version of each stays beside it
+(learner.py, replay.py, mnt_core.py): the torch path runs it, and ``use("c-update")`` runs it around the
+kernel's update, the oracle the tests compare the compiled step against bit for bit. The transfer rules' own
+work (advice, sharing) stays numpy. The kernel reproduces the torch path bit for bit by computing every sum in
+the order torch, MKL and numpy compute it on the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU,
+numpy 2.x), found by probing:
 
 - K = 32 products (``torch.bmm``/``baddbmm`` on 32 samples, MKL's batched gemm): one
   sequential fma per contraction index from +0, the bias added last.

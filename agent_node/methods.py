@@ -18,8 +18,8 @@ from agent_node import switching
 from agent_node.advising import ADVICE_RULES, AdviceRule
 from agent_node.config import LearnerConfig, TransferConfig
 from agent_node.rule_options import OptionOwner
-from protocol.constants import TRANSFER_KINDS
 from agent_node.sharing import SHARING_RULES, SharingRule
+from protocol.constants import TRANSFER_KINDS
 from protocol.options import flag, option
 
 #: The sharing rule ``Phase(share=True)`` stands for: the paper's trigger (Eq. 11-13).
@@ -241,7 +241,6 @@ register(MethodSpec("super", OnePhase(Phase(share="super", advice=None, learning
 METHOD_NAMES = tuple(REGISTRY)
 #: The methods of the paper's Table 1, in its order: ``kth sweep``'s default methods.
 PAPER_METHODS = ("idqn", "metl-es", "etl", "kt-hybrid")
-
 
 
 def spec_of(name: str) -> MethodSpec:

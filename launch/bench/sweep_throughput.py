@@ -95,8 +95,8 @@ def cell_estimate(rates: dict[str, dict], seeds: int, episodes: int, speedup: fl
 
     Each method's agent-steps are ``steps_per_seed_episode`` times seeds x episodes, or with None its measured
     agent-steps per seed-episode (early training's: an upper bound, as episodes shorten while agents learn; with
-    :data:`LATE_3A5M_STEPS_PER_SEED_EPISODE` the lower bound of a 3a5m cell). KT-Hybrid's Igniting phase (10 %) is taken at MeTL-ES's rate when that was
-    measured. ``speedup``: the wall-clock gain of the worker count used.
+    :data:`LATE_3A5M_STEPS_PER_SEED_EPISODE` the lower bound of a 3a5m cell). KT-Hybrid's Igniting phase (10 %) is
+    taken at MeTL-ES's rate when that was measured. ``speedup``: the wall-clock gain of the worker count used.
     """
     cpu_s, steps = 0.0, 0.0
     for name, r in rates.items():

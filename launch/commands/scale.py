@@ -11,10 +11,10 @@ over the seeds, beside the paper's Eq. 16-19.
 Every piece (a sweep, a run, an engine window) is kept in ``--out`` and skipped once complete, in this
 order: the sweeps of the real runs' n, the real runs, the sweeps of ``--engine-n``, the engine windows (so
 the real runs do not wait for the engine-only sweeps, the longest). The study goes on where it stopped,
-``--steps`` picks which pieces to work on now and ``--max-minutes`` stops starting new ones after that long. ``--workers W`` runs W sweeps, or W real runs, at a time (each is
-a process of its own, or a group of them). One ``kth scale`` works on a directory at a time (a lock
-file). Ctrl-C or SIGTERM stops the pieces running (a sweep checkpoints, a run starts again next time)
-and exits 130. The tables say what is complete and what is not.
+``--steps`` picks which pieces to work on now and ``--max-minutes`` stops starting new ones after that long.
+``--workers W`` runs W sweeps, or W real runs, at a time (each is a process of its own, or a group of them).
+One ``kth scale`` works on a directory at a time (a lock file). Ctrl-C or SIGTERM stops the pieces running (a
+sweep checkpoints, a run starts again next time) and exits 130. The tables say what is complete and what is not.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def _study(args: argparse.Namespace):
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown or not methods:
         raise ValueError(f"unknown method(s) {', '.join(unknown) or '(none)'}; known: {', '.join(METHOD_NAMES)}")
-    
+
     for name, values in (("--n", args.n), ("--engine-n", args.engine_n)):
         if any(n < 2 for n in values):
             raise ValueError(f"{name}: every n must be >= 2 (transfer needs a peer), got {list(values)}")
