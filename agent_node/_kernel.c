@@ -428,6 +428,31 @@ done:
     return result;
 }
 
+/* The first row i >= from that learns (acted, at least K stored), its K draws' data rows in index; b if none.
+ * Sets *bad on a draw outside [0, 1). */
+static Py_ssize_t learn_draws(const unsigned char *ac, const int64_t *sz, const double *uu, Py_ssize_t b,
+                              Py_ssize_t cap, Py_ssize_t from, int64_t *index, int *bad) {
+    for (Py_ssize_t i = from; i < b; i++) {
+        if (!ac[i] || sz[i] < KTH_K) continue;
+        for (int j = 0; j < KTH_K; j++) {
+            const int64_t e = (int64_t)floor(uu[i * KTH_K + j] * (double)sz[i]);
+            *bad |= e < 0 || e >= sz[i];
+            index[j] = i * cap + e;
+        }
+        return i;
+    }
+    return b;
+}
+
+/* Ask the cache for the K data rows of index (a hint: no effect on any result). */
+static void prefetch_rows(const float *data, Py_ssize_t row_len, const int64_t *index) {
+    for (int k = 0; k < KTH_K; k++) {
+        const char *row = (const char *)(data + index[k] * row_len);
+        for (Py_ssize_t off = 0; off < row_len * (Py_ssize_t)sizeof(float); off += 64) __builtin_prefetch(row + off);
+        __builtin_prefetch(row + row_len * sizeof(float) - 1);
+    }
+}
+
 PyDoc_STRVAR(learn_doc,
 "learn(online, target, data, capacity, size, acted, u, tau, lr, gamma, target_sync) -> rows learnt\n\n"
 "BatchedLearner._learn from a replay store: every b with acted[b] and size[b] >= 32 takes one SGD step\n"
@@ -475,15 +500,19 @@ static PyObject *py_learn(PyObject *self, PyObject *const *args, Py_ssize_t narg
     int64_t *tp = (int64_t *)tau->view.buf;
     int bad = 0;
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t i = 0; i < b && !bad; i++) {
-        if (!ac[i] || sz[i] < KTH_K) continue;
-        int64_t index[KTH_K];
-        for (int j = 0; j < KTH_K; j++) {
-            const int64_t e = (int64_t)floor(uu[i * KTH_K + j] * (double)sz[i]);
-            bad |= e < 0 || e >= sz[i]; /* a draw outside [0, 1) */
-            index[j] = i * cap + e;
+    int64_t draws[2][KTH_K];
+    int bad_draw = 0;
+    Py_ssize_t next = learn_draws(ac, sz, uu, b, cap, 0, draws[0], &bad_draw);
+    for (int cur = 0; next < b; cur ^= 1) {
+        const Py_ssize_t i = next;
+        const int64_t *index = draws[cur];
+        if (bad_draw) {
+            bad = 1;
+            break;
         }
-        if (bad) break;
+        /* the next learning row's minibatch is drawn now and its rows fetched while this one learns */
+        next = learn_draws(ac, sz, uu, b, cap, i + 1, draws[cur ^ 1], &bad_draw);
+        if (next < b && !bad_draw) prefetch_rows(dp, row_len, draws[cur ^ 1]);
         Net onr = net_row(on, i, d), tgr = net_row(tg, i, d);
         bad = isa.update32(&onr, &tgr, (int)d, dp, (int)row_len, index, lp[i], (float)gamma);
         if (bad) break;

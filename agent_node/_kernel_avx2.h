@@ -13,7 +13,10 @@ static inline __m256 kth2_exp8(__m256 x) {
     const __m256 nan = _mm256_cmp_ps(x, x, _CMP_NEQ_UQ);
     const __m256 big = _mm256_cmp_ps(x, _mm256_set1_ps(88.72283935546875f), _CMP_GE_OQ);
     const __m256 small = _mm256_cmp_ps(x, _mm256_set1_ps(-103.97208404541015625f), _CMP_LE_OQ);
-    const __m256 xr = _mm256_blendv_ps(x, zero, _mm256_or_ps(nan, _mm256_or_ps(big, small)));
+    const __m256 special = _mm256_or_ps(nan, _mm256_or_ps(big, small));
+    /* no lane NaN, >= xmax or <= xmin (the common case): the blends below would each return p unchanged */
+    const int any_special = _mm256_movemask_ps(special);
+    const __m256 xr = any_special ? _mm256_blendv_ps(x, zero, special) : x;
     __m256 k = _mm256_mul_ps(xr, _mm256_set1_ps(1.442695040888963407359924681001892137f));
     k = _mm256_add_ps(k, _mm256_set1_ps(0x1.800000p+23f));
     k = _mm256_sub_ps(k, _mm256_set1_ps(0x1.800000p+23f));
@@ -37,6 +40,7 @@ static inline __m256 kth2_exp8(__m256 x) {
     const __m256 s1 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(k1, bias), 23));
     const __m256 s2 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(k2, bias), 23));
     p = _mm256_mul_ps(_mm256_mul_ps(p, s1), s2);
+    if (!any_special) return p;
     p = _mm256_blendv_ps(p, x, nan);
     p = _mm256_blendv_ps(p, _mm256_set1_ps(INFINITY), big);
     return _mm256_blendv_ps(p, zero, small);
@@ -54,6 +58,18 @@ static void kth2_sigmoid_n(float *a, int n) {
     int i = 0;
     for (; i + 8 <= n; i += 8) _mm256_storeu_ps(a + i, kth2_sigmoid8(_mm256_loadu_ps(a + i)));
     for (; i < n; i++) a[i] = kth_sigmoid(a[i]);
+}
+
+/* out[i] = kth_sigmoid(z[i]) for n floats (the last n % 8 through a zero-padded register). */
+static void kth2_sigmoid_to(const float *z, float *out, int n) {
+    int i = 0;
+    for (; i + 8 <= n; i += 8) _mm256_storeu_ps(out + i, kth2_sigmoid8(_mm256_loadu_ps(z + i)));
+    if (i < n) {
+        float pad[8] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
+        memcpy(pad, z + i, sizeof(float) * (size_t)(n - i));
+        _mm256_storeu_ps(pad, kth2_sigmoid8(_mm256_loadu_ps(pad)));
+        memcpy(out + i, pad, sizeof(float) * (size_t)(n - i));
+    }
 }
 
 /* y[k] = chain_d fma(x[k][d], w[d]) (+ b) for 32 samples, 36 outputs; 2 samples at a time. */

@@ -7,6 +7,16 @@
 #define KTH_CAT(a, b) KTH_CAT2(a, b)
 #define KTH_FN(name) KTH_CAT(name, KTH_SUFFIX)
 
+#ifdef KTH_AVX2
+#define KTH_SIG_TO kth2_sigmoid_to
+#else
+/* out[i] = kth_sigmoid(z[i]) for n floats */
+static void KTH_FN(sigmoid_to)(const float *z, float *out, int n) {
+    for (int i = 0; i < n; i++) out[i] = kth_sigmoid(z[i]);
+}
+#define KTH_SIG_TO KTH_FN(sigmoid_to)
+#endif
+
 #ifdef KTH_AVX512
 #define KTH_MM36 kth_layer36
 #define KTH_MM5 kth_layer5
@@ -99,22 +109,26 @@ static void KTH_FN(layer1_hidden)(const float *x, int n_in, const float *w, cons
     }
     for (int d = 8 * nb; d < n_in; d++)
         for (int h = 0; h < 32; h++) c[h] = fmaf(x[d], w[(ptrdiff_t)d * KTH_H + h], c[h]);
-    for (int h = 0; h < 32; h++) y[h] = kth_sigmoid(c[h]);
+    float z[KTH_H];
+    for (int h = 0; h < 32; h++) z[h] = c[h];
     for (int h = 32; h < KTH_H; h++) {
         float t = b[h];
         for (int d = 0; d < n_in; d++) t = fmaf(x[d], w[(ptrdiff_t)d * KTH_H + h], t);
-        y[h] = kth_sigmoid(t);
+        z[h] = t;
     }
+    KTH_SIG_TO(z, y, KTH_H);
 }
 
 /* One-row output layer, H x 5 (fewer than 400 multiply-adds: torch's plain loop, unfused,
  * from 0, then bias + sum). */
 static void KTH_FN(layer1_out)(const float *x, const float *w, const float *b, float *q) {
+    float z[KTH_A];
     for (int a = 0; a < KTH_A; a++) {
         float acc = 0.0f;
         for (int j = 0; j < KTH_H; j++) acc = acc + x[j] * w[j * KTH_A + a];
-        q[a] = kth_sigmoid(b[a] + acc);
+        z[a] = b[a] + acc;
     }
+    KTH_SIG_TO(z, q, KTH_A);
 }
 
 /* Q-values of one observation by one network (the one-row forward). */
@@ -278,6 +292,7 @@ static int KTH_FN(update1)(Net *on, const Net *tg, int n_in, const float *row, f
 #undef KTH_SIG_N
 #undef KTH_GRAD36
 #undef KTH_GRAD5
+#undef KTH_SIG_TO
 #undef KTH_FN
 #undef KTH_CAT
 #undef KTH_CAT2
