@@ -7,6 +7,10 @@
 
 #define KTH2_ROW(OP) OP(0) OP(1) OP(2) OP(3)
 
+/* Keeps a loaded vector in a register: GCC would fold the load into each fma that uses it, one load per use,
+ * and the gradient products are bound by loads (no effect on any value). */
+#define KTH2_IN_REGISTER(v) __asm__("" : "+x"(v))
+
 /* numpy's float32 exp, lane for lane: the operations of kth_expf (_kernel_math.h). */
 static inline __m256 kth2_exp8(__m256 x) {
     const __m256 zero = _mm256_setzero_ps();
@@ -72,77 +76,105 @@ static void kth2_sigmoid_to(const float *z, float *out, int n) {
     }
 }
 
-/* y[k] = chain_d fma(x[k][d], w[d]) (+ b) for 32 samples, 36 outputs; 2 samples at a time. */
-static void kth2_layer36(const float *x, int xstride, int n_in, const float *w, const float *b, float *y) {
-    for (int k0 = 0; k0 < KTH_K; k0 += 2) {
-        __m256 a0[4], a1[4];
-        __m128 t0 = _mm_setzero_ps(), t1 = _mm_setzero_ps();
-        for (int j = 0; j < 4; j++) a0[j] = a1[j] = _mm256_setzero_ps();
-        const float *x0 = x + (ptrdiff_t)k0 * xstride, *x1 = x0 + xstride;
-        for (int d = 0; d < n_in; d++) {
-            const float *wd = w + (ptrdiff_t)d * KTH_H;
-            const __m256 s0 = _mm256_set1_ps(x0[d]), s1 = _mm256_set1_ps(x1[d]);
-            for (int j = 0; j < 4; j++) {
-                const __m256 wj = _mm256_loadu_ps(wd + 8 * j);
-                a0[j] = _mm256_fmadd_ps(s0, wj, a0[j]);
-                a1[j] = _mm256_fmadd_ps(s1, wj, a1[j]);
-            }
-            const __m128 wt = _mm_loadu_ps(wd + 32);
-            t0 = _mm_fmadd_ps(_mm256_castps256_ps128(s0), wt, t0);
-            t1 = _mm_fmadd_ps(_mm256_castps256_ps128(s1), wt, t1);
+/* The K = 32 products in sample lanes: an array "T" holds feature f of sample k at [f * 32 + k] (a feature's 32
+ * samples are four registers), so every output is one register lane and needs no tail. yT[h][k] =
+ * chain_d fma(xT[d][k], w(d, h)) (+ b[h]) for outputs h0 .. h0 + NH - 1 and the 16 samples from k0, with the
+ * weight (d, h) at w[d * wd + h * wh]: each chain is the portable loop's, twelve chains side by side. */
+static inline __attribute__((always_inline)) void kth2_lanes_block(const float *xT, int n_in, const float *w, int wd,
+                                                                   int wh, const float *b, float *yT, int h0, int nh,
+                                                                   int k0) {
+    __m256 acc[6][2];
+    for (int i = 0; i < 6; i++) acc[i][0] = acc[i][1] = _mm256_setzero_ps();
+    for (int d = 0; d < n_in; d++) {
+        const __m256 x0 = _mm256_loadu_ps(xT + d * KTH_K + k0), x1 = _mm256_loadu_ps(xT + d * KTH_K + k0 + 8);
+        const float *wp = w + (ptrdiff_t)d * wd + (ptrdiff_t)h0 * wh;
+        for (int i = 0; i < nh; i++) {
+            const __m256 s = _mm256_broadcast_ss(wp + i * wh);
+            acc[i][0] = _mm256_fmadd_ps(x0, s, acc[i][0]);
+            acc[i][1] = _mm256_fmadd_ps(x1, s, acc[i][1]);
         }
-        float *y0 = y + (ptrdiff_t)k0 * KTH_H, *y1 = y0 + KTH_H;
-        for (int j = 0; j < 4; j++) {
-            __m256 v0 = a0[j], v1 = a1[j];
-            if (b) {
-                const __m256 bj = _mm256_loadu_ps(b + 8 * j);
-                v0 = _mm256_add_ps(v0, bj);
-                v1 = _mm256_add_ps(v1, bj);
-            }
-            _mm256_storeu_ps(y0 + 8 * j, v0);
-            _mm256_storeu_ps(y1 + 8 * j, v1);
-        }
+    }
+    for (int i = 0; i < nh; i++) {
+        __m256 v0 = acc[i][0], v1 = acc[i][1];
         if (b) {
-            const __m128 bt = _mm_loadu_ps(b + 32);
-            t0 = _mm_add_ps(t0, bt);
-            t1 = _mm_add_ps(t1, bt);
+            const __m256 bh = _mm256_broadcast_ss(b + h0 + i);
+            v0 = _mm256_add_ps(v0, bh);
+            v1 = _mm256_add_ps(v1, bh);
         }
-        _mm_storeu_ps(y0 + 32, t0);
-        _mm_storeu_ps(y1 + 32, t1);
+        _mm256_storeu_ps(yT + (h0 + i) * KTH_K + k0, v0);
+        _mm256_storeu_ps(yT + (h0 + i) * KTH_K + k0 + 8, v1);
     }
 }
 
-/* y[k] = chain_j fma(x[k][j], w[j]) + b for 32 samples, 5 outputs (lanes 0-4 of one register per sample). */
-static void kth2_layer5(const float *x, const float *w, const float *b, float *y) {
-    const __m256i m5 = _mm256_setr_epi32(-1, -1, -1, -1, -1, 0, 0, 0);
-    const __m256 bias = _mm256_maskload_ps(b, m5);
-    for (int k0 = 0; k0 < KTH_K; k0 += 8) {
-        __m256 acc[8];
-        for (int s = 0; s < 8; s++) acc[s] = _mm256_setzero_ps();
-        for (int j = 0; j < KTH_H; j++) {
-            const __m256 wj = _mm256_maskload_ps(w + j * KTH_A, m5);
-            for (int s = 0; s < 8; s++)
-                acc[s] = _mm256_fmadd_ps(_mm256_set1_ps(x[(k0 + s) * KTH_H + j]), wj, acc[s]);
-        }
-        for (int s = 0; s < 8; s++) _mm256_maskstore_ps(y + (k0 + s) * KTH_A, m5, _mm256_add_ps(acc[s], bias));
-    }
+/* yT = the product above for all 32 samples and 36 outputs (MKL's batched gemm order: see kth_layer36 of the
+ * portable build). */
+static void kth2_lanes36(const float *xT, int n_in, const float *w, int wd, int wh, const float *b, float *yT) {
+    for (int k0 = 0; k0 < KTH_K; k0 += 16)
+        for (int h0 = 0; h0 < KTH_H; h0 += 6) kth2_lanes_block(xT, n_in, w, wd, wh, b, yT, h0, 6, k0);
 }
 
-/* p[i0], p[i0 + 1] -= lr * chain_k fma(a[k][i], dz[k]) for rows of 36 (NI = 1 or 2 rows). */
-static inline void kth2_grad_rows(const float *a, int astride, int i0, int ni, const float *dz, float *p, float lr) {
+/* The same for the 5 outputs of the output layer (w (36, 5)). */
+static void kth2_lanes5(const float *xT, const float *w, const float *b, float *yT) {
+    for (int k0 = 0; k0 < KTH_K; k0 += 16) kth2_lanes_block(xT, KTH_H, w, KTH_A, 1, b, yT, 0, KTH_A, k0);
+}
+
+/* dst[c * dst_stride + r] = src[r][c] for r < rows, c < cols, row r at src[r] (8 x 8 blocks in registers). */
+static void kth2_transpose_rows(const float *const *src, int rows, int cols, float *dst, int dst_stride) {
+    int r0 = 0;
+    for (; r0 + 8 <= rows; r0 += 8) {
+        int c0 = 0;
+        for (; c0 + 8 <= cols; c0 += 8) {
+            __m256 v[8], t[8];
+            for (int i = 0; i < 8; i++) v[i] = _mm256_loadu_ps(src[r0 + i] + c0);
+            for (int i = 0; i < 8; i += 2) {
+                t[i] = _mm256_unpacklo_ps(v[i], v[i + 1]);
+                t[i + 1] = _mm256_unpackhi_ps(v[i], v[i + 1]);
+            }
+            for (int i = 0; i < 8; i += 4) {
+                v[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
+                v[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xEE);
+                v[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
+                v[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xEE);
+            }
+            /* v[i] now holds columns i (low half) and i + 4 (high half) of rows 0-3, v[i + 4] those of rows 4-7 */
+            for (int i = 0; i < 4; i++) {
+                _mm256_storeu_ps(dst + (ptrdiff_t)(c0 + i) * dst_stride + r0, _mm256_permute2f128_ps(v[i], v[i + 4], 0x20));
+                _mm256_storeu_ps(dst + (ptrdiff_t)(c0 + i + 4) * dst_stride + r0,
+                                 _mm256_permute2f128_ps(v[i], v[i + 4], 0x31));
+            }
+        }
+        for (; c0 < cols; c0++)
+            for (int i = 0; i < 8; i++) dst[(ptrdiff_t)c0 * dst_stride + r0 + i] = src[r0 + i][c0];
+    }
+    for (; r0 < rows; r0++)
+        for (int c = 0; c < cols; c++) dst[(ptrdiff_t)c * dst_stride + r0] = src[r0][c];
+}
+
+/* The same for rows src_stride apart. */
+static void kth2_transpose(const float *src, int src_stride, int rows, int cols, float *dst, int dst_stride) {
+    const float *rowp[KTH_MAXD];
+    for (int r = 0; r < rows; r++) rowp[r] = src + (ptrdiff_t)r * src_stride;
+    kth2_transpose_rows(rowp, rows, cols, dst, dst_stride);
+}
+
+/* p[i0], p[i0 + 1] -= lr * chain_k fma(a(k, i), dz[k]) for rows of 36 (NI = 1 or 2 rows), a(k, i) at
+ * a[k * ks + i * is]. */
+static inline void kth2_grad_rows(const float *a, int ks, int is, int i0, int ni, const float *dz, float *p, float lr) {
     __m256 acc[2][4];
     __m128 tail[2] = {_mm_setzero_ps(), _mm_setzero_ps()};
     for (int s = 0; s < 2; s++)
         for (int j = 0; j < 4; j++) acc[s][j] = _mm256_setzero_ps();
     for (int k = 0; k < KTH_K; k++) {
-        const float *dk = dz + k * KTH_H, *ak = a + (ptrdiff_t)k * astride + i0;
-        const __m256 s0 = _mm256_set1_ps(ak[0]), s1 = _mm256_set1_ps(ni > 1 ? ak[1] : 0.0f);
+        const float *dk = dz + k * KTH_H, *ak = a + (ptrdiff_t)k * ks + (ptrdiff_t)i0 * is;
+        const __m256 s0 = _mm256_set1_ps(ak[0]), s1 = _mm256_set1_ps(ni > 1 ? ak[is] : 0.0f);
         for (int j = 0; j < 4; j++) {
-            const __m256 dj = _mm256_loadu_ps(dk + 8 * j);
+            __m256 dj = _mm256_loadu_ps(dk + 8 * j);
+            KTH2_IN_REGISTER(dj);
             acc[0][j] = _mm256_fmadd_ps(s0, dj, acc[0][j]);
             acc[1][j] = _mm256_fmadd_ps(s1, dj, acc[1][j]);
         }
-        const __m128 dt = _mm_loadu_ps(dk + 32);
+        __m128 dt = _mm_loadu_ps(dk + 32);
+        KTH2_IN_REGISTER(dt);
         tail[0] = _mm_fmadd_ps(_mm256_castps256_ps128(s0), dt, tail[0]);
         tail[1] = _mm_fmadd_ps(_mm256_castps256_ps128(s1), dt, tail[1]);
     }
@@ -155,11 +187,11 @@ static inline void kth2_grad_rows(const float *a, int astride, int i0, int ni, c
     }
 }
 
-/* p -= lr * chain_k fma(a[k][i], dz[k][j]) for p (n_a, 36); 2 rows i at a time. */
-static void kth2_grad36(const float *a, int astride, int n_a, const float *dz, float *p, float lr) {
+/* p -= lr * chain_k fma(a(k, i), dz[k][j]) for p (n_a, 36), a(k, i) at a[k * ks + i * is]; 2 rows i at a time. */
+static void kth2_grad36(const float *a, int ks, int is, int n_a, const float *dz, float *p, float lr) {
     int i0 = 0;
-    for (; i0 + 2 <= n_a; i0 += 2) kth2_grad_rows(a, astride, i0, 2, dz, p, lr);
-    if (i0 < n_a) kth2_grad_rows(a, astride, i0, 1, dz, p, lr);
+    for (; i0 + 2 <= n_a; i0 += 2) kth2_grad_rows(a, ks, is, i0, 2, dz, p, lr);
+    if (i0 < n_a) kth2_grad_rows(a, ks, is, i0, 1, dz, p, lr);
 }
 
 /* p -= lr * chain_k fma(h[k][i], dz3[k][a]) for p (36, 5): vectors over i (16 at a time), one chain per action. */

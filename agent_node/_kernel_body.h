@@ -24,11 +24,7 @@ static void KTH_FN(sigmoid_to)(const float *z, float *out, int n) {
 #define KTH_GRAD36 kth_grad36
 #define KTH_GRAD5 kth_grad5
 #elif defined(KTH_AVX2)
-#define KTH_MM36 kth2_layer36
-#define KTH_MM5 kth2_layer5
-#define KTH_SIG_N kth2_sigmoid_n
-#define KTH_GRAD36 kth2_grad36
-#define KTH_GRAD5 kth2_grad5
+/* (update32 has a sample-lane version below) */
 #else
 /* y[k] = chain_d fma(x[k][d], w[d]) (+ b) for 32 samples, 36 outputs: a K = 32 product (MKL's
  * batched gemm: one sequential fma per contraction index from +0, the bias added last). */
@@ -178,6 +174,74 @@ static inline float KTH_FN(target_y)(const float *row, int n_in, const float *qt
     return row[2 * n_in + 1] + gamma * q_next;
 }
 
+#ifdef KTH_AVX2
+/* update32 below with every K = 32 array in sample lanes (f * 32 + k, _kernel_avx2.h), the products and sigmoids
+ * element by element the same operations in the same order; transposed to sample rows for the gradient products
+ * and the column sums. */
+static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data, int row_len,
+                            const int64_t *index, float lr, float gamma) {
+    float xT[KTH_MAXD * KTH_K], nxT[KTH_MAXD * KTH_K];
+    float h1T[KTH_H * KTH_K], h2T[KTH_H * KTH_K], qT[KTH_A * KTH_K], y[KTH_K];
+    float dz3T[KTH_A * KTH_K], dz2T[KTH_H * KTH_K], dz1T[KTH_H * KTH_K];
+    float dz3[KTH_K * KTH_A], dz2[KTH_K * KTH_H], dz1[KTH_K * KTH_H], h2[KTH_K * KTH_H], gb[KTH_H];
+    int act[KTH_K];
+    const float *obs[KTH_K], *next_obs[KTH_K];
+    for (int k = 0; k < KTH_K; k++) {
+        const float *row = data + index[k] * (ptrdiff_t)row_len;
+        obs[k] = row;
+        next_obs[k] = row + n_in;
+        const float a = row[2 * n_in];
+        if (!(a >= 0.0f && a < (float)KTH_A)) return -1;
+        act[k] = (int)a;
+    }
+    kth2_transpose_rows(obs, KTH_K, n_in, xT, KTH_K);
+    kth2_transpose_rows(next_obs, KTH_K, n_in, nxT, KTH_K);
+    /* the target network on the next observations (into h1T, h2T, qT, which the online forward then takes) */
+    kth2_lanes36(nxT, n_in, tg->w1, KTH_H, 1, tg->b1, h1T);
+    kth2_sigmoid_n(h1T, KTH_H * KTH_K);
+    kth2_lanes36(h1T, KTH_H, tg->w2, KTH_H, 1, tg->b2, h2T);
+    kth2_sigmoid_n(h2T, KTH_H * KTH_K);
+    kth2_lanes5(h2T, tg->w3, tg->b3, qT);
+    kth2_sigmoid_n(qT, KTH_A * KTH_K);
+    for (int k = 0; k < KTH_K; k++) {
+        float qk[KTH_A];
+        for (int a = 0; a < KTH_A; a++) qk[a] = qT[a * KTH_K + k];
+        y[k] = KTH_FN(target_y)(data + index[k] * (ptrdiff_t)row_len, n_in, qk, gamma);
+    }
+    kth2_lanes36(xT, n_in, on->w1, KTH_H, 1, on->b1, h1T);
+    kth2_sigmoid_n(h1T, KTH_H * KTH_K);
+    kth2_lanes36(h1T, KTH_H, on->w2, KTH_H, 1, on->b2, h2T);
+    kth2_sigmoid_n(h2T, KTH_H * KTH_K);
+    kth2_lanes5(h2T, on->w3, on->b3, qT);
+    kth2_sigmoid_n(qT, KTH_A * KTH_K);
+    const float c = (float)(-2.0 / KTH_K);
+    for (int k = 0; k < KTH_K; k++) {
+        const float qa = qT[act[k] * KTH_K + k], err = y[k] - qa;
+        const float d = ((c * err) * qa) * (1.0f - qa);
+        for (int a = 0; a < KTH_A; a++) dz3T[a * KTH_K + k] = 0.0f;
+        dz3T[act[k] * KTH_K + k] = d;
+    }
+    /* dz2 = (dz3 @ w3^T) * h2 * (1 - h2); dz1 = (dz2 @ w2^T) * h1 * (1 - h1): w3^T's (a, h) is w3[h][a] */
+    kth2_lanes36(dz3T, KTH_A, on->w3, 1, KTH_A, NULL, dz2T);
+    for (int i = 0; i < KTH_K * KTH_H; i++) dz2T[i] = (dz2T[i] * h2T[i]) * (1.0f - h2T[i]);
+    kth2_lanes36(dz2T, KTH_H, on->w2, 1, KTH_H, NULL, dz1T);
+    for (int i = 0; i < KTH_K * KTH_H; i++) dz1T[i] = (dz1T[i] * h1T[i]) * (1.0f - h1T[i]);
+    kth2_transpose(dz1T, KTH_K, KTH_H, KTH_K, dz1, KTH_H);
+    kth2_transpose(dz2T, KTH_K, KTH_H, KTH_K, dz2, KTH_H);
+    kth2_transpose(dz3T, KTH_K, KTH_A, KTH_K, dz3, KTH_A);
+    kth2_transpose(h2T, KTH_K, KTH_H, KTH_K, h2, KTH_H);
+    kth2_grad36(xT, 1, KTH_K, n_in, dz1, on->w1, lr);
+    KTH_FN(colsum32)(dz1, KTH_H, gb);
+    KTH_FN(sgd)(on->b1, gb, KTH_H, lr);
+    kth2_grad36(h1T, 1, KTH_K, KTH_H, dz2, on->w2, lr);
+    KTH_FN(colsum32)(dz2, KTH_H, gb);
+    KTH_FN(sgd)(on->b2, gb, KTH_H, lr);
+    kth2_grad5(h2, dz3, on->w3, lr);
+    KTH_FN(colsum32)(dz3, KTH_A, gb);
+    KTH_FN(sgd)(on->b3, gb, KTH_A, lr);
+    return 0;
+}
+#else
 /* One learner's SGD step on its K = 32 samples (replay minibatch). Returns -1 on a bad action. */
 static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data, int row_len,
                             const int64_t *index, float lr, float gamma) {
@@ -237,6 +301,8 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     KTH_FN(sgd)(on->b3, gb, KTH_A, lr);
     return 0;
 }
+
+#endif
 
 /* dz1[h] = sum_j dz2[j] * w2[h][j] for one row (MKL's one-row transposed gemv, H = 36): 16
  * lanes, lane l = fma(x[l+17], p[l+1]) (lane 0 first adds p0 by fma(x1, p0)), a halving
