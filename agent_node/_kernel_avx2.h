@@ -11,16 +11,9 @@
  * and the gradient products are bound by loads (no effect on any value). */
 #define KTH2_IN_REGISTER(v) __asm__("" : "+x"(v))
 
-/* numpy's float32 exp, lane for lane: the operations of kth_expf (_kernel_math.h). */
-static inline __m256 kth2_exp8(__m256 x) {
-    const __m256 zero = _mm256_setzero_ps();
-    const __m256 nan = _mm256_cmp_ps(x, x, _CMP_NEQ_UQ);
-    const __m256 big = _mm256_cmp_ps(x, _mm256_set1_ps(88.72283935546875f), _CMP_GE_OQ);
-    const __m256 small = _mm256_cmp_ps(x, _mm256_set1_ps(-103.97208404541015625f), _CMP_LE_OQ);
-    const __m256 special = _mm256_or_ps(nan, _mm256_or_ps(big, small));
-    /* no lane NaN, >= xmax or <= xmin (the common case): the blends below would each return p unchanged */
-    const int any_special = _mm256_movemask_ps(special);
-    const __m256 xr = any_special ? _mm256_blendv_ps(x, zero, special) : x;
+/* e^r by kth_expf's P5/Q2 rational approximation after its Cody-Waite reduction of xr; *k_out the multiple k
+ * of ln 2 taken out (an integer-valued float). */
+static inline __m256 kth2_exp_reduced(__m256 xr, __m256 *k_out) {
     __m256 k = _mm256_mul_ps(xr, _mm256_set1_ps(1.442695040888963407359924681001892137f));
     k = _mm256_add_ps(k, _mm256_set1_ps(0x1.800000p+23f));
     k = _mm256_sub_ps(k, _mm256_set1_ps(0x1.800000p+23f));
@@ -35,16 +28,36 @@ static inline __m256 kth2_exp8(__m256 x) {
     __m256 den = _mm256_fmadd_ps(_mm256_set1_ps(2.159509375685829852307e-02f), r,
                                  _mm256_set1_ps(-2.742335390411667452936e-01f));
     den = _mm256_fmadd_ps(den, r, _mm256_set1_ps(1.0f));
-    __m256 p = _mm256_div_ps(num, den);
+    *k_out = k;
+    return _mm256_div_ps(num, den);
+}
+
+/* numpy's float32 exp, lane for lane: the operations of kth_expf (_kernel_math.h). */
+static inline __m256 kth2_exp8(__m256 x) {
+    const __m256i bias = _mm256_set1_epi32(127);
+    __m256 k;
+    const __m256 common = _mm256_and_ps(_mm256_cmp_ps(x, _mm256_set1_ps(-87.0f), _CMP_GT_OQ),
+                                        _mm256_cmp_ps(x, _mm256_set1_ps(88.0f), _CMP_LT_OQ));
+    if (_mm256_movemask_ps(common) == 0xff) {
+        /* -87 < x < 88 in every lane (none NaN, none special): |k| <= 127, so 2^k is a normal float and
+         * p * 2^k rounds once, as p * 2^k1 * 2^k2 below does (its first product is exact) */
+        const __m256 p = kth2_exp_reduced(x, &k);
+        const __m256i ki = _mm256_cvttps_epi32(k);
+        return _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(ki, bias), 23)));
+    }
+    const __m256 zero = _mm256_setzero_ps();
+    const __m256 nan = _mm256_cmp_ps(x, x, _CMP_NEQ_UQ);
+    const __m256 big = _mm256_cmp_ps(x, _mm256_set1_ps(88.72283935546875f), _CMP_GE_OQ);
+    const __m256 small = _mm256_cmp_ps(x, _mm256_set1_ps(-103.97208404541015625f), _CMP_LE_OQ);
+    const __m256 xr = _mm256_blendv_ps(x, zero, _mm256_or_ps(nan, _mm256_or_ps(big, small)));
+    __m256 p = kth2_exp_reduced(xr, &k);
     /* p * 2^k1 * 2^k2 with k1 = k / 2 (truncated towards 0) and k2 = k - k1, as kth_expf */
     const __m256i ki = _mm256_cvttps_epi32(k);
     const __m256i k1 = _mm256_srai_epi32(_mm256_add_epi32(ki, _mm256_srli_epi32(ki, 31)), 1);
     const __m256i k2 = _mm256_sub_epi32(ki, k1);
-    const __m256i bias = _mm256_set1_epi32(127);
     const __m256 s1 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(k1, bias), 23));
     const __m256 s2 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(k2, bias), 23));
     p = _mm256_mul_ps(_mm256_mul_ps(p, s1), s2);
-    if (!any_special) return p;
     p = _mm256_blendv_ps(p, x, nan);
     p = _mm256_blendv_ps(p, _mm256_set1_ps(INFINITY), big);
     return _mm256_blendv_ps(p, zero, small);
@@ -155,6 +168,36 @@ static void kth2_transpose(const float *src, int src_stride, int rows, int cols,
     const float *rowp[KTH_MAXD];
     for (int r = 0; r < rows; r++) rowp[r] = src + (ptrdiff_t)r * src_stride;
     kth2_transpose_rows(rowp, rows, cols, dst, dst_stride);
+}
+
+/* colsum32 of _kernel_body.h (torch.sum over the 32 samples of g (32, n), n = 36 or 5) with the columns in
+ * lanes: columns below 32 (below 4 for n = 5) as rows 0-15 plus rows 16-31, the others as four interleaved
+ * partial sums added left to right; each column's additions in colsum32's order. */
+static void kth2_colsum32(const float *g, int n, float *out) {
+    const int vec = n >= 16 ? 32 : 4;
+    int h = 0;
+    for (; h + 8 <= vec; h += 8) {
+        __m256 s0 = _mm256_setzero_ps(), s1 = _mm256_setzero_ps();
+        for (int k = 0; k < 16; k++) s0 = _mm256_add_ps(s0, _mm256_loadu_ps(g + k * n + h));
+        for (int k = 16; k < 32; k++) s1 = _mm256_add_ps(s1, _mm256_loadu_ps(g + k * n + h));
+        _mm256_storeu_ps(out + h, _mm256_add_ps(s0, s1));
+    }
+    for (; h + 4 <= vec; h += 4) {
+        __m128 s0 = _mm_setzero_ps(), s1 = _mm_setzero_ps();
+        for (int k = 0; k < 16; k++) s0 = _mm_add_ps(s0, _mm_loadu_ps(g + k * n + h));
+        for (int k = 16; k < 32; k++) s1 = _mm_add_ps(s1, _mm_loadu_ps(g + k * n + h));
+        _mm_storeu_ps(out + h, _mm_add_ps(s0, s1));
+    }
+    for (; h + 4 <= n; h += 4) {
+        __m128 s[4] = {_mm_setzero_ps(), _mm_setzero_ps(), _mm_setzero_ps(), _mm_setzero_ps()};
+        for (int k = 0; k < 32; k++) s[k % 4] = _mm_add_ps(s[k % 4], _mm_loadu_ps(g + k * n + h));
+        _mm_storeu_ps(out + h, _mm_add_ps(_mm_add_ps(_mm_add_ps(s[0], s[1]), s[2]), s[3]));
+    }
+    for (; h < n; h++) {
+        float s[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+        for (int k = 0; k < 32; k++) s[k % 4] = s[k % 4] + g[k * n + h];
+        out[h] = ((s[0] + s[1]) + s[2]) + s[3];
+    }
 }
 
 /* p[i0], p[i0 + 1] -= lr * chain_k fma(a(k, i), dz[k]) for rows of 36 (NI = 1 or 2 rows), a(k, i) at

@@ -134,6 +134,7 @@ static void KTH_FN(forward1)(const Net *net, int n_in, const float *x, float *h1
     KTH_FN(layer1_out)(h2, net->w3, net->b3, q);
 }
 
+#ifndef KTH_AVX2 /* (kth2_colsum32 there) */
 /* torch.sum over the 32 samples of a (32, n) array into out (n,): columns below the last
  * multiple of 16 (of 4 when n < 16) as rows 0-15 plus rows 16-31; the others as four
  * interleaved partial sums (rows j, j+4, ...) added left to right. */
@@ -152,6 +153,7 @@ static void KTH_FN(colsum32)(const float *g, int n, float *out) {
         }
     }
 }
+#endif
 
 /* p -= g * lr elementwise (numpy: grad *= scale; param -= grad). */
 static inline void KTH_FN(sgd)(float *p, const float *g, int n, float lr) {
@@ -231,13 +233,13 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     kth2_transpose(dz3T, KTH_K, KTH_A, KTH_K, dz3, KTH_A);
     kth2_transpose(h2T, KTH_K, KTH_H, KTH_K, h2, KTH_H);
     kth2_grad36(xT, 1, KTH_K, n_in, dz1, on->w1, lr);
-    KTH_FN(colsum32)(dz1, KTH_H, gb);
+    kth2_colsum32(dz1, KTH_H, gb);
     KTH_FN(sgd)(on->b1, gb, KTH_H, lr);
     kth2_grad36(h1T, 1, KTH_K, KTH_H, dz2, on->w2, lr);
-    KTH_FN(colsum32)(dz2, KTH_H, gb);
+    kth2_colsum32(dz2, KTH_H, gb);
     KTH_FN(sgd)(on->b2, gb, KTH_H, lr);
     kth2_grad5(h2, dz3, on->w3, lr);
-    KTH_FN(colsum32)(dz3, KTH_A, gb);
+    kth2_colsum32(dz3, KTH_A, gb);
     KTH_FN(sgd)(on->b3, gb, KTH_A, lr);
     return 0;
 }
