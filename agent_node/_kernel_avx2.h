@@ -131,33 +131,62 @@ static void kth2_lanes5(const float *xT, const float *w, const float *b, float *
     for (int k0 = 0; k0 < KTH_K; k0 += 16) kth2_lanes_block(xT, KTH_H, w, KTH_A, 1, b, yT, 0, KTH_A, k0);
 }
 
-/* dst[c * dst_stride + r] = src[r][c] for r < rows, c < cols, row r at src[r] (8 x 8 blocks in registers). */
+/* dst[c * dst_stride + r0 + i] = src[r0 + i][c0 + c] for i < NR, c < NC (NR, NC 4 or 8), in registers. */
+static inline __attribute__((always_inline)) void kth2_transpose_block(const float *const *src, int r0, int c0, int nr,
+                                                                       int nc, float *dst, int dst_stride) {
+    __m256 v[8], t[8];
+    for (int i = 0; i < 8; i++)
+        v[i] = i >= nr ? _mm256_setzero_ps()
+               : nc == 8 ? _mm256_loadu_ps(src[r0 + i] + c0)
+                         : _mm256_castps128_ps256(_mm_loadu_ps(src[r0 + i] + c0));
+    for (int i = 0; i < 8; i += 2) {
+        t[i] = _mm256_unpacklo_ps(v[i], v[i + 1]);
+        t[i + 1] = _mm256_unpackhi_ps(v[i], v[i + 1]);
+    }
+    for (int i = 0; i < 8; i += 4) {
+        v[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
+        v[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xEE);
+        v[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
+        v[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xEE);
+    }
+    /* v[i] now holds columns i (low half) and i + 4 (high half) of rows 0-3, v[i + 4] those of rows 4-7 */
+    for (int i = 0; i < 4; i++) {
+        float *lo = dst + (ptrdiff_t)(c0 + i) * dst_stride + r0, *hi = lo + (ptrdiff_t)4 * dst_stride;
+        if (nr == 8) {
+            _mm256_storeu_ps(lo, _mm256_permute2f128_ps(v[i], v[i + 4], 0x20));
+            if (nc == 8) _mm256_storeu_ps(hi, _mm256_permute2f128_ps(v[i], v[i + 4], 0x31));
+        } else {
+            _mm_storeu_ps(lo, _mm256_castps256_ps128(v[i]));
+            if (nc == 8) _mm_storeu_ps(hi, _mm256_extractf128_ps(v[i], 1));
+        }
+    }
+}
+
+/* dst[c * dst_stride + r] = src[r][c] for r < rows, c < cols, row r at src[r]: 8 x 8 blocks, and 4-wide ones
+ * for the last rows and columns when rows or cols is 4 past a multiple of 8. */
 static void kth2_transpose_rows(const float *const *src, int rows, int cols, float *dst, int dst_stride) {
     int r0 = 0;
-    for (; r0 + 8 <= rows; r0 += 8) {
+    for (; r0 + 4 <= rows; r0 += 8) {
+        const int nr = r0 + 8 <= rows ? 8 : 4;
         int c0 = 0;
-        for (; c0 + 8 <= cols; c0 += 8) {
-            __m256 v[8], t[8];
-            for (int i = 0; i < 8; i++) v[i] = _mm256_loadu_ps(src[r0 + i] + c0);
-            for (int i = 0; i < 8; i += 2) {
-                t[i] = _mm256_unpacklo_ps(v[i], v[i + 1]);
-                t[i + 1] = _mm256_unpackhi_ps(v[i], v[i + 1]);
-            }
-            for (int i = 0; i < 8; i += 4) {
-                v[i] = _mm256_shuffle_ps(t[i], t[i + 2], 0x44);
-                v[i + 1] = _mm256_shuffle_ps(t[i], t[i + 2], 0xEE);
-                v[i + 2] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0x44);
-                v[i + 3] = _mm256_shuffle_ps(t[i + 1], t[i + 3], 0xEE);
-            }
-            /* v[i] now holds columns i (low half) and i + 4 (high half) of rows 0-3, v[i + 4] those of rows 4-7 */
-            for (int i = 0; i < 4; i++) {
-                _mm256_storeu_ps(dst + (ptrdiff_t)(c0 + i) * dst_stride + r0, _mm256_permute2f128_ps(v[i], v[i + 4], 0x20));
-                _mm256_storeu_ps(dst + (ptrdiff_t)(c0 + i + 4) * dst_stride + r0,
-                                 _mm256_permute2f128_ps(v[i], v[i + 4], 0x31));
-            }
+        for (; c0 + 8 <= cols; c0 += 8)
+            if (nr == 8)
+                kth2_transpose_block(src, r0, c0, 8, 8, dst, dst_stride);
+            else
+                kth2_transpose_block(src, r0, c0, 4, 8, dst, dst_stride);
+        if (c0 + 4 <= cols) {
+            if (nr == 8)
+                kth2_transpose_block(src, r0, c0, 8, 4, dst, dst_stride);
+            else
+                kth2_transpose_block(src, r0, c0, 4, 4, dst, dst_stride);
+            c0 += 4;
         }
         for (; c0 < cols; c0++)
-            for (int i = 0; i < 8; i++) dst[(ptrdiff_t)c0 * dst_stride + r0 + i] = src[r0 + i][c0];
+            for (int i = 0; i < nr; i++) dst[(ptrdiff_t)c0 * dst_stride + r0 + i] = src[r0 + i][c0];
+        if (nr == 4) {
+            r0 += 4;
+            break;
+        }
     }
     for (; r0 < rows; r0++)
         for (int c = 0; c < cols; c++) dst[(ptrdiff_t)c * dst_stride + r0] = src[r0][c];

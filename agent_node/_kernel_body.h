@@ -220,8 +220,8 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     for (int k = 0; k < KTH_K; k++) {
         const float qa = qT[act[k] * KTH_K + k], err = y[k] - qa;
         const float d = ((c * err) * qa) * (1.0f - qa);
-        for (int a = 0; a < KTH_A; a++) dz3T[a * KTH_K + k] = 0.0f;
-        dz3T[act[k] * KTH_K + k] = d;
+        for (int a = 0; a < KTH_A; a++) dz3T[a * KTH_K + k] = dz3[k * KTH_A + a] = 0.0f;
+        dz3T[act[k] * KTH_K + k] = dz3[k * KTH_A + act[k]] = d;
     }
     /* dz2 = (dz3 @ w3^T) * h2 * (1 - h2); dz1 = (dz2 @ w2^T) * h1 * (1 - h1): w3^T's (a, h) is w3[h][a] */
     kth2_lanes36(dz3T, KTH_A, on->w3, 1, KTH_A, NULL, dz2T);
@@ -230,7 +230,6 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     for (int i = 0; i < KTH_K * KTH_H; i++) dz1T[i] = (dz1T[i] * h1T[i]) * (1.0f - h1T[i]);
     kth2_transpose(dz1T, KTH_K, KTH_H, KTH_K, dz1, KTH_H);
     kth2_transpose(dz2T, KTH_K, KTH_H, KTH_K, dz2, KTH_H);
-    kth2_transpose(dz3T, KTH_K, KTH_A, KTH_K, dz3, KTH_A);
     kth2_transpose(h2T, KTH_K, KTH_H, KTH_K, h2, KTH_H);
     kth2_grad36(xT, 1, KTH_K, n_in, dz1, on->w1, lr);
     kth2_colsum32(dz1, KTH_H, gb);
