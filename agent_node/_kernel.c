@@ -24,6 +24,16 @@ typedef struct {
     float *w1, *b1, *w2, *b2, *w3, *b3;
 } Net;
 
+/* Ask the cache for data rows index[from .. to - 1] of row_len floats (a hint: no effect on any result). */
+static inline void kth_prefetch_rows(const float *data, int row_len, const int64_t *index, int from, int to) {
+    if (index == NULL) return;
+    for (int k = from; k < to; k++) {
+        const char *row = (const char *)(data + index[k] * (ptrdiff_t)row_len);
+        for (int off = 0; off < row_len * (int)sizeof(float); off += 64) __builtin_prefetch(row + off);
+        __builtin_prefetch(row + row_len * sizeof(float) - 1);
+    }
+}
+
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #define KTH_X86 1
 #include <immintrin.h> /* outside the target regions: each intrinsic carries its own target */
@@ -50,7 +60,8 @@ typedef struct {
 #include "_kernel_body.h"
 #undef KTH_SUFFIX
 
-typedef int (*update32_fn)(Net *, const Net *, int, const float *, int, const int64_t *, float, float);
+typedef int (*update32_fn)(Net *, const Net *, int, const float *, int, const int64_t *, float, float,
+                           const int64_t *);
 typedef int (*update1_fn)(Net *, const Net *, int, const float *, float, float);
 typedef void (*forward1_fn)(const Net *, int, const float *, float *, float *, float *);
 
@@ -216,7 +227,7 @@ static PyObject *py_update(PyObject *self, PyObject *const *args, Py_ssize_t nar
     for (Py_ssize_t i = 0; i < n && !bad; i++) {
         Net o = net_row(on, rw[i], d), t = net_row(tg, rw[i], d);
         if (k == KTH_K)
-            bad = isa.update32(&o, &t, (int)d, dp, (int)row_len, ix + i * k, lp[i], (float)gamma);
+            bad = isa.update32(&o, &t, (int)d, dp, (int)row_len, ix + i * k, lp[i], (float)gamma, NULL);
         else
             bad = isa.update1(&o, &t, (int)d, dp + ix[i] * row_len, lp[i], (float)gamma);
         if (!bad && sp[i]) copy_row(tg, on, rw[i]);
@@ -444,15 +455,6 @@ static Py_ssize_t learn_draws(const unsigned char *ac, const int64_t *sz, const 
     return b;
 }
 
-/* Ask the cache for the K data rows of index (a hint: no effect on any result). */
-static void prefetch_rows(const float *data, Py_ssize_t row_len, const int64_t *index) {
-    for (int k = 0; k < KTH_K; k++) {
-        const char *row = (const char *)(data + index[k] * row_len);
-        for (Py_ssize_t off = 0; off < row_len * (Py_ssize_t)sizeof(float); off += 64) __builtin_prefetch(row + off);
-        __builtin_prefetch(row + row_len * sizeof(float) - 1);
-    }
-}
-
 PyDoc_STRVAR(learn_doc,
 "learn(online, target, data, capacity, size, acted, u, tau, lr, gamma, target_sync) -> rows learnt\n\n"
 "BatchedLearner._learn from a replay store: every b with acted[b] and size[b] >= 32 takes one SGD step\n"
@@ -512,9 +514,9 @@ static PyObject *py_learn(PyObject *self, PyObject *const *args, Py_ssize_t narg
         }
         /* the next learning row's minibatch is drawn now and its rows fetched while this one learns */
         next = learn_draws(ac, sz, uu, b, cap, i + 1, draws[cur ^ 1], &bad_draw);
-        if (next < b && !bad_draw) prefetch_rows(dp, row_len, draws[cur ^ 1]);
         Net onr = net_row(on, i, d), tgr = net_row(tg, i, d);
-        bad = isa.update32(&onr, &tgr, (int)d, dp, (int)row_len, index, lp[i], (float)gamma);
+        bad = isa.update32(&onr, &tgr, (int)d, dp, (int)row_len, index, lp[i], (float)gamma,
+                           next < b && !bad_draw ? draws[cur ^ 1] : NULL);
         if (bad) break;
         tp[i] += 1;
         if (tp[i] % sync_every == 0) copy_row(tg, on, i);

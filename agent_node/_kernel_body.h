@@ -181,7 +181,7 @@ static inline float KTH_FN(target_y)(const float *row, int n_in, const float *qt
  * element by element the same operations in the same order; transposed to sample rows for the gradient products
  * and the column sums. */
 static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data, int row_len,
-                            const int64_t *index, float lr, float gamma) {
+                            const int64_t *index, float lr, float gamma, const int64_t *next_index) {
     float xT[KTH_MAXD * KTH_K], nxT[KTH_MAXD * KTH_K];
     float h1T[KTH_H * KTH_K], h2T[KTH_H * KTH_K], qT[KTH_A * KTH_K], y[KTH_K];
     float dz3T[KTH_A * KTH_K], dz2T[KTH_H * KTH_K], dz1T[KTH_H * KTH_K];
@@ -198,6 +198,8 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     }
     kth2_transpose_rows(obs, KTH_K, n_in, xT, KTH_K);
     kth2_transpose_rows(next_obs, KTH_K, n_in, nxT, KTH_K);
+    /* the next update's rows, a quarter at a time (so few misses are outstanding at once) */
+    kth_prefetch_rows(data, row_len, next_index, 0, 8);
     /* the target network on the next observations (into h1T, h2T, qT, which the online forward then takes) */
     kth2_lanes36(nxT, n_in, tg->w1, KTH_H, 1, tg->b1, h1T);
     kth2_sigmoid_n(h1T, KTH_H * KTH_K);
@@ -205,6 +207,7 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     kth2_sigmoid_n(h2T, KTH_H * KTH_K);
     kth2_lanes5(h2T, tg->w3, tg->b3, qT);
     kth2_sigmoid_n(qT, KTH_A * KTH_K);
+    kth_prefetch_rows(data, row_len, next_index, 8, 16);
     for (int k = 0; k < KTH_K; k++) {
         float qk[KTH_A];
         for (int a = 0; a < KTH_A; a++) qk[a] = qT[a * KTH_K + k];
@@ -216,6 +219,7 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     kth2_sigmoid_n(h2T, KTH_H * KTH_K);
     kth2_lanes5(h2T, on->w3, on->b3, qT);
     kth2_sigmoid_n(qT, KTH_A * KTH_K);
+    kth_prefetch_rows(data, row_len, next_index, 16, 24);
     const float c = (float)(-2.0 / KTH_K);
     for (int k = 0; k < KTH_K; k++) {
         const float qa = qT[act[k] * KTH_K + k], err = y[k] - qa;
@@ -228,6 +232,7 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     for (int i = 0; i < KTH_K * KTH_H; i++) dz2T[i] = (dz2T[i] * h2T[i]) * (1.0f - h2T[i]);
     kth2_lanes36(dz2T, KTH_H, on->w2, 1, KTH_H, NULL, dz1T);
     for (int i = 0; i < KTH_K * KTH_H; i++) dz1T[i] = (dz1T[i] * h1T[i]) * (1.0f - h1T[i]);
+    kth_prefetch_rows(data, row_len, next_index, 24, 32);
     kth2_transpose(dz1T, KTH_K, KTH_H, KTH_K, dz1, KTH_H);
     kth2_transpose(dz2T, KTH_K, KTH_H, KTH_K, dz2, KTH_H);
     kth2_transpose(h2T, KTH_K, KTH_H, KTH_K, h2, KTH_H);
@@ -245,13 +250,14 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
 #else
 /* One learner's SGD step on its K = 32 samples (replay minibatch). Returns -1 on a bad action. */
 static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data, int row_len,
-                            const int64_t *index, float lr, float gamma) {
+                            const int64_t *index, float lr, float gamma, const int64_t *next_index) {
     float h1t[KTH_K * KTH_H], h2t[KTH_K * KTH_H], qt[KTH_K * KTH_A];
     float x[KTH_K * KTH_MAXD], nx[KTH_K * KTH_MAXD];
     float h1[KTH_K * KTH_H], h2[KTH_K * KTH_H], dz3[KTH_K * KTH_A];
     float dz2[KTH_K * KTH_H], dz1[KTH_K * KTH_H], y[KTH_K];
     float w2t[KTH_H * KTH_H], w3t[KTH_A * KTH_H], gb[KTH_H];
     int act[KTH_K];
+    kth_prefetch_rows(data, row_len, next_index, 0, KTH_K); /* the next update's rows */
     for (int k = 0; k < KTH_K; k++) {
         const float *row = data + index[k] * (ptrdiff_t)row_len;
         memcpy(x + k * n_in, row, sizeof(float) * n_in);
