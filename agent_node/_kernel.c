@@ -64,6 +64,7 @@ typedef int (*update32_fn)(Net *, const Net *, int, const float *, int, const in
                            const int64_t *);
 typedef int (*update1_fn)(Net *, const Net *, int, const float *, float, float);
 typedef void (*forward1_fn)(const Net *, int, const float *, float *, float *, float *);
+typedef void (*map_fn)(const float *, float *, ptrdiff_t, int);
 
 /* One build's entry points. */
 typedef struct {
@@ -71,14 +72,15 @@ typedef struct {
     update32_fn update32;
     update1_fn update1;
     forward1_fn forward1;
+    map_fn map;
 } Isa;
 
-static const Isa ISA_GENERIC = {"generic", update32_generic, update1_generic, forward1_generic};
+static const Isa ISA_GENERIC = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic};
 #ifdef KTH_X86
-static const Isa ISA_AVX2 = {"avx2", update32_avx2, update1_avx2, forward1_avx2};
-static const Isa ISA_AVX512 = {"avx512", update32_avx512, update1_avx512, forward1_avx512};
+static const Isa ISA_AVX2 = {"avx2", update32_avx2, update1_avx2, forward1_avx2, map_n_avx2};
+static const Isa ISA_AVX512 = {"avx512", update32_avx512, update1_avx512, forward1_avx512, map_n_avx512};
 #endif
-static Isa isa = {"generic", update32_generic, update1_generic, forward1_generic};
+static Isa isa = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic};
 
 /* ---------------------------------------------------------------- buffers */
 
@@ -535,12 +537,13 @@ done:
     return result;
 }
 
-PyDoc_STRVAR(exp_doc, "expf(x, out)\n\nnumpy's float32 exp of x into out (for the import-time check).");
+PyDoc_STRVAR(exp_doc, "expf(x, out)\n\nnumpy's float32 exp of x into out, by the build in use (for the tests).");
+PyDoc_STRVAR(sigmoid_doc, "sigmoid(x, out)\n\nThe learner's float32 sigmoid 1 / (1 + exp(-x)) of x into out, by the build in use "
+             "(for the tests).");
 
-static PyObject *py_expf(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    (void)self;
+static PyObject *map_into(PyObject *const *args, Py_ssize_t nargs, int sigmoid) {
     if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "expf() takes 2 arguments");
+        PyErr_SetString(PyExc_TypeError, "expects 2 arguments (x, out)");
         return NULL;
     }
     Buf bufs[2] = {0};
@@ -550,12 +553,21 @@ static PyObject *py_expf(PyObject *self, PyObject *const *args, Py_ssize_t nargs
         PyErr_SetString(PyExc_ValueError, "x and out differ in size");
         goto done;
     }
-    for (Py_ssize_t i = 0; i < count(&bufs[0]); i++)
-        ((float *)bufs[1].view.buf)[i] = kth_expf(((const float *)bufs[0].view.buf)[i]);
+    isa.map((const float *)bufs[0].view.buf, (float *)bufs[1].view.buf, count(&bufs[0]), sigmoid);
     result = Py_NewRef(Py_None);
 done:
     release(bufs, 2);
     return result;
+}
+
+static PyObject *py_expf(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    return map_into(args, nargs, 0);
+}
+
+static PyObject *py_sigmoid(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    return map_into(args, nargs, 1);
 }
 
 #include "_kernel_mnt.h"
@@ -645,6 +657,7 @@ static PyMethodDef methods[] = {
     {"mnt_step", (PyCFunction)(void (*)(void))py_mnt_step_counted, METH_FASTCALL, mnt_step_doc},
     {"mnt_observe", (PyCFunction)(void (*)(void))py_mnt_observe_counted, METH_FASTCALL, mnt_observe_doc},
     {"expf", (PyCFunction)(void (*)(void))py_expf, METH_FASTCALL, exp_doc},
+    {"sigmoid", (PyCFunction)(void (*)(void))py_sigmoid, METH_FASTCALL, sigmoid_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -17,6 +17,24 @@ static void KTH_FN(sigmoid_to)(const float *z, float *out, int n) {
 #define KTH_SIG_TO KTH_FN(sigmoid_to)
 #endif
 
+/* out[i] = exp(x[i]) (kth_expf), or with sigmoid kth_sigmoid(x[i]), by this build's vector code: for the
+ * tests (the kernel's own calls take these registers inside its products). */
+static void KTH_FN(map_n)(const float *x, float *out, ptrdiff_t n, int sigmoid) {
+    ptrdiff_t i = 0;
+#if defined(KTH_AVX2)
+    for (; i + 8 <= n; i += 8) {
+        const __m256 v = _mm256_loadu_ps(x + i);
+        _mm256_storeu_ps(out + i, sigmoid ? kth2_sigmoid8(v) : kth2_exp8(v));
+    }
+#elif defined(KTH_AVX512)
+    for (; i + 16 <= n; i += 16) {
+        const __m512 v = _mm512_loadu_ps(x + i);
+        _mm512_storeu_ps(out + i, sigmoid ? kth_sigmoid16(v) : kth_exp16(v));
+    }
+#endif
+    for (; i < n; i++) out[i] = sigmoid ? kth_sigmoid(x[i]) : kth_expf(x[i]);
+}
+
 #ifdef KTH_AVX512
 #define KTH_MM36 kth_layer36
 #define KTH_MM5 kth_layer5

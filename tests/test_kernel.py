@@ -226,14 +226,58 @@ def test_every_build_gives_the_same_bits(obs_dim):
     assert len(set(results.values())) == 1, f"builds differ: {list(results)}"
 
 
-def test_exp_equals_numpy_over_a_spread_of_inputs():
+def _spread() -> np.ndarray:
+    """Inputs across exp's range and past it, the special values, and the same shuffled (so that one register
+    holds lanes of both the common case and the edges)."""
     x = np.concatenate([np.linspace(-120, 100, 200_001, dtype=np.float32),
-                        np.array([0.0, -0.0, np.inf, -np.inf, 88.72283935546875, -103.97208404541015625],
+                        np.array([0.0, -0.0, np.inf, -np.inf, 88.72283935546875, -103.97208404541015625, -87.0, 88.0,
+                                  np.nextafter(np.float32(-87.0), np.float32(0)), np.nextafter(np.float32(88.0),
+                                                                                            np.float32(0))],
                                  dtype=np.float32)])
+    return np.concatenate([x, np.random.default_rng(0).permutation(x)])
+
+
+@pytest.mark.parametrize("isa", _builds())
+def test_exp_equals_numpy_over_a_spread_of_inputs(isa):
+    x = np.concatenate([_spread(), np.array([np.nan], np.float32)])
     out = np.empty_like(x)
-    _kernel.expf(x, out)
+    try:
+        _kernel.use_isa(isa)
+        _kernel.expf(x, out)
+    finally:
+        _kernel.use_isa(_kernel.BEST_ISA)
     with np.errstate(all="ignore"):
         assert out.tobytes() == np.exp(x).tobytes()
+
+
+@pytest.mark.parametrize("isa", _builds())
+def test_sigmoid_equals_numpy_over_a_spread_of_inputs(isa):
+    """The kernel's sigmoid is qnet.py's numpy one, 1 / (1 + exp(-z)) in float32 (NaN inputs aside)."""
+    z = _spread()
+    out = np.empty_like(z)
+    try:
+        _kernel.use_isa(isa)
+        _kernel.sigmoid(z, out)
+    finally:
+        _kernel.use_isa(_kernel.BEST_ISA)
+    with np.errstate(all="ignore"):
+        want = np.float32(1.0) / (np.float32(1.0) + np.exp(-z))
+    assert out.tobytes() == want.tobytes()
+
+
+@pytest.mark.slow
+def test_exp_and_sigmoid_equal_numpy_over_every_float32():
+    """Every one of the 2**32 float32 inputs, in blocks, on the build in use (NaN inputs aside for the sigmoid)."""
+    out = np.empty(1 << 24, np.float32)
+    for start in range(0, 1 << 32, 1 << 24):
+        x = np.arange(start, start + (1 << 24), dtype=np.uint64).astype(np.uint32).view(np.float32)
+        with np.errstate(all="ignore"):
+            _kernel.expf(x, out)
+            assert out.tobytes() == np.exp(x).tobytes(), f"exp, block from {start:#x}"
+            _kernel.sigmoid(x, out)
+            want = np.float32(1.0) / (np.float32(1.0) + np.exp(-x))
+        keep = ~np.isnan(x)
+        assert out[keep].tobytes() == want[keep].tobytes(), f"sigmoid, block from {start:#x}"
 
 
 def test_bad_input_is_an_error_not_memory_corruption():
