@@ -267,17 +267,20 @@ def test_sigmoid_equals_numpy_over_a_spread_of_inputs(isa):
 
 @pytest.mark.slow
 def test_exp_and_sigmoid_equal_numpy_over_every_float32():
-    """Every one of the 2**32 float32 inputs, in blocks, on the build in use (NaN inputs aside for the sigmoid)."""
+    """Every one of the 2**32 float32 inputs, in blocks, on the build in use; NaN inputs give a NaN (the kernel's
+    exp returns the input NaN itself, payload and all, where numpy may quiet a signalling one)."""
     out = np.empty(1 << 24, np.float32)
     for start in range(0, 1 << 32, 1 << 24):
         x = np.arange(start, start + (1 << 24), dtype=np.uint64).astype(np.uint32).view(np.float32)
+        keep = ~np.isnan(x)
         with np.errstate(all="ignore"):
             _kernel.expf(x, out)
-            assert out.tobytes() == np.exp(x).tobytes(), f"exp, block from {start:#x}"
+            assert out[keep].tobytes() == np.exp(x[keep]).tobytes(), f"exp, block from {start:#x}"
+            assert np.isnan(out[~keep]).all()
             _kernel.sigmoid(x, out)
-            want = np.float32(1.0) / (np.float32(1.0) + np.exp(-x))
-        keep = ~np.isnan(x)
-        assert out[keep].tobytes() == want[keep].tobytes(), f"sigmoid, block from {start:#x}"
+            want = np.float32(1.0) / (np.float32(1.0) + np.exp(-x[keep]))
+        assert out[keep].tobytes() == want.tobytes(), f"sigmoid, block from {start:#x}"
+        assert np.isnan(out[~keep]).all()
 
 
 def test_bad_input_is_an_error_not_memory_corruption():
