@@ -2,7 +2,8 @@
  *
  * As in _kernel_avx512.h, each output element goes through exactly the operations of the
  * portable loop, in the same order; only independent chains (other samples, other rows) run
- * side by side. A row of 36 floats is four 8-lane registers and one 4-lane one (lanes 32-35). */
+ * side by side. The products of the update run in sample lanes (kth2_lanes_block); in the gradient
+ * products a row of 36 floats is four 8-lane registers and one 4-lane one (lanes 32-35). */
 #include <immintrin.h>
 
 #define KTH2_ROW(OP) OP(0) OP(1) OP(2) OP(3)
