@@ -99,6 +99,13 @@ def steal_share(before: dict[str, int], after: dict[str, int]) -> float:
     return d["steal"] / total if total > 0 else 0.0
 
 
+def idle_share(before: dict[str, int], after: dict[str, int]) -> float:
+    """The share of CPU time between two :func:`host_cpu_ticks` that no process used (idle and iowait)."""
+    d = {k: after[k] - before[k] for k in _PROC_STAT_FIELDS}
+    total = sum(d.values())
+    return (d["idle"] + d["iowait"]) / total if total > 0 else 0.0
+
+
 def node_logger(name: str) -> logging.Logger:
     """A logger writing ``time name level message`` lines to stderr (the launcher keeps them in the run dir)."""
     log = logging.getLogger(f"kth.{name}")

@@ -11,7 +11,7 @@ import pytest
 
 from agent_node.qnet import init_qnet
 from launch.bench.lockstep_floor import lockstep_floor
-from launch.bench.sweep_throughput import cell_estimate, engine_rate, peak_rss
+from launch.bench.sweep_throughput import cell_estimate, engine_rate, peak_rss, plain_loop_rate
 
 
 def test_engine_rate_counts_the_same_agent_steps_for_one_and_two_workers():
@@ -37,6 +37,41 @@ def test_compiled_share_is_a_share_of_the_engines_cpu():
         net = init_qnet(np.zeros(1, np.int64), np.zeros(1, np.int64), 28, 36)
         kernel.KERNEL.forward(net.arrays(), np.zeros(1, np.int64), np.zeros((1, 28), np.float32), q)
         assert kernel.KERNEL.cpu_ns() == after  # ... and not after
+
+
+def test_the_plain_loop_plays_the_same_episodes_every_run_and_leaves_torchs_generator_alone():
+    """Seeded networks, resets and exploration: two runs count the same agent-steps (its unseeded networks did
+    not), and the global torch generator is where it was (the seeds are set on a fork of it)."""
+    import torch
+
+    torch.manual_seed(12345)
+    state = torch.get_rng_state()
+    a = plain_loop_rate("3a5m", seeds=2, episodes=2, warmup=1)
+    assert torch.equal(torch.get_rng_state(), state)
+    torch.manual_seed(999)  # another global state: the loop's own seeds decide
+    b = plain_loop_rate("3a5m", seeds=2, episodes=2, warmup=1)
+    assert a["agent_steps"] == b["agent_steps"] > 0
+    assert a["agent_steps_per_cpu_s"] == a["agent_steps"] / a["cpu_s"]
+    assert 0.0 <= a["host_idle_share"] <= 1.0 and 0.0 <= a["host_steal_share"] <= 1.0
+
+
+def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsys):
+    """``kth bench sweep``: the engine's and the plain loop's lines (the loop's agent-steps and CPU-seconds, the
+    host's steal and idle) and a JSON whose ratio per CPU-second is the two sides' rates divided."""
+    import json
+
+    from launch.cli import main as kth
+
+    out = tmp_path / "bench.json"
+    assert kth(["bench", "sweep", "--seeds", "2", "--episodes", "2", "--workers", "1", "--plain-seeds", "1",
+                "--plain-episodes", "1", "--no-memory", "--no-15a3m", "--no-methods", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    r = json.loads(out.read_text())
+    plain, engine = r["plain_loop"], r["engine"]
+    assert f"over {plain['agent_steps']} agent-steps, {plain['cpu_s']:.1f} CPU-s; host steal" in printed
+    assert printed.count("idle") == 2  # the engine's line and the plain loop's
+    assert r["ratio_per_cpu_s"] == engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
+    assert r["config"]["plain_episodes"] == 1 and engine["workers"] == 1
 
 
 def test_cell_estimate_adds_each_methods_cpu_time():

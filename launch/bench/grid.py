@@ -32,17 +32,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _phase(fn) -> dict:
     """Run ``fn`` (returning agent-steps); wall time, this process tree's CPU time and host shares."""
-    from protocol.counters import host_cpu_ticks, steal_share
+    from protocol.counters import host_cpu_ticks, idle_share, steal_share
 
     before, t0, c0 = host_cpu_ticks(), time.perf_counter(), os.times()
     steps = fn()
     wall, c1, after = time.perf_counter() - t0, os.times(), host_cpu_ticks()
-    busy = {k: after[k] - before[k] for k in after}
-    total = sum(busy.values())
     return {"agent_steps": steps, "wall_s": wall, "agent_steps_per_s": steps / wall,
             "driver_cpu_s": (c1.user + c1.system) - (c0.user + c0.system),
-            "host_steal_share": steal_share(before, after),
-            "host_idle_share": (busy["idle"] + busy.get("iowait", 0)) / total if total else 0.0}
+            "host_steal_share": steal_share(before, after), "host_idle_share": idle_share(before, after)}
 
 
 def main(args: argparse.Namespace) -> int:

@@ -16,9 +16,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="3a5m")
     p.add_argument("--method", default="idqn")
     p.add_argument("--seeds", type=int, default=30)
-    p.add_argument("--episodes", type=int, default=20, help="engine episodes measured")
-    p.add_argument("--plain-seeds", type=int, default=2, help="seeds of the plain loop (its rate is per agent)")
-    p.add_argument("--plain-episodes", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=20, help="engine episodes measured, after 3 of warm-up")
+    p.add_argument("--plain-seeds", type=int, default=2,
+                   help="seeds of the plain loop (0, 1, ...: the same episodes every run; its rate is per agent)")
+    p.add_argument("--plain-episodes", type=int, default=20,
+                   help="plain-loop episodes measured, after 3 of warm-up (the default: the engine's window, the "
+                        "same stage of training)")
     p.add_argument("--workers", type=int, default=None,
                    help="engine worker processes (default: the usable cores, at most --seeds); "
                         "one worker is measured too")
@@ -62,7 +65,7 @@ def main(args: argparse.Namespace) -> int:
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "
-              f"host steal {100 * e['host_steal_share']:.0f} %)")
+              f"{_host(e)})")
     by_method = {}
     if not args.no_methods:
         cases = [(m, None) for m in args.cell_methods.split(",")] + [("kt-hybrid", {"boost_learning": "replay"})]
@@ -72,24 +75,25 @@ def main(args: argparse.Namespace) -> int:
             by_method[label] = r
             print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
                   f" ({r['agent_steps_per_seed_episode']:.1f} per seed-episode; "
-                  f"host steal {100 * r['host_steal_share']:.0f} %)")
+                  f"{_host(r)})")
     if not args.no_15a3m and args.scenario != "15a3m":
         big = engine_rate("15a3m", args.method, args.seeds, args.episodes, workers=1)
         print(f"engine     15a3m {args.method} x{args.seeds} seeds, 1 worker(s): {big['agent_steps_per_s']:9.0f} "
               f"agent-steps/s ({big['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(big)}; "
-              f"host steal {100 * big['host_steal_share']:.0f} %)")
+              f"{_host(big)})")
     else:
         big = None
     engine = engines[-1]
     plain = plain_loop_rate(args.scenario, args.plain_seeds, args.plain_episodes)
     print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
-          f"({plain['agent_steps'] / plain['cpu_s']:.0f} per CPU-s; host steal {100 * plain['host_steal_share']:.0f} %)")
+          f"({plain['agent_steps_per_cpu_s']:.0f} per CPU-s over {plain['agent_steps']} agent-steps, "
+          f"{plain['cpu_s']:.1f} CPU-s; {_host(plain)})")
     ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
     # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
-    cpu_ratio = (engine["agent_steps"] / engine["cpu_s"]) / (plain["agent_steps"] / plain["cpu_s"])
+    cpu_ratio = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
     print(f"ratio engine ({engine['workers']} worker(s)) / plain loop: {ratio:.1f}x wall-clock, "
           f"{cpu_ratio:.1f}x per CPU-second")
-    plain_cpu = plain["agent_steps"] / plain["cpu_s"]
+    plain_cpu = plain["agent_steps_per_cpu_s"]
     for label, r in by_method.items():
         print(f"  {label:<34} / plain loop, per CPU-second: {r['agent_steps_per_cpu_s'] / plain_cpu:.1f}x")
     estimate = None
@@ -135,3 +139,9 @@ def main(args: argparse.Namespace) -> int:
 def _share(r: dict) -> str:
     """``, N % compiled`` when the share of CPU in the kernel's calls was measured."""
     return "" if r.get("compiled_share") is None else f", {100 * r['compiled_share']:.0f} % in compiled code"
+
+
+def _host(r: dict) -> str:
+    """The host's shares over a measurement: steal (the hypervisor's other guests) and idle (no process of this host;
+    with one worker on 2 cores, ~50 % is the other core free)."""
+    return f"host steal {100 * r['host_steal_share']:.0f} %, idle {100 * r['host_idle_share']:.0f} %"

@@ -28,7 +28,7 @@ from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.sweep.engine import SweepEngine
 from launch.sweep.backends.processes import open_engine
-from protocol.counters import cpu_s_of, host_cpu_ticks, peak_rss_kib, steal_share
+from protocol.counters import cpu_s_of, host_cpu_ticks, idle_share, peak_rss_kib, steal_share
 
 
 def host_isa() -> str:
@@ -50,7 +50,8 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
     (KT-Hybrid switches at 10 % of them, so the measured episodes are past its switch), with ``transfer``'s
     TransferConfig overrides.
 
-    ``cpu_s`` is the CPU time of every process doing the work: this one and its workers. With one worker on the
+    ``cpu_s`` is the CPU time of every process doing the work: this one (its own clock, to the microsecond) and its
+    workers (their ``/proc`` counters, in clock ticks of 10 ms). With one worker on the
     compiled path, ``compiled_share`` is the share of it spent inside the kernel's calls (else None; None too, and
     the rate per CPU-second NaN, when the run was too short for the CPU clock's ticks).
     """
@@ -62,14 +63,14 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
     try:
         for e in range(warmup):
             engine.run_episode(e)
-        pids = [os.getpid(), *engine.worker_pids()]
+        pids = engine.worker_pids()
         if counted is not None:
             counted.count_cpu(True)
             k0 = counted.cpu_ns()
-        host0, t0, c0 = host_cpu_ticks(), time.perf_counter(), cpu_s_of(pids)
+        host0, t0, c0 = host_cpu_ticks(), time.perf_counter(), time.process_time() + cpu_s_of(pids)
         steps = sum(int(r.agent_steps.sum()) for r in engine.run_block(warmup, n_total))
-        wall, cpu = time.perf_counter() - t0, cpu_s_of(pids) - c0
-        steal = steal_share(host0, host_cpu_ticks())
+        wall, cpu = time.perf_counter() - t0, time.process_time() + cpu_s_of(pids) - c0
+        host1 = host_cpu_ticks()
         share = None if counted is None or cpu <= 0 else (counted.cpu_ns() - k0) / 1e9 / cpu
     finally:
         if counted is not None:
@@ -79,7 +80,7 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
             "agent_steps_per_seed_episode": steps / (seeds * episodes), "wall_s": wall, "cpu_s": cpu,
             "agent_steps_per_s": steps / wall, "agent_steps_per_cpu_s": steps / cpu if cpu > 0 else float("nan"),
             "compiled_share": share,
-            "host_steal_share": steal}
+            "host_steal_share": steal_share(host0, host1), "host_idle_share": idle_share(host0, host1)}
 
 
 #: Agent-steps per seed-episode of 3a5m late in training, any of the four methods: 23.3-24.3 in the last block
@@ -112,22 +113,30 @@ def cell_estimate(rates: dict[str, dict], seeds: int, episodes: int, speedup: fl
             "wall_s_one_worker": cpu_s, "wall_s_workers": cpu_s / speedup, "speedup": speedup}
 
 
-def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -> dict:
-    """The same work written per agent with torch.nn, autograd and torch.optim (no batching)."""
+def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 3) -> dict:
+    """The same work written per agent with torch.nn, autograd and torch.optim (no batching), over ``episodes``
+    after ``warmup`` (by default the engine's window).
+
+    Seeded like the engine's seeds 0 .. ``seeds`` - 1: seed s's networks from ``torch.manual_seed(s)`` (the global
+    generator is restored after), its env resets from ``1000 * s + episode``, the exploration from one
+    ``random.Random(0)``; so every run plays the same episodes and counts the same agent-steps.
+    """
     from env_server.mnt import parallel_env
 
     cfg = scenario_config(scenario)
     gamma, batch = 0.5, 32
     envs, agents = [], []
-    for s in range(seeds):
-        env = parallel_env(scenario)
-        envs.append(env)
-        for _ in range(cfg.n_agents):
-            net = torch.nn.Sequential(torch.nn.Linear(cfg.obs_dim, 36), torch.nn.Sigmoid(), torch.nn.Linear(36, 36),
-                                      torch.nn.Sigmoid(), torch.nn.Linear(36, 5), torch.nn.Sigmoid())
-            target = copy.deepcopy(net)
-            agents.append({"net": net, "target": target, "opt": torch.optim.SGD(net.parameters(), lr=0.5),
-                           "buffer": deque(maxlen=10_000), "updates": 0})
+    with torch.random.fork_rng(devices=[]):
+        for s in range(seeds):
+            envs.append(parallel_env(scenario))
+            torch.manual_seed(s)
+            for _ in range(cfg.n_agents):
+                net = torch.nn.Sequential(torch.nn.Linear(cfg.obs_dim, 36), torch.nn.Sigmoid(),
+                                          torch.nn.Linear(36, 36), torch.nn.Sigmoid(), torch.nn.Linear(36, 5),
+                                          torch.nn.Sigmoid())
+                target = copy.deepcopy(net)
+                agents.append({"net": net, "target": target, "opt": torch.optim.SGD(net.parameters(), lr=0.5),
+                               "buffer": deque(maxlen=10_000), "updates": 0})
     rng = random.Random(0)
     steps = 0
     t0 = c0 = 0.0
@@ -171,9 +180,10 @@ def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 1) -
                         if ag["updates"] % 100 == 0:
                             ag["target"].load_state_dict(ag["net"].state_dict())
                 obs, infos = next_obs, next_infos
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    wall, cpu, host1 = time.perf_counter() - t0, time.process_time() - c0, host_cpu_ticks()
     return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall,
-            "host_steal_share": steal_share(host0, host_cpu_ticks())}
+            "agent_steps_per_cpu_s": steps / cpu, "host_steal_share": steal_share(host0, host1),
+            "host_idle_share": idle_share(host0, host1)}
 
 
 def _peak_rss_child(scenario: str, seeds: int, episodes: int, queue) -> None:
