@@ -11,7 +11,18 @@ import pytest
 
 from agent_node.qnet import init_qnet
 from launch.bench.lockstep_floor import lockstep_floor
-from launch.bench.sweep_throughput import cell_estimate, engine_rate, peak_rss, plain_loop_rate
+from launch.bench.sweep_throughput import cell_estimate, engine_rate, fastest_of, peak_rss, plain_loop_rate
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """As ``kth bench sweep --threads 1``: two OpenMP threads on a loaded 2-core machine run many times slower."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def test_engine_rate_counts_the_same_agent_steps_for_one_and_two_workers():
@@ -55,6 +66,21 @@ def test_the_plain_loop_plays_the_same_episodes_every_run_and_leaves_torchs_gene
     assert 0.0 <= a["host_idle_share"] <= 1.0 and 0.0 <= a["host_steal_share"] <= 1.0
 
 
+def test_fastest_of_keeps_the_run_with_the_least_cpu_and_every_runs_times():
+    r = fastest_of(3, plain_loop_rate, "3a5m", seeds=1, episodes=1, warmup=1)
+    assert len(r["cpu_s_runs"]) == len(r["wall_s_runs"]) == 3
+    assert r["cpu_s"] == min(r["cpu_s_runs"]) and r["wall_s"] in r["wall_s_runs"]
+    assert r["agent_steps_per_cpu_s"] == r["agent_steps"] / r["cpu_s"]
+
+
+def test_fastest_of_refuses_runs_of_different_work():
+    """The unseeded exploration of ``random.random`` differs from call to call: not one measurement repeated."""
+    import random
+
+    with pytest.raises(RuntimeError, match="different agent-steps"):
+        fastest_of(3, lambda: {"agent_steps": random.getrandbits(60), "cpu_s": 1.0, "wall_s": 1.0})
+
+
 def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsys):
     """``kth bench sweep``: the engine's and the plain loop's lines (the loop's agent-steps and CPU-seconds, the
     host's steal and idle) and a JSON whose ratio per CPU-second is the two sides' rates divided."""
@@ -64,7 +90,7 @@ def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsy
 
     out = tmp_path / "bench.json"
     assert kth(["bench", "sweep", "--seeds", "2", "--episodes", "2", "--workers", "1", "--plain-seeds", "1",
-                "--plain-episodes", "1", "--no-memory", "--no-15a3m", "--no-methods", "--json", str(out)]) == 0
+                "--plain-episodes", "1", "--repeats", "2", "--no-memory", "--no-15a3m", "--no-methods", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     r = json.loads(out.read_text())
     plain, engine = r["plain_loop"], r["engine"]
@@ -72,6 +98,7 @@ def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsy
     assert printed.count("idle") == 2  # the engine's line and the plain loop's
     assert r["ratio_per_cpu_s"] == engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
     assert r["config"]["plain_episodes"] == 1 and engine["workers"] == 1
+    assert len(plain["cpu_s_runs"]) == len(engine["cpu_s_runs"]) == 2 and plain["cpu_s"] == min(plain["cpu_s_runs"])
 
 
 def test_cell_estimate_adds_each_methods_cpu_time():

@@ -26,6 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="engine worker processes (default: the usable cores, at most --seeds); "
                         "one worker is measured too")
     p.add_argument("--threads", type=int, default=1, help="torch threads for both")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="runs of each measurement (the same seeded episodes); each figure is its run with the "
+                        "least CPU time")
     p.add_argument("--no-memory", action="store_true", help="skip the 15a3m, 30-seed peak-RSS child")
     p.add_argument("--no-15a3m", action="store_true",
                    help="skip the one-worker engine rate at 15a3m (the same seeds and episodes)")
@@ -48,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
     from protocol.run_files import write_json
     from protocol.versions import versions
     from launch.bench.sweep_throughput import (LATE_3A5M_STEPS_PER_SEED_EPISODE, cell_estimate, engine_rate,
-                                               host_isa, peak_rss, plain_loop_rate)
+                                               fastest_of, host_isa, peak_rss, plain_loop_rate)
 
     from launch.commands.sweep import resolve_workers
     from agent_node.kernel import PATH
@@ -60,7 +63,9 @@ def main(args: argparse.Namespace) -> int:
         workers = resolve_workers(args.workers, args.seeds)
     except ValueError as err:
         raise SystemExit(f"kth bench sweep: error: {err}") from None
-    engines = [engine_rate(args.scenario, args.method, args.seeds, args.episodes, workers=w)
+    if args.repeats < 1:
+        raise SystemExit("kth bench sweep: error: --repeats must be at least 1")
+    engines = [fastest_of(args.repeats, engine_rate, args.scenario, args.method, args.seeds, args.episodes, workers=w)
                for w in sorted({1, workers})]
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
@@ -70,21 +75,21 @@ def main(args: argparse.Namespace) -> int:
     if not args.no_methods:
         cases = [(m, None) for m in args.cell_methods.split(",")] + [("kt-hybrid", {"boost_learning": "replay"})]
         for m, transfer in cases:
-            r = engine_rate(args.scenario, m, args.seeds, args.episodes, transfer=transfer)
+            r = fastest_of(args.repeats, engine_rate, args.scenario, m, args.seeds, args.episodes, transfer=transfer)
             label = m + ("" if transfer is None else " --boost-learning replay")
             by_method[label] = r
             print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
                   f" ({r['agent_steps_per_seed_episode']:.1f} per seed-episode; "
                   f"{_host(r)})")
     if not args.no_15a3m and args.scenario != "15a3m":
-        big = engine_rate("15a3m", args.method, args.seeds, args.episodes, workers=1)
+        big = fastest_of(args.repeats, engine_rate, "15a3m", args.method, args.seeds, args.episodes, workers=1)
         print(f"engine     15a3m {args.method} x{args.seeds} seeds, 1 worker(s): {big['agent_steps_per_s']:9.0f} "
               f"agent-steps/s ({big['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(big)}; "
               f"{_host(big)})")
     else:
         big = None
     engine = engines[-1]
-    plain = plain_loop_rate(args.scenario, args.plain_seeds, args.plain_episodes)
+    plain = fastest_of(args.repeats, plain_loop_rate, args.scenario, args.plain_seeds, args.plain_episodes)
     print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
           f"({plain['agent_steps_per_cpu_s']:.0f} per CPU-s over {plain['agent_steps']} agent-steps, "
           f"{plain['cpu_s']:.1f} CPU-s; {_host(plain)})")

@@ -18,6 +18,7 @@ import random
 import time
 from collections import deque
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -81,6 +82,22 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
             "agent_steps_per_s": steps / wall, "agent_steps_per_cpu_s": steps / cpu if cpu > 0 else float("nan"),
             "compiled_share": share,
             "host_steal_share": steal_share(host0, host1), "host_idle_share": idle_share(host0, host1)}
+
+
+def fastest_of(repeats: int, measure: Callable[..., dict], *args, **kwargs) -> dict:
+    """The run of ``measure(*args, **kwargs)`` (a seeded measurement: the same agent-steps every time) with the least
+    CPU time of ``repeats``, with every run's ``cpu_s_runs`` and ``wall_s_runs``.
+
+    The same work can take a shared host more CPU time in some minutes than in others with no steal and the other
+    cores idle (what the hypervisor's other guests do to the caches and clocks); a longer window averages that in,
+    the least of a few runs leaves it out.
+    """
+    runs = [measure(*args, **kwargs) for _ in range(repeats)]
+    if len({r["agent_steps"] for r in runs}) != 1:
+        raise RuntimeError(f"the repeats counted different agent-steps: {[r['agent_steps'] for r in runs]}")
+    best = dict(min(runs, key=lambda r: r["cpu_s"]))
+    best["cpu_s_runs"], best["wall_s_runs"] = [r["cpu_s"] for r in runs], [r["wall_s"] for r in runs]
+    return best
 
 
 #: Agent-steps per seed-episode of 3a5m late in training, any of the four methods: 23.3-24.3 in the last block
