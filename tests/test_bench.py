@@ -11,7 +11,7 @@ import pytest
 
 from agent_node.qnet import init_qnet
 from launch.bench.lockstep_floor import lockstep_floor
-from launch.bench.sweep_throughput import cell_estimate, engine_rate, fastest_of, peak_rss, plain_loop_rate
+from launch.bench.sweep_throughput import PlainLoop, cell_estimate, engine_rate, fastest_of, paired_rate, peak_rss
 
 
 @pytest.fixture(autouse=True)
@@ -51,30 +51,35 @@ def test_compiled_share_is_a_share_of_the_engines_cpu():
 
 
 def test_the_plain_loop_plays_the_same_episodes_every_run_and_leaves_torchs_generator_alone():
-    """Seeded networks, resets and exploration: two runs count the same agent-steps (its unseeded networks did
-    not), and the global torch generator is where it was (the seeds are set on a fork of it)."""
+    """Seeded networks, resets and exploration: two loops count the same agent-steps episode by episode (its
+    unseeded networks did not), and the global torch generator is where it was (the seeds are set on a fork)."""
     import torch
 
     torch.manual_seed(12345)
     state = torch.get_rng_state()
-    a = plain_loop_rate("3a5m", seeds=2, episodes=2, warmup=1)
+    a = PlainLoop("3a5m", seeds=2)
+    first = [a.episode(e) for e in range(3)]
     assert torch.equal(torch.get_rng_state(), state)
     torch.manual_seed(999)  # another global state: the loop's own seeds decide
-    b = plain_loop_rate("3a5m", seeds=2, episodes=2, warmup=1)
-    assert a["agent_steps"] == b["agent_steps"] > 0
-    assert a["agent_steps_per_cpu_s"] == a["agent_steps"] / a["cpu_s"]
-    assert 0.0 <= a["host_idle_share"] <= 1.0 and 0.0 <= a["host_steal_share"] <= 1.0
+    b = PlainLoop("3a5m", seeds=2)
+    assert [b.episode(e) for e in range(3)] == first and min(first) > 0
 
 
-def test_fastest_of_keeps_the_run_with_the_least_cpu_and_every_runs_times():
-    r = fastest_of(3, plain_loop_rate, "3a5m", seeds=1, episodes=1, warmup=1)
-    assert len(r["cpu_s_runs"]) == len(r["wall_s_runs"]) == 3
-    assert r["cpu_s"] == min(r["cpu_s_runs"]) and r["wall_s"] in r["wall_s_runs"]
-    assert r["agent_steps_per_cpu_s"] == r["agent_steps"] / r["cpu_s"]
+def test_paired_rate_plays_the_engines_own_episodes_and_sums_each_sides_cpu():
+    """Taken in turns with the plain loop, the engine plays the episodes it plays alone (the same agent-steps);
+    the fastest of the runs has the least CPU time, both sides' together, and its ratio is its two rates."""
+    r = fastest_of(2, paired_rate, "3a5m", "idqn", seeds=2, plain_seeds=1, episodes=2, warmup=1)
+    alone = engine_rate("3a5m", "idqn", seeds=2, episodes=2, warmup=1)
+    eng, plain = r["engine"], r["plain_loop"]
+    assert eng["agent_steps"] == alone["agent_steps"] > 0 and plain["agent_steps"] > 0
+    assert len(r["runs"]) == 2 and r["cpu_s"] == min(run["cpu_s"] for run in r["runs"])
+    assert r["cpu_s"] == eng["cpu_s"] + plain["cpu_s"] and r["agent_steps"] == eng["agent_steps"] + plain["agent_steps"]
+    assert r["ratio_per_cpu_s"] == eng["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
+    assert 0.0 <= plain["host_idle_share"] <= 1.0 and 0.0 <= plain["host_steal_share"] <= 1.0
 
 
 def test_fastest_of_refuses_runs_of_different_work():
-    """The unseeded exploration of ``random.random`` differs from call to call: not one measurement repeated."""
+    """Measurements that count different agent-steps are not one measurement repeated: refused."""
     import random
 
     with pytest.raises(RuntimeError, match="different agent-steps"):
@@ -83,22 +88,24 @@ def test_fastest_of_refuses_runs_of_different_work():
 
 def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsys):
     """``kth bench sweep``: the engine's and the plain loop's lines (the loop's agent-steps and CPU-seconds, the
-    host's steal and idle) and a JSON whose ratio per CPU-second is the two sides' rates divided."""
+    host's steal and idle), the ratio of their runs in turns, and a JSON whose ratio per CPU-second is the two
+    sides' rates divided."""
     import json
 
     from launch.cli import main as kth
 
     out = tmp_path / "bench.json"
     assert kth(["bench", "sweep", "--seeds", "2", "--episodes", "2", "--workers", "1", "--plain-seeds", "1",
-                "--plain-episodes", "1", "--repeats", "2", "--no-memory", "--no-15a3m", "--no-methods", "--json", str(out)]) == 0
+                "--repeats", "2", "--no-memory", "--no-15a3m", "--no-methods", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     r = json.loads(out.read_text())
     plain, engine = r["plain_loop"], r["engine"]
     assert f"over {plain['agent_steps']} agent-steps, {plain['cpu_s']:.1f} CPU-s; host steal" in printed
     assert printed.count("idle") == 2  # the engine's line and the plain loop's
     assert r["ratio_per_cpu_s"] == engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
-    assert r["config"]["plain_episodes"] == 1 and engine["workers"] == 1
-    assert len(plain["cpu_s_runs"]) == len(engine["cpu_s_runs"]) == 2 and plain["cpu_s"] == min(plain["cpu_s_runs"])
+    assert engine["workers"] == 1 and engine == r["paired"]["engine"] and len(r["paired"]["runs"]) == 2
+    runs = ", ".join(f"{run['ratio_per_cpu_s']:.1f}x" for run in r["paired"]["runs"])
+    assert f"per CPU-second: {r['paired']['ratio_per_cpu_s']:.1f}x (its runs: {runs})" in printed
 
 
 def test_cell_estimate_adds_each_methods_cpu_time():

@@ -16,12 +16,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="3a5m")
     p.add_argument("--method", default="idqn")
     p.add_argument("--seeds", type=int, default=30)
-    p.add_argument("--episodes", type=int, default=20, help="engine episodes measured, after 3 of warm-up")
+    p.add_argument("--episodes", type=int, default=20,
+                   help="episodes measured, after 3 of warm-up (the engine's and the plain loop's)")
     p.add_argument("--plain-seeds", type=int, default=2,
-                   help="seeds of the plain loop (0, 1, ...: the same episodes every run; its rate is per agent)")
-    p.add_argument("--plain-episodes", type=int, default=20,
-                   help="plain-loop episodes measured, after 3 of warm-up (the default: the engine's window, the "
-                        "same stage of training)")
+                   help="seeds of the plain loop (0, 1, ...: the same episodes every run; its rate is per agent), "
+                        "measured in turns with the one-worker engine of --method")
     p.add_argument("--workers", type=int, default=None,
                    help="engine worker processes (default: the usable cores, at most --seeds); "
                         "one worker is measured too")
@@ -51,7 +50,7 @@ def main(args: argparse.Namespace) -> int:
     from protocol.run_files import write_json
     from protocol.versions import versions
     from launch.bench.sweep_throughput import (LATE_3A5M_STEPS_PER_SEED_EPISODE, cell_estimate, engine_rate,
-                                               fastest_of, host_isa, peak_rss, plain_loop_rate)
+                                               fastest_of, host_isa, paired_rate, peak_rss)
 
     from launch.commands.sweep import resolve_workers
     from agent_node.kernel import PATH
@@ -65,8 +64,10 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit(f"kth bench sweep: error: {err}") from None
     if args.repeats < 1:
         raise SystemExit("kth bench sweep: error: --repeats must be at least 1")
-    engines = [fastest_of(args.repeats, engine_rate, args.scenario, args.method, args.seeds, args.episodes, workers=w)
-               for w in sorted({1, workers})]
+    paired = fastest_of(args.repeats, paired_rate, args.scenario, args.method, args.seeds, args.plain_seeds,
+                        args.episodes)
+    engines = [paired["engine"]] + [fastest_of(args.repeats, engine_rate, args.scenario, args.method, args.seeds,
+                                               args.episodes, workers=workers)] * (workers > 1)
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "
@@ -89,10 +90,13 @@ def main(args: argparse.Namespace) -> int:
     else:
         big = None
     engine = engines[-1]
-    plain = fastest_of(args.repeats, plain_loop_rate, args.scenario, args.plain_seeds, args.plain_episodes)
+    plain = paired["plain_loop"]
     print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
           f"({plain['agent_steps_per_cpu_s']:.0f} per CPU-s over {plain['agent_steps']} agent-steps, "
           f"{plain['cpu_s']:.1f} CPU-s; {_host(plain)})")
+    runs = ", ".join(f"{r['ratio_per_cpu_s']:.1f}x" for r in paired["runs"])
+    print(f"ratio engine (1 worker, episodes in turn with the plain loop's) / plain loop, per CPU-second: "
+          f"{paired['ratio_per_cpu_s']:.1f}x (its runs: {runs})")
     ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
     # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
     cpu_ratio = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
@@ -127,7 +131,7 @@ def main(args: argparse.Namespace) -> int:
               f"{engines[-1]['workers']} (their measured {speedup:.2f}x wall-clock)")
     out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
            "engine_15a3m": big, "engine_by_method": by_method, "cell_estimate": estimate,
-           "plain_loop": plain, "ratio": ratio,
+           "plain_loop": plain, "paired": paired, "ratio": ratio,
            "ratio_per_cpu_s": cpu_ratio,
            "engine_agent_steps_per_s": engine["agent_steps_per_s"],
            "plain_loop_agent_steps_per_s": plain["agent_steps_per_s"],

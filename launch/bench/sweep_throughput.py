@@ -77,16 +77,21 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
         if counted is not None:
             counted.count_cpu(False)
         engine.close()
-    return {"method": method, "transfer": transfer or {}, "workers": workers, "agent_steps": steps,
-            "agent_steps_per_seed_episode": steps / (seeds * episodes), "wall_s": wall, "cpu_s": cpu,
-            "agent_steps_per_s": steps / wall, "agent_steps_per_cpu_s": steps / cpu if cpu > 0 else float("nan"),
-            "compiled_share": share,
+    return {"method": method, "transfer": transfer or {}, "workers": workers,
+            "agent_steps_per_seed_episode": steps / (seeds * episodes), "compiled_share": share,
+            **_figures(steps, wall, cpu, host0, host1)}
+
+
+def _figures(steps: int, wall: float, cpu: float, host0: dict[str, int], host1: dict[str, int]) -> dict:
+    """A measurement's agent-steps, times and rates, and the host's steal and idle shares over it."""
+    return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall,
+            "agent_steps_per_cpu_s": steps / cpu if cpu > 0 else float("nan"),
             "host_steal_share": steal_share(host0, host1), "host_idle_share": idle_share(host0, host1)}
 
 
 def fastest_of(repeats: int, measure: Callable[..., dict], *args, **kwargs) -> dict:
     """The run of ``measure(*args, **kwargs)`` (a seeded measurement: the same agent-steps every time) with the least
-    CPU time of ``repeats``, with every run's ``cpu_s_runs`` and ``wall_s_runs``.
+    CPU time of ``repeats``, with every run's figures (its values that are not dicts) in ``runs``.
 
     The same work can take a shared host more CPU time in some minutes than in others with no steal and the other
     cores idle (what the hypervisor's other guests do to the caches and clocks); a longer window averages that in,
@@ -96,7 +101,7 @@ def fastest_of(repeats: int, measure: Callable[..., dict], *args, **kwargs) -> d
     if len({r["agent_steps"] for r in runs}) != 1:
         raise RuntimeError(f"the repeats counted different agent-steps: {[r['agent_steps'] for r in runs]}")
     best = dict(min(runs, key=lambda r: r["cpu_s"]))
-    best["cpu_s_runs"], best["wall_s_runs"] = [r["cpu_s"] for r in runs], [r["wall_s"] for r in runs]
+    best["runs"] = [{k: v for k, v in r.items() if not isinstance(v, dict)} for r in runs]
     return best
 
 
@@ -130,42 +135,43 @@ def cell_estimate(rates: dict[str, dict], seeds: int, episodes: int, speedup: fl
             "wall_s_one_worker": cpu_s, "wall_s_workers": cpu_s / speedup, "speedup": speedup}
 
 
-def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 3) -> dict:
-    """The same work written per agent with torch.nn, autograd and torch.optim (no batching), over ``episodes``
-    after ``warmup`` (by default the engine's window).
+class PlainLoop:
+    """The same work written per agent with torch.nn, autograd and torch.optim (no batching), one episode at a time.
 
     Seeded like the engine's seeds 0 .. ``seeds`` - 1: seed s's networks from ``torch.manual_seed(s)`` (the global
     generator is restored after), its env resets from ``1000 * s + episode``, the exploration from one
     ``random.Random(0)``; so every run plays the same episodes and counts the same agent-steps.
     """
-    from env_server.mnt import parallel_env
 
-    cfg = scenario_config(scenario)
     gamma, batch = 0.5, 32
-    envs, agents = [], []
-    with torch.random.fork_rng(devices=[]):
-        for s in range(seeds):
-            envs.append(parallel_env(scenario))
-            torch.manual_seed(s)
-            for _ in range(cfg.n_agents):
-                net = torch.nn.Sequential(torch.nn.Linear(cfg.obs_dim, 36), torch.nn.Sigmoid(),
-                                          torch.nn.Linear(36, 36), torch.nn.Sigmoid(), torch.nn.Linear(36, 5),
-                                          torch.nn.Sigmoid())
-                target = copy.deepcopy(net)
-                agents.append({"net": net, "target": target, "opt": torch.optim.SGD(net.parameters(), lr=0.5),
-                               "buffer": deque(maxlen=10_000), "updates": 0})
-    rng = random.Random(0)
-    steps = 0
-    t0 = c0 = 0.0
-    for episode in range(warmup + episodes):
-        if episode == warmup:
-            steps, t0, c0, host0 = 0, time.perf_counter(), time.process_time(), host_cpu_ticks()
-        for s, env in enumerate(envs):
+
+    def __init__(self, scenario: str, seeds: int) -> None:
+        from env_server.mnt import parallel_env
+
+        self.cfg = cfg = scenario_config(scenario)
+        self.envs, self.agents = [], []
+        with torch.random.fork_rng(devices=[]):
+            for s in range(seeds):
+                self.envs.append(parallel_env(scenario))
+                torch.manual_seed(s)
+                for _ in range(cfg.n_agents):
+                    net = torch.nn.Sequential(torch.nn.Linear(cfg.obs_dim, 36), torch.nn.Sigmoid(),
+                                              torch.nn.Linear(36, 36), torch.nn.Sigmoid(), torch.nn.Linear(36, 5),
+                                              torch.nn.Sigmoid())
+                    target = copy.deepcopy(net)
+                    self.agents.append({"net": net, "target": target, "buffer": deque(maxlen=10_000), "updates": 0,
+                                        "opt": torch.optim.SGD(net.parameters(), lr=0.5)})
+        self.rng = random.Random(0)
+
+    def episode(self, episode: int) -> int:
+        """Play ``episode`` of every seed (act, store, one update of batch 32 per agent-step); its agent-steps."""
+        cfg, rng, batch, steps = self.cfg, self.rng, self.batch, 0
+        for s, env in enumerate(self.envs):
             obs, infos = env.reset(seed=1000 * s + episode)
             while env.agents:
                 actions = {}
                 for name in env.agents:
-                    ag = agents[s * cfg.n_agents + int(name.split("_")[1])]
+                    ag = self.agents[s * cfg.n_agents + int(name.split("_")[1])]
                     mask = infos[name]["action_mask"].astype(bool)
                     with torch.no_grad():
                         q = ag["net"](torch.as_tensor(obs[name])).numpy()
@@ -176,7 +182,7 @@ def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 3) -
                         actions[name] = int(feasible[np.argmax(q[feasible])])
                 next_obs, rewards, terms, truncs, next_infos = env.step(actions)
                 for name, a in actions.items():
-                    ag = agents[s * cfg.n_agents + int(name.split("_")[1])]
+                    ag = self.agents[s * cfg.n_agents + int(name.split("_")[1])]
                     nmask = next_infos[name]["action_mask"].astype(bool) if name in next_infos else np.zeros(5, bool)
                     ag["buffer"].append((obs[name], a, rewards[name], next_obs[name], nmask, terms[name]))
                     steps += 1
@@ -187,7 +193,7 @@ def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 3) -
                         with torch.no_grad():
                             qn = ag["target"](o2).masked_fill(~torch.as_tensor(np.stack(m2)), -torch.inf).amax(1)
                             qn = torch.where(torch.isfinite(qn), qn, torch.zeros_like(qn))
-                            y = torch.as_tensor(r, dtype=torch.float32) + gamma * qn * (~torch.as_tensor(done))
+                            y = torch.as_tensor(r, dtype=torch.float32) + self.gamma * qn * (~torch.as_tensor(done))
                         q_a = ag["net"](o).gather(1, torch.as_tensor(act).unsqueeze(1)).squeeze(1)
                         loss = ((y - q_a) ** 2).mean()
                         ag["opt"].zero_grad()
@@ -197,10 +203,49 @@ def plain_loop_rate(scenario: str, seeds: int, episodes: int, warmup: int = 3) -
                         if ag["updates"] % 100 == 0:
                             ag["target"].load_state_dict(ag["net"].state_dict())
                 obs, infos = next_obs, next_infos
-    wall, cpu, host1 = time.perf_counter() - t0, time.process_time() - c0, host_cpu_ticks()
-    return {"agent_steps": steps, "wall_s": wall, "cpu_s": cpu, "agent_steps_per_s": steps / wall,
-            "agent_steps_per_cpu_s": steps / cpu, "host_steal_share": steal_share(host0, host1),
-            "host_idle_share": idle_share(host0, host1)}
+        return steps
+
+
+def paired_rate(scenario: str, method: str, seeds: int, plain_seeds: int, episodes: int, warmup: int = 3) -> dict:
+    """The engine (one worker, this process) and :class:`PlainLoop` over the same ``episodes`` after ``warmup``,
+    one episode of each in turn, each side's CPU time summed over its own turns.
+
+    A shared host's speed drifts over seconds with no steal (the hypervisor's other guests on the caches and
+    clocks), so two rates measured one after the other move apart; taken in turns both see the same host and
+    their ratio (``ratio_per_cpu_s``) holds. ``engine`` has :func:`engine_rate`'s keys, ``plain_loop`` the same
+    figures but the engine's own; ``agent_steps`` and ``cpu_s`` are both sides' (for :func:`fastest_of`).
+    """
+    n_total = warmup + episodes
+    engine = SweepEngine(scenario_config(scenario), make_method(method, n_total), n_total, np.arange(seeds))
+    loop = PlainLoop(scenario, plain_seeds)
+    for e in range(warmup):
+        engine.run_episode(e)
+        loop.episode(e)
+    counted = kernel.KERNEL if engine.learner.path == "c" else None
+    if counted is not None:
+        counted.count_cpu(True)
+        k0 = counted.cpu_ns()
+    steps, wall, cpu = [0, 0], [0.0, 0.0], [0.0, 0.0]
+    host0 = host_cpu_ticks()
+    try:
+        for e in range(warmup, n_total):
+            for side, run in enumerate((lambda k: int(engine.run_episode(k).agent_steps.sum()), loop.episode)):
+                t0, c0 = time.perf_counter(), time.process_time()
+                steps[side] += run(e)
+                wall[side] += time.perf_counter() - t0
+                cpu[side] += time.process_time() - c0
+        share = None if counted is None else (counted.cpu_ns() - k0) / 1e9 / cpu[0]
+    finally:
+        if counted is not None:
+            counted.count_cpu(False)
+    host1 = host_cpu_ticks()
+    eng = {"method": method, "transfer": {}, "workers": 1, "compiled_share": share,
+           "agent_steps_per_seed_episode": steps[0] / (seeds * episodes),
+           **_figures(steps[0], wall[0], cpu[0], host0, host1)}
+    plain = _figures(steps[1], wall[1], cpu[1], host0, host1)
+    return {"engine": eng, "plain_loop": plain,
+            "ratio_per_cpu_s": eng["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"],
+            "agent_steps": steps[0] + steps[1], "cpu_s": cpu[0] + cpu[1], "wall_s": wall[0] + wall[1]}
 
 
 def _peak_rss_child(scenario: str, seeds: int, episodes: int, queue) -> None:
