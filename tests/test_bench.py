@@ -11,7 +11,7 @@ import pytest
 
 from agent_node.qnet import init_qnet
 from launch.bench.lockstep_floor import lockstep_floor
-from launch.bench.sweep_throughput import PlainLoop, cell_estimate, engine_rate, fastest_of, paired_rate, peak_rss
+from launch.bench.sweep_throughput import PlainLoop, cell_estimate, engine_rate, fastest_of, peak_rss, turns_rate
 
 
 @pytest.fixture(autouse=True)
@@ -65,16 +65,20 @@ def test_the_plain_loop_plays_the_same_episodes_every_run_and_leaves_torchs_gene
     assert [b.episode(e) for e in range(3)] == first and min(first) > 0
 
 
-def test_paired_rate_plays_the_engines_own_episodes_and_sums_each_sides_cpu():
-    """Taken in turns with the plain loop, the engine plays the episodes it plays alone (the same agent-steps);
-    the fastest of the runs has the least CPU time, both sides' together, and its ratio is its two rates."""
-    r = fastest_of(2, paired_rate, "3a5m", "idqn", seeds=2, plain_seeds=1, episodes=2, warmup=1)
+def test_engines_in_turns_play_their_own_episodes_and_sum_each_sides_cpu():
+    """Taken in turns with another engine and the plain loop, an engine plays the episodes it plays alone (the same
+    agent-steps); the fastest of the runs has the least CPU time, every side's together."""
+    cases = {"one": {"method": "idqn", "workers": 1}, "two": {"method": "idqn", "workers": 2},
+             "metl-es": {"method": "metl-es", "workers": 1}}
+    r = fastest_of(2, turns_rate, "3a5m", cases, seeds=2, plain_seeds=1, episodes=2, warmup=1)
     alone = engine_rate("3a5m", "idqn", seeds=2, episodes=2, warmup=1)
-    eng, plain = r["engine"], r["plain_loop"]
-    assert eng["agent_steps"] == alone["agent_steps"] > 0 and plain["agent_steps"] > 0
+    eng, plain = r["engines"], r["plain_loop"]
+    assert eng["one"]["agent_steps"] == eng["two"]["agent_steps"] == alone["agent_steps"] > 0
+    assert plain["agent_steps"] > 0 and eng["metl-es"]["method"] == "metl-es" and eng["two"]["workers"] == 2
     assert len(r["runs"]) == 2 and r["cpu_s"] == min(run["cpu_s"] for run in r["runs"])
-    assert r["cpu_s"] == eng["cpu_s"] + plain["cpu_s"] and r["agent_steps"] == eng["agent_steps"] + plain["agent_steps"]
-    assert r["ratio_per_cpu_s"] == eng["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
+    assert r["cpu_s"] == pytest.approx(sum(e["cpu_s"] for e in eng.values()) + plain["cpu_s"])
+    assert r["agent_steps"] == sum(e["agent_steps"] for e in eng.values()) + plain["agent_steps"]
+    assert eng["two"]["compiled_share"] is None  # its kernel runs in the workers
     assert 0.0 <= plain["host_idle_share"] <= 1.0 and 0.0 <= plain["host_steal_share"] <= 1.0
 
 
@@ -103,9 +107,11 @@ def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsy
     assert f"over {plain['agent_steps']} agent-steps, {plain['cpu_s']:.1f} CPU-s; host steal" in printed
     assert printed.count("idle") == 2  # the engine's line and the plain loop's
     assert r["ratio_per_cpu_s"] == engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
-    assert engine["workers"] == 1 and engine == r["paired"]["engine"] and len(r["paired"]["runs"]) == 2
-    runs = ", ".join(f"{run['ratio_per_cpu_s']:.1f}x" for run in r["paired"]["runs"])
-    assert f"per CPU-second: {r['paired']['ratio_per_cpu_s']:.1f}x (its runs: {runs})" in printed
+    assert engine["workers"] == 1 and len(r["runs"]) == 2
+    one = [run["engines"]["idqn"]["agent_steps_per_cpu_s"] / run["plain_loop"]["agent_steps_per_cpu_s"]
+           for run in r["runs"]]
+    assert r["ratio_one_worker_per_cpu_s"] in one
+    assert f"per CPU-second: {r['ratio_one_worker_per_cpu_s']:.1f}x (the 2 runs: {one[0]:.1f}x, {one[1]:.1f}x)" in printed
 
 
 def test_cell_estimate_adds_each_methods_cpu_time():

@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="episodes measured, after 3 of warm-up (the engine's and the plain loop's)")
     p.add_argument("--plain-seeds", type=int, default=2,
                    help="seeds of the plain loop (0, 1, ...: the same episodes every run; its rate is per agent), "
-                        "measured in turns with the one-worker engine of --method")
+                        "an episode of it in turn with one of each engine (the same host for every rate)")
     p.add_argument("--workers", type=int, default=None,
                    help="engine worker processes (default: the usable cores, at most --seeds); "
                         "one worker is measured too")
@@ -50,7 +50,7 @@ def main(args: argparse.Namespace) -> int:
     from protocol.run_files import write_json
     from protocol.versions import versions
     from launch.bench.sweep_throughput import (LATE_3A5M_STEPS_PER_SEED_EPISODE, cell_estimate, engine_rate,
-                                               fastest_of, host_isa, paired_rate, peak_rss)
+                                               fastest_of, host_isa, peak_rss, turns_rate)
 
     from launch.commands.sweep import resolve_workers
     from agent_node.kernel import PATH
@@ -64,24 +64,25 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit(f"kth bench sweep: error: {err}") from None
     if args.repeats < 1:
         raise SystemExit("kth bench sweep: error: --repeats must be at least 1")
-    paired = fastest_of(args.repeats, paired_rate, args.scenario, args.method, args.seeds, args.plain_seeds,
-                        args.episodes)
-    engines = [paired["engine"]] + [fastest_of(args.repeats, engine_rate, args.scenario, args.method, args.seeds,
-                                               args.episodes, workers=workers)] * (workers > 1)
+    many = f"{args.method}, {workers} workers"
+    cases = {args.method: {"method": args.method, "workers": 1}} | (
+        {many: {"method": args.method, "workers": workers}} if workers > 1 else {})
+    labels = []
+    if not args.no_methods:
+        methods = [(m, None) for m in args.cell_methods.split(",")] + [("kt-hybrid", {"boost_learning": "replay"})]
+        for m, transfer in methods:
+            labels.append(m + ("" if transfer is None else " --boost-learning replay"))
+            cases.setdefault(labels[-1], {"method": m, "transfer": transfer, "workers": 1})
+    turns = fastest_of(args.repeats, turns_rate, args.scenario, cases, args.seeds, args.plain_seeds, args.episodes)
+    engines = [turns["engines"][args.method]] + ([turns["engines"][many]] if workers > 1 else [])
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "
               f"{_host(e)})")
-    by_method = {}
-    if not args.no_methods:
-        cases = [(m, None) for m in args.cell_methods.split(",")] + [("kt-hybrid", {"boost_learning": "replay"})]
-        for m, transfer in cases:
-            r = fastest_of(args.repeats, engine_rate, args.scenario, m, args.seeds, args.episodes, transfer=transfer)
-            label = m + ("" if transfer is None else " --boost-learning replay")
-            by_method[label] = r
-            print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
-                  f" ({r['agent_steps_per_seed_episode']:.1f} per seed-episode; "
-                  f"{_host(r)})")
+    by_method = {label: turns["engines"][label] for label in labels}
+    for label, r in by_method.items():
+        print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
+              f" ({r['agent_steps_per_seed_episode']:.1f} per seed-episode; {_host(r)})")
     if not args.no_15a3m and args.scenario != "15a3m":
         big = fastest_of(args.repeats, engine_rate, "15a3m", args.method, args.seeds, args.episodes, workers=1)
         print(f"engine     15a3m {args.method} x{args.seeds} seeds, 1 worker(s): {big['agent_steps_per_s']:9.0f} "
@@ -90,13 +91,13 @@ def main(args: argparse.Namespace) -> int:
     else:
         big = None
     engine = engines[-1]
-    plain = paired["plain_loop"]
+    plain = turns["plain_loop"]
     print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
           f"({plain['agent_steps_per_cpu_s']:.0f} per CPU-s over {plain['agent_steps']} agent-steps, "
           f"{plain['cpu_s']:.1f} CPU-s; {_host(plain)})")
-    runs = ", ".join(f"{r['ratio_per_cpu_s']:.1f}x" for r in paired["runs"])
-    print(f"ratio engine (1 worker, episodes in turn with the plain loop's) / plain loop, per CPU-second: "
-          f"{paired['ratio_per_cpu_s']:.1f}x (its runs: {runs})")
+    one = engines[0]["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
+    runs = ", ".join(f"{_ratio(r, args.method):.1f}x" for r in turns["runs"])
+    print(f"ratio engine (1 worker) / plain loop, per CPU-second: {one:.1f}x (the {len(turns['runs'])} runs: {runs})")
     ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
     # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
     cpu_ratio = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
@@ -131,7 +132,7 @@ def main(args: argparse.Namespace) -> int:
               f"{engines[-1]['workers']} (their measured {speedup:.2f}x wall-clock)")
     out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
            "engine_15a3m": big, "engine_by_method": by_method, "cell_estimate": estimate,
-           "plain_loop": plain, "paired": paired, "ratio": ratio,
+           "plain_loop": plain, "runs": turns["runs"], "ratio": ratio, "ratio_one_worker_per_cpu_s": one,
            "ratio_per_cpu_s": cpu_ratio,
            "engine_agent_steps_per_s": engine["agent_steps_per_s"],
            "plain_loop_agent_steps_per_s": plain["agent_steps_per_s"],
@@ -154,3 +155,8 @@ def _host(r: dict) -> str:
     """The host's shares over a measurement: steal (the hypervisor's other guests) and idle (no process of this host;
     with one worker on 2 cores, ~50 % is the other core free)."""
     return f"host steal {100 * r['host_steal_share']:.0f} %, idle {100 * r['host_idle_share']:.0f} %"
+
+
+def _ratio(run: dict, label: str) -> float:
+    """Engine ``label``'s agent-steps per CPU-second over the plain loop's, in one run of :func:`turns_rate`."""
+    return run["engines"][label]["agent_steps_per_cpu_s"] / run["plain_loop"]["agent_steps_per_cpu_s"]

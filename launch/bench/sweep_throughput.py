@@ -49,37 +49,71 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
                 transfer: dict | None = None) -> dict:
     """Agent-steps per second of the engine (split over ``workers`` processes) over ``episodes`` after ``warmup``
     (KT-Hybrid switches at 10 % of them, so the measured episodes are past its switch), with ``transfer``'s
-    TransferConfig overrides.
+    TransferConfig overrides: :func:`turns_rate` of this one engine."""
+    case = {"method": method, "transfer": transfer, "workers": workers}
+    return turns_rate(scenario, {method: case}, seeds, 0, episodes, warmup)["engines"][method]
 
-    ``cpu_s`` is the CPU time of every process doing the work: this one (its own clock, to the microsecond) and its
-    workers (their ``/proc`` counters, in clock ticks of 10 ms). With one worker on the
-    compiled path, ``compiled_share`` is the share of it spent inside the kernel's calls (else None; None too, and
-    the rate per CPU-second NaN, when the run was too short for the CPU clock's ticks).
+
+def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: int, episodes: int,
+               warmup: int = 3) -> dict:
+    """The engines of ``cases`` (each label's ``method``, ``transfer`` overrides or None, and ``workers``) and, with
+    ``plain_seeds`` > 0, :class:`PlainLoop`, over the same ``episodes`` after ``warmup``, one episode of each in
+    turn, each side's times summed over its own turns.
+
+    A shared host's speed drifts over seconds with no steal (the hypervisor's other guests on the caches and
+    clocks), so rates measured one after the other move apart; taken in turns all see the same host and their
+    ratios hold. ``engines``: per label, its agent-steps, ``cpu_s`` (this process's own clock, to the microsecond,
+    and its workers' ``/proc`` counters, in clock ticks; idle between their turns), rates, the host's steal and
+    idle shares over its turns, and for one worker on the compiled path ``compiled_share``, the share of its CPU
+    spent inside the kernel's calls (else None). ``plain_loop``: the same figures. ``agent_steps``, ``cpu_s`` and
+    ``wall_s``: every side's (for :func:`fastest_of`).
     """
     n_total = warmup + episodes
-    tc = TransferConfig(**(transfer or {}))
-    engine = open_engine(scenario_config(scenario), make_method(method, n_total, transfer=tc), n_total,
-                         np.arange(seeds), transfer_cfg=tc, workers=workers)
-    counted = kernel.KERNEL if workers == 1 and engine.learner.path == "c" else None
+    sides, engines = [], []
     try:
+        for label, case in cases.items():
+            tc = TransferConfig(**(case.get("transfer") or {}))
+            engine = open_engine(scenario_config(scenario), make_method(case["method"], n_total, transfer=tc),
+                                 n_total, np.arange(seeds), transfer_cfg=tc, workers=case.get("workers", 1))
+            engines.append(engine)
+            compiled = case.get("workers", 1) == 1 and engine.learner.path == "c"
+            sides.append((label, engine.worker_pids(), compiled,
+                          lambda e, engine=engine: int(engine.run_episode(e).agent_steps.sum())))
+        if plain_seeds > 0:
+            sides.append(("", [], False, PlainLoop(scenario, plain_seeds).episode))
         for e in range(warmup):
-            engine.run_episode(e)
-        pids = engine.worker_pids()
-        if counted is not None:
-            counted.count_cpu(True)
-            k0 = counted.cpu_ns()
-        host0, t0, c0 = host_cpu_ticks(), time.perf_counter(), time.process_time() + cpu_s_of(pids)
-        steps = sum(int(r.agent_steps.sum()) for r in engine.run_block(warmup, n_total))
-        wall, cpu = time.perf_counter() - t0, time.process_time() + cpu_s_of(pids) - c0
-        host1 = host_cpu_ticks()
-        share = None if counted is None or cpu <= 0 else (counted.cpu_ns() - k0) / 1e9 / cpu
+            for *_, run in sides:
+                run(e)
+        sums = [{"steps": 0, "wall": 0.0, "cpu": 0.0, "kernel_ns": 0, "host": dict.fromkeys(host_cpu_ticks(), 0)}
+                for _ in sides]
+        if kernel.KERNEL is not None:
+            kernel.KERNEL.count_cpu(True)
+        for e in range(warmup, n_total):
+            for (_, pids, compiled, run), acc in zip(sides, sums):
+                h0, k0 = host_cpu_ticks(), kernel.KERNEL.cpu_ns() if compiled else 0
+                t0, c0 = time.perf_counter(), time.process_time() + cpu_s_of(pids)
+                acc["steps"] += run(e)
+                acc["wall"] += time.perf_counter() - t0
+                acc["cpu"] += time.process_time() + cpu_s_of(pids) - c0
+                acc["kernel_ns"] += kernel.KERNEL.cpu_ns() - k0 if compiled else 0
+                h1 = host_cpu_ticks()
+                acc["host"] = {k: v + h1[k] - h0[k] for k, v in acc["host"].items()}
     finally:
-        if counted is not None:
-            counted.count_cpu(False)
-        engine.close()
-    return {"method": method, "transfer": transfer or {}, "workers": workers,
-            "agent_steps_per_seed_episode": steps / (seeds * episodes), "compiled_share": share,
-            **_figures(steps, wall, cpu, host0, host1)}
+        if kernel.KERNEL is not None:
+            kernel.KERNEL.count_cpu(False)
+        for engine in engines:
+            engine.close()
+    figures = [_figures(a["steps"], a["wall"], a["cpu"], dict.fromkeys(a["host"], 0), a["host"]) for a in sums]
+    out = {"engines": {}, "plain_loop": figures[len(cases)] if plain_seeds > 0 else None}
+    for (label, _, compiled, _), acc, fig in zip(sides[:len(cases)], sums, figures):
+        case = cases[label]
+        share = acc["kernel_ns"] / 1e9 / acc["cpu"] if compiled and acc["cpu"] > 0 else None
+        out["engines"][label] = {"method": case["method"], "transfer": case.get("transfer") or {},
+                                 "workers": case.get("workers", 1), "compiled_share": share,
+                                 "agent_steps_per_seed_episode": acc["steps"] / (seeds * episodes), **fig}
+    out |= {"agent_steps": sum(a["steps"] for a in sums), "cpu_s": sum(a["cpu"] for a in sums),
+            "wall_s": sum(a["wall"] for a in sums)}
+    return out
 
 
 def _figures(steps: int, wall: float, cpu: float, host0: dict[str, int], host1: dict[str, int]) -> dict:
@@ -91,7 +125,7 @@ def _figures(steps: int, wall: float, cpu: float, host0: dict[str, int], host1: 
 
 def fastest_of(repeats: int, measure: Callable[..., dict], *args, **kwargs) -> dict:
     """The run of ``measure(*args, **kwargs)`` (a seeded measurement: the same agent-steps every time) with the least
-    CPU time of ``repeats``, with every run's figures (its values that are not dicts) in ``runs``.
+    CPU time of ``repeats``, with every run in ``runs``.
 
     The same work can take a shared host more CPU time in some minutes than in others with no steal and the other
     cores idle (what the hypervisor's other guests do to the caches and clocks); a longer window averages that in,
@@ -101,7 +135,7 @@ def fastest_of(repeats: int, measure: Callable[..., dict], *args, **kwargs) -> d
     if len({r["agent_steps"] for r in runs}) != 1:
         raise RuntimeError(f"the repeats counted different agent-steps: {[r['agent_steps'] for r in runs]}")
     best = dict(min(runs, key=lambda r: r["cpu_s"]))
-    best["runs"] = [{k: v for k, v in r.items() if not isinstance(v, dict)} for r in runs]
+    best["runs"] = runs
     return best
 
 
@@ -204,48 +238,6 @@ class PlainLoop:
                             ag["target"].load_state_dict(ag["net"].state_dict())
                 obs, infos = next_obs, next_infos
         return steps
-
-
-def paired_rate(scenario: str, method: str, seeds: int, plain_seeds: int, episodes: int, warmup: int = 3) -> dict:
-    """The engine (one worker, this process) and :class:`PlainLoop` over the same ``episodes`` after ``warmup``,
-    one episode of each in turn, each side's CPU time summed over its own turns.
-
-    A shared host's speed drifts over seconds with no steal (the hypervisor's other guests on the caches and
-    clocks), so two rates measured one after the other move apart; taken in turns both see the same host and
-    their ratio (``ratio_per_cpu_s``) holds. ``engine`` has :func:`engine_rate`'s keys, ``plain_loop`` the same
-    figures but the engine's own; ``agent_steps`` and ``cpu_s`` are both sides' (for :func:`fastest_of`).
-    """
-    n_total = warmup + episodes
-    engine = SweepEngine(scenario_config(scenario), make_method(method, n_total), n_total, np.arange(seeds))
-    loop = PlainLoop(scenario, plain_seeds)
-    for e in range(warmup):
-        engine.run_episode(e)
-        loop.episode(e)
-    counted = kernel.KERNEL if engine.learner.path == "c" else None
-    if counted is not None:
-        counted.count_cpu(True)
-        k0 = counted.cpu_ns()
-    steps, wall, cpu = [0, 0], [0.0, 0.0], [0.0, 0.0]
-    host0 = host_cpu_ticks()
-    try:
-        for e in range(warmup, n_total):
-            for side, run in enumerate((lambda k: int(engine.run_episode(k).agent_steps.sum()), loop.episode)):
-                t0, c0 = time.perf_counter(), time.process_time()
-                steps[side] += run(e)
-                wall[side] += time.perf_counter() - t0
-                cpu[side] += time.process_time() - c0
-        share = None if counted is None else (counted.cpu_ns() - k0) / 1e9 / cpu[0]
-    finally:
-        if counted is not None:
-            counted.count_cpu(False)
-    host1 = host_cpu_ticks()
-    eng = {"method": method, "transfer": {}, "workers": 1, "compiled_share": share,
-           "agent_steps_per_seed_episode": steps[0] / (seeds * episodes),
-           **_figures(steps[0], wall[0], cpu[0], host0, host1)}
-    plain = _figures(steps[1], wall[1], cpu[1], host0, host1)
-    return {"engine": eng, "plain_loop": plain,
-            "ratio_per_cpu_s": eng["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"],
-            "agent_steps": steps[0] + steps[1], "cpu_s": cpu[0] + cpu[1], "wall_s": wall[0] + wall[1]}
 
 
 def _peak_rss_child(scenario: str, seeds: int, episodes: int, queue) -> None:
