@@ -69,7 +69,7 @@ def test_engines_in_turns_play_their_own_episodes_and_sum_each_sides_cpu():
     """Taken in turns with another engine and the plain loop, an engine plays the episodes it plays alone (the same
     agent-steps); the fastest of the runs has the least CPU time, every side's together."""
     cases = {"one": {"method": "idqn", "workers": 1}, "two": {"method": "idqn", "workers": 2},
-             "metl-es": {"method": "metl-es", "workers": 1}}
+             "metl-es": {"method": "metl-es", "workers": 1}}  # one episode per turn, a two-worker engine too
     r = fastest_of(2, turns_rate, "3a5m", cases, seeds=2, plain_seeds=1, episodes=2, warmup=1)
     alone = engine_rate("3a5m", "idqn", seeds=2, episodes=2, warmup=1)
     eng, plain = r["engines"], r["plain_loop"]

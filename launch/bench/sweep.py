@@ -20,10 +20,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="episodes measured, after 3 of warm-up (the engine's and the plain loop's)")
     p.add_argument("--plain-seeds", type=int, default=2,
                    help="seeds of the plain loop (0, 1, ...: the same episodes every run; its rate is per agent), "
-                        "an episode of it in turn with one of each engine (the same host for every rate)")
+                        "an episode of it in turn with one of each one-worker engine (the same host for their "
+                        "rates)")
     p.add_argument("--workers", type=int, default=None,
-                   help="engine worker processes (default: the usable cores, at most --seeds); "
-                        "one worker is measured too")
+                   help="engine worker processes (default: the usable cores, at most --seeds), measured by itself "
+                        "in one block as the sweep runs; one worker is measured too")
     p.add_argument("--threads", type=int, default=1, help="torch threads for both")
     p.add_argument("--repeats", type=int, default=3,
                    help="runs of each measurement (the same seeded episodes); each figure is its run with the "
@@ -64,9 +65,7 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit(f"kth bench sweep: error: {err}") from None
     if args.repeats < 1:
         raise SystemExit("kth bench sweep: error: --repeats must be at least 1")
-    many = f"{args.method}, {workers} workers"
-    cases = {args.method: {"method": args.method, "workers": 1}} | (
-        {many: {"method": args.method, "workers": workers}} if workers > 1 else {})
+    cases = {args.method: {"method": args.method, "workers": 1}}
     labels = []
     if not args.no_methods:
         methods = [(m, None) for m in args.cell_methods.split(",")] + [("kt-hybrid", {"boost_learning": "replay"})]
@@ -74,7 +73,9 @@ def main(args: argparse.Namespace) -> int:
             labels.append(m + ("" if transfer is None else " --boost-learning replay"))
             cases.setdefault(labels[-1], {"method": m, "transfer": transfer, "workers": 1})
     turns = fastest_of(args.repeats, turns_rate, args.scenario, cases, args.seeds, args.plain_seeds, args.episodes)
-    engines = [turns["engines"][args.method]] + ([turns["engines"][many]] if workers > 1 else [])
+    engines = [turns["engines"][args.method]] + ([fastest_of(args.repeats, engine_rate, args.scenario, args.method,
+                                                             args.seeds, args.episodes, workers=workers)]
+                                                 if workers > 1 else [])
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "

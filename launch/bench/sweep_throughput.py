@@ -51,18 +51,19 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
     (KT-Hybrid switches at 10 % of them, so the measured episodes are past its switch), with ``transfer``'s
     TransferConfig overrides: :func:`turns_rate` of this one engine."""
     case = {"method": method, "transfer": transfer, "workers": workers}
-    return turns_rate(scenario, {method: case}, seeds, 0, episodes, warmup)["engines"][method]
+    return turns_rate(scenario, {method: case}, seeds, 0, episodes, warmup, turn=episodes)["engines"][method]
 
 
 def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: int, episodes: int,
-               warmup: int = 3) -> dict:
+               warmup: int = 3, turn: int = 1) -> dict:
     """The engines of ``cases`` (each label's ``method``, ``transfer`` overrides or None, and ``workers``) and, with
-    ``plain_seeds`` > 0, :class:`PlainLoop`, over the same ``episodes`` after ``warmup``, one episode of each in
-    turn, each side's times summed over its own turns.
+    ``plain_seeds`` > 0, :class:`PlainLoop`, over the same ``episodes`` after ``warmup``, ``turn`` episodes of each
+    in turn (one block), each side's times summed over its own turns.
 
     A shared host's speed drifts over seconds with no steal (the hypervisor's other guests on the caches and
     clocks), so rates measured one after the other move apart; taken in turns all see the same host and their
-    ratios hold. ``engines``: per label, its agent-steps, ``cpu_s`` (this process's own clock, to the microsecond,
+    ratios hold (but a block of one episode costs a multi-worker engine a wait for its slowest worker each
+    episode, which the sweep's blocks do not). ``engines``: per label, its agent-steps, ``cpu_s`` (this process's own clock, to the microsecond,
     and its workers' ``/proc`` counters, in clock ticks; idle between their turns), rates, the host's steal and
     idle shares over its turns, and for one worker on the compiled path ``compiled_share``, the share of its CPU
     spent inside the kernel's calls (else None). ``plain_loop``: the same figures. ``agent_steps``, ``cpu_s`` and
@@ -77,22 +78,22 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
                                  n_total, np.arange(seeds), transfer_cfg=tc, workers=case.get("workers", 1))
             engines.append(engine)
             compiled = case.get("workers", 1) == 1 and engine.learner.path == "c"
-            sides.append((label, engine.worker_pids(), compiled,
-                          lambda e, engine=engine: int(engine.run_episode(e).agent_steps.sum())))
+            sides.append((label, engine.worker_pids(), compiled, lambda a, b, engine=engine: sum(
+                int(r.agent_steps.sum()) for r in engine.run_block(a, b))))
         if plain_seeds > 0:
-            sides.append(("", [], False, PlainLoop(scenario, plain_seeds).episode))
-        for e in range(warmup):
-            for *_, run in sides:
-                run(e)
+            loop = PlainLoop(scenario, plain_seeds)
+            sides.append(("", [], False, lambda a, b: sum(loop.episode(e) for e in range(a, b))))
+        for *_, run in sides:
+            run(0, warmup)
         sums = [{"steps": 0, "wall": 0.0, "cpu": 0.0, "kernel_ns": 0, "host": dict.fromkeys(host_cpu_ticks(), 0)}
                 for _ in sides]
         if kernel.KERNEL is not None:
             kernel.KERNEL.count_cpu(True)
-        for e in range(warmup, n_total):
+        for first in range(warmup, n_total, turn):
             for (_, pids, compiled, run), acc in zip(sides, sums):
                 h0, k0 = host_cpu_ticks(), kernel.KERNEL.cpu_ns() if compiled else 0
                 t0, c0 = time.perf_counter(), time.process_time() + cpu_s_of(pids)
-                acc["steps"] += run(e)
+                acc["steps"] += run(first, min(first + turn, n_total))
                 acc["wall"] += time.perf_counter() - t0
                 acc["cpu"] += time.process_time() + cpu_s_of(pids) - c0
                 acc["kernel_ns"] += kernel.KERNEL.cpu_ns() - k0 if compiled else 0
