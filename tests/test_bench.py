@@ -111,7 +111,7 @@ def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsy
     one = [run["engines"]["idqn"]["agent_steps_per_cpu_s"] / run["plain_loop"]["agent_steps_per_cpu_s"]
            for run in r["runs"]]
     assert r["ratio_one_worker_per_cpu_s"] in one
-    assert f"per CPU-second: {r['ratio_one_worker_per_cpu_s']:.1f}x (the 2 runs: {one[0]:.1f}x, {one[1]:.1f}x)" in printed
+    assert f"per CPU-second: {r['ratio_one_worker_per_cpu_s']:.1f}x (each run: {one[0]:.1f}x, {one[1]:.1f}x)" in printed
 
 
 def test_cell_estimate_adds_each_methods_cpu_time():

@@ -98,7 +98,7 @@ def main(args: argparse.Namespace) -> int:
           f"{plain['cpu_s']:.1f} CPU-s; {_host(plain)})")
     one = engines[0]["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
     runs = ", ".join(f"{_ratio(r, args.method):.1f}x" for r in turns["runs"])
-    print(f"ratio engine (1 worker) / plain loop, per CPU-second: {one:.1f}x (the {len(turns['runs'])} runs: {runs})")
+    print(f"ratio engine (1 worker) / plain loop, per CPU-second: {one:.1f}x (each run: {runs})")
     ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
     # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
     cpu_ratio = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
