@@ -114,6 +114,16 @@ def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsy
     assert f"per CPU-second: {r['ratio_one_worker_per_cpu_s']:.1f}x (each run: {one[0]:.1f}x, {one[1]:.1f}x)" in printed
 
 
+def test_the_hosts_steal_and_idle_shares_are_of_every_tick_between_two_counts():
+    """Hand-computed: 100 ticks between the counts, 30 idle and 10 iowait (40 %), 5 steal (5 %)."""
+    from protocol.counters import idle_share, steal_share
+
+    before = dict.fromkeys(("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal"), 7)
+    after = before | {"user": 7 + 50, "system": 7 + 5, "idle": 7 + 30, "iowait": 7 + 10, "steal": 7 + 5}
+    assert idle_share(before, after) == pytest.approx(0.40) and steal_share(before, after) == pytest.approx(0.05)
+    assert idle_share(before, before) == 0.0
+
+
 def test_cell_estimate_adds_each_methods_cpu_time():
     """Hand-computed: 2 seeds x 10 episodes of 30 agent-steps = 600 per method; idqn at 300 per CPU-s is 2 s,
     metl-es at 100 is 6 s, kt-hybrid 10 % at metl-es's rate (0.6 s) and 90 % at 200 (2.7 s)."""
