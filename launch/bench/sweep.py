@@ -27,8 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "in one block as the sweep runs; one worker is measured too")
     p.add_argument("--threads", type=int, default=1, help="torch threads for both")
     p.add_argument("--repeats", type=int, default=3,
-                   help="runs of each measurement (the same seeded episodes); each figure is its run with the "
-                        "least CPU time")
+                   help="runs of each measurement (the same seeded episodes): the one-worker engines and the "
+                        "plain loop in turns, the multi-worker engine, 15a3m; each is its run with the least CPU "
+                        "time")
     p.add_argument("--no-memory", action="store_true", help="skip the 15a3m, 30-seed peak-RSS child")
     p.add_argument("--no-15a3m", action="store_true",
                    help="skip the one-worker engine rate at 15a3m (the same seeds and episodes)")

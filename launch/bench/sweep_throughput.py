@@ -3,8 +3,8 @@
 The plain loop is what a user would write first: one torch network and SGD optimizer per
 agent, autograd, a per-agent replay list and one minibatch update per step, over the
 PettingZoo env. Both do the same work per agent-step (act, store, one update of batch 32),
-so their throughput ratio is the engine's speed-up. Peak memory of a 15a3m, 30-seed engine
-is measured in a child process.
+so their throughput ratio is the engine's speed-up; they are measured in turns (:func:`turns_rate`) so
+that both see the same host. Peak memory of a 15a3m, 30-seed engine is measured in a child process.
 """
 
 from __future__ import annotations
