@@ -380,6 +380,80 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(kt_answer_doc,
+"kt_answer(net, obs, mask, asking, successes, significance, max_q, agents, n, gives, action, l, h)\n\n"
+"SweepEngine._answers for the KT rule (KTAdvice.answer): for every row i with asking[i], every other row j\n"
+"of its seed (rows (i // n) * n ..., n agents each) answers the query about obs[i]: Q_j(obs[i], .) by\n"
+"network j, a = greedy over mask[i], h_j = Q_j(a) / max(max_q[j], Q_j(a)) (0 where that is not > 0);\n"
+"column agents[j] of row i gets gives = successes[i] < successes[j] and significance[i] < h_j, action a,\n"
+"l = successes[j] and h = h_j. The other entries of the (B, n) outputs are left as they are.");
+
+static PyObject *py_kt_answer(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "kt_answer() takes 13 arguments");
+        return NULL;
+    }
+    Buf net[6] = {0}, o[11] = {0};
+    Buf *obs = &o[0], *mask = &o[1], *asking = &o[2], *succ = &o[3], *sig = &o[4], *max_q = &o[5], *agents = &o[6],
+        *gives = &o[7], *action = &o[8], *l_out = &o[9], *h_out = &o[10];
+    PyObject *result = NULL;
+    Py_ssize_t b = -1, d = -1;
+    const long n = PyLong_AsLong(args[8]);
+    if (n == -1 && PyErr_Occurred()) goto done;
+    if (get_net(args[0], net, 0, "net", &b, &d) < 0 || get(args[1], obs, 4, 'f', 0, "obs") < 0 ||
+        get(args[2], mask, 1, 'b', 0, "mask") < 0 || get(args[3], asking, 1, 'b', 0, "asking") < 0 ||
+        get(args[4], succ, 8, 'i', 0, "successes") < 0 || get(args[5], sig, 8, 'd', 0, "significance") < 0 ||
+        get(args[6], max_q, 8, 'd', 0, "max_q") < 0 || get(args[7], agents, 8, 'i', 0, "agents") < 0 ||
+        get(args[9], gives, 1, 'b', 1, "gives") < 0 || get(args[10], action, 8, 'i', 1, "action") < 0 ||
+        get(args[11], l_out, 8, 'i', 1, "l") < 0 || get(args[12], h_out, 8, 'd', 1, "h") < 0)
+        goto done;
+    if (n < 1 || b % n != 0 || count(obs) != b * d || count(mask) != b * KTH_A || count(asking) != b ||
+        count(succ) != b || count(sig) != b || count(max_q) != b || count(agents) != b || count(gives) != b * n ||
+        count(action) != b * n || count(l_out) != b * n || count(h_out) != b * n) {
+        PyErr_Format(PyExc_ValueError, "kt_answer: arrays of %zd rows of seeds of n agents (obs of %zd) expected", b, d);
+        goto done;
+    }
+    const int64_t *ag = (const int64_t *)agents->view.buf;
+    for (Py_ssize_t i = 0; i < b; i++)
+        if (ag[i] < 0 || ag[i] >= n) {
+            PyErr_SetString(PyExc_IndexError, "agents: an agent id outside 0 .. n - 1");
+            goto done;
+        }
+    const float *x = (const float *)obs->view.buf;
+    const unsigned char *m = (const unsigned char *)mask->view.buf, *ask = (const unsigned char *)asking->view.buf;
+    const int64_t *l = (const int64_t *)succ->view.buf;
+    const double *hi = (const double *)sig->view.buf, *mq = (const double *)max_q->view.buf;
+    unsigned char *gv = (unsigned char *)gives->view.buf;
+    int64_t *act = (int64_t *)action->view.buf, *lo = (int64_t *)l_out->view.buf;
+    double *ho = (double *)h_out->view.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < b; i++) {
+        if (!ask[i]) continue;
+        for (Py_ssize_t j = (i / n) * n; j < (i / n + 1) * n; j++) {
+            if (j == i) continue;
+            float h1[KTH_H], h2[KTH_H], q[KTH_A];
+            Net r = net_row(net, j, d);
+            isa.forward1(&r, (int)d, x + i * d, h1, h2, q);
+            const int64_t a = greedy_row(q, m + i * KTH_A);
+            const double q_a = (double)q[a];
+            const double top = q_a > mq[j] || q_a != q_a ? q_a : mq[j];  /* np.maximum: NaN wins */
+            const double h_j = top > 0.0 ? q_a / top : 0.0;
+            const Py_ssize_t k = i * n + ag[j];
+            gv[k] = l[i] < l[j] && hi[i] < h_j;
+            act[k] = a;
+            lo[k] = l[j];
+            ho[k] = h_j;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_NewRef(Py_None);
+done:
+    release(net, 6);
+    release(o, 11);
+    return result;
+}
+
 PyDoc_STRVAR(store_doc,
 "store(data, capacity, size, ptr, rows, obs, next_obs, action, reward, next_mask, terminal)\n\n"
 "ReplayBuffer.add: for every b with rows[b], transition b packed as Transitions.pack into\n"
@@ -599,13 +673,14 @@ static long long thread_ns(void) {
 KTH_COUNTED(py_update)
 KTH_COUNTED(py_forward)
 KTH_COUNTED(py_act)
+KTH_COUNTED(py_kt_answer)
 KTH_COUNTED(py_store)
 KTH_COUNTED(py_learn)
 KTH_COUNTED(py_mnt_step)
 KTH_COUNTED(py_mnt_observe)
 
 PyDoc_STRVAR(count_doc, "count_cpu(on)\n\nFrom now on add (on) or not the thread CPU time of every call of update, forward, act,\n"
-             "store, learn, mnt_step and mnt_observe to cpu_ns() (for kth bench; Linux).");
+             "kt_answer, store, learn, mnt_step and mnt_observe to cpu_ns() (for kth bench; Linux).");
 
 static PyObject *py_count_cpu(PyObject *self, PyObject *arg) {
     (void)self;
@@ -652,6 +727,7 @@ static PyMethodDef methods[] = {
     {"update", (PyCFunction)(void (*)(void))py_update_counted, METH_FASTCALL, update_doc},
     {"forward", (PyCFunction)(void (*)(void))py_forward_counted, METH_FASTCALL, forward_doc},
     {"act", (PyCFunction)(void (*)(void))py_act_counted, METH_FASTCALL, act_doc},
+    {"kt_answer", (PyCFunction)(void (*)(void))py_kt_answer_counted, METH_FASTCALL, kt_answer_doc},
     {"store", (PyCFunction)(void (*)(void))py_store_counted, METH_FASTCALL, store_doc},
     {"learn", (PyCFunction)(void (*)(void))py_learn_counted, METH_FASTCALL, learn_doc},
     {"mnt_step", (PyCFunction)(void (*)(void))py_mnt_step_counted, METH_FASTCALL, mnt_step_doc},

@@ -250,6 +250,21 @@ class BatchedLearner:
         return advice_rule(kind).answer(self, q, greedy(q, mask), obs, mask, successes, significance, advisee, valid,
                                         r, episode, step)
 
+    def kt_answer_all(self, obs: np.ndarray, mask: np.ndarray, asking: np.ndarray, significance: np.ndarray,
+                      n: int) -> Answers | None:
+        """With the compiled step, :meth:`answer` by the KT rule of every other row of its seed (rows of seeds of
+        ``n`` agents) to every asking row, as (B, n) answers gathered per advisee (column advisor id) in one
+        kernel call; None on the other paths (the caller answers pair by pair: the numpy version)."""
+        if self._step is None:
+            return None
+        b = len(asking)
+        out = Answers.none(b, n)
+        self._step.kt_answer(self.online.arrays(), np.ascontiguousarray(obs, dtype=np.float32),
+                             np.ascontiguousarray(mask, dtype=bool), np.ascontiguousarray(asking, dtype=bool),
+                             self.successes, np.ascontiguousarray(significance, dtype=np.float64), self.max_q,
+                             self.agents, n, out.gives, out.action, out.successes, out.significance)
+        return out
+
     def adopt(self, kind: str, decision: Decision, obs: np.ndarray, mask: np.ndarray, answers: Answers,
               mutate: bool, episode: int, step: int) -> np.ndarray:
         """The executed action (B,) from the answers gathered per advisee (B, K), K ordered by advisor id."""

@@ -33,6 +33,43 @@ def one_thread():
     torch.set_num_threads(before)
 
 
+def test_compiled_kt_answers_equal_the_pairwise_numpy_answers_on_every_build():
+    """The KT answers of every other agent of a seed to every asking agent (eTL, KT-Hybrid's Boosting) in one
+    kernel call, against the learner's pairwise numpy ``answer``, bit for bit on every build: on a learned state
+    with ties of l, h and M drawn on purpose, zero and negative M, all-infeasible masks and no asking rows."""
+    from env_server.mnt_core import scenario_config
+    from launch.sweep.engine import SweepEngine
+
+    rng = np.random.default_rng(3)
+    try:
+        for isa in _builds():
+            _kernel.use_isa(isa)
+            engine = SweepEngine(scenario_config("3a5m"), make_method("etl", 4), 4, [0, 1, 2, 3])
+            for episode in range(2):
+                engine.run_episode(episode)
+            lr, b = engine.learner, len(engine.learner.tau)
+            assert lr._step is not None
+            given = 0
+            for trial in range(20):
+                obs = rng.random((b, lr.buffer.obs_dim), dtype=np.float32)
+                mask = rng.random((b, 5)) < 0.6
+                mask[trial % b] = False
+                asking = rng.random(b) < (0.0 if trial == 0 else 0.7)
+                lr.successes = rng.integers(0, 3, b)
+                lr.max_q = rng.choice([0.0, -0.5, 0.3, 0.6, 2.0], b)
+                significance = rng.choice([0.0, 0.5, 0.9, 1.0], b)
+                compiled = lr.kt_answer_all(obs, mask, asking, significance, 3)
+                pairwise = engine._answers_by_pair("kt", obs, mask, asking, significance, 2, trial)
+                for field in ("gives", "action", "successes", "significance"):
+                    got, want = getattr(compiled, field), getattr(pairwise, field)
+                    assert got.dtype == want.dtype and got.tobytes() == want.tobytes(), f"{isa} {trial} {field}"
+                given += int(compiled.gives.sum())
+                assert trial > 0 or not asking.any() and not compiled.gives.any()
+            assert given > 0  # the answers that qualify were compared too, not only the ones that do not
+    finally:
+        _kernel.use_isa(_kernel.BEST_ISA)
+
+
 def _states_equal(a: dict, b: dict, bitwise: bool = True) -> list[str]:
     """Keys whose arrays differ in any bit (or, not ``bitwise``, beyond float32 rounding)."""
     if bitwise:

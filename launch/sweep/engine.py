@@ -156,8 +156,19 @@ class SweepEngine:
         """Every advisor's answer to every asking agent of its seed, as (B, n): row advisee, column advisor.
 
         All (advisor, advisee) pairs are answered in one call, each advisor network seeing one query
-        observation per pair, as an agent node answers each query on its own.
+        observation per pair, as an agent node answers each query on its own; with the compiled step, the KT
+        rule's answers are one kernel call.
         """
+        if kind == "kt":
+            compiled = self.learner.kt_answer_all(obs, mask, asking, significance, self.env_cfg.n_agents)
+            if compiled is not None:
+                return compiled
+        return self._answers_by_pair(kind, obs, mask, asking, significance, episode, step)
+
+    def _answers_by_pair(self, kind: str, obs: np.ndarray, mask: np.ndarray, asking: np.ndarray,
+                         significance: np.ndarray, episode: int, step: int) -> Answers:
+        """:meth:`_answers` by the learner's :meth:`~agent_node.learner.BatchedLearner.answer` on every (advisee,
+        advisor) pair: any rule, any path (the numpy version of the compiled KT answers)."""
         learner, n = self.learner, self.env_cfg.n_agents
         b = len(asking)
         out = Answers.none(b, n)
