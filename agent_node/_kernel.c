@@ -20,6 +20,10 @@
 #define KTH_A 5    /* actions */
 #define KTH_MAXD 64
 
+/* The entry points' version: raised whenever one is added or changes its arguments, and equal to
+ * agent_node/kernel.py's ABI, which refuses a build of another version (a tree updated without a rebuild). */
+#define KTH_ABI 2
+
 typedef struct {
     float *w1, *b1, *w2, *b2, *w3, *b3;
 } Net;
@@ -751,7 +755,8 @@ PyMODINIT_FUNC PyInit__kernel(void) {
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
     if (PyModule_AddStringConstant(m, "BEST_ISA", isa.name) < 0 || PyModule_AddIntConstant(m, "HIDDEN", KTH_H) < 0 ||
-        PyModule_AddIntConstant(m, "BATCH", KTH_K) < 0 || PyModule_AddIntConstant(m, "MAX_INPUT", KTH_MAXD) < 0) {
+        PyModule_AddIntConstant(m, "BATCH", KTH_K) < 0 || PyModule_AddIntConstant(m, "MAX_INPUT", KTH_MAXD) < 0 ||
+        PyModule_AddIntConstant(m, "ABI", KTH_ABI) < 0) {
         Py_DECREF(m);
         return NULL;
     }

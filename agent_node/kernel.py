@@ -7,10 +7,11 @@ row: ``act`` (forward, epsilon-greedy with its keyed draws, M and h), ``store`` 
 (which rows learn, their minibatch indices, tau, the target sync and the updates), and the environment's
 ``mnt_step`` and ``mnt_observe`` (env_server/mnt_core.py). The numpy version of each stays beside it
 (learner.py, replay.py, mnt_core.py): the torch path runs it, and ``use("c-update")`` runs it around the
-kernel's update, the oracle the tests compare the compiled step against bit for bit. The transfer rules' own
-work (advice, sharing) stays numpy. The kernel reproduces the torch path bit for bit by computing every sum in
-the order torch, MKL and numpy compute it on the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU,
-numpy 2.x), found by probing:
+kernel's update, the oracle the tests compare the compiled step against bit for bit. Of the transfer rules'
+own work, the KT rule's answers to advice queries are compiled (``kt_answer``); the rest (sharing) stays
+numpy. The kernel reproduces the torch path bit for bit by computing every sum in the order torch, MKL and
+numpy compute it on the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found by
+probing:
 
 - K = 32 products (``torch.bmm``/``baddbmm`` on 32 samples, MKL's batched gemm): one
   sequential fma per contraction index from +0, the bias added last.
@@ -49,6 +50,17 @@ from contextlib import contextmanager
 from typing import Iterator
 
 _CHOICES = ("auto", "c", "torch")
+#: The kernel's entry points' version (``KTH_ABI`` of _kernel.c): a build of another one is refused.
+ABI = 2
+
+
+def stale(kernel) -> str | None:
+    """Why a built kernel module does not serve this tree (its entry points' version differs), else None."""
+    built = getattr(kernel, "ABI", None)
+    if built == ABI:
+        return None
+    return (f"agent_node._kernel is a stale build (entry points version {built}, this tree needs {ABI}): "
+            "rebuild it with pip install -e . (or python setup.py build_ext --inplace)")
 
 
 def _choose() -> tuple[object | None, str]:
@@ -67,6 +79,9 @@ def _choose() -> tuple[object | None, str]:
                   file=sys.stderr)
             raise SystemExit(2)
         return None, "torch (agent_node._kernel not built)"
+    if (why := stale(_kernel)) is not None:
+        print(f"kth: {why}", file=sys.stderr)
+        raise SystemExit(2)
     name = f"c-{_kernel.BEST_ISA} (hidden {_kernel.HIDDEN}, minibatch {_kernel.BATCH}; other shapes torch)"
     return _kernel, name + (" (KTH_KERNEL=c)" if want == "c" else "")
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -318,6 +319,14 @@ def test_exp_and_sigmoid_equal_numpy_over_every_float32():
             want = np.float32(1.0) / (np.float32(1.0) + np.exp(-x[keep]))
         assert out[keep].tobytes() == want.tobytes(), f"sigmoid, block from {start:#x}"
         assert np.isnan(out[~keep]).all()
+
+
+def test_the_built_kernel_is_this_trees_and_a_stale_build_is_refused_by_name():
+    """A build of other entry points (a tree updated without a rebuild) is named with the fix, not run."""
+    assert _kernel.ABI == kernel.ABI and kernel.stale(_kernel) is None
+    for built in (types.SimpleNamespace(ABI=kernel.ABI - 1), types.SimpleNamespace()):
+        why = kernel.stale(built)
+        assert "stale build" in why and f"needs {kernel.ABI}" in why and "pip install -e ." in why
 
 
 def test_bad_input_is_an_error_not_memory_corruption():
