@@ -195,6 +195,16 @@ static inline float KTH_FN(target_y)(const float *row, int n_in, const float *qt
 }
 
 #ifdef KTH_AVX2
+/* A network's forward on 32 samples in sample lanes (xT: n_in x 32), its layers into h1T, h2T and qT. */
+static inline void KTH_FN(forward32)(const Net *net, int n_in, const float *xT, float *h1T, float *h2T, float *qT) {
+    kth2_lanes36(xT, n_in, net->w1, KTH_H, 1, net->b1, h1T);
+    kth2_sigmoid_n(h1T, KTH_H * KTH_K);
+    kth2_lanes36(h1T, KTH_H, net->w2, KTH_H, 1, net->b2, h2T);
+    kth2_sigmoid_n(h2T, KTH_H * KTH_K);
+    kth2_lanes5(h2T, net->w3, net->b3, qT);
+    kth2_sigmoid_n(qT, KTH_A * KTH_K);
+}
+
 /* update32 below with every K = 32 array in sample lanes (f * 32 + k, _kernel_avx2.h), the products and sigmoids
  * element by element the same operations in the same order; transposed to sample rows for the gradient products
  * and the column sums. */
@@ -219,24 +229,14 @@ static int KTH_FN(update32)(Net *on, const Net *tg, int n_in, const float *data,
     /* the next update's rows, a quarter at a time (so few misses are outstanding at once) */
     kth_prefetch_rows(data, row_len, next_index, 0, 8);
     /* the target network on the next observations (into h1T, h2T, qT, which the online forward then takes) */
-    kth2_lanes36(nxT, n_in, tg->w1, KTH_H, 1, tg->b1, h1T);
-    kth2_sigmoid_n(h1T, KTH_H * KTH_K);
-    kth2_lanes36(h1T, KTH_H, tg->w2, KTH_H, 1, tg->b2, h2T);
-    kth2_sigmoid_n(h2T, KTH_H * KTH_K);
-    kth2_lanes5(h2T, tg->w3, tg->b3, qT);
-    kth2_sigmoid_n(qT, KTH_A * KTH_K);
+    KTH_FN(forward32)(tg, n_in, nxT, h1T, h2T, qT);
     kth_prefetch_rows(data, row_len, next_index, 8, 16);
     for (int k = 0; k < KTH_K; k++) {
         float qk[KTH_A];
         for (int a = 0; a < KTH_A; a++) qk[a] = qT[a * KTH_K + k];
         y[k] = KTH_FN(target_y)(data + index[k] * (ptrdiff_t)row_len, n_in, qk, gamma);
     }
-    kth2_lanes36(xT, n_in, on->w1, KTH_H, 1, on->b1, h1T);
-    kth2_sigmoid_n(h1T, KTH_H * KTH_K);
-    kth2_lanes36(h1T, KTH_H, on->w2, KTH_H, 1, on->b2, h2T);
-    kth2_sigmoid_n(h2T, KTH_H * KTH_K);
-    kth2_lanes5(h2T, on->w3, on->b3, qT);
-    kth2_sigmoid_n(qT, KTH_A * KTH_K);
+    KTH_FN(forward32)(on, n_in, xT, h1T, h2T, qT);
     kth_prefetch_rows(data, row_len, next_index, 16, 24);
     const float c = (float)(-2.0 / KTH_K);
     for (int k = 0; k < KTH_K; k++) {

@@ -275,15 +275,21 @@ def _spread() -> np.ndarray:
     return np.concatenate([x, np.random.default_rng(0).permutation(x)])
 
 
-@pytest.mark.parametrize("isa", _builds())
-def test_exp_equals_numpy_over_a_spread_of_inputs(isa):
-    x = np.concatenate([_spread(), np.array([np.nan], np.float32)])
+def _on_build(isa: str, fn, x: np.ndarray) -> np.ndarray:
+    """``fn(x, out)`` of the kernel run by the build ``isa``; the best build in use again after."""
     out = np.empty_like(x)
     try:
         _kernel.use_isa(isa)
-        _kernel.expf(x, out)
+        fn(x, out)
     finally:
         _kernel.use_isa(_kernel.BEST_ISA)
+    return out
+
+
+@pytest.mark.parametrize("isa", _builds())
+def test_exp_equals_numpy_over_a_spread_of_inputs(isa):
+    x = np.concatenate([_spread(), np.array([np.nan], np.float32)])
+    out = _on_build(isa, _kernel.expf, x)
     with np.errstate(all="ignore"):
         assert out.tobytes() == np.exp(x).tobytes()
 
@@ -292,12 +298,7 @@ def test_exp_equals_numpy_over_a_spread_of_inputs(isa):
 def test_sigmoid_equals_numpy_over_a_spread_of_inputs(isa):
     """The kernel's sigmoid is qnet.py's numpy one, 1 / (1 + exp(-z)) in float32 (NaN inputs aside)."""
     z = _spread()
-    out = np.empty_like(z)
-    try:
-        _kernel.use_isa(isa)
-        _kernel.sigmoid(z, out)
-    finally:
-        _kernel.use_isa(_kernel.BEST_ISA)
+    out = _on_build(isa, _kernel.sigmoid, z)
     with np.errstate(all="ignore"):
         want = np.float32(1.0) / (np.float32(1.0) + np.exp(-z))
     assert out.tobytes() == want.tobytes()
