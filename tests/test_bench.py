@@ -14,15 +14,7 @@ from launch.bench.lockstep_floor import lockstep_floor
 from launch.bench.sweep_throughput import PlainLoop, cell_estimate, engine_rate, fastest_of, peak_rss, turns_rate
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """As ``kth bench sweep --threads 1``: two OpenMP threads on a loaded 2-core machine run many times slower."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_engine_rate_counts_the_same_agent_steps_for_one_and_two_workers():

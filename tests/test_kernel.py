@@ -17,7 +17,6 @@ import types
 
 import numpy as np
 import pytest
-import torch
 
 from agent_node import kernel
 from agent_node.methods import REGISTRY, make_method
@@ -26,12 +25,7 @@ from agent_node.qnet import init_qnet
 _kernel = pytest.importorskip("agent_node._kernel", reason="the compiled kernel is not built here")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_compiled_kt_answers_equal_the_pairwise_numpy_answers_on_every_build():
