@@ -106,6 +106,24 @@ def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsy
     assert f"per CPU-second: {r['ratio_one_worker_per_cpu_s']:.1f}x (each run: {one[0]:.1f}x, {one[1]:.1f}x)" in printed
 
 
+def test_bench_sweep_measures_two_workers_in_turns_with_one_and_prints_their_speedup(tmp_path, capsys):
+    """The speed-up of --workers 2 comes from the two engines measured in turns over the same episodes: the same
+    agent-steps on both sides, and the printed ratio is their wall-clock rates divided."""
+    import json
+
+    from launch.cli import main as kth
+
+    out = tmp_path / "bench.json"
+    assert kth(["bench", "sweep", "--seeds", "2", "--episodes", "2", "--workers", "2", "--plain-seeds", "1",
+                "--repeats", "1", "--no-memory", "--no-15a3m", "--no-methods", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    r = json.loads(out.read_text())
+    one, many = r["engine_by_workers"]
+    assert (one["workers"], many["workers"]) == (1, 2) and one["agent_steps"] == many["agent_steps"]
+    assert r["workers_speedup"] > 0
+    assert f"2 workers / 1 worker, wall-clock: {r['workers_speedup']:.2f}x (the two in turns of 1 episodes)" in printed
+
+
 def test_the_hosts_steal_and_idle_shares_are_of_every_tick_between_two_counts():
     """Hand-computed: 100 ticks between the counts, 30 idle and 10 iowait (40 %), 5 steal (5 %)."""
     from protocol.counters import idle_share, steal_share

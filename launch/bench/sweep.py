@@ -23,12 +23,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "an episode of it in turn with one of each one-worker engine (the same host for their "
                         "rates)")
     p.add_argument("--workers", type=int, default=None,
-                   help="engine worker processes (default: the usable cores, at most --seeds), measured by itself "
-                        "in one block as the sweep runs; one worker is measured too")
+                   help="engine worker processes (default: the usable cores, at most --seeds), measured in turns "
+                        "with a one-worker engine, half the episodes each (blocks as a sweep runs them, both on the "
+                        "same host) for their speed-up")
     p.add_argument("--threads", type=int, default=1, help="torch threads for both")
     p.add_argument("--repeats", type=int, default=3,
                    help="runs of each measurement (the same seeded episodes): the one-worker engines and the "
-                        "plain loop in turns, the multi-worker engine, 15a3m; each is its run with the least CPU "
+                        "plain loop in turns, the workers against one worker, 15a3m; each is its run with the least CPU "
                         "time")
     p.add_argument("--no-memory", action="store_true", help="skip the 15a3m, 30-seed peak-RSS child")
     p.add_argument("--no-15a3m", action="store_true",
@@ -74,13 +75,21 @@ def main(args: argparse.Namespace) -> int:
             labels.append(m + ("" if transfer is None else " --boost-learning replay"))
             cases.setdefault(labels[-1], {"method": m, "transfer": transfer, "workers": 1})
     turns = fastest_of(args.repeats, turns_rate, args.scenario, cases, args.seeds, args.plain_seeds, args.episodes)
-    engines = [turns["engines"][args.method]] + ([fastest_of(args.repeats, engine_rate, args.scenario, args.method,
-                                                             args.seeds, args.episodes, workers=workers)]
-                                                 if workers > 1 else [])
+    engines, speedup = [turns["engines"][args.method]], None
+    if workers > 1:
+        # one worker and `workers` in turns of half the window each, blocks as a sweep runs them: the same host
+        pair = fastest_of(args.repeats, turns_rate, args.scenario, {
+            "one": {"method": args.method, "workers": 1}, "many": {"method": args.method, "workers": workers}},
+            args.seeds, 0, args.episodes, turn=max(1, args.episodes // 2))["engines"]
+        engines.append(pair["many"])
+        speedup = pair["many"]["agent_steps_per_s"] / pair["one"]["agent_steps_per_s"]
     for e in engines:
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "
               f"{_host(e)})")
+    if speedup is not None:
+        print(f"{workers} workers / 1 worker, wall-clock: {speedup:.2f}x (the two in turns of "
+              f"{max(1, args.episodes // 2)} episodes)")
     by_method = {label: turns["engines"][label] for label in labels}
     for label, r in by_method.items():
         print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
@@ -111,10 +120,9 @@ def main(args: argparse.Namespace) -> int:
     estimate = None
     cell = {m: by_method[m] for m in args.cell_methods.split(",") if m in by_method}
     if cell:
-        speedup = engines[-1]["agent_steps_per_s"] / engines[0]["agent_steps_per_s"]
         lows = [args.cell_steps] if args.cell_steps else [None] + [LATE_3A5M_STEPS_PER_SEED_EPISODE] * (
             args.scenario == "3a5m")
-        estimate = [cell_estimate(cell, args.seeds, args.cell_episodes, speedup, per) for per in lows]
+        estimate = [cell_estimate(cell, args.seeds, args.cell_episodes, speedup or 1.0, per) for per in lows]
         hi, lo = estimate[0], estimate[-1]
 
         def span(key: str, unit: float) -> str:
@@ -131,8 +139,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"cell estimate: {args.scenario} {'+'.join(cell)} x{args.seeds} seeds x {args.cell_episodes} episodes: "
               f"{span('agent_steps', 1e6)} M agent-steps ({basis}), {span('cpu_s', 3600)} CPU-hours: "
               f"{span('wall_s_one_worker', 3600)} h with 1 worker, {span('wall_s_workers', 3600)} h with "
-              f"{engines[-1]['workers']} (their measured {speedup:.2f}x wall-clock)")
+              f"{engines[-1]['workers']} (their measured {speedup or 1.0:.2f}x wall-clock)")
     out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
+           "workers_speedup": speedup,
            "engine_15a3m": big, "engine_by_method": by_method, "cell_estimate": estimate,
            "plain_loop": plain, "runs": turns["runs"], "ratio": ratio, "ratio_one_worker_per_cpu_s": one,
            "ratio_per_cpu_s": cpu_ratio,
