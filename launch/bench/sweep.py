@@ -75,12 +75,12 @@ def main(args: argparse.Namespace) -> int:
             labels.append(m + ("" if transfer is None else " --boost-learning replay"))
             cases.setdefault(labels[-1], {"method": m, "transfer": transfer, "workers": 1})
     turns = fastest_of(args.repeats, turns_rate, args.scenario, cases, args.seeds, args.plain_seeds, args.episodes)
-    engines, speedup = [turns["engines"][args.method]], None
+    engines, speedup, turn = [turns["engines"][args.method]], None, max(1, args.episodes // 2)
     if workers > 1:
         # one worker and `workers` in turns of half the window each, blocks as a sweep runs them: the same host
         pair = fastest_of(args.repeats, turns_rate, args.scenario, {
             "one": {"method": args.method, "workers": 1}, "many": {"method": args.method, "workers": workers}},
-            args.seeds, 0, args.episodes, turn=max(1, args.episodes // 2))["engines"]
+            args.seeds, 0, args.episodes, turn=turn)["engines"]
         engines.append(pair["many"])
         speedup = pair["many"]["agent_steps_per_s"] / pair["one"]["agent_steps_per_s"]
     for e in engines:
@@ -89,7 +89,7 @@ def main(args: argparse.Namespace) -> int:
               f"{_host(e)})")
     if speedup is not None:
         print(f"{workers} workers / 1 worker, wall-clock: {speedup:.2f}x (the two in turns of "
-              f"{max(1, args.episodes // 2)} episodes)")
+              f"{turn} episodes)")
     by_method = {label: turns["engines"][label] for label in labels}
     for label, r in by_method.items():
         print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
@@ -122,7 +122,8 @@ def main(args: argparse.Namespace) -> int:
     if cell:
         lows = [args.cell_steps] if args.cell_steps else [None] + [LATE_3A5M_STEPS_PER_SEED_EPISODE] * (
             args.scenario == "3a5m")
-        estimate = [cell_estimate(cell, args.seeds, args.cell_episodes, speedup or 1.0, per) for per in lows]
+        over = speedup or 1.0  # one worker: no speed-up
+        estimate = [cell_estimate(cell, args.seeds, args.cell_episodes, over, per) for per in lows]
         hi, lo = estimate[0], estimate[-1]
 
         def span(key: str, unit: float) -> str:
@@ -139,7 +140,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"cell estimate: {args.scenario} {'+'.join(cell)} x{args.seeds} seeds x {args.cell_episodes} episodes: "
               f"{span('agent_steps', 1e6)} M agent-steps ({basis}), {span('cpu_s', 3600)} CPU-hours: "
               f"{span('wall_s_one_worker', 3600)} h with 1 worker, {span('wall_s_workers', 3600)} h with "
-              f"{engines[-1]['workers']} (their measured {speedup or 1.0:.2f}x wall-clock)")
+              f"{engines[-1]['workers']} (their measured {over:.2f}x wall-clock)")
     out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
            "workers_speedup": speedup,
            "engine_15a3m": big, "engine_by_method": by_method, "cell_estimate": estimate,
