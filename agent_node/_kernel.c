@@ -22,7 +22,7 @@
 
 /* The entry points' version: raised whenever one is added or changes its arguments, and equal to
  * agent_node/kernel.py's ABI, which refuses a build of another version (a tree updated without a rebuild). */
-#define KTH_ABI 2
+#define KTH_ABI 3
 
 typedef struct {
     float *w1, *b1, *w2, *b2, *w3, *b3;
@@ -458,6 +458,80 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(kt_adopt_doc,
+"kt_adopt(gives, action, l, h, own, mask, u, p, executed)\n\n"
+"KTAdvice.adopt for every row b of (B, K) answers gathered per advisee: the column k of the largest\n"
+"l[b, k] * h[b, k] among those with gives[b, k] (the first of equals, Eq. 15) gives executed[b] =\n"
+"action[b, k], else own[b]; with draws u (B, 2) (eTL's mutation; None: no mutation) an adopted advice\n"
+"becomes the random feasible action of mask[b] by u[b, 1] where u[b, 0] < p.");
+
+static PyObject *py_kt_adopt(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "kt_adopt() takes 9 arguments");
+        return NULL;
+    }
+    Buf o[8] = {0};
+    Buf *gives = &o[0], *action = &o[1], *l = &o[2], *h = &o[3], *own = &o[4], *mask = &o[5], *u = &o[6],
+        *executed = &o[7];
+    PyObject *result = NULL;
+    const double p = PyFloat_AsDouble(args[7]);
+    if (p == -1.0 && PyErr_Occurred()) goto done;
+    const int mutate = args[6] != Py_None;
+    if (get(args[0], gives, 1, 'b', 0, "gives") < 0 || get(args[1], action, 8, 'i', 0, "action") < 0 ||
+        get(args[2], l, 8, 'i', 0, "l") < 0 || get(args[3], h, 8, 'd', 0, "h") < 0 ||
+        get(args[4], own, 8, 'i', 0, "own") < 0 || get(args[5], mask, 1, 'b', 0, "mask") < 0 ||
+        (mutate && get(args[6], u, 8, 'd', 0, "u") < 0) || get(args[8], executed, 8, 'i', 1, "executed") < 0)
+        goto done;
+    const Py_ssize_t b = count(own);
+    const Py_ssize_t k = b ? count(gives) / b : 0;
+    if (k < 1 || count(gives) != b * k || count(action) != b * k || count(l) != b * k || count(h) != b * k ||
+        count(mask) != b * KTH_A || (mutate && count(u) != 2 * b) || count(executed) != b) {
+        PyErr_Format(PyExc_ValueError, "kt_adopt: (%zd, K) answers, (%zd,) actions and (%zd, 5) masks expected", b, b, b);
+        goto done;
+    }
+    const unsigned char *gv = (const unsigned char *)gives->view.buf, *m = (const unsigned char *)mask->view.buf;
+    const int64_t *ac = (const int64_t *)action->view.buf, *lj = (const int64_t *)l->view.buf,
+                  *mine = (const int64_t *)own->view.buf;
+    const double *hj = (const double *)h->view.buf, *uu = mutate ? (const double *)u->view.buf : NULL;
+    int64_t *ex = (int64_t *)executed->view.buf;
+    for (Py_ssize_t i = 0; i < b; i++) {
+        /* transfer.rank_advice: np.argmax over where(gives, l * h, -inf) (the first largest, a NaN first) */
+        Py_ssize_t arg = 0;
+        double mx = 0.0;
+        int any = 0;
+        for (Py_ssize_t c = 0; c < k; c++) {
+            const Py_ssize_t at = i * k + c;
+            const double score = gv[at] ? (double)lj[at] * hj[at] : -INFINITY;
+            any |= gv[at];
+            if (c == 0) {
+                mx = score;
+            } else if (mx == mx && !(score <= mx)) {
+                mx = score;
+                arg = c;
+            }
+        }
+        int64_t a = any ? ac[i * k + arg] : mine[i];
+        if (mutate && any && uu[2 * i] < p) a = random_feasible_row(m + i * KTH_A, uu[2 * i + 1]);
+        ex[i] = a;
+    }
+    result = Py_NewRef(Py_None);
+done:
+    release(o, 8);
+    return result;
+}
+
+/* Transitions.pack of transition i into dst (a data row of 2d + 8 floats). */
+static void pack_row(float *dst, Py_ssize_t i, Py_ssize_t d, const float *x, const float *nx, const int64_t *ac,
+                     const float *rw, const unsigned char *nm, const unsigned char *te) {
+    memcpy(dst, x + i * d, sizeof(float) * d);
+    memcpy(dst + d, nx + i * d, sizeof(float) * d);
+    dst[2 * d] = (float)ac[i];
+    dst[2 * d + 1] = rw[i];
+    for (int a = 0; a < KTH_A; a++) dst[2 * d + 2 + a] = nm[i * KTH_A + a] ? 1.0f : 0.0f;
+    dst[2 * d + 7] = te[i] ? 1.0f : 0.0f;
+}
+
 PyDoc_STRVAR(store_doc,
 "store(data, capacity, size, ptr, rows, obs, next_obs, action, reward, next_mask, terminal)\n\n"
 "ReplayBuffer.add: for every b with rows[b], transition b packed as Transitions.pack into\n"
@@ -503,19 +577,83 @@ static PyObject *py_store(PyObject *self, PyObject *const *args, Py_ssize_t narg
     const Py_ssize_t row_len = 2 * d + 8;
     for (Py_ssize_t i = 0; i < b; i++) {
         if (!on[i]) continue;
-        float *dst = (float *)data->view.buf + (i * cap + pt[i]) * row_len;
-        memcpy(dst, x + i * d, sizeof(float) * d);
-        memcpy(dst + d, nx + i * d, sizeof(float) * d);
-        dst[2 * d] = (float)ac[i];
-        dst[2 * d + 1] = rw[i];
-        for (int a = 0; a < KTH_A; a++) dst[2 * d + 2 + a] = nm[i * KTH_A + a] ? 1.0f : 0.0f;
-        dst[2 * d + 7] = te[i] ? 1.0f : 0.0f;
+        pack_row((float *)data->view.buf + (i * cap + pt[i]) * row_len, i, d, x, nx, ac, rw, nm, te);
         pt[i] = (pt[i] + 1) % cap;
         sz[i] = sz[i] + 1 < cap ? sz[i] + 1 : cap;
     }
     result = Py_NewRef(Py_None);
 done:
     release(o, 10);
+    return result;
+}
+
+PyDoc_STRVAR(store_peers_doc,
+"store_peers(data, capacity, size, ptr, acted, shared, n, obs, next_obs, action, reward, next_mask, terminal, q,\n"
+"            q_slots)\n\n"
+"BatchedLearner.end_step's stores and Eq. 12 slots for the sweep engine's wiring (rows of seeds of n agents,\n"
+"agent ids in row order): buffer b takes its own transition b where acted[b] (as store), then, by sender id\n"
+"j, the transition of row s = (b // n) * n + j where s != b and shared[s], with q_slots[b, j] = q[s].");
+
+static PyObject *py_store_peers(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 15) {
+        PyErr_SetString(PyExc_TypeError, "store_peers() takes 15 arguments");
+        return NULL;
+    }
+    Buf o[13] = {0};
+    Buf *data = &o[0], *size = &o[1], *ptr = &o[2], *acted = &o[3], *shared = &o[4], *obs = &o[5], *nobs = &o[6],
+        *action = &o[7], *reward = &o[8], *nmask = &o[9], *term = &o[10], *q = &o[11], *slots = &o[12];
+    PyObject *result = NULL;
+    const Py_ssize_t cap = PyLong_AsSsize_t(args[1]);
+    if (cap == -1 && PyErr_Occurred()) goto done;
+    const Py_ssize_t n = PyLong_AsSsize_t(args[6]);
+    if (n == -1 && PyErr_Occurred()) goto done;
+    if (get(args[0], data, 4, 'f', 1, "data") < 0 || get(args[2], size, 8, 'i', 1, "size") < 0 ||
+        get(args[3], ptr, 8, 'i', 1, "ptr") < 0 || get(args[4], acted, 1, 'b', 0, "acted") < 0 ||
+        get(args[5], shared, 1, 'b', 0, "shared") < 0 || get(args[7], obs, 4, 'f', 0, "obs") < 0 ||
+        get(args[8], nobs, 4, 'f', 0, "next_obs") < 0 || get(args[9], action, 8, 'i', 0, "action") < 0 ||
+        get(args[10], reward, 4, 'f', 0, "reward") < 0 || get(args[11], nmask, 1, 'b', 0, "next_mask") < 0 ||
+        get(args[12], term, 1, 'b', 0, "terminal") < 0 || get(args[13], q, 8, 'd', 0, "q") < 0 ||
+        get(args[14], slots, 8, 'd', 1, "q_slots") < 0)
+        goto done;
+    const Py_ssize_t b = count(acted);
+    const Py_ssize_t d = b ? count(obs) / b : 0;
+    if (cap < 1 || n < 1 || b % n != 0 || data->view.ndim != 2 || data->view.shape[0] != b * cap ||
+        data->view.shape[1] != 2 * d + 8 || count(obs) != b * d || count(nobs) != b * d || count(size) != b ||
+        count(ptr) != b || count(shared) != b || count(action) != b || count(reward) != b ||
+        count(nmask) != b * KTH_A || count(term) != b || count(q) != b || count(slots) != b * n) {
+        PyErr_Format(PyExc_ValueError, "store_peers: %zd buffers of %zd (seeds of %zd rows), rows of %zd floats, "
+                     "expected", b, cap, n, 2 * d + 8);
+        goto done;
+    }
+    int64_t *sz = (int64_t *)size->view.buf, *pt = (int64_t *)ptr->view.buf;
+    for (Py_ssize_t i = 0; i < b; i++)
+        if (pt[i] < 0 || pt[i] >= cap) {
+            PyErr_SetString(PyExc_IndexError, "ptr: a position outside the buffer");
+            goto done;
+        }
+    const unsigned char *ac_on = (const unsigned char *)acted->view.buf, *sh = (const unsigned char *)shared->view.buf,
+                        *nm = (const unsigned char *)nmask->view.buf, *te = (const unsigned char *)term->view.buf;
+    const float *x = (const float *)obs->view.buf, *nx = (const float *)nobs->view.buf,
+                *rw = (const float *)reward->view.buf;
+    const int64_t *ac = (const int64_t *)action->view.buf;
+    const double *qq = (const double *)q->view.buf;
+    double *qs = (double *)slots->view.buf;
+    float *dp = (float *)data->view.buf;
+    const Py_ssize_t row_len = 2 * d + 8;
+    for (Py_ssize_t i = 0; i < b; i++) {
+        for (Py_ssize_t j = -1; j < n; j++) {  /* -1: its own transition, then the senders by id */
+            const Py_ssize_t src = j < 0 ? i : (i / n) * n + j;
+            if (j < 0 ? !ac_on[i] : src == i || !sh[src]) continue;
+            pack_row(dp + (i * cap + pt[i]) * row_len, src, d, x, nx, ac, rw, nm, te);
+            pt[i] = (pt[i] + 1) % cap;
+            sz[i] = sz[i] + 1 < cap ? sz[i] + 1 : cap;
+            if (j >= 0) qs[i * n + j] = qq[src];
+        }
+    }
+    result = Py_NewRef(Py_None);
+done:
+    release(o, 13);
     return result;
 }
 
@@ -615,6 +753,130 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(learn_online_doc,
+"learn_online(online, target, obs, next_obs, action, reward, next_mask, terminal, acted, tau, lr, gamma,\n"
+"             target_sync) -> rows learnt\n\n"
+"BatchedLearner._learn without a store (Eq. 21): every b with acted[b] takes one SGD step (as update, K = 1)\n"
+"on its own transition b, packed as Transitions.pack, at rate lr; tau[b] += 1, and the online network b is\n"
+"copied to the target where tau[b] % target_sync == 0.");
+
+static PyObject *py_learn_online(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 13) {
+        PyErr_SetString(PyExc_TypeError, "learn_online() takes 13 arguments");
+        return NULL;
+    }
+    Buf on[6] = {0}, tg[6] = {0}, o[8] = {0};
+    Buf *obs = &o[0], *nobs = &o[1], *action = &o[2], *reward = &o[3], *nmask = &o[4], *term = &o[5],
+        *acted = &o[6], *tau = &o[7];
+    PyObject *result = NULL;
+    Py_ssize_t b = -1, d = -1, learnt = 0;
+    const double lr = PyFloat_AsDouble(args[10]);
+    if (lr == -1.0 && PyErr_Occurred()) goto done;
+    const double gamma = PyFloat_AsDouble(args[11]);
+    if (gamma == -1.0 && PyErr_Occurred()) goto done;
+    const long sync_every = PyLong_AsLong(args[12]);
+    if (sync_every == -1 && PyErr_Occurred()) goto done;
+    if (get_net(args[0], on, 1, "online", &b, &d) < 0 || get_net(args[1], tg, 1, "target", &b, &d) < 0 ||
+        get(args[2], obs, 4, 'f', 0, "obs") < 0 || get(args[3], nobs, 4, 'f', 0, "next_obs") < 0 ||
+        get(args[4], action, 8, 'i', 0, "action") < 0 || get(args[5], reward, 4, 'f', 0, "reward") < 0 ||
+        get(args[6], nmask, 1, 'b', 0, "next_mask") < 0 || get(args[7], term, 1, 'b', 0, "terminal") < 0 ||
+        get(args[8], acted, 1, 'b', 0, "acted") < 0 || get(args[9], tau, 8, 'i', 1, "tau") < 0)
+        goto done;
+    if (sync_every < 1 || count(obs) != b * d || count(nobs) != b * d || count(action) != b || count(reward) != b ||
+        count(nmask) != b * KTH_A || count(term) != b || count(acted) != b || count(tau) != b) {
+        PyErr_Format(PyExc_ValueError, "learn_online: %zd networks and transitions (obs of %zd) expected", b, d);
+        goto done;
+    }
+    const float *x = (const float *)obs->view.buf, *nx = (const float *)nobs->view.buf,
+                *rw = (const float *)reward->view.buf;
+    const int64_t *ac = (const int64_t *)action->view.buf;
+    const unsigned char *nm = (const unsigned char *)nmask->view.buf, *te = (const unsigned char *)term->view.buf,
+                        *on_ = (const unsigned char *)acted->view.buf;
+    int64_t *tp = (int64_t *)tau->view.buf;
+    int bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    float row[2 * KTH_MAXD + 8];
+    for (Py_ssize_t i = 0; i < b && !bad; i++) {
+        if (!on_[i]) continue;
+        pack_row(row, i, d, x, nx, ac, rw, nm, te);
+        Net onr = net_row(on, i, d), tgr = net_row(tg, i, d);
+        bad = isa.update1(&onr, &tgr, (int)d, row, (float)lr, (float)gamma);
+        if (bad) break;
+        tp[i] += 1;
+        if (tp[i] % sync_every == 0) copy_row(tg, on, i);
+        learnt++;
+    }
+    Py_END_ALLOW_THREADS
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "action: an action outside 0..4");
+        goto done;
+    }
+    result = PyLong_FromSsize_t(learnt);
+done:
+    release(on, 6);
+    release(tg, 6);
+    release(o, 8);
+    return result;
+}
+
+/* protocol/keyed_random.py's splitmix64 finaliser. */
+static inline uint64_t kth_mix(uint64_t z) {
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+    return z ^ (z >> 31);
+}
+
+PyDoc_STRVAR(uniforms_doc,
+"uniforms(seeds, agents, episode, purpose, out)\n\n"
+"protocol.keyed_random.uniforms(seeds[None, :], agents[None, :], episode, arange(T)[:, None], purpose, C)\n"
+"into out (T, B, C) float64: the keyed draws of steps 0 .. T - 1 of B (seed, agent) keys.");
+
+static PyObject *py_uniforms(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "uniforms() takes 5 arguments");
+        return NULL;
+    }
+    Buf o[3] = {0};
+    Buf *seeds = &o[0], *agents = &o[1], *out = &o[2];
+    PyObject *result = NULL;
+    const long long episode = PyLong_AsLongLong(args[2]);
+    if (episode == -1 && PyErr_Occurred()) goto done;
+    const long long purpose = PyLong_AsLongLong(args[3]);
+    if (purpose == -1 && PyErr_Occurred()) goto done;
+    if (get(args[0], seeds, 8, 'i', 0, "seeds") < 0 || get(args[1], agents, 8, 'i', 0, "agents") < 0 ||
+        get(args[4], out, 8, 'd', 1, "out") < 0)
+        goto done;
+    const Py_ssize_t b = count(seeds);
+    if (out->view.ndim != 3 || out->view.shape[1] != b || count(agents) != b) {
+        PyErr_Format(PyExc_ValueError, "uniforms: out (T, %zd, C) and %zd agents expected", b, b);
+        goto done;
+    }
+    const Py_ssize_t t_n = out->view.shape[0], c_n = out->view.shape[2];
+    const int64_t *sd = (const int64_t *)seeds->view.buf, *ag = (const int64_t *)agents->view.buf;
+    double *u = (double *)out->view.buf;
+    const uint64_t golden = 0x9E3779B97F4A7C15ULL;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < b; i++) {
+        uint64_t h = kth_mix((uint64_t)sd[i] + golden);
+        h = kth_mix(h ^ ((uint64_t)ag[i] + golden));
+        h = kth_mix(h ^ ((uint64_t)episode + golden));
+        for (Py_ssize_t t = 0; t < t_n; t++) {
+            uint64_t k = kth_mix(h ^ ((uint64_t)t + golden));
+            k = kth_mix(k ^ ((uint64_t)purpose + golden));
+            double *dst = u + (t * b + i) * c_n;
+            for (Py_ssize_t c = 0; c < c_n; c++)
+                dst[c] = (double)(kth_mix(k + (uint64_t)(c + 1) * golden) >> 11) * (1.0 / 9007199254740992.0);
+        }
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_NewRef(Py_None);
+done:
+    release(o, 3);
+    return result;
+}
+
 PyDoc_STRVAR(exp_doc, "expf(x, out)\n\nnumpy's float32 exp of x into out, by the build in use (for the tests).");
 PyDoc_STRVAR(sigmoid_doc, "sigmoid(x, out)\n\nThe learner's float32 sigmoid 1 / (1 + exp(-x)) of x into out, by the build in use "
              "(for the tests).");
@@ -679,12 +941,17 @@ KTH_COUNTED(py_forward)
 KTH_COUNTED(py_act)
 KTH_COUNTED(py_kt_answer)
 KTH_COUNTED(py_store)
+KTH_COUNTED(py_store_peers)
 KTH_COUNTED(py_learn)
+KTH_COUNTED(py_uniforms)
+KTH_COUNTED(py_learn_online)
+KTH_COUNTED(py_kt_adopt)
 KTH_COUNTED(py_mnt_step)
 KTH_COUNTED(py_mnt_observe)
 
 PyDoc_STRVAR(count_doc, "count_cpu(on)\n\nFrom now on add (on) or not the thread CPU time of every call of update, forward, act,\n"
-             "kt_answer, store, learn, mnt_step and mnt_observe to cpu_ns() (for kth bench; Linux).");
+             "kt_answer, kt_adopt, store, store_peers, learn, learn_online, uniforms, mnt_step and mnt_observe to\n"
+             "cpu_ns() (for kth bench; Linux).");
 
 static PyObject *py_count_cpu(PyObject *self, PyObject *arg) {
     (void)self;
@@ -733,7 +1000,11 @@ static PyMethodDef methods[] = {
     {"act", (PyCFunction)(void (*)(void))py_act_counted, METH_FASTCALL, act_doc},
     {"kt_answer", (PyCFunction)(void (*)(void))py_kt_answer_counted, METH_FASTCALL, kt_answer_doc},
     {"store", (PyCFunction)(void (*)(void))py_store_counted, METH_FASTCALL, store_doc},
+    {"store_peers", (PyCFunction)(void (*)(void))py_store_peers_counted, METH_FASTCALL, store_peers_doc},
     {"learn", (PyCFunction)(void (*)(void))py_learn_counted, METH_FASTCALL, learn_doc},
+    {"uniforms", (PyCFunction)(void (*)(void))py_uniforms_counted, METH_FASTCALL, uniforms_doc},
+    {"learn_online", (PyCFunction)(void (*)(void))py_learn_online_counted, METH_FASTCALL, learn_online_doc},
+    {"kt_adopt", (PyCFunction)(void (*)(void))py_kt_adopt_counted, METH_FASTCALL, kt_adopt_doc},
     {"mnt_step", (PyCFunction)(void (*)(void))py_mnt_step_counted, METH_FASTCALL, mnt_step_doc},
     {"mnt_observe", (PyCFunction)(void (*)(void))py_mnt_observe_counted, METH_FASTCALL, mnt_observe_doc},
     {"expf", (PyCFunction)(void (*)(void))py_expf, METH_FASTCALL, exp_doc},

@@ -63,12 +63,20 @@ class KTAdvice(AdviceRule):
         return Answers(gives, action, lr.successes[rows], h_j)
 
     def adopt(self, lr, decision, obs, mask, answers, mutate, episode, step):
+        u = lr.draw(Purpose.MUTATION, episode, step, 2) if mutate else None
+        if lr._step is not None:  # the same, row by row in one call
+            executed = np.empty(len(decision.action), np.int64)
+            c = np.ascontiguousarray
+            lr._step.kt_adopt(c(answers.gives, bool), c(answers.action, np.int64), c(answers.successes, np.int64),
+                              c(answers.significance, np.float64), c(decision.action, np.int64), c(mask, bool),
+                              None if u is None else c(u, np.float64),
+                              lr.transfer_cfg.etl_mutation, executed)
+            return executed
         best = transfer.rank_advice(answers.gives, answers.successes, answers.significance)
         adopted = best >= 0
         advised = np.take_along_axis(answers.action, np.maximum(best, 0)[:, None], axis=1)[:, 0]
         executed = np.where(adopted, advised, decision.action)
         if mutate:
-            u = lr.draw(Purpose.MUTATION, episode, step, 2)
             executed = transfer.mutate_advice(executed, adopted, mask, u, lr.transfer_cfg.etl_mutation)
         return executed
 

@@ -51,7 +51,7 @@ from typing import Iterator
 
 _CHOICES = ("auto", "c", "torch")
 #: The kernel's entry points' version (``KTH_ABI`` of _kernel.c): a build of another one is refused.
-ABI = 2
+ABI = 3
 
 
 def stale(kernel) -> str | None:

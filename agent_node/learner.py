@@ -45,6 +45,28 @@ class Incoming:
     q: np.ndarray  # (B,) float64: the Q the sender attached (Eq. 12 slot)
 
 
+@dataclass
+class Peers:
+    """The experiences every row receives from the other rows of its seed, in the sweep engine's wiring (rows of
+    seeds of ``n`` agents, agent ids in row order): the transitions ``own`` of the rows that ``shared``, each with
+    its Q ``q``."""
+
+    shared: np.ndarray  # (B,) bool: row b broadcast its transition this step
+    own: Transitions
+    q: np.ndarray  # (B,) float64: the Q each row attaches (Eq. 12 slot)
+    n: int
+
+    def incoming(self, agents: np.ndarray) -> list[Incoming]:
+        """The same as :class:`Incoming` by sender id, for rows of agent ids ``agents``."""
+        rows = np.arange(len(self.shared))
+        out = []
+        for j in range(self.n):
+            src = (rows // self.n) * self.n + j  # the row of agent j in row b's seed
+            out.append(Incoming(np.full(len(rows), j), self.shared[src] & (agents != j), self.own.take(src),
+                                self.q[src]))
+        return out
+
+
 class BatchedLearner:
     """B independent I-DQN learners and their transfer state."""
 
@@ -93,6 +115,7 @@ class BatchedLearner:
         self.advised: list[set[bytes]] = [set() for _ in range(b)]  # AdHoc: states advised this episode
         self._pending_max_q = self.max_q.copy()
         self._pending_given = np.zeros(b, dtype=np.int64)
+        self._given_staged = False  # stage_given was called this step
         self._keys: list[bytes] | None = None
         self._draws: dict[int, object] = {}  # purpose -> (T, B, count) draws of episode self._draws[-1]
         #: The state of the run's sharing rules, "<rule>.<name>" -> (B, ...) array (saved in checkpoints).
@@ -206,8 +229,12 @@ class BatchedLearner:
         if table is None or table.shape[-1] != count or self._draws.get(-1) != episode:
             if self._draws.get(-1) != episode:
                 self._draws = {-1: episode}
-            steps = np.arange(self.steps_per_episode)[:, None]
-            table = uniforms(self.seeds[None, :], self.agents[None, :], episode, steps, purpose, count)
+            if self._step is not None:  # the same numbers, in one call
+                table = np.empty((self.steps_per_episode, len(self.seeds), count))
+                self._step.uniforms(self.seeds, self.agents, episode, int(purpose), table)
+            else:
+                steps = np.arange(self.steps_per_episode)[:, None]
+                table = uniforms(self.seeds[None, :], self.agents[None, :], episode, steps, purpose, count)
             self._draws[purpose] = table
         return table[step]
 
@@ -273,6 +300,7 @@ class BatchedLearner:
     def stage_given(self, rows: np.ndarray, gives: np.ndarray) -> None:
         """Count answers given by ``rows`` this step against the give budget (committed in :meth:`end_step`)."""
         np.add.at(self._pending_given, rows, gives)
+        self._given_staged = True
 
     # --------------------------------------------------------------- after step
     def share(self, q_executed: np.ndarray, acted: np.ndarray, episode: int, own: Transitions | None = None,
@@ -296,11 +324,22 @@ class BatchedLearner:
         y = own.reward + np.float32(self.cfg.gamma) * best
         return y.astype(np.float64) - q_executed
 
-    def end_step(self, phase: Phase, own: Transitions, acted: np.ndarray, incoming: Sequence[Incoming],
+    def end_step(self, phase: Phase, own: Transitions, acted: np.ndarray, incoming: Sequence[Incoming] | Peers,
                  reached_target: np.ndarray, obs: np.ndarray, episode: int, step: int) -> None:
         """Store own then received experiences, learn, and commit the step's staged state; ``phase`` a
         :class:`~agent_node.methods.Phase` or the :class:`~agent_node.methods.RowPhases` of rows that differ."""
         groups = phase.groups()
+        if isinstance(incoming, Peers):
+            if self._step is not None and len(groups) == 1 and phase.learning == "replay":  # stores in one call
+                c, buf = np.ascontiguousarray, self.buffer
+                self._step.store_peers(buf.data, buf.capacity, buf.size, buf.ptr, c(acted, bool),
+                                       c(incoming.shared, bool), incoming.n, c(own.obs, np.float32),
+                                       c(own.next_obs, np.float32), c(own.action, np.int64), c(own.reward, np.float32),
+                                       c(own.next_mask, bool), c(own.terminal, bool), c(incoming.q, np.float64),
+                                       self.q_slots)
+                self._commit(phase, own, acted, episode, step, obs, reached_target)
+                return
+            incoming = incoming.incoming(self.agents)
         for ph, rows in groups:
             mine = acted if rows is None else acted & rows
             if ph.learning == "replay":
@@ -312,12 +351,20 @@ class BatchedLearner:
         for inc in incoming:
             rows = np.flatnonzero(inc.valid)
             self.q_slots[rows, inc.sender[rows]] = inc.q[rows]
+        self._commit(phase, own, acted, episode, step, obs, reached_target)
+
+    def _commit(self, phase: Phase, own: Transitions, acted: np.ndarray, episode: int, step: int, obs: np.ndarray,
+                reached_target: np.ndarray) -> None:
+        """:meth:`end_step` after the stores: learn, and commit the step's staged state."""
+        groups = phase.groups()
         for ph, rows in groups:
             self._learn(ph, own, acted if rows is None else acted & rows, episode, step)
         self.successes += reached_target
         self.max_q = self._pending_max_q
-        self.give_budget = np.maximum(self.give_budget - self._pending_given, 0)
-        self._pending_given = np.zeros_like(self._pending_given)
+        if self._given_staged:  # (the budget is never below 0: unchanged when nothing was given)
+            self.give_budget = np.maximum(self.give_budget - self._pending_given, 0)
+            self._pending_given = np.zeros_like(self._pending_given)
+            self._given_staged = False
         for ph, rows in groups:
             if ph.advice is not None and advice_rule(ph.advice).counts_visits:
                 self.visits.add(acted if rows is None else acted & rows, self.state_keys(obs))
@@ -337,6 +384,13 @@ class BatchedLearner:
             self._step.learn(self.online.arrays(), self.target.arrays(), store.data, store.capacity, store.size,
                              np.ascontiguousarray(acted), self.draw(Purpose.REPLAY, episode, step, cfg.batch_size),
                              self.tau, np.full(len(acted), lr, np.float32), cfg.gamma, cfg.target_sync)
+            return
+        if not replay and self._step is not None:  # the rows, their transitions and updates in one call
+            c = np.ascontiguousarray
+            self._step.learn_online(self.online.arrays(), self.target.arrays(), c(own.obs, np.float32),
+                                    c(own.next_obs, np.float32), c(own.action, np.int64), c(own.reward, np.float32),
+                                    c(own.next_mask, bool), c(own.terminal, bool), c(acted, bool), self.tau, lr,
+                                    cfg.gamma, cfg.target_sync)
             return
         learning = acted & (store.size >= cfg.batch_size) if replay else acted
         rows = learning.nonzero()[0]

@@ -16,7 +16,7 @@ import numpy as np
 from agent_node import step_order as order
 from agent_node import switching
 from agent_node.accounting import TRANSFER_KINDS, receivers
-from agent_node.learner import Answers, BatchedLearner, Incoming, LearnerConfig
+from agent_node.learner import Answers, BatchedLearner, Incoming, LearnerConfig, Peers
 from agent_node.methods import Method
 from agent_node.policy import epsilon, greedy
 from agent_node.replay import Transitions
@@ -58,9 +58,6 @@ class SweepEngine:
             np.repeat(self.seeds, n), np.tile(np.arange(n), s), n, env_cfg.max_steps, method.sharing_rules,
             method.rule,
         )
-        rows = np.arange(s * n)
-        #: _peer[j][b]: the row of agent j in row b's seed.
-        self._peer = [(rows // n) * n + j for j in range(n)]
         self._receivers = np.array([receivers(k, n) for k in TRANSFER_KINDS], dtype=np.int64)
         #: Per outcome: not bootstrapped from (--collision); indexed by status, cheaper than np.isin per step.
         self._terminal = np.isin(np.arange(len(Outcome)), env_cfg.terminal_outcomes)
@@ -98,38 +95,40 @@ class SweepEngine:
         eps = epsilon(episode, self.n_episodes, cfg.eps_start, cfg.eps_end)
         env.reset(self.seeds, episode)
         learner.start_episode()
-        messages = np.zeros((s, len(TRANSFER_KINDS)), dtype=np.int64)
-        agent_steps = np.zeros(s, dtype=np.int64)
+        # per row (and advisor), summed per seed after the episode: experiences, queries, replies, steps acted
+        shared_n, asked_n, given_n = np.zeros(b, np.int64), np.zeros(b, np.int64), np.zeros((b, n), np.int64)
+        acted_n = np.zeros(b, np.int64)
         step = 0
         obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
         while not env.field_done.all():
             active = env.active.reshape(b)
             mask = feasible & active[:, None]
-            agent_steps += active.reshape(s, n).sum(1)
+            acted_n += active
             decision, asking = order.decide_and_ask(learner, phase, obs, mask, active, episode, step, eps)
             answers = None
             if asking is not None:
                 answers = self._answers(phase.advice, obs, mask, asking, decision.significance, episode, step)
-                messages[:, 1] += asking.reshape(s, n).sum(1)
-                messages[:, 2] += answers.gives.reshape(s, n * n).sum(1)
+                asked_n += asking
+                given_n += answers.gives
             executed = order.adopt(learner, phase, decision, obs, mask, answers, episode, step)
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
             next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
             own = Transitions(obs, executed, reward, next_obs, feasible, self._terminal[status])
-            incoming: list[Incoming] = []
+            incoming: list[Incoming] | Peers = []
             q_exec = order.executed_q(phase, decision, executed)
             if q_exec is not None:
                 shared = order.share(learner, phase, q_exec, active, episode, own)
-                messages[:, 0] += shared.reshape(s, n).sum(1)
-                for j, src in enumerate(self._peer):
-                    valid = shared[src] & (learner.agents != j)
-                    incoming.append(Incoming(np.full(b, j), valid, own.take(src), q_exec[src]))
+                shared_n += shared
+                incoming = Peers(shared, own, q_exec, n)
             order.learn(learner, phase, own, active, incoming, active & (status == _TARGET), obs, episode, step)
             obs = next_obs  # the state does not change between the end of a step and the next observation
             step += 1
         if self.method.auto:
             switching.end_episode(self.method.rule, learner, episode)
+        messages = np.stack([shared_n.reshape(s, n).sum(1), asked_n.reshape(s, n).sum(1),
+                             given_n.reshape(s, n * n).sum(1)], axis=1)
+        agent_steps = acted_n.reshape(s, n).sum(1)
         return EpisodeResult(env.status.copy(), messages, messages @ self._receivers, agent_steps,
                              boosting.reshape(s, n))
 
