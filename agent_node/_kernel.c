@@ -390,7 +390,7 @@ PyDoc_STRVAR(kt_answer_doc,
 "of its seed (rows (i // n) * n ..., n agents each) answers the query about obs[i]: Q_j(obs[i], .) by\n"
 "network j, a = greedy over mask[i], h_j = Q_j(a) / max(max_q[j], Q_j(a)) (0 where that is not > 0);\n"
 "column agents[j] of row i gets gives = successes[i] < successes[j] and significance[i] < h_j, action a,\n"
-"l = successes[j] and h = h_j. The other entries of the (B, n) outputs are left as they are.");
+"l = successes[j] and h = h_j. Every other entry of the (B, n) outputs is 0 (no answer).");
 
 static PyObject *py_kt_answer(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
@@ -433,6 +433,11 @@ static PyObject *py_kt_answer(PyObject *self, PyObject *const *args, Py_ssize_t 
     double *ho = (double *)h_out->view.buf;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < b; i++) {
+        for (Py_ssize_t k = i * n; k < (i + 1) * n; k++) {
+            gv[k] = 0;
+            act[k] = lo[k] = 0;
+            ho[k] = 0.0;
+        }
         if (!ask[i]) continue;
         for (Py_ssize_t j = (i / n) * n; j < (i / n + 1) * n; j++) {
             if (j == i) continue;
@@ -487,7 +492,8 @@ static PyObject *py_kt_adopt(PyObject *self, PyObject *const *args, Py_ssize_t n
     const Py_ssize_t k = b ? count(gives) / b : 0;
     if (k < 1 || count(gives) != b * k || count(action) != b * k || count(l) != b * k || count(h) != b * k ||
         count(mask) != b * KTH_A || (mutate && count(u) != 2 * b) || count(executed) != b) {
-        PyErr_Format(PyExc_ValueError, "kt_adopt: (%zd, K) answers, (%zd,) actions and (%zd, 5) masks expected", b, b, b);
+        PyErr_Format(PyExc_ValueError, "kt_adopt: (%zd, K) answers, (%zd,) actions and (%zd, 5) masks expected", b, b,
+                     b);
         goto done;
     }
     const unsigned char *gv = (const unsigned char *)gives->view.buf, *m = (const unsigned char *)mask->view.buf;

@@ -112,18 +112,20 @@ done:
 
 PyDoc_STRVAR(mnt_observe_doc,
 "mnt_observe(s, status, codes, base, rows, agent_code, agent_sentinel, n_mines, standing, numerator, offset,\n"
-"            out)\n\n"
+"            out, feasible, feasible_out, mask_out)\n\n"
 "MNTBatch.observe into out (R, n, obs_dim): with agent sonar (agent_code not None) the agents' object codes\n"
 "codes[n_mines + 1 + j] are set first (standing, by status: agent_code[s], else agent_sentinel); then lane l\n"
-"of agent i is numerator[l] / min_o rows[codes[o] + base[s[i]], l] + offset[l].");
+"of agent i is numerator[l] / min_o rows[codes[o] + base[s[i]], l] + offset[l]. With a table feasible\n"
+"(states, 5) (else None), MNTBatch.feasible_mask too, feasible_out (R, n, 5) = feasible[s], and the action\n"
+"mask mask_out (R, n, 5): feasible_out where the agent is active (status 0), else False.");
 
 static PyObject *py_mnt_observe(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != 12) {
-        PyErr_SetString(PyExc_TypeError, "mnt_observe() takes 12 arguments");
+    if (nargs != 15) {
+        PyErr_SetString(PyExc_TypeError, "mnt_observe() takes 15 arguments");
         return NULL;
     }
-    Buf o[10] = {0};
+    Buf o[13] = {0};
     Buf *s = &o[0], *status = &o[1], *codes = &o[2], *base = &o[3], *rows = &o[4], *acode = &o[5],
         *standing = &o[6], *num = &o[7], *off = &o[8], *out = &o[9];
     PyObject *result = NULL;
@@ -137,6 +139,11 @@ static PyObject *py_mnt_observe(PyObject *self, PyObject *const *args, Py_ssize_
         get(args[8], standing, 1, 'b', 0, "standing") < 0 || get(args[9], num, 4, 'f', 0, "numerator") < 0 ||
         get(args[10], off, 4, 'f', 0, "offset") < 0 || get(args[11], out, 4, 'f', 1, "out") < 0)
         goto done;
+    const int masks = args[12] != Py_None;
+    if (masks && (get(args[12], &o[10], 1, 'b', 0, "feasible") < 0 ||
+                  get(args[13], &o[11], 1, 'b', 1, "feasible_out") < 0 ||
+                  get(args[14], &o[12], 1, 'b', 1, "mask_out") < 0))
+        goto done;
     const Py_ssize_t dim = count(num), states = count(base);
     if (rows->view.ndim != 2 || out->view.ndim != 3 || out->view.shape[2] != dim || count(off) != dim) {
         PyErr_SetString(PyExc_ValueError, "mnt_observe: rows (N, W) and out (R, n, obs_dim) expected");
@@ -146,7 +153,8 @@ static PyObject *py_mnt_observe(PyObject *self, PyObject *const *args, Py_ssize_
     const Py_ssize_t r = out->view.shape[0], n = out->view.shape[1], n_obj = r ? count(codes) / r : 0;
     if (width != KTH_LANES || dim > width || count(s) != n * r || count(status) != n * r ||
         count(codes) != n_obj * r ||
-        n_obj < n_mines + 2 + (sonar ? n : 0) || (sonar && count(acode) != states)) {
+        n_obj < n_mines + 2 + (sonar ? n : 0) || (sonar && count(acode) != states) ||
+        (masks && (count(&o[10]) < states * 5 || count(&o[11]) != n * r * 5 || count(&o[12]) != n * r * 5))) {
         PyErr_SetString(PyExc_ValueError, "mnt_observe: arrays of inconsistent shapes");
         goto done;
     }
@@ -183,9 +191,18 @@ static PyObject *py_mnt_observe(PyObject *self, PyObject *const *args, Py_ssize_
             }
             float *yi = y + (f * n + i) * dim;
             for (Py_ssize_t l = 0; l < dim; l++) yi[l] = nu[l] / (float)least[l] + of[l];
+            if (masks) {
+                const unsigned char *fe = (const unsigned char *)o[10].view.buf + sp[i * r + f] * 5;
+                unsigned char *fo = (unsigned char *)o[11].view.buf + (f * n + i) * 5,
+                              *mo = (unsigned char *)o[12].view.buf + (f * n + i) * 5;
+                for (int a = 0; a < 5; a++) {
+                    fo[a] = fe[a];
+                    mo[a] = st[i * r + f] == 0 && fe[a];
+                }
+            }
         }
     result = Py_NewRef(Py_None);
 done:
-    release(o, 10);
+    release(o, 13);
     return result;
 }

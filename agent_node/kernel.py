@@ -4,14 +4,17 @@ The kernel does a learner's whole SGD step in one C call per engine or node step
 the buffer, target forward, online forward, loss, backward, SGD, target copy) over the learning rows only, and
 the one-row forwards of decide/answer. The step around it is compiled too, one call each per step over every
 row: ``act`` (forward, epsilon-greedy with its keyed draws, M and h), ``store`` (the replay writes), ``learn``
-(which rows learn, their minibatch indices, tau, the target sync and the updates), and the environment's
-``mnt_step`` and ``mnt_observe`` (env_server/mnt_core.py). The numpy version of each stays beside it
-(learner.py, replay.py, mnt_core.py): the torch path runs it, and ``use("c-update")`` runs it around the
-kernel's update, the oracle the tests compare the compiled step against bit for bit. Of the transfer rules'
-own work, the KT rule's answers to advice queries are compiled (``kt_answer``); the rest (sharing) stays
-numpy. The kernel reproduces the torch path bit for bit by computing every sum in the order torch, MKL and
-numpy compute it on the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x), found by
-probing:
+(which rows learn, their minibatch indices, tau, the target sync and the updates), ``learn_online`` (the same
+for Eq. 21's one-transition updates), ``uniforms`` (an episode's table of keyed draws), and the environment's
+``mnt_step`` and ``mnt_observe`` (env_server/mnt_core.py; the observation and both masks). The numpy version of
+each stays beside it (learner.py, replay.py, protocol/keyed_random.py, mnt_core.py): the torch path runs it, and
+``use("c-update")`` runs it around the kernel's update, the oracle the tests compare the compiled step against
+bit for bit. Of the transfer rules' own work, the KT rule's answers to advice queries (``kt_answer``) and their
+adoption (``kt_adopt``, eTL's mutation with it) are compiled, and the sweep engine's stores of the experiences
+its rows share with their seed's other rows (``store_peers``); the sharing decisions stay numpy (Eq. 13's exp
+is numpy's float64 one). The kernel reproduces the torch path bit for bit by computing every sum in the order
+torch, MKL and numpy compute it on the reference machine (an AVX-512 x86-64 CPU, torch 2.13 CPU, numpy 2.x),
+found by probing:
 
 - K = 32 products (``torch.bmm``/``baddbmm`` on 32 samples, MKL's batched gemm): one
   sequential fma per contraction index from +0, the bias added last.

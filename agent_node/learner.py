@@ -285,7 +285,8 @@ class BatchedLearner:
         if self._step is None:
             return None
         b = len(asking)
-        out = Answers.none(b, n)
+        out = Answers(np.empty((b, n), bool), np.empty((b, n), np.int64), np.empty((b, n), np.int64),
+                      np.empty((b, n)))
         self._step.kt_answer(self.online.arrays(), np.ascontiguousarray(obs, dtype=np.float32),
                              np.ascontiguousarray(mask, dtype=bool), np.ascontiguousarray(asking, dtype=bool),
                              self.successes, np.ascontiguousarray(significance, dtype=np.float64), self.max_q,
@@ -432,8 +433,8 @@ class BatchedLearner:
     def _learn_compiled(self, store: ReplayBuffer | None, own: Transitions, rows: np.ndarray, lr: float, episode: int,
                         step: int) -> None:
         """:meth:`_learn` for ``rows`` (learning rows, int64) in one call of the kernel's update (the same bits): a
-        minibatch of ``store`` (the replay buffer or the Boosting window; with the compiled step the kernel's
-        ``learn`` does this part too), or the latest transition without one."""
+        minibatch of ``store`` (the replay buffer or the Boosting window), or the latest transition without one
+        (with the compiled step the kernel's ``learn`` and ``learn_online`` do this part too)."""
         cfg = self.cfg
         if store is not None:
             data = store.data

@@ -499,6 +499,15 @@ class MNTBatch:
         tab = self._tab
         return tab.feasible[np.where(self._status == _ACTIVE, self._s, tab.done_state).T]
 
+    def sense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`observe`, :meth:`feasible_mask` and the action mask (the feasible actions of active agents, as
+        :meth:`action_mask`), in one call when compiled."""
+        if self._c is None:
+            feasible = self.feasible_mask()
+            return self.observe(), feasible, feasible & self.active[..., None]
+        feasible, mask = (np.empty((self.n_fields, self.config.n_agents, N_ACTIONS), dtype=bool) for _ in range(2))
+        return self._observe_compiled(feasible, mask), feasible, mask
+
     def observe(self) -> np.ndarray:
         """(R, n, obs_dim) float32: mine sonar, 1 - it, [agent sonar, 1 - it], relative target bearing one-hot.
 
@@ -506,11 +515,7 @@ class MNTBatch:
         """
         tab, cfg = self._tab, self.config
         if self._c is not None:
-            out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
-            self._c.mnt_observe(self._s, self._status, self._codes, tab.base, tab.rows,
-                                tab.agent_code if cfg.agent_sonar else None, tab.agent_sentinel, cfg.n_mines,
-                                _STANDING, tab.numerator, tab.offset, out)
-            return out
+            return self._observe_compiled(None, None)
         s, codes, rows, lanes = self._s, self._codes, self._rows, self._lanes
         if cfg.agent_sonar:
             # Agents standing in the field (active or collided) are obstacles; others are not.
@@ -543,6 +548,16 @@ class MNTBatch:
             np.copyto(view, least[..., : tab.obs_dim])
             np.divide(self._numerator[:c], view, out=view)
             np.add(view, self._offset[:c], out=view)
+        return out
+
+    def _observe_compiled(self, feasible: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray:
+        """:meth:`observe` by the compiled kernel; with ``feasible`` and ``mask`` (R, n, 5), :meth:`feasible_mask` and
+        the action mask into them."""
+        tab, cfg = self._tab, self.config
+        out = np.empty((self.n_fields, cfg.n_agents, tab.obs_dim), dtype=np.float32)
+        self._c.mnt_observe(self._s, self._status, self._codes, tab.base, tab.rows,
+                            tab.agent_code if cfg.agent_sonar else None, tab.agent_sentinel, cfg.n_mines, _STANDING,
+                            tab.numerator, tab.offset, out, None if feasible is None else tab.feasible, feasible, mask)
         return out
 
     # ------------------------------------------------------------------ step

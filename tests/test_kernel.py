@@ -65,6 +65,94 @@ def test_compiled_kt_answers_equal_the_pairwise_numpy_answers_on_every_build():
         _kernel.use_isa(_kernel.BEST_ISA)
 
 
+def test_compiled_kt_adoption_equals_the_numpy_adoption_on_every_build():
+    """The KT rule's adoption (Eq. 15's rank, the advised or own action, eTL's mutation) in one kernel call, against
+    the numpy ``adopt`` of a learner on the numpy step (``"c-update"``), bit for bit on every build: answers whose
+    ``l * h`` tie on purpose, rows with no answer, all-infeasible masks, with and without the mutation."""
+    from agent_node.decisions import Answers, Decision
+    from env_server.mnt_core import scenario_config
+    from launch.sweep.engine import SweepEngine
+
+    rng = np.random.default_rng(7)
+    b, n = 12, 3
+    try:
+        for isa in _builds():
+            _kernel.use_isa(isa)
+            learners = {}
+            for path in ("c", "c-update"):
+                with kernel.use(path):
+                    engine = SweepEngine(scenario_config("3a5m"), make_method("etl", 4), 4, [0, 1, 2, 3])
+                learners[path] = engine.learner
+            assert learners["c"]._step is not None and learners["c-update"]._step is None
+            adopted = mutated = 0
+            for trial in range(40):
+                gives = rng.random((b, n)) < (0.0 if trial == 0 else 0.5)
+                answers = Answers(gives, rng.integers(0, 5, (b, n)), rng.integers(0, 3, (b, n)),
+                                  rng.choice([0.0, 0.25, 0.5, 1.0], (b, n)))
+                decision = Decision(np.zeros((b, 5), np.float32), rng.integers(0, 5, b), np.zeros(b), np.zeros(b))
+                mask = rng.random((b, 5)) < 0.6
+                mask[trial % b] = False
+                for mutate in (False, True):
+                    got, want = (learners[p].adopt("kt", decision, None, mask, answers, mutate, trial % 4, trial % 30)
+                                 for p in ("c", "c-update"))
+                    assert got.dtype == want.dtype and got.tobytes() == want.tobytes(), f"{isa} {trial} {mutate}"
+                    mutated += mutate * int((got != learners["c"].adopt("kt", decision, None, mask, answers, False,
+                                                                        trial % 4, trial % 30)).sum())
+                adopted += int(gives.any(1).sum())
+            assert adopted > 0 and mutated > 0  # advice was adopted and mutated, not only left alone
+    finally:
+        _kernel.use_isa(_kernel.BEST_ISA)
+
+
+def test_compiled_keyed_draws_equal_protocol_keyed_random():
+    """A learner's episode table of keyed draws in one kernel call, against protocol.keyed_random.uniforms, bit
+    for bit: keys of large and negative seeds and agents (the field's -1), large episodes, every purpose."""
+    from protocol.keyed_random import Purpose, uniforms
+
+    rng = np.random.default_rng(9)
+    for trial in range(30):
+        b, steps, count = (int(x) for x in rng.integers(1, 40, 3))
+        seeds = rng.integers(-2**62, 2**62, b) if trial % 2 else rng.integers(0, 100, b)
+        agents = rng.integers(-1, 20, b)
+        episode, purpose = int(rng.integers(0, 2**40)), int(rng.choice(list(Purpose)))
+        got = np.empty((steps, b, count))
+        _kernel.uniforms(seeds, agents, episode, purpose, got)
+        want = uniforms(seeds[None, :], agents[None, :], episode, np.arange(steps)[:, None], purpose, count)
+        assert got.tobytes() == want.tobytes(), trial
+
+
+def test_compiled_peer_stores_equal_the_numpy_stores():
+    """The engine's own-then-received stores and Eq. 12 slots in one kernel call (``store_peers``), against the
+    numpy :class:`~agent_node.learner.Peers` incoming through :meth:`ReplayBuffer.add`, bit for bit, buffers
+    wrapping around."""
+    from agent_node.learner import Peers
+    from agent_node.replay import ReplayBuffer, Transitions
+
+    rng = np.random.default_rng(13)
+    n, s, dim, cap = 3, 4, 18, 5
+    b = n * s
+    agents = np.tile(np.arange(n), s)
+    compiled, numpy_ = ReplayBuffer(b, cap, dim, _kernel), ReplayBuffer(b, cap, dim)
+    slots = {k: np.zeros((b, n)) for k in ("c", "numpy")}
+    for step in range(12):
+        own = Transitions(rng.random((b, dim), dtype=np.float32), rng.integers(0, 5, b),
+                          rng.random(b, dtype=np.float32), rng.random((b, dim), dtype=np.float32),
+                          rng.random((b, 5)) < 0.6, rng.random(b) < 0.2)
+        acted, shared, q = rng.random(b) < 0.8, rng.random(b) < 0.5, rng.random(b)
+        peers = Peers(shared & acted, own, q, n)
+        _kernel.store_peers(compiled.data, cap, compiled.size, compiled.ptr, acted, peers.shared, n, own.obs,
+                            own.next_obs, own.action, own.reward, own.next_mask, own.terminal, q, slots["c"])
+        numpy_.add(acted, own)
+        for inc in peers.incoming(agents):
+            numpy_.add(inc.valid, inc.transitions)
+            rows = np.flatnonzero(inc.valid)
+            slots["numpy"][rows, inc.sender[rows]] = inc.q[rows]
+        for name in ("data", "size", "ptr"):
+            assert getattr(compiled, name).tobytes() == getattr(numpy_, name).tobytes(), f"{step} {name}"
+        assert slots["c"].tobytes() == slots["numpy"].tobytes(), step
+    assert numpy_.size.min() == cap  # every buffer wrapped around
+
+
 def _states_equal(a: dict, b: dict, bitwise: bool = True) -> list[str]:
     """Keys whose arrays differ in any bit (or, not ``bitwise``, beyond float32 rounding)."""
     if bitwise:

@@ -616,9 +616,10 @@ def test_compiled_step_equals_the_numpy_step(scenario, overrides):
         for b in fields.values():
             b.reset(np.arange(r), episode)
         while True:
-            views = {c: (b.observe(), b.feasible_mask(), b.action_mask(), b.status.copy(), b.t.copy(), b._s.copy(),
-                         b._stopped.copy(), b._any_active.copy(), b._codes.copy(), b.pos)
+            views = {c: (b.observe(), b.feasible_mask(), b.action_mask(), *b.sense(), b.status.copy(), b.t.copy(),
+                         b._s.copy(), b._stopped.copy(), b._any_active.copy(), b._codes.copy(), b.pos)
                      for c, b in fields.items()}
+            assert views[True][5].tobytes() == views[True][2].tobytes()  # sense's action mask is action_mask's
             for x, y in zip(views[True], views[False]):
                 assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
             if fields[True].field_done.all():

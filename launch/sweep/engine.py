@@ -99,10 +99,10 @@ class SweepEngine:
         shared_n, asked_n, given_n = np.zeros(b, np.int64), np.zeros(b, np.int64), np.zeros((b, n), np.int64)
         acted_n = np.zeros(b, np.int64)
         step = 0
-        obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
+        obs, feasible, mask = env.sense()
+        obs, feasible, mask = obs.reshape(b, dim), feasible.reshape(b, N_ACTIONS), mask.reshape(b, N_ACTIONS)
         while not env.field_done.all():
             active = env.active.reshape(b)
-            mask = feasible & active[:, None]
             acted_n += active
             decision, asking = order.decide_and_ask(learner, phase, obs, mask, active, episode, step, eps)
             answers = None
@@ -113,7 +113,9 @@ class SweepEngine:
             executed = order.adopt(learner, phase, decision, obs, mask, answers, episode, step)
             reward = env.step(executed.reshape(s, n)).reshape(b)
             status = env.status.reshape(b)
-            next_obs, feasible = env.observe().reshape(b, dim), env.feasible_mask().reshape(b, N_ACTIONS)
+            next_obs, feasible, mask = env.sense()
+            next_obs, feasible, mask = (next_obs.reshape(b, dim), feasible.reshape(b, N_ACTIONS),
+                                        mask.reshape(b, N_ACTIONS))
             own = Transitions(obs, executed, reward, next_obs, feasible, self._terminal[status])
             incoming: list[Incoming] | Peers = []
             q_exec = order.executed_q(phase, decision, executed)
