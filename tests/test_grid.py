@@ -155,14 +155,17 @@ def test_the_published_study_grids_carry_the_sparse_combination(tmp_path):
     assert all(_is_the_sparse_combination(cfg) and cfg.episodes == 5000 for cfg in e.values())
 
 
-@pytest.mark.parametrize("study", ["headline", "scenarios", "screening", "e-sensitivity"])
-def test_every_published_cell_is_the_config_of_its_grid(study, tmp_path):
-    """The config.json (and readings) in each published dir is what its grid.toml's cell gives today."""
-    cells = load_cells(ROOT / "docs/results" / study / "grid.toml", tmp_path)
-    published = [c for c in cells if (ROOT / "docs/results" / study / c.name / "config.json").exists()]
+GRIDS = sorted((ROOT / "docs/results").glob("*/*.toml"))
+
+
+@pytest.mark.parametrize("grid", GRIDS, ids=[str(g.relative_to(ROOT / "docs/results")) for g in GRIDS])
+def test_every_published_cell_is_the_config_of_its_grid(grid, tmp_path):
+    """The config.json (and readings) in each published dir is what its grid file's cell gives today."""
+    cells = load_cells(grid, tmp_path)
+    published = [c for c in cells if (grid.parent / c.name / "config.json").exists()]
     assert published
     for c in published:
-        saved = json.loads((ROOT / "docs/results" / study / c.name / "config.json").read_text())
+        saved = json.loads((grid.parent / c.name / "config.json").read_text())
         again = SweepConfig.from_json(saved["config"])  # fields added since (at their defaults) included
         assert c.cfg.to_json() == again.to_json(), c.name
         got = c.cfg.readings()  # with the readings of rules registered since (SUPER's), at their defaults
