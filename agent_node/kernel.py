@@ -135,3 +135,28 @@ def use(path: str) -> Iterator[None]:
         yield
     finally:
         _active, _step = before
+
+
+def builds() -> list[str]:
+    """The kernel's builds this CPU can run, the fastest (the one its calls run unless told) first; [] when the
+    kernel is not built."""
+    try:
+        from agent_node import _kernel
+    except ImportError:
+        return []
+    return {"avx512": ["avx512", "avx2", "generic"], "avx2": ["avx2", "generic"]}.get(_kernel.BEST_ISA, ["generic"])
+
+
+@contextmanager
+def build(isa: str) -> Iterator[None]:
+    """Kernel calls inside run the build ``isa`` (one of :func:`builds`; the same bits on every build), then the
+    fastest again; for tests and benchmarks."""
+    if isa not in builds():
+        raise ValueError(f"kernel build {isa!r} cannot run here (this CPU runs: {', '.join(builds()) or 'none'})")
+    from agent_node import _kernel
+
+    _kernel.use_isa(isa)
+    try:
+        yield
+    finally:
+        _kernel.use_isa(_kernel.BEST_ISA)

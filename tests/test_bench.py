@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent_node import kernel
 from agent_node.qnet import init_qnet
 from launch.bench.lockstep_floor import lockstep_floor
 from launch.bench.sweep_throughput import PlainLoop, cell_estimate, engine_rate, fastest_of, peak_rss, turns_rate
@@ -104,6 +105,27 @@ def test_bench_sweep_prints_and_writes_each_side_and_their_ratio(tmp_path, capsy
            for run in r["runs"]]
     assert r["ratio_one_worker_per_cpu_s"] in one
     assert f"per CPU-second: {r['ratio_one_worker_per_cpu_s']:.1f}x (each run: {one[0]:.1f}x, {one[1]:.1f}x)" in printed
+
+
+@pytest.mark.skipif(len(kernel.builds()) < 2, reason="one kernel build on this CPU (or none)")
+def test_bench_sweep_builds_runs_each_other_build_in_the_same_turns_on_the_same_episodes(tmp_path, capsys):
+    """``--builds``: the one-worker engine on every other build this CPU runs plays the chosen build's episodes (the
+    same agent-steps: the same bits), and its rate is printed as a share of the chosen build's."""
+    import json
+
+    from launch.cli import main as kth
+
+    out = tmp_path / "bench.json"
+    assert kth(["bench", "sweep", "--seeds", "2", "--episodes", "2", "--workers", "1", "--plain-seeds", "1",
+                "--repeats", "1", "--no-memory", "--no-15a3m", "--no-methods", "--builds", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    r = json.loads(out.read_text())
+    assert list(r["engine_by_build"]) == kernel.builds()[1:]
+    for name, e in r["engine_by_build"].items():
+        assert e["agent_steps"] == r["engine"]["agent_steps"] > 0
+        share = e["agent_steps_per_cpu_s"] / r["engine"]["agent_steps_per_cpu_s"]
+        assert f"idqn on {name:<8} 1 worker: {e['agent_steps_per_cpu_s']:7.0f}" in printed
+        assert f"{share:.2f} of the chosen build's" in printed
 
 
 def test_bench_sweep_measures_two_workers_in_turns_with_one_and_prints_their_speedup(tmp_path, capsys):

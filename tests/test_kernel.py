@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from agent_node import kernel
+from agent_node.kernel import builds
 from agent_node.methods import REGISTRY, make_method
 from agent_node.qnet import init_qnet
 
@@ -37,7 +38,7 @@ def test_compiled_kt_answers_equal_the_pairwise_numpy_answers_on_every_build():
 
     rng = np.random.default_rng(3)
     try:
-        for isa in _builds():
+        for isa in builds():
             _kernel.use_isa(isa)
             engine = SweepEngine(scenario_config("3a5m"), make_method("etl", 4), 4, [0, 1, 2, 3])
             for episode in range(2):
@@ -76,7 +77,7 @@ def test_compiled_kt_adoption_equals_the_numpy_adoption_on_every_build():
     rng = np.random.default_rng(7)
     b, n = 12, 3
     try:
-        for isa in _builds():
+        for isa in builds():
             _kernel.use_isa(isa)
             learners = {}
             for path in ("c", "c-update"):
@@ -240,11 +241,6 @@ def test_many_episodes_equal_state_by_state(name, scenario, episodes, switch):
     _run_both(name, scenario, episodes, [0, 1, 2], switch)
 
 
-def _builds() -> list[str]:
-    """The kernel's builds this CPU can run, the fastest first."""
-    return {"avx512": ["avx512", "avx2", "generic"], "avx2": ["avx2", "generic"]}.get(_kernel.BEST_ISA, ["generic"])
-
-
 _STEP_CASES = [(name, None) for name in REGISTRY] + [
     ("kt-hybrid", {"boost_learning": "replay"}), ("kt-hybrid", {"boost_learning": "window", "boost_window": 40})]
 
@@ -264,7 +260,7 @@ def test_compiled_step_equals_the_numpy_step_on_every_build(name, transfer):
     method = make_method(name, n_episodes, 2 if name == "kt-hybrid" else None, cfg)
     finals = {}
     try:
-        for isa in _builds():
+        for isa in builds():
             _kernel.use_isa(isa)
             engines = {}
             for path in ("c", "c-update"):
@@ -329,7 +325,7 @@ def test_every_build_gives_the_same_bits(obs_dim):
     """The AVX-512, AVX2 and baseline builds (those this CPU can run) agree on updates and forwards."""
     results = {}
     try:
-        for isa in _builds():
+        for isa in builds():
             _kernel.use_isa(isa)
             online, target, data, index = _random_problem(obs_dim)
             rows = np.array([0, 2, 3, 5])
@@ -368,7 +364,7 @@ def _on_build(isa: str, fn, x: np.ndarray) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("isa", _builds())
+@pytest.mark.parametrize("isa", builds())
 def test_exp_equals_numpy_over_a_spread_of_inputs(isa):
     x = np.concatenate([_spread(), np.array([np.nan], np.float32)])
     out = _on_build(isa, _kernel.expf, x)
@@ -376,7 +372,7 @@ def test_exp_equals_numpy_over_a_spread_of_inputs(isa):
         assert out.tobytes() == np.exp(x).tobytes()
 
 
-@pytest.mark.parametrize("isa", _builds())
+@pytest.mark.parametrize("isa", builds())
 def test_sigmoid_equals_numpy_over_a_spread_of_inputs(isa):
     """The kernel's sigmoid is qnet.py's numpy one, 1 / (1 + exp(-z)) in float32 (NaN inputs aside)."""
     z = _spread()
@@ -537,3 +533,12 @@ def test_a_node_on_the_kernel_path_never_imports_torch(tmp_path):
     assert (tmp_path / "ep00000002" / "agent_1.npz").is_file()
     with np.load(tmp_path / "ep00000002" / "agent_1.npz", allow_pickle=False) as z:
         assert z["learner.tau"].tolist() == [9] and str(z["method"]) == "metl-es"
+
+
+
+def test_a_build_this_cpu_cannot_run_is_refused_with_the_ones_it_can():
+    """``kernel.build`` (the bench's ``--builds``): a build this CPU cannot run is a ValueError that lists the ones
+    it can, the fastest first."""
+    with pytest.raises(ValueError, match="'sse9' cannot run here \\(this CPU runs: " + ", ".join(builds())):
+        with kernel.build("sse9"):
+            pass

@@ -42,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cell-steps", type=float, default=None,
                    help="agent-steps per seed-episode of the estimated cell (default: a range from the measured "
                         "early episodes' (an upper bound) down to, for 3a5m, the published sweep's late ones, 23.5)")
+    p.add_argument("--builds", action="store_true",
+                   help="also the one-worker engine of --method on each other kernel build this CPU runs "
+                        "(avx512, avx2, generic; the same bits), in the same turns: which build is fastest here")
     p.add_argument("--json", type=Path, help="write the figures here")
     p.set_defaults(func=main)
 
@@ -68,6 +71,13 @@ def main(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise SystemExit("kth bench sweep: error: --repeats must be at least 1")
     cases = {args.method: {"method": args.method, "workers": 1}}
+    from agent_node.kernel import builds
+
+    other_builds = builds()[1:] if args.builds and PATH.startswith("c") else []
+    if args.builds and not other_builds:
+        print(f"--builds: no other kernel build to compare here (learner step {PATH})")
+    for name in other_builds:
+        cases[f"{args.method} [{name}]"] = {"method": args.method, "workers": 1, "build": name}
     labels = []
     if not args.no_methods:
         methods = [(m, None) for m in args.cell_methods.split(",")] + [("kt-hybrid", {"boost_learning": "replay"})]
@@ -90,6 +100,12 @@ def main(args: argparse.Namespace) -> int:
     if speedup is not None:
         print(f"{workers} workers / 1 worker, wall-clock: {speedup:.2f}x (the two in turns of "
               f"{turn} episodes)")
+    chosen = turns["engines"][args.method]
+    by_build = {name: turns["engines"][f"{args.method} [{name}]"] for name in other_builds}
+    for name, r in by_build.items():
+        print(f"  build    {args.method} on {name:<8} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per "
+              f"CPU-s{_share(r)}, {r['agent_steps_per_cpu_s'] / chosen['agent_steps_per_cpu_s']:.2f} of the chosen "
+              f"build's ({_host(r)})")
     by_method = {label: turns["engines"][label] for label in labels}
     for label, r in by_method.items():
         print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
@@ -143,7 +159,7 @@ def main(args: argparse.Namespace) -> int:
               f"{engines[-1]['workers']} (their measured {over:.2f}x wall-clock)")
     out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
            "workers_speedup": speedup,
-           "engine_15a3m": big, "engine_by_method": by_method, "cell_estimate": estimate,
+           "engine_15a3m": big, "engine_by_method": by_method, "engine_by_build": by_build, "cell_estimate": estimate,
            "plain_loop": plain, "runs": turns["runs"], "ratio": ratio, "ratio_one_worker_per_cpu_s": one,
            "ratio_per_cpu_s": cpu_ratio,
            "engine_agent_steps_per_s": engine["agent_steps_per_s"],

@@ -56,7 +56,8 @@ def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: i
 
 def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: int, episodes: int,
                warmup: int = 3, turn: int = 1) -> dict:
-    """The engines of ``cases`` (each label's ``method``, ``transfer`` overrides or None, and ``workers``) and, with
+    """The engines of ``cases`` (each label's ``method``, ``transfer`` overrides or None, ``workers``, and optionally
+    ``build``, the kernel build its one-worker engine's calls run on: see agent_node.kernel.builds) and, with
     ``plain_seeds`` > 0, :class:`PlainLoop`, over the same ``episodes`` after ``warmup``, ``turn`` episodes of each
     in turn (one block), each side's times summed over its own turns.
 
@@ -78,8 +79,10 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
                                  n_total, np.arange(seeds), transfer_cfg=tc, workers=case.get("workers", 1))
             engines.append(engine)
             compiled = case.get("workers", 1) == 1 and engine.learner.path == "c"
-            sides.append((label, engine.worker_pids(), compiled, lambda a, b, engine=engine: sum(
-                int(r.agent_steps.sum()) for r in engine.run_block(a, b))))
+            def run(a: int, b: int, engine=engine) -> int:
+                return sum(int(r.agent_steps.sum()) for r in engine.run_block(a, b))
+            sides.append((label, engine.worker_pids(), compiled, _in_build(case["build"], run) if case.get("build")
+                          else run))
         if plain_seeds > 0:
             loop = PlainLoop(scenario, plain_seeds)
             sides.append(("", [], False, lambda a, b: sum(loop.episode(e) for e in range(a, b))))
@@ -115,6 +118,14 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
     out |= {"agent_steps": sum(a["steps"] for a in sums), "cpu_s": sum(a["cpu"] for a in sums),
             "wall_s": sum(a["wall"] for a in sums)}
     return out
+
+
+def _in_build(isa: str, run: Callable[[int, int], int]) -> Callable[[int, int], int]:
+    """``run`` with the kernel's calls on its build ``isa`` (then the fastest again)."""
+    def in_build(first: int, last: int) -> int:
+        with kernel.build(isa):
+            return run(first, last)
+    return in_build
 
 
 def _figures(steps: int, wall: float, cpu: float, host0: dict[str, int], host1: dict[str, int]) -> dict:
