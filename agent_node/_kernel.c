@@ -527,15 +527,75 @@ done:
     return result;
 }
 
-/* Transitions.pack of transition i into dst (a data row of 2d + 8 floats). */
-static void pack_row(float *dst, Py_ssize_t i, Py_ssize_t d, const float *x, const float *nx, const int64_t *ac,
-                     const float *rw, const unsigned char *nm, const unsigned char *te) {
-    memcpy(dst, x + i * d, sizeof(float) * d);
-    memcpy(dst + d, nx + i * d, sizeof(float) * d);
-    dst[2 * d] = (float)ac[i];
-    dst[2 * d + 1] = rw[i];
-    for (int a = 0; a < KTH_A; a++) dst[2 * d + 2 + a] = nm[i * KTH_A + a] ? 1.0f : 0.0f;
-    dst[2 * d + 7] = te[i] ? 1.0f : 0.0f;
+/* ---------------------------------------------------------------- transitions and replay stores */
+
+/* One step's transitions of b rows, as six buffers in Transitions' order. */
+enum { TR_OBS, TR_NOBS, TR_ACTION, TR_REWARD, TR_NMASK, TR_TERM, TR_N };
+
+/* args[first .. first + 5] (obs, next_obs, action, reward, next_mask, terminal) into tr, checked as b rows of
+ * observations of *d floats (*d < 0: taken from obs, and set). */
+static int get_transitions(PyObject *const *args, Py_ssize_t first, Py_ssize_t b, Buf *tr, Py_ssize_t *d,
+                           const char *name) {
+    if (get(args[first], &tr[TR_OBS], 4, 'f', 0, "obs") < 0 ||
+        get(args[first + 1], &tr[TR_NOBS], 4, 'f', 0, "next_obs") < 0 ||
+        get(args[first + 2], &tr[TR_ACTION], 8, 'i', 0, "action") < 0 ||
+        get(args[first + 3], &tr[TR_REWARD], 4, 'f', 0, "reward") < 0 ||
+        get(args[first + 4], &tr[TR_NMASK], 1, 'b', 0, "next_mask") < 0 ||
+        get(args[first + 5], &tr[TR_TERM], 1, 'b', 0, "terminal") < 0)
+        return -1;
+    if (*d < 0) *d = b ? count(&tr[TR_OBS]) / b : 0;
+    if (count(&tr[TR_OBS]) != b * *d || count(&tr[TR_NOBS]) != b * *d || count(&tr[TR_ACTION]) != b ||
+        count(&tr[TR_REWARD]) != b || count(&tr[TR_NMASK]) != b * KTH_A || count(&tr[TR_TERM]) != b) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd transitions (obs of %zd) expected", name, b, *d);
+        return -1;
+    }
+    return 0;
+}
+
+/* Transitions.pack of transition src into dst (a data row of 2d + 8 floats). */
+static void pack(float *dst, const Buf *tr, Py_ssize_t d, Py_ssize_t src) {
+    const unsigned char *nm = (const unsigned char *)tr[TR_NMASK].view.buf;
+    memcpy(dst, (const float *)tr[TR_OBS].view.buf + src * d, sizeof(float) * d);
+    memcpy(dst + d, (const float *)tr[TR_NOBS].view.buf + src * d, sizeof(float) * d);
+    dst[2 * d] = (float)((const int64_t *)tr[TR_ACTION].view.buf)[src];
+    dst[2 * d + 1] = ((const float *)tr[TR_REWARD].view.buf)[src];
+    for (int a = 0; a < KTH_A; a++) dst[2 * d + 2 + a] = nm[src * KTH_A + a] ? 1.0f : 0.0f;
+    dst[2 * d + 7] = ((const unsigned char *)tr[TR_TERM].view.buf)[src] ? 1.0f : 0.0f;
+}
+
+/* ReplayBuffer's rings: data rows, size and ptr. */
+enum { RG_DATA, RG_SIZE, RG_PTR, RG_N };
+
+/* args[0] data, args[1] capacity, args[2] size, args[3] ptr into rg, checked as b rings of *cap rows of 2d + 8
+ * floats with every ptr inside; sets *cap. */
+static int get_rings(PyObject *const *args, Py_ssize_t b, Py_ssize_t d, Buf *rg, Py_ssize_t *cap, const char *name) {
+    *cap = PyLong_AsSsize_t(args[1]);
+    if (*cap == -1 && PyErr_Occurred()) return -1;
+    if (get(args[0], &rg[RG_DATA], 4, 'f', 1, "data") < 0 || get(args[2], &rg[RG_SIZE], 8, 'i', 1, "size") < 0 ||
+        get(args[3], &rg[RG_PTR], 8, 'i', 1, "ptr") < 0)
+        return -1;
+    const Py_buffer *data = &rg[RG_DATA].view;
+    if (*cap < 1 || data->ndim != 2 || data->shape[0] != b * *cap || data->shape[1] != 2 * d + 8 ||
+        count(&rg[RG_SIZE]) != b || count(&rg[RG_PTR]) != b) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd buffers of %zd, rows of %zd floats, expected", name, b, *cap,
+                     2 * d + 8);
+        return -1;
+    }
+    const int64_t *pt = (const int64_t *)rg[RG_PTR].view.buf;
+    for (Py_ssize_t i = 0; i < b; i++)
+        if (pt[i] < 0 || pt[i] >= *cap) {
+            PyErr_SetString(PyExc_IndexError, "ptr: a position outside the buffer");
+            return -1;
+        }
+    return 0;
+}
+
+/* Transition src packed into ring i's next row; the ring moves on one row. */
+static void push(Buf *rg, Py_ssize_t cap, const Buf *tr, Py_ssize_t d, Py_ssize_t i, Py_ssize_t src) {
+    int64_t *sz = (int64_t *)rg[RG_SIZE].view.buf, *pt = (int64_t *)rg[RG_PTR].view.buf;
+    pack((float *)rg[RG_DATA].view.buf + (i * cap + pt[i]) * (2 * d + 8), tr, d, src);
+    pt[i] = (pt[i] + 1) % cap;
+    sz[i] = sz[i] + 1 < cap ? sz[i] + 1 : cap;
 }
 
 PyDoc_STRVAR(store_doc,
@@ -549,47 +609,20 @@ static PyObject *py_store(PyObject *self, PyObject *const *args, Py_ssize_t narg
         PyErr_SetString(PyExc_TypeError, "store() takes 11 arguments");
         return NULL;
     }
-    Buf o[10] = {0};
-    Buf *data = &o[0], *size = &o[1], *ptr = &o[2], *rows = &o[3], *obs = &o[4], *nobs = &o[5], *action = &o[6],
-        *reward = &o[7], *nmask = &o[8], *term = &o[9];
+    Buf rg[RG_N] = {0}, tr[TR_N] = {0}, rows = {0};
     PyObject *result = NULL;
-    const Py_ssize_t cap = PyLong_AsSsize_t(args[1]);
-    if (cap == -1 && PyErr_Occurred()) goto done;
-    if (get(args[0], data, 4, 'f', 1, "data") < 0 || get(args[2], size, 8, 'i', 1, "size") < 0 ||
-        get(args[3], ptr, 8, 'i', 1, "ptr") < 0 || get(args[4], rows, 1, 'b', 0, "rows") < 0 ||
-        get(args[5], obs, 4, 'f', 0, "obs") < 0 || get(args[6], nobs, 4, 'f', 0, "next_obs") < 0 ||
-        get(args[7], action, 8, 'i', 0, "action") < 0 || get(args[8], reward, 4, 'f', 0, "reward") < 0 ||
-        get(args[9], nmask, 1, 'b', 0, "next_mask") < 0 || get(args[10], term, 1, 'b', 0, "terminal") < 0)
+    Py_ssize_t cap, d = -1;
+    if (get(args[4], &rows, 1, 'b', 0, "rows") < 0 || get_transitions(args, 5, count(&rows), tr, &d, "store") < 0 ||
+        get_rings(args, count(&rows), d, rg, &cap, "store") < 0)
         goto done;
-    const Py_ssize_t b = count(rows);
-    const Py_ssize_t d = b ? count(obs) / b : 0;
-    if (cap < 1 || data->view.ndim != 2 || data->view.shape[0] != b * cap || data->view.shape[1] != 2 * d + 8 ||
-        count(obs) != b * d || count(nobs) != b * d || count(size) != b || count(ptr) != b || count(action) != b ||
-        count(reward) != b || count(nmask) != b * KTH_A || count(term) != b) {
-        PyErr_Format(PyExc_ValueError, "store: %zd buffers of %zd, rows of %zd floats, expected", b, cap, 2 * d + 8);
-        goto done;
-    }
-    int64_t *sz = (int64_t *)size->view.buf, *pt = (int64_t *)ptr->view.buf;
-    for (Py_ssize_t i = 0; i < b; i++)
-        if (pt[i] < 0 || pt[i] >= cap) {
-            PyErr_SetString(PyExc_IndexError, "ptr: a position outside the buffer");
-            goto done;
-        }
-    const unsigned char *on = (const unsigned char *)rows->view.buf, *nm = (const unsigned char *)nmask->view.buf,
-                        *te = (const unsigned char *)term->view.buf;
-    const float *x = (const float *)obs->view.buf, *nx = (const float *)nobs->view.buf,
-                *rw = (const float *)reward->view.buf;
-    const int64_t *ac = (const int64_t *)action->view.buf;
-    const Py_ssize_t row_len = 2 * d + 8;
-    for (Py_ssize_t i = 0; i < b; i++) {
-        if (!on[i]) continue;
-        pack_row((float *)data->view.buf + (i * cap + pt[i]) * row_len, i, d, x, nx, ac, rw, nm, te);
-        pt[i] = (pt[i] + 1) % cap;
-        sz[i] = sz[i] + 1 < cap ? sz[i] + 1 : cap;
-    }
+    const unsigned char *on = (const unsigned char *)rows.view.buf;
+    for (Py_ssize_t i = 0; i < count(&rows); i++)
+        if (on[i]) push(rg, cap, tr, d, i, i);
     result = Py_NewRef(Py_None);
 done:
-    release(o, 10);
+    release(rg, RG_N);
+    release(tr, TR_N);
+    release(&rows, 1);
     return result;
 }
 
@@ -606,60 +639,41 @@ static PyObject *py_store_peers(PyObject *self, PyObject *const *args, Py_ssize_
         PyErr_SetString(PyExc_TypeError, "store_peers() takes 15 arguments");
         return NULL;
     }
-    Buf o[13] = {0};
-    Buf *data = &o[0], *size = &o[1], *ptr = &o[2], *acted = &o[3], *shared = &o[4], *obs = &o[5], *nobs = &o[6],
-        *action = &o[7], *reward = &o[8], *nmask = &o[9], *term = &o[10], *q = &o[11], *slots = &o[12];
+    Buf rg[RG_N] = {0}, tr[TR_N] = {0}, o[4] = {0};
+    Buf *acted = &o[0], *shared = &o[1], *q = &o[2], *slots = &o[3];
     PyObject *result = NULL;
-    const Py_ssize_t cap = PyLong_AsSsize_t(args[1]);
-    if (cap == -1 && PyErr_Occurred()) goto done;
+    Py_ssize_t cap, d = -1;
     const Py_ssize_t n = PyLong_AsSsize_t(args[6]);
     if (n == -1 && PyErr_Occurred()) goto done;
-    if (get(args[0], data, 4, 'f', 1, "data") < 0 || get(args[2], size, 8, 'i', 1, "size") < 0 ||
-        get(args[3], ptr, 8, 'i', 1, "ptr") < 0 || get(args[4], acted, 1, 'b', 0, "acted") < 0 ||
-        get(args[5], shared, 1, 'b', 0, "shared") < 0 || get(args[7], obs, 4, 'f', 0, "obs") < 0 ||
-        get(args[8], nobs, 4, 'f', 0, "next_obs") < 0 || get(args[9], action, 8, 'i', 0, "action") < 0 ||
-        get(args[10], reward, 4, 'f', 0, "reward") < 0 || get(args[11], nmask, 1, 'b', 0, "next_mask") < 0 ||
-        get(args[12], term, 1, 'b', 0, "terminal") < 0 || get(args[13], q, 8, 'd', 0, "q") < 0 ||
+    if (get(args[4], acted, 1, 'b', 0, "acted") < 0 ||
+        get_transitions(args, 7, count(acted), tr, &d, "store_peers") < 0 ||
+        get_rings(args, count(acted), d, rg, &cap, "store_peers") < 0 ||
+        get(args[5], shared, 1, 'b', 0, "shared") < 0 || get(args[13], q, 8, 'd', 0, "q") < 0 ||
         get(args[14], slots, 8, 'd', 1, "q_slots") < 0)
         goto done;
     const Py_ssize_t b = count(acted);
-    const Py_ssize_t d = b ? count(obs) / b : 0;
-    if (cap < 1 || n < 1 || b % n != 0 || data->view.ndim != 2 || data->view.shape[0] != b * cap ||
-        data->view.shape[1] != 2 * d + 8 || count(obs) != b * d || count(nobs) != b * d || count(size) != b ||
-        count(ptr) != b || count(shared) != b || count(action) != b || count(reward) != b ||
-        count(nmask) != b * KTH_A || count(term) != b || count(q) != b || count(slots) != b * n) {
-        PyErr_Format(PyExc_ValueError, "store_peers: %zd buffers of %zd (seeds of %zd rows), rows of %zd floats, "
-                     "expected", b, cap, n, 2 * d + 8);
+    if (n < 1 || b % n != 0 || count(shared) != b || count(q) != b || count(slots) != b * n) {
+        PyErr_Format(PyExc_ValueError, "store_peers: %zd rows as seeds of %zd agents (shared, q, q_slots) expected",
+                     b, n);
         goto done;
     }
-    int64_t *sz = (int64_t *)size->view.buf, *pt = (int64_t *)ptr->view.buf;
-    for (Py_ssize_t i = 0; i < b; i++)
-        if (pt[i] < 0 || pt[i] >= cap) {
-            PyErr_SetString(PyExc_IndexError, "ptr: a position outside the buffer");
-            goto done;
-        }
-    const unsigned char *ac_on = (const unsigned char *)acted->view.buf, *sh = (const unsigned char *)shared->view.buf,
-                        *nm = (const unsigned char *)nmask->view.buf, *te = (const unsigned char *)term->view.buf;
-    const float *x = (const float *)obs->view.buf, *nx = (const float *)nobs->view.buf,
-                *rw = (const float *)reward->view.buf;
-    const int64_t *ac = (const int64_t *)action->view.buf;
+    const unsigned char *ac = (const unsigned char *)acted->view.buf, *sh = (const unsigned char *)shared->view.buf;
     const double *qq = (const double *)q->view.buf;
     double *qs = (double *)slots->view.buf;
-    float *dp = (float *)data->view.buf;
-    const Py_ssize_t row_len = 2 * d + 8;
     for (Py_ssize_t i = 0; i < b; i++) {
-        for (Py_ssize_t j = -1; j < n; j++) {  /* -1: its own transition, then the senders by id */
-            const Py_ssize_t src = j < 0 ? i : (i / n) * n + j;
-            if (j < 0 ? !ac_on[i] : src == i || !sh[src]) continue;
-            pack_row(dp + (i * cap + pt[i]) * row_len, src, d, x, nx, ac, rw, nm, te);
-            pt[i] = (pt[i] + 1) % cap;
-            sz[i] = sz[i] + 1 < cap ? sz[i] + 1 : cap;
-            if (j >= 0) qs[i * n + j] = qq[src];
+        if (ac[i]) push(rg, cap, tr, d, i, i);
+        for (Py_ssize_t j = 0; j < n; j++) {  /* then the senders, by id */
+            const Py_ssize_t src = (i / n) * n + j;
+            if (src == i || !sh[src]) continue;
+            push(rg, cap, tr, d, i, src);
+            qs[i * n + j] = qq[src];
         }
     }
     result = Py_NewRef(Py_None);
 done:
-    release(o, 13);
+    release(rg, RG_N);
+    release(tr, TR_N);
+    release(o, 4);
     return result;
 }
 
@@ -772,9 +786,8 @@ static PyObject *py_learn_online(PyObject *self, PyObject *const *args, Py_ssize
         PyErr_SetString(PyExc_TypeError, "learn_online() takes 13 arguments");
         return NULL;
     }
-    Buf on[6] = {0}, tg[6] = {0}, o[8] = {0};
-    Buf *obs = &o[0], *nobs = &o[1], *action = &o[2], *reward = &o[3], *nmask = &o[4], *term = &o[5],
-        *acted = &o[6], *tau = &o[7];
+    Buf on[6] = {0}, tg[6] = {0}, tr[TR_N] = {0}, o[2] = {0};
+    Buf *acted = &o[0], *tau = &o[1];
     PyObject *result = NULL;
     Py_ssize_t b = -1, d = -1, learnt = 0;
     const double lr = PyFloat_AsDouble(args[10]);
@@ -784,28 +797,21 @@ static PyObject *py_learn_online(PyObject *self, PyObject *const *args, Py_ssize
     const long sync_every = PyLong_AsLong(args[12]);
     if (sync_every == -1 && PyErr_Occurred()) goto done;
     if (get_net(args[0], on, 1, "online", &b, &d) < 0 || get_net(args[1], tg, 1, "target", &b, &d) < 0 ||
-        get(args[2], obs, 4, 'f', 0, "obs") < 0 || get(args[3], nobs, 4, 'f', 0, "next_obs") < 0 ||
-        get(args[4], action, 8, 'i', 0, "action") < 0 || get(args[5], reward, 4, 'f', 0, "reward") < 0 ||
-        get(args[6], nmask, 1, 'b', 0, "next_mask") < 0 || get(args[7], term, 1, 'b', 0, "terminal") < 0 ||
-        get(args[8], acted, 1, 'b', 0, "acted") < 0 || get(args[9], tau, 8, 'i', 1, "tau") < 0)
+        get_transitions(args, 2, b, tr, &d, "learn_online") < 0 || get(args[8], acted, 1, 'b', 0, "acted") < 0 ||
+        get(args[9], tau, 8, 'i', 1, "tau") < 0)
         goto done;
-    if (sync_every < 1 || count(obs) != b * d || count(nobs) != b * d || count(action) != b || count(reward) != b ||
-        count(nmask) != b * KTH_A || count(term) != b || count(acted) != b || count(tau) != b) {
+    if (sync_every < 1 || count(acted) != b || count(tau) != b) {
         PyErr_Format(PyExc_ValueError, "learn_online: %zd networks and transitions (obs of %zd) expected", b, d);
         goto done;
     }
-    const float *x = (const float *)obs->view.buf, *nx = (const float *)nobs->view.buf,
-                *rw = (const float *)reward->view.buf;
-    const int64_t *ac = (const int64_t *)action->view.buf;
-    const unsigned char *nm = (const unsigned char *)nmask->view.buf, *te = (const unsigned char *)term->view.buf,
-                        *on_ = (const unsigned char *)acted->view.buf;
+    const unsigned char *on_ = (const unsigned char *)acted->view.buf;
     int64_t *tp = (int64_t *)tau->view.buf;
     int bad = 0;
     Py_BEGIN_ALLOW_THREADS
     float row[2 * KTH_MAXD + 8];
     for (Py_ssize_t i = 0; i < b && !bad; i++) {
         if (!on_[i]) continue;
-        pack_row(row, i, d, x, nx, ac, rw, nm, te);
+        pack(row, tr, d, i);
         Net onr = net_row(on, i, d), tgr = net_row(tg, i, d);
         bad = isa.update1(&onr, &tgr, (int)d, row, (float)lr, (float)gamma);
         if (bad) break;
@@ -822,7 +828,8 @@ static PyObject *py_learn_online(PyObject *self, PyObject *const *args, Py_ssize
 done:
     release(on, 6);
     release(tg, 6);
-    release(o, 8);
+    release(tr, TR_N);
+    release(o, 2);
     return result;
 }
 

@@ -44,7 +44,7 @@ def test_compiled_kt_answers_equal_the_pairwise_numpy_answers_on_every_build():
             for episode in range(2):
                 engine.run_episode(episode)
             lr, b = engine.learner, len(engine.learner.tau)
-            assert lr._step is not None
+            assert lr.compiled_step is not None
             given = 0
             for trial in range(20):
                 obs = rng.random((b, lr.buffer.obs_dim), dtype=np.float32)
@@ -84,7 +84,7 @@ def test_compiled_kt_adoption_equals_the_numpy_adoption_on_every_build():
                 with kernel.use(path):
                     engine = SweepEngine(scenario_config("3a5m"), make_method("etl", 4), 4, [0, 1, 2, 3])
                 learners[path] = engine.learner
-            assert learners["c"]._step is not None and learners["c-update"]._step is None
+            assert learners["c"].compiled_step is not None and learners["c-update"].compiled_step is None
             adopted = mutated = 0
             for trial in range(40):
                 gives = rng.random((b, n)) < (0.0 if trial == 0 else 0.5)
@@ -266,7 +266,7 @@ def test_compiled_step_equals_the_numpy_step_on_every_build(name, transfer):
             for path in ("c", "c-update"):
                 with kernel.use(path):
                     engines[path] = SweepEngine(scenario_config("3a5m"), method, n_episodes, [0, 1], transfer_cfg=cfg)
-            assert engines["c"].learner._step is not None and engines["c-update"].learner._step is None
+            assert engines["c"].learner.compiled_step is not None and engines["c-update"].learner.compiled_step is None
             for episode in range(n_episodes):
                 rc, ru = (engines[p].run_episode(episode) for p in ("c", "c-update"))
                 assert rc.outcomes.tolist() == ru.outcomes.tolist(), f"{isa} episode {episode}"

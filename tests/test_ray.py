@@ -127,7 +127,11 @@ def test_a_lost_node_is_named_checkpoints_survive_and_resume_ends_with_the_same_
     seeds = "{0}..{1}".format(*lost["seeds"])
     assert f"the Ray actor of metl-es seeds {seeds} on node" in line and f"pid {lost['pid']})" in line, err
     assert "kth sweep --resume" in err
-    assert "Attempting to recover" not in err  # no reconstruction of the lost node's replies was tried
+    # Not asserted: the absence of Ray's "Attempting to recover N lost objects" line. Ray's owner logs it whenever the
+    # only copy of a finished reply (a checkpoint's learner state) dies with its node; with the job's lineage
+    # reconstruction disabled and the actor's calls never retried, the only recovery left to it is a copy that
+    # survives elsewhere, and no task is resubmitted. Whether a reply had finished at the kill is a race. What the
+    # user relies on, the error naming the slice and the resume to the same episodes, is asserted here and below.
     print(f"lost node detected after {detected_s:.1f} s: {line}")
     kept = json.loads((out / "progress.json").read_text())["metl-es"]["checkpoint_block"]
     assert 3 <= kept < 30
