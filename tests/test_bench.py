@@ -12,7 +12,10 @@ import pytest
 from agent_node import kernel
 from agent_node.qnet import init_qnet
 from launch.bench.lockstep_floor import lockstep_floor
-from launch.bench.sweep_throughput import PlainLoop, cell_estimate, engine_rate, fastest_of, peak_rss, turns_rate
+from protocol.counters import cpu_s_of
+from launch.bench.host_cores import UNIT_ITERATIONS, Spinners, spin
+from launch.bench.sweep_throughput import (SPIN_UNITS_PER_EPISODE, PlainLoop, cell_estimate, engine_rate, fastest_of,
+                                           peak_rss, turns_rate)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -137,13 +140,35 @@ def test_bench_sweep_measures_two_workers_in_turns_with_one_and_prints_their_spe
 
     out = tmp_path / "bench.json"
     assert kth(["bench", "sweep", "--seeds", "2", "--episodes", "2", "--workers", "2", "--plain-seeds", "1",
-                "--repeats", "1", "--no-memory", "--no-15a3m", "--no-methods", "--json", str(out)]) == 0
+                "--repeats", "1", "--no-memory", "--no-15a3m", "--no-methods", "--workers-episodes", "3",
+                "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     r = json.loads(out.read_text())
     one, many = r["engine_by_workers"]
     assert (one["workers"], many["workers"]) == (1, 2) and one["agent_steps"] == many["agent_steps"]
-    assert r["workers_speedup"] > 0
-    assert f"2 workers / 1 worker, wall-clock: {r['workers_speedup']:.2f}x (the two in turns of 1 episodes)" in printed
+    assert r["workers_speedup"] == many["agent_steps_per_s"] / one["agent_steps_per_s"]
+    # beside them, in the same turns (3 episodes: fewer than a sweep's block), the host's own scaling over its cores
+    spin = r["host_cores"]
+    assert spin["host one"]["units"] == 3 * SPIN_UNITS_PER_EPISODE and spin["host many"]["units"] == 2 * 3 * SPIN_UNITS_PER_EPISODE
+    assert spin["host one"]["cpu_s"] > 0 and spin["host many"]["cpu_s"] > spin["host one"]["cpu_s"] / 2
+    assert r["host_cores_scaling"] == spin["host many"]["units_per_s"] / spin["host one"]["units_per_s"]
+    assert (f"2 workers / 1 worker, wall-clock: {r['workers_speedup']:.2f}x (the two in turns of 3 episodes); the "
+            f"host: a CPU-bound loop in 2 processes / in 1, the same turns: {r['host_cores_scaling']:.2f}x") in printed
+    assert f"the engine reached {r['workers_speedup'] / r['host_cores_scaling']:.0%} of what the host gave" in printed
+
+
+def test_spinners_do_the_same_units_in_every_process():
+    """Each of n processes spins the units asked for (the loop's result checked by hand), and their CPU shows it."""
+    n = UNIT_ITERATIONS
+    assert spin(1) == (n - 1) * n * (2 * n - 1) // 6  # sum of i * i for i < n
+    spinners = Spinners(2)
+    try:
+        before = cpu_s_of(spinners.pids())
+        assert spinners.run(5) == 10
+        assert cpu_s_of(spinners.pids()) - before > 0
+    finally:
+        spinners.close()
+    assert all(not p.is_alive() for p in spinners._procs)
 
 
 def test_the_hosts_steal_and_idle_shares_are_of_every_tick_between_two_counts():

@@ -24,8 +24,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "rates)")
     p.add_argument("--workers", type=int, default=None,
                    help="engine worker processes (default: the usable cores, at most --seeds), measured in turns "
-                        "with a one-worker engine, half the episodes each (blocks as a sweep runs them, both on the "
-                        "same host) for their speed-up")
+                        "with a one-worker engine over --workers-episodes, and beside them a CPU-bound loop in one "
+                        "process and in as many (the host's own scaling over its cores, the same turns)")
+    p.add_argument("--workers-episodes", type=int, default=200,
+                   help="episodes of the workers' comparison, after 3 of warm-up, in turns of kth sweep's --block "
+                        "(or fewer), as a sweep runs them")
     p.add_argument("--threads", type=int, default=1, help="torch threads for both")
     p.add_argument("--repeats", type=int, default=3,
                    help="runs of each measurement (the same seeded episodes): the one-worker engines and the "
@@ -59,6 +62,7 @@ def main(args: argparse.Namespace) -> int:
                                                fastest_of, host_isa, peak_rss, turns_rate)
 
     from launch.commands.sweep import resolve_workers
+    from launch.sweep.config import SweepConfig
     from agent_node.kernel import PATH
 
     torch.set_num_threads(args.threads)
@@ -68,8 +72,8 @@ def main(args: argparse.Namespace) -> int:
         workers = resolve_workers(args.workers, args.seeds)
     except ValueError as err:
         raise SystemExit(f"kth bench sweep: error: {err}") from None
-    if args.repeats < 1:
-        raise SystemExit("kth bench sweep: error: --repeats must be at least 1")
+    if args.repeats < 1 or args.workers_episodes < 1:
+        raise SystemExit("kth bench sweep: error: --repeats and --workers-episodes must be at least 1")
     cases = {args.method: {"method": args.method, "workers": 1}}
     from agent_node.kernel import builds
 
@@ -85,21 +89,27 @@ def main(args: argparse.Namespace) -> int:
             labels.append(m + ("" if transfer is None else " --boost-learning replay"))
             cases.setdefault(labels[-1], {"method": m, "transfer": transfer, "workers": 1})
     turns = fastest_of(args.repeats, turns_rate, args.scenario, cases, args.seeds, args.plain_seeds, args.episodes)
-    engines, speedup, turn = [turns["engines"][args.method]], None, max(1, args.episodes // 2)
+    engines, speedup, host_scaling, spin = [turns["engines"][args.method]], None, None, None
+    turn = min(SweepConfig.block, args.workers_episodes)
     if workers > 1:
-        # one worker and `workers` in turns of half the window each, blocks as a sweep runs them: the same host
+        # one worker and `workers` in turns of a sweep's block, and the host's own scaling beside them: the same host
         pair = fastest_of(args.repeats, turns_rate, args.scenario, {
-            "one": {"method": args.method, "workers": 1}, "many": {"method": args.method, "workers": workers}},
-            args.seeds, 0, args.episodes, turn=turn)["engines"]
-        engines.append(pair["many"])
-        speedup = pair["many"]["agent_steps_per_s"] / pair["one"]["agent_steps_per_s"]
-    for e in engines:
-        print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds, {e['workers']} worker(s): "
+            "one": {"method": args.method, "workers": 1}, "many": {"method": args.method, "workers": workers},
+            "host one": {"spin": 1}, "host many": {"spin": workers}}, args.seeds, 0, args.workers_episodes, turn=turn)
+        engines = [pair["engines"]["one"], pair["engines"]["many"]]
+        speedup = pair["engines"]["many"]["agent_steps_per_s"] / pair["engines"]["one"]["agent_steps_per_s"]
+        spin = pair["spinners"]
+        host_scaling = spin["host many"]["units_per_s"] / spin["host one"]["units_per_s"]
+    for e, over in [(turns["engines"][args.method], "")] + [(e, f", {args.workers_episodes} episodes")
+                                                           for e in engines * (workers > 1)]:
+        print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds{over}, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "
               f"{_host(e)})")
     if speedup is not None:
-        print(f"{workers} workers / 1 worker, wall-clock: {speedup:.2f}x (the two in turns of "
-              f"{turn} episodes)")
+        print(f"{workers} workers / 1 worker, wall-clock: {speedup:.2f}x (the two in turns of {turn} episodes); "
+              f"the host: a CPU-bound loop in {workers} processes / in 1, the same turns: {host_scaling:.2f}x "
+              f"({_host(spin['host many'])}), so the engine reached "
+              f"{speedup / host_scaling:.0%} of what the host gave")
     chosen = turns["engines"][args.method]
     by_build = {name: turns["engines"][f"{args.method} [{name}]"] for name in other_builds}
     for name, r in by_build.items():
@@ -117,19 +127,18 @@ def main(args: argparse.Namespace) -> int:
               f"{_host(big)})")
     else:
         big = None
-    engine = engines[-1]
+    engine = turns["engines"][args.method]  # the one-worker engine in the plain loop's turns
     plain = turns["plain_loop"]
     print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
           f"({plain['agent_steps_per_cpu_s']:.0f} per CPU-s over {plain['agent_steps']} agent-steps, "
           f"{plain['cpu_s']:.1f} CPU-s; {_host(plain)})")
-    one = engines[0]["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
+    one = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
     runs = ", ".join(f"{_ratio(r, args.method):.1f}x" for r in turns["runs"])
     print(f"ratio engine (1 worker) / plain loop, per CPU-second: {one:.1f}x (each run: {runs})")
     ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
     # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
     cpu_ratio = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
-    print(f"ratio engine ({engine['workers']} worker(s)) / plain loop: {ratio:.1f}x wall-clock, "
-          f"{cpu_ratio:.1f}x per CPU-second")
+    print(f"ratio engine (1 worker) / plain loop: {ratio:.1f}x wall-clock, {cpu_ratio:.1f}x per CPU-second")
     plain_cpu = plain["agent_steps_per_cpu_s"]
     for label, r in by_method.items():
         print(f"  {label:<34} / plain loop, per CPU-second: {r['agent_steps_per_cpu_s'] / plain_cpu:.1f}x")
@@ -158,7 +167,7 @@ def main(args: argparse.Namespace) -> int:
               f"{span('wall_s_one_worker', 3600)} h with 1 worker, {span('wall_s_workers', 3600)} h with "
               f"{engines[-1]['workers']} (their measured {over:.2f}x wall-clock)")
     out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
-           "workers_speedup": speedup,
+           "workers_speedup": speedup, "host_cores_scaling": host_scaling, "host_cores": spin,
            "engine_15a3m": big, "engine_by_method": by_method, "engine_by_build": by_build, "cell_estimate": estimate,
            "plain_loop": plain, "runs": turns["runs"], "ratio": ratio, "ratio_one_worker_per_cpu_s": one,
            "ratio_per_cpu_s": cpu_ratio,

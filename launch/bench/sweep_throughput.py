@@ -28,6 +28,7 @@ from agent_node.config import TransferConfig
 from agent_node.methods import make_method
 from env_server.mnt_core import scenario_config
 from launch.sweep.engine import SweepEngine
+from launch.bench.host_cores import Spinners
 from launch.sweep.backends.processes import open_engine
 from protocol.counters import cpu_s_of, host_cpu_ticks, idle_share, peak_rss_kib, steal_share
 
@@ -45,6 +46,10 @@ def host_isa() -> str:
     return f"{isa} ({model}, {os.cpu_count()} CPUs)"
 
 
+#: Spin units per episode of a turn (:func:`turns_rate`'s spin cases): about a 30-seed one-worker 3a5m episode.
+SPIN_UNITS_PER_EPISODE = 4
+
+
 def engine_rate(scenario: str, method: str, seeds: int, episodes: int, warmup: int = 3, workers: int = 1,
                 transfer: dict | None = None) -> dict:
     """Agent-steps per second of the engine (split over ``workers`` processes) over ``episodes`` after ``warmup``
@@ -59,25 +64,35 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
     """The engines of ``cases`` (each label's ``method``, ``transfer`` overrides or None, ``workers``, and optionally
     ``build``, the kernel build its one-worker engine's calls run on: see agent_node.kernel.builds) and, with
     ``plain_seeds`` > 0, :class:`PlainLoop`, over the same ``episodes`` after ``warmup``, ``turn`` episodes of each
-    in turn (one block), each side's times summed over its own turns.
+    in turn (one block), each side's times summed over its own turns. A case ``{"spin": n}`` is no engine but
+    :class:`~launch.bench.host_cores.Spinners` of ``n`` processes, :data:`SPIN_UNITS_PER_EPISODE` units each per
+    episode of a turn: the host's own scaling over its cores in the same turns.
 
     A shared host's speed drifts over seconds with no steal (the hypervisor's other guests on the caches and
     clocks), so rates measured one after the other move apart; taken in turns all see the same host and their
     ratios hold (but a block of one episode costs a multi-worker engine a wait for its slowest worker each
-    episode, which the sweep's blocks do not). ``engines``: per label, its agent-steps, ``cpu_s`` (this process's own clock, to the microsecond,
-    and its workers' ``/proc`` counters, in clock ticks; idle between their turns), rates, the host's steal and
-    idle shares over its turns, and for one worker on the compiled path ``compiled_share``, the share of its CPU
-    spent inside the kernel's calls (else None). ``plain_loop``: the same figures. ``agent_steps``, ``cpu_s`` and
-    ``wall_s``: every side's (for :func:`fastest_of`).
+    episode, which the sweep's blocks do not). ``engines``: per label, its agent-steps, ``cpu_s`` (this process's
+    own clock, to the microsecond, and its workers' ``/proc`` counters, in clock ticks; idle between their turns),
+    rates, the host's steal and idle shares over its turns, and for one worker on the compiled path
+    ``compiled_share``, the share of its CPU spent inside the kernel's calls (else None). ``spinners``: per spin
+    label, its processes, units, ``units_per_s`` and the same times and shares. ``plain_loop``: the engines'
+    figures. ``agent_steps`` (the engines' and the plain loop's), ``cpu_s`` and ``wall_s`` (every side's): for
+    :func:`fastest_of`.
     """
     n_total = warmup + episodes
-    sides, engines = [], []
+    sides, opened = [], []
     try:
         for label, case in cases.items():
+            if "spin" in case:
+                spinners = Spinners(case["spin"])
+                opened.append(spinners)
+                sides.append((label, spinners.pids(), False,
+                              lambda a, b, sp=spinners: sp.run((b - a) * SPIN_UNITS_PER_EPISODE)))
+                continue
             tc = TransferConfig(**(case.get("transfer") or {}))
             engine = open_engine(scenario_config(scenario), make_method(case["method"], n_total, transfer=tc),
                                  n_total, np.arange(seeds), transfer_cfg=tc, workers=case.get("workers", 1))
-            engines.append(engine)
+            opened.append(engine)
             compiled = case.get("workers", 1) == 1 and engine.learner.path == "c"
             def run(a: int, b: int, engine=engine) -> int:
                 return sum(int(r.agent_steps.sum()) for r in engine.run_block(a, b))
@@ -105,17 +120,24 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
     finally:
         if kernel.KERNEL is not None:
             kernel.KERNEL.count_cpu(False)
-        for engine in engines:
-            engine.close()
+        for side in opened:
+            side.close()
     figures = [_figures(a["steps"], a["wall"], a["cpu"], dict.fromkeys(a["host"], 0), a["host"]) for a in sums]
-    out = {"engines": {}, "plain_loop": figures[len(cases)] if plain_seeds > 0 else None}
+    out = {"engines": {}, "spinners": {}, "plain_loop": figures[len(cases)] if plain_seeds > 0 else None}
     for (label, _, compiled, _), acc, fig in zip(sides[:len(cases)], sums, figures):
         case = cases[label]
+        if "spin" in case:
+            out["spinners"][label] = {"processes": case["spin"], "units": acc["steps"],
+                                      "units_per_s": acc["steps"] / acc["wall"], "wall_s": acc["wall"],
+                                      "cpu_s": acc["cpu"], "host_steal_share": fig["host_steal_share"],
+                                      "host_idle_share": fig["host_idle_share"]}
+            continue
         share = acc["kernel_ns"] / 1e9 / acc["cpu"] if compiled and acc["cpu"] > 0 else None
         out["engines"][label] = {"method": case["method"], "transfer": case.get("transfer") or {},
                                  "workers": case.get("workers", 1), "compiled_share": share,
                                  "agent_steps_per_seed_episode": acc["steps"] / (seeds * episodes), **fig}
-    out |= {"agent_steps": sum(a["steps"] for a in sums), "cpu_s": sum(a["cpu"] for a in sums),
+    engine_sides = [acc for (label, *_), acc in zip(sides, sums) if "spin" not in cases.get(label, {})]
+    out |= {"agent_steps": sum(a["steps"] for a in engine_sides), "cpu_s": sum(a["cpu"] for a in sums),
             "wall_s": sum(a["wall"] for a in sums)}
     return out
 
