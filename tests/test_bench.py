@@ -154,7 +154,7 @@ def test_bench_sweep_measures_two_workers_in_turns_with_one_and_prints_their_spe
     assert r["host_cores_scaling"] == spin["host many"]["units_per_s"] / spin["host one"]["units_per_s"]
     assert (f"2 workers / 1 worker, wall-clock: {r['workers_speedup']:.2f}x (the two in turns of 3 episodes); the "
             f"host: a CPU-bound loop in 2 processes / in 1, the same turns: {r['host_cores_scaling']:.2f}x") in printed
-    assert f"the engine reached {r['workers_speedup'] / r['host_cores_scaling']:.0%} of what the host gave" in printed
+    assert f"the engine's / the loop's: {r['workers_speedup'] / r['host_cores_scaling']:.2f}" in printed
 
 
 def test_spinners_do_the_same_units_in_every_process():

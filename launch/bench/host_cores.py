@@ -2,9 +2,11 @@
 
 A VM's vCPUs need not be free cores: the hypervisor may run two of them on one physical core's hyperthreads or
 give their time to other guests, and how much of that it does drifts over seconds. A pure-Python integer loop in
-N spawned processes shares no memory, no pipe traffic and no barrier, so its rate over the one-process rate, taken
-in the same turns as the sweep engines (:func:`launch.bench.sweep_throughput.turns_rate`), is the ceiling an
-N-worker engine's speed-up can reach on the host in those seconds.
+N spawned processes shares no memory and no pipe traffic, and waits for its slowest process once a turn as a
+sweep's workers wait once a block; so its rate over the one-process rate, taken in the same turns as the sweep
+engines (:func:`launch.bench.sweep_throughput.turns_rate`), is what the host gave N processes of equal work in
+those turns: the reference for an N-worker engine's speed-up. A reference, not a bound: the loop and the engines
+run in different seconds of each turn, and the host's speed drifts between them.
 """
 
 from __future__ import annotations

@@ -108,8 +108,7 @@ def main(args: argparse.Namespace) -> int:
     if speedup is not None:
         print(f"{workers} workers / 1 worker, wall-clock: {speedup:.2f}x (the two in turns of {turn} episodes); "
               f"the host: a CPU-bound loop in {workers} processes / in 1, the same turns: {host_scaling:.2f}x "
-              f"({_host(spin['host many'])}), so the engine reached "
-              f"{speedup / host_scaling:.0%} of what the host gave")
+              f"({_host(spin['host many'])}); the engine's / the loop's: {speedup / host_scaling:.2f}")
     chosen = turns["engines"][args.method]
     by_build = {name: turns["engines"][f"{args.method} [{name}]"] for name in other_builds}
     for name, r in by_build.items():
