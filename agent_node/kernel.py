@@ -34,7 +34,9 @@ K = 32 loops written with intrinsics, the same operations per element; baseline 
 Whether torch's are the same depends on the CPU: hence the choice below.
 
 ``KTH_KERNEL`` (environment, read at import) picks the path: ``auto`` (default) the kernel when
-it is built, else torch; ``c`` the kernel (an error if it is not built); ``torch`` the torch path.
+it is built, else torch; ``c`` the kernel (an error if it is not built); ``c-avx512``, ``c-avx2`` or
+``c-generic`` the kernel on that build (an error if the CPU cannot run it; the same bits: for a host
+where ``kth bench sweep --builds`` finds another build faster than the widest); ``torch`` the torch path.
 ``auto`` prefers the kernel on every CPU because its bits are the same on every CPU: they are
 the reference machine's torch bits, so published results re-compute exactly wherever the kernel
 builds. The torch path's bits depend on the CPU (MKL picks its summation orders by CPU: on an AMD
@@ -53,6 +55,8 @@ from contextlib import contextmanager
 from typing import Iterator
 
 _CHOICES = ("auto", "c", "torch")
+#: The kernel's builds, widest first (``KTH_KERNEL=c-<build>`` names one).
+BUILDS = ("avx512", "avx2", "generic")
 #: The kernel's entry points' version (``KTH_ABI`` of _kernel.c): a build of another one is refused.
 ABI = 3
 
@@ -66,30 +70,46 @@ def stale(kernel) -> str | None:
             "rebuild it with pip install -e . (or python setup.py build_ext --inplace)")
 
 
+def _runnable(widest: str) -> list[str]:
+    """The builds a CPU whose widest build is ``widest`` runs, widest first."""
+    return list(BUILDS[BUILDS.index(widest):])
+
+
 def _choose() -> tuple[object | None, str]:
-    """(kernel module or None, description of the path in use)."""
+    """(kernel module or None, description of the path in use); a build named by ``KTH_KERNEL=c-<build>`` is
+    made the one the kernel's calls run."""
     want = os.environ.get("KTH_KERNEL", "auto")
-    if want not in _CHOICES:
-        print(f"kth: KTH_KERNEL must be one of {', '.join(_CHOICES)}, got {want!r}", file=sys.stderr)
+    named = want[2:] if want.startswith("c-") and want[2:] in BUILDS else None
+    if want not in _CHOICES and named is None:
+        every = ", ".join(_CHOICES + tuple(f"c-{b}" for b in BUILDS))
+        print(f"kth: KTH_KERNEL must be one of {every}, got {want!r}", file=sys.stderr)
         raise SystemExit(2)
     if want == "torch":
         return None, "torch (KTH_KERNEL=torch)"
     try:
         from agent_node import _kernel
     except ImportError:
-        if want == "c":
-            print("kth: KTH_KERNEL=c but agent_node._kernel is not built (pip install -e . with a C compiler)",
+        if want != "auto":
+            print(f"kth: KTH_KERNEL={want} but agent_node._kernel is not built (pip install -e . with a C compiler)",
                   file=sys.stderr)
             raise SystemExit(2)
         return None, "torch (agent_node._kernel not built)"
     if (why := stale(_kernel)) is not None:
         print(f"kth: {why}", file=sys.stderr)
         raise SystemExit(2)
-    name = f"c-{_kernel.BEST_ISA} (hidden {_kernel.HIDDEN}, minibatch {_kernel.BATCH}; other shapes torch)"
-    return _kernel, name + (" (KTH_KERNEL=c)" if want == "c" else "")
+    if named is not None:
+        if named not in _runnable(_kernel.BEST_ISA):
+            print(f"kth: KTH_KERNEL={want}: this CPU runs the builds {', '.join(_runnable(_kernel.BEST_ISA))}",
+                  file=sys.stderr)
+            raise SystemExit(2)
+        _kernel.use_isa(named)
+    name = f"c-{named or _kernel.BEST_ISA} (hidden {_kernel.HIDDEN}, minibatch {_kernel.BATCH}; other shapes torch)"
+    return _kernel, name + (f" (KTH_KERNEL={want})" if want != "auto" else "")
 
 
 KERNEL, PATH = _choose()
+#: The build the kernel's calls run (of :func:`builds`; ``KTH_KERNEL=c-<build>`` or the widest), or None.
+CHOSEN_BUILD = PATH.split(" ", 1)[0][2:] if KERNEL is not None else None
 _active = KERNEL
 _step = True  # learners take the compiled step around the update too (not only the update)
 
@@ -138,19 +158,19 @@ def use(path: str) -> Iterator[None]:
 
 
 def builds() -> list[str]:
-    """The kernel's builds this CPU can run, the fastest (the one its calls run unless told) first; [] when the
-    kernel is not built."""
+    """The kernel's builds this CPU can run, the widest (the one its calls run unless ``KTH_KERNEL`` names
+    another) first; [] when the kernel is not built."""
     try:
         from agent_node import _kernel
     except ImportError:
         return []
-    return {"avx512": ["avx512", "avx2", "generic"], "avx2": ["avx2", "generic"]}.get(_kernel.BEST_ISA, ["generic"])
+    return _runnable(_kernel.BEST_ISA)
 
 
 @contextmanager
 def build(isa: str) -> Iterator[None]:
-    """Kernel calls inside run the build ``isa`` (one of :func:`builds`; the same bits on every build), then the
-    fastest again; for tests and benchmarks."""
+    """Kernel calls inside run the build ``isa`` (one of :func:`builds`; the same bits on every build), then
+    :data:`CHOSEN_BUILD` again; for tests and benchmarks."""
     if isa not in builds():
         raise ValueError(f"kernel build {isa!r} cannot run here (this CPU runs: {', '.join(builds()) or 'none'})")
     from agent_node import _kernel
@@ -159,4 +179,4 @@ def build(isa: str) -> Iterator[None]:
     try:
         yield
     finally:
-        _kernel.use_isa(_kernel.BEST_ISA)
+        _kernel.use_isa(CHOSEN_BUILD)

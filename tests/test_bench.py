@@ -123,7 +123,7 @@ def test_bench_sweep_builds_runs_each_other_build_in_the_same_turns_on_the_same_
                 "--repeats", "1", "--no-memory", "--no-15a3m", "--no-methods", "--builds", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     r = json.loads(out.read_text())
-    assert list(r["engine_by_build"]) == kernel.builds()[1:]
+    assert list(r["engine_by_build"]) == [b for b in kernel.builds() if b != kernel.CHOSEN_BUILD]
     for name, e in r["engine_by_build"].items():
         assert e["agent_steps"] == r["engine"]["agent_steps"] > 0
         share = e["agent_steps_per_cpu_s"] / r["engine"]["agent_steps_per_cpu_s"]

@@ -480,8 +480,25 @@ def test_env_var_forces_the_path_and_versions_record_it():
     torch_run, c_run, bad = (_path_in_subprocess(v) for v in ("torch", "c", "fast"))
     assert torch_run.returncode == 0 and torch_run.stdout.strip() == "torch (KTH_KERNEL=torch)"
     assert c_run.returncode == 0 and c_run.stdout.startswith(f"c-{_kernel.BEST_ISA} ")
-    assert bad.returncode == 2 and "KTH_KERNEL must be one of auto, c, torch" in bad.stderr
-    assert len(bad.stderr.strip().splitlines()) == 1
+    assert bad.returncode == 2 and bad.stderr.strip() == (
+        "kth: KTH_KERNEL must be one of auto, c, torch, c-avx512, c-avx2, c-generic, got 'fast'")
+
+
+def test_env_var_names_a_build_that_runs_the_same_bits_or_says_which_this_cpu_runs():
+    """KTH_KERNEL=c-generic makes the baseline build the chosen one, and every result's versions name it (that
+    each build gives the same bits: the tests above); a build the CPU lacks is refused with the builds it has."""
+    code = ("from agent_node import kernel; from protocol.versions import versions; "
+            "print(versions()['learner_kernel']); print(kernel.CHOSEN_BUILD)")
+    generic = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, KTH_KERNEL="c-generic"),
+                             capture_output=True, text=True, timeout=120)
+    assert generic.returncode == 0, generic.stderr
+    path, chosen = generic.stdout.split("\n")[:2]
+    assert path.startswith("c-generic (hidden 36") and path.endswith("(KTH_KERNEL=c-generic)") and chosen == "generic"
+    missing = [b for b in kernel.BUILDS if b not in builds()]
+    if missing:
+        r = _path_in_subprocess(f"c-{missing[0]}")
+        assert r.returncode == 2 and r.stderr.strip() == (
+            f"kth: KTH_KERNEL=c-{missing[0]}: this CPU runs the builds {', '.join(builds())}")
 
 
 def test_checkpoint_with_nan_weights_is_refused():

@@ -75,9 +75,9 @@ def main(args: argparse.Namespace) -> int:
     if args.repeats < 1 or args.workers_episodes < 1:
         raise SystemExit("kth bench sweep: error: --repeats and --workers-episodes must be at least 1")
     cases = {args.method: {"method": args.method, "workers": 1}}
-    from agent_node.kernel import builds
+    from agent_node.kernel import CHOSEN_BUILD, builds
 
-    other_builds = builds()[1:] if args.builds and PATH.startswith("c") else []
+    other_builds = [b for b in builds() if b != CHOSEN_BUILD] if args.builds and PATH.startswith("c") else []
     if args.builds and not other_builds:
         print(f"--builds: no other kernel build to compare here (learner step {PATH})")
     for name in other_builds:
@@ -115,6 +115,11 @@ def main(args: argparse.Namespace) -> int:
         print(f"  build    {args.method} on {name:<8} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per "
               f"CPU-s{_share(r)}, {r['agent_steps_per_cpu_s'] / chosen['agent_steps_per_cpu_s']:.2f} of the chosen "
               f"build's ({_host(r)})")
+    faster = [name for name, r in by_build.items() if r["agent_steps_per_cpu_s"] > chosen["agent_steps_per_cpu_s"]]
+    if faster:
+        best = max(faster, key=lambda name: by_build[name]["agent_steps_per_cpu_s"])
+        print(f"  the {best} build ran faster than the chosen {CHOSEN_BUILD} here: KTH_KERNEL=c-{best} makes it the "
+              "one the kernel's calls run (the same bits)")
     by_method = {label: turns["engines"][label] for label in labels}
     for label, r in by_method.items():
         print(f"  method   {label:<34} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per CPU-s{_share(r)}"
