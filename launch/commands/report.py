@@ -26,7 +26,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="complete sweep (or run) directories")
     p.add_argument("--out", type=Path, help="also write the Markdown to this file")
     p.add_argument("--plots", type=Path, metavar="DIR",
-                   help="write success and message plots of all methods of one scenario together into DIR")
+                   help="write success and message plots of all methods of one scenario together into DIR, with "
+                        "the merged tables they are drawn from (metrics.parquet, and eval.parquet where evaluated)")
     p.add_argument("--no-paper", action="store_true", help="leave out the paper's numbers")
     p.add_argument("--partial", action="store_true",
                    help="sweeps still running or stopped: summarise the episodes every method has finished")
