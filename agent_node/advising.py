@@ -64,10 +64,10 @@ class KTAdvice(AdviceRule):
 
     def adopt(self, lr, decision, obs, mask, answers, mutate, episode, step):
         u = lr.draw(Purpose.MUTATION, episode, step, 2) if mutate else None
-        if lr.compiled_step is not None:  # the same, row by row in one call
+        if (compiled := lr.compiled_step) is not None:  # the same, row by row in one call
             executed = np.empty(len(decision.action), np.int64)
             c = np.ascontiguousarray
-            lr.compiled_step.kt_adopt(c(answers.gives, bool), c(answers.action, np.int64), c(answers.successes, np.int64),
+            compiled.kt_adopt(c(answers.gives, bool), c(answers.action, np.int64), c(answers.successes, np.int64),
                               c(answers.significance, np.float64), c(decision.action, np.int64), c(mask, bool),
                               None if u is None else c(u, np.float64),
                               lr.transfer_cfg.etl_mutation, executed)

@@ -75,9 +75,9 @@ def _runnable(widest: str) -> list[str]:
     return list(BUILDS[BUILDS.index(widest):])
 
 
-def _choose() -> tuple[object | None, str]:
-    """(kernel module or None, description of the path in use); a build named by ``KTH_KERNEL=c-<build>`` is
-    made the one the kernel's calls run."""
+def _choose() -> tuple[object | None, str | None, str]:
+    """(kernel module or None, the build its calls run or None, description of the path in use); a build named
+    by ``KTH_KERNEL=c-<build>`` is made the one the kernel's calls run."""
     want = os.environ.get("KTH_KERNEL", "auto")
     named = want[2:] if want.startswith("c-") and want[2:] in BUILDS else None
     if want not in _CHOICES and named is None:
@@ -85,7 +85,7 @@ def _choose() -> tuple[object | None, str]:
         print(f"kth: KTH_KERNEL must be one of {every}, got {want!r}", file=sys.stderr)
         raise SystemExit(2)
     if want == "torch":
-        return None, "torch (KTH_KERNEL=torch)"
+        return None, None, "torch (KTH_KERNEL=torch)"
     try:
         from agent_node import _kernel
     except ImportError:
@@ -93,7 +93,7 @@ def _choose() -> tuple[object | None, str]:
             print(f"kth: KTH_KERNEL={want} but agent_node._kernel is not built (pip install -e . with a C compiler)",
                   file=sys.stderr)
             raise SystemExit(2)
-        return None, "torch (agent_node._kernel not built)"
+        return None, None, "torch (agent_node._kernel not built)"
     if (why := stale(_kernel)) is not None:
         print(f"kth: {why}", file=sys.stderr)
         raise SystemExit(2)
@@ -103,13 +103,14 @@ def _choose() -> tuple[object | None, str]:
                   file=sys.stderr)
             raise SystemExit(2)
         _kernel.use_isa(named)
-    name = f"c-{named or _kernel.BEST_ISA} (hidden {_kernel.HIDDEN}, minibatch {_kernel.BATCH}; other shapes torch)"
-    return _kernel, name + (f" (KTH_KERNEL={want})" if want != "auto" else "")
+    chosen = named or _kernel.BEST_ISA
+    name = f"c-{chosen} (hidden {_kernel.HIDDEN}, minibatch {_kernel.BATCH}; other shapes torch)"
+    return _kernel, chosen, name + (f" (KTH_KERNEL={want})" if want != "auto" else "")
 
 
-KERNEL, PATH = _choose()
-#: The build the kernel's calls run (of :func:`builds`; ``KTH_KERNEL=c-<build>`` or the widest), or None.
-CHOSEN_BUILD = PATH.split(" ", 1)[0][2:] if KERNEL is not None else None
+#: The kernel module or None; the build its calls run (of :func:`builds`: ``KTH_KERNEL=c-<build>`` or the
+#: widest) or None; the path's description.
+KERNEL, CHOSEN_BUILD, PATH = _choose()
 _active = KERNEL
 _step = True  # learners take the compiled step around the update too (not only the update)
 

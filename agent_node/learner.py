@@ -92,11 +92,10 @@ class BatchedLearner:
         self.online: QNet = init_qnet(self.seeds, self.agents, obs_dim, cfg.hidden)
         self.target: QNet = self.online.clone()
         self._kernel = kernel.for_shape(cfg.hidden, cfg.batch_size, obs_dim)
-        #: The kernel's compiled step around the update (decide, stores, transfer arithmetic), or None: the numpy step.
-        self.compiled_step = kernel.step_for(self._kernel)
-        self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim, self.compiled_step)
+        self._step = kernel.step_for(self._kernel)  # the kernel's compiled step around the update, or None
+        self.buffer = ReplayBuffer(b, cfg.buffer_size, obs_dim, self._step)
         #: The Boosting window (--boost-learning window): own transitions from the switch episode on.
-        self.window = ReplayBuffer(b, transfer_cfg.boost_window, obs_dim, self.compiled_step) \
+        self.window = ReplayBuffer(b, transfer_cfg.boost_window, obs_dim, self._step) \
             if transfer_cfg.boost_learning == "window" else None
         self._all_rows = np.arange(b, dtype=np.int64)
         self._torch = None
@@ -125,6 +124,12 @@ class BatchedLearner:
             self.rule_state |= {f"{rule.name}.{k}": v for k, v in rule.state(b, transfer_cfg).items()}
         if switch_rule is not None:  # --switch-episode auto: each row's own switch (agent_node/switching.py)
             self.rule_state |= switching.initial_state(switch_rule, b)
+
+    @property
+    def compiled_step(self):
+        """The kernel's compiled step around the update (decide, stores, transfer arithmetic), or None: the numpy
+        step (for the transfer rules, which take the same path as the learner)."""
+        return self._step
 
     # ------------------------------------------------------------- checkpoints
     _ARRAYS = ("tau", "successes", "max_q", "q_slots", "ask_budget", "give_budget")
@@ -230,9 +235,9 @@ class BatchedLearner:
         if table is None or table.shape[-1] != count or self._draws.get(-1) != episode:
             if self._draws.get(-1) != episode:
                 self._draws = {-1: episode}
-            if self.compiled_step is not None:  # the same numbers, in one call
+            if self._step is not None:  # the same numbers, in one call
                 table = np.empty((self.steps_per_episode, len(self.seeds), count))
-                self.compiled_step.uniforms(self.seeds, self.agents, episode, int(purpose), table)
+                self._step.uniforms(self.seeds, self.agents, episode, int(purpose), table)
             else:
                 steps = np.arange(self.steps_per_episode)[:, None]
                 table = uniforms(self.seeds[None, :], self.agents[None, :], episode, steps, purpose, count)
@@ -244,10 +249,10 @@ class BatchedLearner:
         """Own epsilon-greedy choice; stages ``M = max(M, Q(o, a_own))`` and ``h = Q(o, a_own) / M``."""
         u = self.draw(Purpose.EXPLORE, episode, step, 2)
         self._keys = None
-        if self.compiled_step is not None:  # the same, row by row in one call
+        if self._step is not None:  # the same, row by row in one call
             b = len(self.tau)
             d = Decision(np.empty((b, 5), np.float32), np.empty(b, np.int64), np.empty(b), np.empty(b))
-            self.compiled_step.act(self.online.arrays(), np.ascontiguousarray(obs, np.float32), np.ascontiguousarray(mask),
+            self._step.act(self.online.arrays(), np.ascontiguousarray(obs, np.float32), np.ascontiguousarray(mask),
                            np.ascontiguousarray(active), u, eps, self.max_q, d.q, d.action, d.max_q, d.significance)
             self._pending_max_q = d.max_q
             return d
@@ -283,12 +288,12 @@ class BatchedLearner:
         """With the compiled step, :meth:`answer` by the KT rule of every other row of its seed (rows of seeds of
         ``n`` agents) to every asking row, as (B, n) answers gathered per advisee (column advisor id) in one
         kernel call; None on the other paths (the caller answers pair by pair: the numpy version)."""
-        if self.compiled_step is None:
+        if self._step is None:
             return None
         b = len(asking)
         out = Answers(np.empty((b, n), bool), np.empty((b, n), np.int64), np.empty((b, n), np.int64),
                       np.empty((b, n)))
-        self.compiled_step.kt_answer(self.online.arrays(), np.ascontiguousarray(obs, dtype=np.float32),
+        self._step.kt_answer(self.online.arrays(), np.ascontiguousarray(obs, dtype=np.float32),
                              np.ascontiguousarray(mask, dtype=bool), np.ascontiguousarray(asking, dtype=bool),
                              self.successes, np.ascontiguousarray(significance, dtype=np.float64), self.max_q,
                              self.agents, n, out.gives, out.action, out.successes, out.significance)
@@ -332,9 +337,9 @@ class BatchedLearner:
         :class:`~agent_node.methods.Phase` or the :class:`~agent_node.methods.RowPhases` of rows that differ."""
         groups = phase.groups()
         if isinstance(incoming, Peers):
-            if self.compiled_step is not None and len(groups) == 1 and phase.learning == "replay":  # stores in one call
+            if self._step is not None and len(groups) == 1 and phase.learning == "replay":  # stores in one call
                 c, buf = np.ascontiguousarray, self.buffer
-                self.compiled_step.store_peers(buf.data, buf.capacity, buf.size, buf.ptr, c(acted, bool),
+                self._step.store_peers(buf.data, buf.capacity, buf.size, buf.ptr, c(acted, bool),
                                        c(incoming.shared, bool), incoming.n, c(own.obs, np.float32),
                                        c(own.next_obs, np.float32), c(own.action, np.int64), c(own.reward, np.float32),
                                        c(own.next_mask, bool), c(own.terminal, bool), c(incoming.q, np.float64),
@@ -382,14 +387,14 @@ class BatchedLearner:
         store = self.buffer if phase.learning == "replay" else self.window if phase.learning == "window" else None
         replay = store is not None
         lr = cfg.lr if phase.lr is None else phase.lr
-        if replay and self.compiled_step is not None:  # rows, minibatch indices and updates in one call
-            self.compiled_step.learn(self.online.arrays(), self.target.arrays(), store.data, store.capacity, store.size,
+        if replay and self._step is not None:  # rows, minibatch indices and updates in one call
+            self._step.learn(self.online.arrays(), self.target.arrays(), store.data, store.capacity, store.size,
                              np.ascontiguousarray(acted), self.draw(Purpose.REPLAY, episode, step, cfg.batch_size),
                              self.tau, np.full(len(acted), lr, np.float32), cfg.gamma, cfg.target_sync)
             return
-        if not replay and self.compiled_step is not None:  # the rows, their transitions and updates in one call
+        if not replay and self._step is not None:  # the rows, their transitions and updates in one call
             c = np.ascontiguousarray
-            self.compiled_step.learn_online(self.online.arrays(), self.target.arrays(), c(own.obs, np.float32),
+            self._step.learn_online(self.online.arrays(), self.target.arrays(), c(own.obs, np.float32),
                                     c(own.next_obs, np.float32), c(own.action, np.int64), c(own.reward, np.float32),
                                     c(own.next_mask, bool), c(own.terminal, bool), c(acted, bool), self.tau, lr,
                                     cfg.gamma, cfg.target_sync)

@@ -89,7 +89,8 @@ def main(args: argparse.Namespace) -> int:
             labels.append(m + ("" if transfer is None else " --boost-learning replay"))
             cases.setdefault(labels[-1], {"method": m, "transfer": transfer, "workers": 1})
     turns = fastest_of(args.repeats, turns_rate, args.scenario, cases, args.seeds, args.plain_seeds, args.episodes)
-    engines, speedup, host_scaling, spin = [turns["engines"][args.method]], None, None, None
+    one_worker = turns["engines"][args.method]  # in the plain loop's turns
+    engines, speedup, host_scaling, spin = [one_worker], None, None, None
     turn = min(SweepConfig.block, args.workers_episodes)
     if workers > 1:
         # one worker and `workers` in turns of a sweep's block, and the host's own scaling beside them: the same host
@@ -100,8 +101,8 @@ def main(args: argparse.Namespace) -> int:
         speedup = pair["engines"]["many"]["agent_steps_per_s"] / pair["engines"]["one"]["agent_steps_per_s"]
         spin = pair["spinners"]
         host_scaling = spin["host many"]["units_per_s"] / spin["host one"]["units_per_s"]
-    for e, over in [(turns["engines"][args.method], "")] + [(e, f", {args.workers_episodes} episodes")
-                                                           for e in engines * (workers > 1)]:
+    window = f", {args.workers_episodes} episodes"
+    for e, over in [(one_worker, "")] + ([(e, window) for e in engines] if workers > 1 else []):
         print(f"engine     {args.scenario} {args.method} x{args.seeds} seeds{over}, {e['workers']} worker(s): "
               f"{e['agent_steps_per_s']:9.0f} agent-steps/s ({e['agent_steps_per_cpu_s']:.0f} per CPU-s{_share(e)}; "
               f"{_host(e)})")
@@ -109,13 +110,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"{workers} workers / 1 worker, wall-clock: {speedup:.2f}x (the two in turns of {turn} episodes); "
               f"the host: a CPU-bound loop in {workers} processes / in 1, the same turns: {host_scaling:.2f}x "
               f"({_host(spin['host many'])}); the engine's / the loop's: {speedup / host_scaling:.2f}")
-    chosen = turns["engines"][args.method]
     by_build = {name: turns["engines"][f"{args.method} [{name}]"] for name in other_builds}
+    chosen_rate = one_worker["agent_steps_per_cpu_s"]
     for name, r in by_build.items():
         print(f"  build    {args.method} on {name:<8} 1 worker: {r['agent_steps_per_cpu_s']:7.0f} agent-steps per "
-              f"CPU-s{_share(r)}, {r['agent_steps_per_cpu_s'] / chosen['agent_steps_per_cpu_s']:.2f} of the chosen "
-              f"build's ({_host(r)})")
-    faster = [name for name, r in by_build.items() if r["agent_steps_per_cpu_s"] > chosen["agent_steps_per_cpu_s"]]
+              f"CPU-s{_share(r)}, {r['agent_steps_per_cpu_s'] / chosen_rate:.2f} of the chosen build's ({_host(r)})")
+    faster = [name for name, r in by_build.items() if r["agent_steps_per_cpu_s"] > chosen_rate]
     if faster:
         best = max(faster, key=lambda name: by_build[name]["agent_steps_per_cpu_s"])
         print(f"  the {best} build ran faster than the chosen {CHOSEN_BUILD} here: KTH_KERNEL=c-{best} makes it the "
@@ -131,18 +131,16 @@ def main(args: argparse.Namespace) -> int:
               f"{_host(big)})")
     else:
         big = None
-    engine = turns["engines"][args.method]  # the one-worker engine in the plain loop's turns
     plain = turns["plain_loop"]
     print(f"plain loop {args.scenario} x{args.plain_seeds} seeds, 1 process:  {plain['agent_steps_per_s']:9.0f} agent-steps/s "
           f"({plain['agent_steps_per_cpu_s']:.0f} per CPU-s over {plain['agent_steps']} agent-steps, "
           f"{plain['cpu_s']:.1f} CPU-s; {_host(plain)})")
-    one = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
+    # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
+    one = one_worker["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
     runs = ", ".join(f"{_ratio(r, args.method):.1f}x" for r in turns["runs"])
     print(f"ratio engine (1 worker) / plain loop, per CPU-second: {one:.1f}x (each run: {runs})")
-    ratio = engine["agent_steps_per_s"] / plain["agent_steps_per_s"]
-    # Per CPU-second of each side's processes: what batching alone buys, less sensitive to other load.
-    cpu_ratio = engine["agent_steps_per_cpu_s"] / plain["agent_steps_per_cpu_s"]
-    print(f"ratio engine (1 worker) / plain loop: {ratio:.1f}x wall-clock, {cpu_ratio:.1f}x per CPU-second")
+    ratio = one_worker["agent_steps_per_s"] / plain["agent_steps_per_s"]
+    print(f"ratio engine (1 worker) / plain loop: {ratio:.1f}x wall-clock, {one:.1f}x per CPU-second")
     plain_cpu = plain["agent_steps_per_cpu_s"]
     for label, r in by_method.items():
         print(f"  {label:<34} / plain loop, per CPU-second: {r['agent_steps_per_cpu_s'] / plain_cpu:.1f}x")
@@ -170,12 +168,12 @@ def main(args: argparse.Namespace) -> int:
               f"{span('agent_steps', 1e6)} M agent-steps ({basis}), {span('cpu_s', 3600)} CPU-hours: "
               f"{span('wall_s_one_worker', 3600)} h with 1 worker, {span('wall_s_workers', 3600)} h with "
               f"{engines[-1]['workers']} (their measured {over:.2f}x wall-clock)")
-    out = {"learner_kernel": PATH, "host_isa": isa, "engine": engine, "engine_by_workers": engines,
+    out = {"learner_kernel": PATH, "host_isa": isa, "engine": one_worker, "engine_by_workers": engines,
            "workers_speedup": speedup, "host_cores_scaling": host_scaling, "host_cores": spin,
            "engine_15a3m": big, "engine_by_method": by_method, "engine_by_build": by_build, "cell_estimate": estimate,
            "plain_loop": plain, "runs": turns["runs"], "ratio": ratio, "ratio_one_worker_per_cpu_s": one,
-           "ratio_per_cpu_s": cpu_ratio,
-           "engine_agent_steps_per_s": engine["agent_steps_per_s"],
+           "ratio_per_cpu_s": one,
+           "engine_agent_steps_per_s": one_worker["agent_steps_per_s"],
            "plain_loop_agent_steps_per_s": plain["agent_steps_per_s"],
            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"}, "versions": versions()}
     if not args.no_memory:

@@ -143,7 +143,7 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
 
 
 def _in_build(isa: str, run: Callable[[int, int], int]) -> Callable[[int, int], int]:
-    """``run`` with the kernel's calls on its build ``isa`` (then the fastest again)."""
+    """``run`` with the kernel's calls on its build ``isa`` (then the chosen build again)."""
     def in_build(first: int, last: int) -> int:
         with kernel.build(isa):
             return run(first, last)
