@@ -5,7 +5,8 @@
  * torch tensors' .numpy() views), so the build needs no numpy headers. The per-row work in
  * _kernel_body.h is compiled once per instruction set (AVX-512, AVX2+FMA, baseline; the K = 32
  * loops hand-vectorised in _kernel_avx512.h and _kernel_avx2.h) and the fastest one the CPU has
- * is picked at import; all give the same bits (IEEE operations and fmaf only, -ffp-contract=off). */
+ * is picked at import; all give the same bits (IEEE operations and fused multiply-adds only, -ffp-contract=off;
+ * the baseline build's multiply-add in software where the CPU has none, kth_fma_exact). */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <stddef.h>
@@ -13,7 +14,7 @@
 #include <string.h>
 #include <time.h>
 
-#include "_kernel_math.h"
+#include "_kernel_math.h" /* its shared part, outside the target regions */
 
 #define KTH_K 32   /* replay minibatch */
 #define KTH_H 36   /* hidden units */
@@ -22,7 +23,7 @@
 
 /* The entry points' version: raised whenever one is added or changes its arguments, and equal to
  * agent_node/kernel.py's ABI, which refuses a build of another version (a tree updated without a rebuild). */
-#define KTH_ABI 3
+#define KTH_ABI 4
 
 typedef struct {
     float *w1, *b1, *w2, *b2, *w3, *b3;
@@ -44,24 +45,37 @@ static inline void kth_prefetch_rows(const float *data, int row_len, const int64
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512vl,avx512dq,avx2,fma")
 #define KTH_SUFFIX avx512
+#define KTH_FMAF fmaf
 #define KTH_AVX512 1
+#include "_kernel_math.h"
 #include "_kernel_avx512.h"
 #include "_kernel_body.h"
 #undef KTH_AVX512
+#undef KTH_FMAF
 #undef KTH_SUFFIX
 #pragma GCC pop_options
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
 #define KTH_SUFFIX avx2
+#define KTH_FMAF fmaf
 #define KTH_AVX2 1
+#include "_kernel_math.h"
 #include "_kernel_avx2.h"
 #include "_kernel_body.h"
 #undef KTH_AVX2
+#undef KTH_FMAF
 #undef KTH_SUFFIX
 #pragma GCC pop_options
 #endif
 #define KTH_SUFFIX generic
+#if defined(KTH_X86) && !defined(__FMA__)
+#define KTH_FMAF kth_fma_exact /* baseline x86-64 has no FMA instruction */
+#else
+#define KTH_FMAF fmaf
+#endif
+#include "_kernel_math.h"
 #include "_kernel_body.h"
+#undef KTH_FMAF
 #undef KTH_SUFFIX
 
 typedef int (*update32_fn)(Net *, const Net *, int, const float *, int, const int64_t *, float, float,
@@ -69,6 +83,7 @@ typedef int (*update32_fn)(Net *, const Net *, int, const float *, int, const in
 typedef int (*update1_fn)(Net *, const Net *, int, const float *, float, float);
 typedef void (*forward1_fn)(const Net *, int, const float *, float *, float *, float *);
 typedef void (*map_fn)(const float *, float *, ptrdiff_t, int);
+typedef void (*fma_fn)(const float *, const float *, const float *, float *, ptrdiff_t);
 
 /* One build's entry points. */
 typedef struct {
@@ -77,14 +92,15 @@ typedef struct {
     update1_fn update1;
     forward1_fn forward1;
     map_fn map;
+    fma_fn fma;
 } Isa;
 
-static const Isa ISA_GENERIC = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic};
+static const Isa ISA_GENERIC = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic, fma_n_generic};
 #ifdef KTH_X86
-static const Isa ISA_AVX2 = {"avx2", update32_avx2, update1_avx2, forward1_avx2, map_n_avx2};
-static const Isa ISA_AVX512 = {"avx512", update32_avx512, update1_avx512, forward1_avx512, map_n_avx512};
+static const Isa ISA_AVX2 = {"avx2", update32_avx2, update1_avx2, forward1_avx2, map_n_avx2, fma_n_avx2};
+static const Isa ISA_AVX512 = {"avx512", update32_avx512, update1_avx512, forward1_avx512, map_n_avx512, fma_n_avx512};
 #endif
-static Isa isa = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic};
+static Isa isa = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic, fma_n_generic};
 
 /* ---------------------------------------------------------------- buffers */
 
@@ -913,6 +929,32 @@ done:
     return result;
 }
 
+PyDoc_STRVAR(fma_doc, "fma(a, b, c, out)\n\na * b + c rounded once (float32 fmaf) into out, by the build in use (for the tests).");
+
+static PyObject *py_fma(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "expects 4 arguments (a, b, c, out)");
+        return NULL;
+    }
+    static const char *const names[4] = {"a", "b", "c", "out"};
+    Buf bufs[4] = {0};
+    PyObject *result = NULL;
+    for (int i = 0; i < 4; i++)
+        if (get(args[i], &bufs[i], 4, 'f', i == 3, names[i]) < 0) goto done;
+    for (int i = 1; i < 4; i++)
+        if (count(&bufs[i]) != count(&bufs[0])) {
+            PyErr_SetString(PyExc_ValueError, "a, b, c and out differ in size");
+            goto done;
+        }
+    isa.fma((const float *)bufs[0].view.buf, (const float *)bufs[1].view.buf, (const float *)bufs[2].view.buf,
+            (float *)bufs[3].view.buf, count(&bufs[0]));
+    result = Py_NewRef(Py_None);
+done:
+    release(bufs, 4);
+    return result;
+}
+
 static PyObject *py_expf(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     return map_into(args, nargs, 0);
@@ -1022,6 +1064,7 @@ static PyMethodDef methods[] = {
     {"mnt_observe", (PyCFunction)(void (*)(void))py_mnt_observe_counted, METH_FASTCALL, mnt_observe_doc},
     {"expf", (PyCFunction)(void (*)(void))py_expf, METH_FASTCALL, exp_doc},
     {"sigmoid", (PyCFunction)(void (*)(void))py_sigmoid, METH_FASTCALL, sigmoid_doc},
+    {"fma", (PyCFunction)(void (*)(void))py_fma, METH_FASTCALL, fma_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -3,10 +3,6 @@
  * order torch/MKL/numpy use on the reference machine (agent_node/kernel.py documents each), and
  * the file is compiled with -ffp-contract=off, so the bits do not depend on the target. */
 
-#define KTH_CAT2(a, b) a##_##b
-#define KTH_CAT(a, b) KTH_CAT2(a, b)
-#define KTH_FN(name) KTH_CAT(name, KTH_SUFFIX)
-
 #ifdef KTH_AVX2
 #define KTH_SIG_TO kth2_sigmoid_to
 #else
@@ -35,6 +31,11 @@ static void KTH_FN(map_n)(const float *x, float *out, ptrdiff_t n, int sigmoid) 
     for (; i < n; i++) out[i] = sigmoid ? kth_sigmoid(x[i]) : kth_expf(x[i]);
 }
 
+/* out[i] = a[i] * b[i] + c[i] rounded once, by this build's multiply-add: for the tests. */
+static void KTH_FN(fma_n)(const float *a, const float *b, const float *c, float *out, ptrdiff_t n) {
+    for (ptrdiff_t i = 0; i < n; i++) out[i] = KTH_FMAF(a[i], b[i], c[i]);
+}
+
 #ifdef KTH_AVX512
 #define KTH_MM36 kth_layer36
 #define KTH_MM5 kth_layer5
@@ -53,47 +54,55 @@ static void KTH_FN(mm36)(const float *x, int xstride, int n_in, const float *w, 
         const float *xk = x + (ptrdiff_t)k * xstride;
         for (int d = 0; d < n_in; d++) {
             const float xd = xk[d], *wd = w + (ptrdiff_t)d * KTH_H;
-            for (int h = 0; h < KTH_H; h++) acc[h] = fmaf(xd, wd[h], acc[h]);
+            for (int h = 0; h < KTH_H; h++) acc[h] = KTH_FMAF(xd, wd[h], acc[h]);
         }
         float *yk = y + (ptrdiff_t)k * KTH_H;
         for (int h = 0; h < KTH_H; h++) yk[h] = b ? acc[h] + b[h] : acc[h];
     }
 }
 
-/* The same for 5 outputs of 36 inputs (the output layer). */
+/* The same for 5 outputs of 36 inputs (the output layer); the 32 samples' chains side by side. */
 static void KTH_FN(mm5)(const float *x, const float *w, const float *b, float *y) {
-    for (int k = 0; k < KTH_K; k++)
-        for (int a = 0; a < KTH_A; a++) {
-            float acc = 0.0f;
-            for (int j = 0; j < KTH_H; j++) acc = fmaf(x[k * KTH_H + j], w[j * KTH_A + a], acc);
-            y[k * KTH_A + a] = acc + b[a];
+    for (int a = 0; a < KTH_A; a++) {
+        float acc[KTH_K];
+        for (int k = 0; k < KTH_K; k++) acc[k] = 0.0f;
+        for (int j = 0; j < KTH_H; j++) {
+            const float wj = w[j * KTH_A + a];
+            for (int k = 0; k < KTH_K; k++) acc[k] = KTH_FMAF(x[k * KTH_H + j], wj, acc[k]);
         }
+        for (int k = 0; k < KTH_K; k++) y[k * KTH_A + a] = acc[k] + b[a];
+    }
 }
 
 static void KTH_FN(sig_n)(float *a, int n) {
     for (int i = 0; i < n; i++) a[i] = kth_sigmoid(a[i]);
 }
 
-/* p -= lr * chain_k fma(a[k][i], dz[k][j]) for p (n_a, n_z): a K = 32 gradient product, then SGD. */
-static void KTH_FN(grad)(const float *a, int astride, int n_a, const float *dz, int n_z, float *p, float lr) {
+/* p -= lr * chain_k fma(a[k][i], dz[k][j]) for p (n_a, 36): a K = 32 gradient product, then SGD. */
+static void KTH_FN(grad36)(const float *a, int astride, int n_a, const float *dz, float *p, float lr) {
     for (int i = 0; i < n_a; i++) {
         float g[KTH_H];
-        for (int j = 0; j < n_z; j++) g[j] = 0.0f;
+        for (int j = 0; j < KTH_H; j++) g[j] = 0.0f;
         for (int k = 0; k < KTH_K; k++) {
-            const float ai = a[(ptrdiff_t)k * astride + i], *dk = dz + (ptrdiff_t)k * n_z;
-            for (int j = 0; j < n_z; j++) g[j] = fmaf(ai, dk[j], g[j]);
+            const float ai = a[(ptrdiff_t)k * astride + i], *dk = dz + (ptrdiff_t)k * KTH_H;
+            for (int j = 0; j < KTH_H; j++) g[j] = KTH_FMAF(ai, dk[j], g[j]);
         }
-        float *pi = p + (ptrdiff_t)i * n_z;
-        for (int j = 0; j < n_z; j++) pi[j] = pi[j] - g[j] * lr;
+        float *pi = p + (ptrdiff_t)i * KTH_H;
+        for (int j = 0; j < KTH_H; j++) pi[j] = pi[j] - g[j] * lr;
     }
 }
 
-static void KTH_FN(grad36)(const float *a, int astride, int n_a, const float *dz, float *p, float lr) {
-    KTH_FN(grad)(a, astride, n_a, dz, KTH_H, p, lr);
-}
-
+/* The same for p (36, 5), the 36 rows' chains side by side (per action). */
 static void KTH_FN(grad5)(const float *h, const float *dz3, float *p, float lr) {
-    KTH_FN(grad)(h, KTH_H, KTH_H, dz3, KTH_A, p, lr);
+    for (int a = 0; a < KTH_A; a++) {
+        float g[KTH_H];
+        for (int i = 0; i < KTH_H; i++) g[i] = 0.0f;
+        for (int k = 0; k < KTH_K; k++) {
+            const float dk = dz3[k * KTH_A + a], *hk = h + (ptrdiff_t)k * KTH_H;
+            for (int i = 0; i < KTH_H; i++) g[i] = KTH_FMAF(hk[i], dk, g[i]);
+        }
+        for (int i = 0; i < KTH_H; i++) p[i * KTH_A + a] = p[i * KTH_A + a] - g[i] * lr;
+    }
 }
 #define KTH_MM36 KTH_FN(mm36)
 #define KTH_MM5 KTH_FN(mm5)
@@ -113,21 +122,21 @@ static void KTH_FN(layer1_hidden)(const float *x, int n_in, const float *w, cons
     for (int blk = 0; blk < nb; blk++) {
         const float *xb = x + 8 * blk, *wb = w + (ptrdiff_t)8 * blk * KTH_H;
         for (int h = 0; h < 32; h++) {
-            float cc = fmaf(xb[6], wb[6 * KTH_H + h], c[h]);
-            cc = fmaf(xb[4], wb[4 * KTH_H + h], cc);
-            float d57 = fmaf(xb[5], wb[5 * KTH_H + h], xb[7] * wb[7 * KTH_H + h]);
-            float d02 = fmaf(xb[0], wb[0 * KTH_H + h], xb[2] * wb[2 * KTH_H + h]);
-            float d13 = fmaf(xb[1], wb[1 * KTH_H + h], xb[3] * wb[3 * KTH_H + h]);
+            float cc = KTH_FMAF(xb[6], wb[6 * KTH_H + h], c[h]);
+            cc = KTH_FMAF(xb[4], wb[4 * KTH_H + h], cc);
+            float d57 = KTH_FMAF(xb[5], wb[5 * KTH_H + h], xb[7] * wb[7 * KTH_H + h]);
+            float d02 = KTH_FMAF(xb[0], wb[0 * KTH_H + h], xb[2] * wb[2 * KTH_H + h]);
+            float d13 = KTH_FMAF(xb[1], wb[1 * KTH_H + h], xb[3] * wb[3 * KTH_H + h]);
             c[h] = (cc + d57) + (d02 + d13);
         }
     }
     for (int d = 8 * nb; d < n_in; d++)
-        for (int h = 0; h < 32; h++) c[h] = fmaf(x[d], w[(ptrdiff_t)d * KTH_H + h], c[h]);
+        for (int h = 0; h < 32; h++) c[h] = KTH_FMAF(x[d], w[(ptrdiff_t)d * KTH_H + h], c[h]);
     float z[KTH_H];
     for (int h = 0; h < 32; h++) z[h] = c[h];
     for (int h = 32; h < KTH_H; h++) {
         float t = b[h];
-        for (int d = 0; d < n_in; d++) t = fmaf(x[d], w[(ptrdiff_t)d * KTH_H + h], t);
+        for (int d = 0; d < n_in; d++) t = KTH_FMAF(x[d], w[(ptrdiff_t)d * KTH_H + h], t);
         z[h] = t;
     }
     KTH_SIG_TO(z, y, KTH_H);
@@ -336,11 +345,11 @@ static void KTH_FN(back1_hidden)(const float *dz2, const float *w2, float *out) 
     for (int h = 0; h < KTH_H; h++) {
         const float *w = w2 + h * KTH_H;
         float v[16];
-        v[0] = fmaf(dz2[17], w[17], fmaf(dz2[1], w[1], dz2[0] * w[0]));
-        for (int l = 1; l < 16; l++) v[l] = fmaf(dz2[l + 17], w[l + 17], dz2[l + 1] * w[l + 1]);
+        v[0] = KTH_FMAF(dz2[17], w[17], KTH_FMAF(dz2[1], w[1], dz2[0] * w[0]));
+        for (int l = 1; l < 16; l++) v[l] = KTH_FMAF(dz2[l + 17], w[l + 17], dz2[l + 1] * w[l + 1]);
         for (int s = 8; s >= 1; s /= 2)
             for (int l = 0; l < s; l++) v[l] = v[l] + v[l + s];
-        float r = fmaf(dz2[33], w[33], v[0]);
+        float r = KTH_FMAF(dz2[33], w[33], v[0]);
         r = r + dz2[35] * w[35];
         out[h] = r + dz2[34] * w[34];
     }
@@ -384,6 +393,3 @@ static int KTH_FN(update1)(Net *on, const Net *tg, int n_in, const float *row, f
 #undef KTH_GRAD36
 #undef KTH_GRAD5
 #undef KTH_SIG_TO
-#undef KTH_FN
-#undef KTH_CAT
-#undef KTH_CAT2

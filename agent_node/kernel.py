@@ -27,10 +27,11 @@ found by probing:
 - numpy's float32 ``exp``: its AVX512F/AVX2 Cody-Waite + P5/Q2 routine (checked equal over all
   2**32 float32 inputs); the elementwise steps in the order qnet_torch.py writes them.
 
-The kernel uses IEEE operations and ``fmaf`` only and is compiled with ``-ffp-contract=off``,
-so its bits are the same on every CPU and for each of its builds (AVX-512 and AVX2+FMA, their
-K = 32 loops written with intrinsics, the same operations per element; baseline x86-64, whose
-``fmaf`` is a libm call: ~30x slower than AVX2).
+The kernel uses IEEE operations and fused multiply-adds only and is compiled with
+``-ffp-contract=off``, so its bits are the same on every CPU and for each of its builds (AVX-512 and
+AVX2+FMA, their K = 32 loops written with intrinsics, the same operations per element; baseline x86-64,
+which has no FMA instruction: each multiply-add exact in double lanes with the sum rounded to odd,
+``kth_fma_exact``, ~0.02 of the AVX2 build's speed; ``_kernel.fma`` runs the build's multiply-add).
 Whether torch's are the same depends on the CPU: hence the choice below.
 
 ``KTH_KERNEL`` (environment, read at import) picks the path: ``auto`` (default) the kernel when
@@ -58,7 +59,7 @@ _CHOICES = ("auto", "c", "torch")
 #: The kernel's builds, widest first (``KTH_KERNEL=c-<build>`` names one).
 BUILDS = ("avx512", "avx2", "generic")
 #: The kernel's entry points' version (``KTH_ABI`` of _kernel.c): a build of another one is refused.
-ABI = 3
+ABI = 4
 
 
 def stale(kernel) -> str | None:

@@ -162,13 +162,14 @@ def test_spinners_do_the_same_units_in_every_process():
     n = UNIT_ITERATIONS
     assert spin(1) == (n - 1) * n * (2 * n - 1) // 6  # sum of i * i for i < n
     spinners = Spinners(2)
+    pids = spinners.pids()
     try:
-        before = cpu_s_of(spinners.pids())
+        before = cpu_s_of(pids)
         assert spinners.run(5) == 10
-        assert cpu_s_of(spinners.pids()) - before > 0
+        assert cpu_s_of(pids) - before > 0
     finally:
         spinners.close()
-    assert all(not p.is_alive() for p in spinners._procs)
+    assert not any(Path(f"/proc/{pid}").exists() for pid in pids)  # ended and reaped
 
 
 def test_the_hosts_steal_and_idle_shares_are_of_every_tick_between_two_counts():

@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 import types
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -383,21 +384,103 @@ def test_sigmoid_equals_numpy_over_a_spread_of_inputs(isa):
 
 
 @pytest.mark.slow
-def test_exp_and_sigmoid_equal_numpy_over_every_float32():
-    """Every one of the 2**32 float32 inputs, in blocks, on the build in use; NaN inputs give a NaN (the kernel's
-    exp returns the input NaN itself, payload and all, where numpy may quiet a signalling one)."""
+@pytest.mark.parametrize("isa", [_kernel.BEST_ISA])
+def test_exp_and_sigmoid_equal_numpy_over_every_float32(isa):
+    """Every one of the 2**32 float32 inputs, in blocks, on the build in use (~2.5 CPU-minutes a build: run it
+    with another build's name to check that one); NaN inputs give a NaN (the kernel's exp returns the input NaN
+    itself, payload and all, where numpy may quiet a signalling one)."""
     out = np.empty(1 << 24, np.float32)
     for start in range(0, 1 << 32, 1 << 24):
         x = np.arange(start, start + (1 << 24), dtype=np.uint64).astype(np.uint32).view(np.float32)
         keep = ~np.isnan(x)
         with np.errstate(all="ignore"):
-            _kernel.expf(x, out)
+            out = _on_build(isa, _kernel.expf, x)
             assert out[keep].tobytes() == np.exp(x[keep]).tobytes(), f"exp, block from {start:#x}"
             assert np.isnan(out[~keep]).all()
-            _kernel.sigmoid(x, out)
+            out = _on_build(isa, _kernel.sigmoid, x)
             want = np.float32(1.0) / (np.float32(1.0) + np.exp(-x[keep]))
         assert out[keep].tobytes() == want.tobytes(), f"sigmoid, block from {start:#x}"
         assert np.isnan(out[~keep]).all()
+
+
+def _fma_exact(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """a * b + c rounded once to float32 (nearest, ties to even), from the exact rational sum: the oracle."""
+    top = Fraction(2**128 - 2**103)  # halfway from the largest float32 to 2**128: from there on, inf
+    out = np.empty(len(a), np.float32)
+    for i, (x, y, z) in enumerate(zip(a.tolist(), b.tolist(), c.tolist())):
+        exact = Fraction(x) * Fraction(y) + Fraction(z)
+        if abs(exact) >= top:
+            out[i] = np.inf if exact > 0 else -np.inf
+            continue
+        near = np.float32(float(exact))  # within one float32 step of the answer (rounded twice at worst)
+        cands = [f for f in (np.nextafter(near, np.float32(-np.inf)), near, np.nextafter(near, np.float32(np.inf)))
+                 if np.isfinite(f)]
+        out[i] = min(cands, key=lambda f: (abs(Fraction(float(f)) - exact), int(f.view(np.uint32)) & 1))
+    return out
+
+
+def _fma_on(isa: str, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The kernel's ``fma`` run by the build ``isa``; the best build in use again after."""
+    out = np.empty_like(a)
+    try:
+        _kernel.use_isa(isa)
+        _kernel.fma(a, b, c, out)
+    finally:
+        _kernel.use_isa(_kernel.BEST_ISA)
+    return out
+
+
+def _double_then_float(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """a * b + c in double, then rounded to float32: two roundings (what an exact FMA must not do)."""
+    with np.errstate(over="ignore"):
+        return (a.astype(np.float64) * b + c).astype(np.float32)
+
+
+def _hard_fma_inputs(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triples whose exact sum lies just below a midpoint between two float32s: a product 2**(2s - 24)
+    (1 - m**2 2**-2j), j >= 15, beside a c whose last place is 2**(2s - 23). Where m**2 2**-2j < 2**-29 the sum
+    is closer to the midpoint than half a double's last place: rounded first to double it lands on the midpoint,
+    and then to float32 on the wrong side."""
+    j = rng.integers(15, 24, n)
+    m = rng.choice([1, 3, 5, 7], n) * (j <= 21) + (j > 21)
+    scale = np.exp2(rng.integers(-20, 20, n).astype(np.float64))
+    a = (scale * np.exp2(-12.0) * (1 + m * np.exp2(-j.astype(np.float64)))).astype(np.float32)
+    b = (scale * np.exp2(-12.0) * (1 - m * np.exp2(-j.astype(np.float64)))).astype(np.float32)
+    c = (scale**2 * (1 + rng.integers(0, 1 << 23, n) * np.exp2(-23.0))).astype(np.float32)
+    sign = rng.choice(np.array([-1.0, 1.0], np.float32), n)
+    return a * sign, b, c * sign
+
+
+@pytest.mark.parametrize("isa", builds())
+def test_fused_multiply_add_rounds_once_on_every_build(isa):
+    """The kernel's sums are fused multiply-adds, one rounding each; where the CPU has no FMA instruction the
+    baseline build computes them in double with a sum rounded to odd (kth_fma_exact, _kernel_math.h). Hand cases
+    where rounding the double sum to float32 gives the wrong neighbour, then constructed and random triples
+    against the exact rational answer."""
+    f = np.float32
+    two = 2.0
+    a = np.array([two**-12 * (1 + two**-18), two**-12 * (1 + two**-12), -(two**-12 * (1 + two**-18)), np.inf,
+                  np.nan, 1.0, -0.0, np.finfo(np.float32).max, two**-75], f)
+    b = np.array([two**-12 * (1 - two**-18), two**-12 * (1 - two**-12 + two**-24), two**-12 * (1 - two**-18), 1.0,
+                  1.0, 1.0, 1.0, 1.5, two**-75 * (1 + two**-23)], f)
+    c = np.array([1 + two**-23, 1.0, -(1 + two**-23), 1.0, 1.0, -1.0, -0.0, 0.0, 0.0], f)
+    # exact sums 1 + 2**-23 + 2**-24 - 2**-60 (just below a midpoint: down to 1 + 2**-23, where the double
+    # sum's tie goes to 1 + 2**-22), 1 + 2**-24 + 2**-60 (just above: up to 1 + 2**-23, the double tie's 1),
+    # the first negated, inf, NaN, an exact +0, -0 + -0, overflow, a subnormal just above half the smallest
+    want = np.array([1 + two**-23, 1 + two**-23, -(1 + two**-23), np.inf, np.nan, 0.0, -0.0, np.inf, two**-149], f)
+    assert _fma_on(isa, a, b, c).tobytes() == want.tobytes()
+    assert _double_then_float(a, b, c)[:2].tolist() == [1 + two**-22, 1.0]  # the double sum's ties
+    rng = np.random.default_rng(0)
+    ha, hb, hc = _hard_fma_inputs(3000, rng)
+    bits = rng.integers(0, 1 << 32, (3, 3000), dtype=np.uint64).astype(np.uint32)
+    ra, rb = bits[0].view(f), bits[1].view(f)
+    with np.errstate(all="ignore"):
+        rc = ((ra * rb).view(np.uint32) ^ (bits[2] & np.uint32(0x807FFFFF))).view(f)  # c of the product's exponent
+        finite = np.isfinite(ra) & np.isfinite(rb) & np.isfinite(rc)
+    a, b, c = (np.concatenate([h, r[finite]]) for h, r in ((ha, ra), (hb, rb), (hc, rc)))
+    out = _fma_on(isa, a, b, c)
+    assert out.tobytes() == _fma_exact(a, b, c).tobytes()
+    assert (_double_then_float(a, b, c)[:3000] != out[:3000]).sum() > 100  # the constructed triples are hard ones
 
 
 def test_the_built_kernel_is_this_trees_and_a_stale_build_is_refused_by_name():

@@ -18,7 +18,7 @@ import random
 import time
 from collections import deque
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -86,8 +86,8 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
             if "spin" in case:
                 spinners = Spinners(case["spin"])
                 opened.append(spinners)
-                sides.append((label, spinners.pids(), False,
-                              lambda a, b, sp=spinners: sp.run((b - a) * SPIN_UNITS_PER_EPISODE)))
+                sides.append(_Side(label, spinners.pids(), False,
+                                   lambda a, b, sp=spinners: sp.run((b - a) * SPIN_UNITS_PER_EPISODE), case["spin"]))
                 continue
             tc = TransferConfig(**(case.get("transfer") or {}))
             engine = open_engine(scenario_config(scenario), make_method(case["method"], n_total, transfer=tc),
@@ -96,25 +96,25 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
             compiled = case.get("workers", 1) == 1 and engine.learner.path == "c"
             def run(a: int, b: int, engine=engine) -> int:
                 return sum(int(r.agent_steps.sum()) for r in engine.run_block(a, b))
-            sides.append((label, engine.worker_pids(), compiled, _in_build(case["build"], run) if case.get("build")
-                          else run))
+            sides.append(_Side(label, engine.worker_pids(), compiled,
+                               _in_build(case["build"], run) if case.get("build") else run))
         if plain_seeds > 0:
             loop = PlainLoop(scenario, plain_seeds)
-            sides.append(("", [], False, lambda a, b: sum(loop.episode(e) for e in range(a, b))))
-        for *_, run in sides:
-            run(0, warmup)
+            sides.append(_Side("", [], False, lambda a, b: sum(loop.episode(e) for e in range(a, b))))
+        for side in sides:
+            side.run(0, warmup)
         sums = [{"steps": 0, "wall": 0.0, "cpu": 0.0, "kernel_ns": 0, "host": dict.fromkeys(host_cpu_ticks(), 0)}
                 for _ in sides]
         if kernel.KERNEL is not None:
             kernel.KERNEL.count_cpu(True)
         for first in range(warmup, n_total, turn):
-            for (_, pids, compiled, run), acc in zip(sides, sums):
-                h0, k0 = host_cpu_ticks(), kernel.KERNEL.cpu_ns() if compiled else 0
-                t0, c0 = time.perf_counter(), time.process_time() + cpu_s_of(pids)
-                acc["steps"] += run(first, min(first + turn, n_total))
+            for side, acc in zip(sides, sums):
+                h0, k0 = host_cpu_ticks(), kernel.KERNEL.cpu_ns() if side.compiled else 0
+                t0, c0 = time.perf_counter(), time.process_time() + cpu_s_of(side.pids)
+                acc["steps"] += side.run(first, min(first + turn, n_total))
                 acc["wall"] += time.perf_counter() - t0
-                acc["cpu"] += time.process_time() + cpu_s_of(pids) - c0
-                acc["kernel_ns"] += kernel.KERNEL.cpu_ns() - k0 if compiled else 0
+                acc["cpu"] += time.process_time() + cpu_s_of(side.pids) - c0
+                acc["kernel_ns"] += kernel.KERNEL.cpu_ns() - k0 if side.compiled else 0
                 h1 = host_cpu_ticks()
                 acc["host"] = {k: v + h1[k] - h0[k] for k, v in acc["host"].items()}
     finally:
@@ -124,22 +124,31 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
             side.close()
     figures = [_figures(a["steps"], a["wall"], a["cpu"], dict.fromkeys(a["host"], 0), a["host"]) for a in sums]
     out = {"engines": {}, "spinners": {}, "plain_loop": figures[len(cases)] if plain_seeds > 0 else None}
-    for (label, _, compiled, _), acc, fig in zip(sides[:len(cases)], sums, figures):
-        case = cases[label]
-        if "spin" in case:
-            out["spinners"][label] = {"processes": case["spin"], "units": acc["steps"],
+    for side, acc, fig in zip(sides[:len(cases)], sums, figures):
+        if side.spin:
+            out["spinners"][side.label] = {"processes": side.spin, "units": acc["steps"],
                                       "units_per_s": acc["steps"] / acc["wall"], "wall_s": acc["wall"],
                                       "cpu_s": acc["cpu"], "host_steal_share": fig["host_steal_share"],
                                       "host_idle_share": fig["host_idle_share"]}
             continue
-        share = acc["kernel_ns"] / 1e9 / acc["cpu"] if compiled and acc["cpu"] > 0 else None
-        out["engines"][label] = {"method": case["method"], "transfer": case.get("transfer") or {},
+        case = cases[side.label]
+        share = acc["kernel_ns"] / 1e9 / acc["cpu"] if side.compiled and acc["cpu"] > 0 else None
+        out["engines"][side.label] = {"method": case["method"], "transfer": case.get("transfer") or {},
                                  "workers": case.get("workers", 1), "compiled_share": share,
                                  "agent_steps_per_seed_episode": acc["steps"] / (seeds * episodes), **fig}
-    engine_sides = [acc for (label, *_), acc in zip(sides, sums) if "spin" not in cases.get(label, {})]
-    out |= {"agent_steps": sum(a["steps"] for a in engine_sides), "cpu_s": sum(a["cpu"] for a in sums),
+    out |= {"agent_steps": sum(acc["steps"] for side, acc in zip(sides, sums) if not side.spin), "cpu_s": sum(a["cpu"] for a in sums),
             "wall_s": sum(a["wall"] for a in sums)}
     return out
+
+
+class _Side(NamedTuple):
+    """One side of :func:`turns_rate`'s turns: an engine, the plain loop, or (``spin`` > 0) that many spinners."""
+
+    label: str
+    pids: list[int]  # its worker processes, whose CPU counts as its own
+    compiled: bool  # a one-worker engine on the compiled path: its kernel share is counted
+    run: Callable[[int, int], int]  # episodes a .. b - 1: the agent-steps (or spin units) done
+    spin: int = 0
 
 
 def _in_build(isa: str, run: Callable[[int, int], int]) -> Callable[[int, int], int]:
