@@ -354,12 +354,12 @@ def _spread() -> np.ndarray:
     return np.concatenate([x, np.random.default_rng(0).permutation(x)])
 
 
-def _on_build(isa: str, fn, x: np.ndarray) -> np.ndarray:
-    """``fn(x, out)`` of the kernel run by the build ``isa``; the best build in use again after."""
-    out = np.empty_like(x)
+def _on_build(isa: str, fn, *xs: np.ndarray) -> np.ndarray:
+    """``fn(*xs, out)`` of the kernel run by the build ``isa``; the best build in use again after."""
+    out = np.empty_like(xs[0])
     try:
         _kernel.use_isa(isa)
-        fn(x, out)
+        fn(*xs, out)
     finally:
         _kernel.use_isa(_kernel.BEST_ISA)
     return out
@@ -419,17 +419,6 @@ def _fma_exact(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return out
 
 
-def _fma_on(isa: str, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """The kernel's ``fma`` run by the build ``isa``; the best build in use again after."""
-    out = np.empty_like(a)
-    try:
-        _kernel.use_isa(isa)
-        _kernel.fma(a, b, c, out)
-    finally:
-        _kernel.use_isa(_kernel.BEST_ISA)
-    return out
-
-
 def _double_then_float(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """a * b + c in double, then rounded to float32: two roundings (what an exact FMA must not do)."""
     with np.errstate(over="ignore"):
@@ -468,7 +457,7 @@ def test_fused_multiply_add_rounds_once_on_every_build(isa):
     # sum's tie goes to 1 + 2**-22), 1 + 2**-24 + 2**-60 (just above: up to 1 + 2**-23, the double tie's 1),
     # the first negated, inf, NaN, an exact +0, -0 + -0, overflow, a subnormal just above half the smallest
     want = np.array([1 + two**-23, 1 + two**-23, -(1 + two**-23), np.inf, np.nan, 0.0, -0.0, np.inf, two**-149], f)
-    assert _fma_on(isa, a, b, c).tobytes() == want.tobytes()
+    assert _on_build(isa, _kernel.fma, a, b, c).tobytes() == want.tobytes()
     assert _double_then_float(a, b, c)[:2].tolist() == [1 + two**-22, 1.0]  # the double sum's ties
     rng = np.random.default_rng(0)
     ha, hb, hc = _hard_fma_inputs(3000, rng)
@@ -478,7 +467,7 @@ def test_fused_multiply_add_rounds_once_on_every_build(isa):
         rc = ((ra * rb).view(np.uint32) ^ (bits[2] & np.uint32(0x807FFFFF))).view(f)  # c of the product's exponent
         finite = np.isfinite(ra) & np.isfinite(rb) & np.isfinite(rc)
     a, b, c = (np.concatenate([h, r[finite]]) for h, r in ((ha, ra), (hb, rb), (hc, rc)))
-    out = _fma_on(isa, a, b, c)
+    out = _on_build(isa, _kernel.fma, a, b, c)
     assert out.tobytes() == _fma_exact(a, b, c).tobytes()
     assert (_double_then_float(a, b, c)[:3000] != out[:3000]).sum() > 100  # the constructed triples are hard ones
 
