@@ -95,7 +95,8 @@ typedef struct {
     fma_fn fma;
 } Isa;
 
-static const Isa ISA_GENERIC = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic, fma_n_generic};
+static const Isa ISA_GENERIC = {"generic", update32_generic, update1_generic, forward1_generic, map_n_generic,
+                                 fma_n_generic};
 #ifdef KTH_X86
 static const Isa ISA_AVX2 = {"avx2", update32_avx2, update1_avx2, forward1_avx2, map_n_avx2, fma_n_avx2};
 static const Isa ISA_AVX512 = {"avx512", update32_avx512, update1_avx512, forward1_avx512, map_n_avx512, fma_n_avx512};
@@ -929,7 +930,8 @@ done:
     return result;
 }
 
-PyDoc_STRVAR(fma_doc, "fma(a, b, c, out)\n\na * b + c rounded once (float32 fmaf) into out, by the build in use (for the tests).");
+PyDoc_STRVAR(fma_doc, "fma(a, b, c, out)\n\na * b + c rounded once (float32 fmaf) into out, by the build in use "
+             "(for the tests).");
 
 static PyObject *py_fma(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;

@@ -127,17 +127,17 @@ def turns_rate(scenario: str, cases: dict[str, dict], seeds: int, plain_seeds: i
     for side, acc, fig in zip(sides[:len(cases)], sums, figures):
         if side.spin:
             out["spinners"][side.label] = {"processes": side.spin, "units": acc["steps"],
-                                      "units_per_s": acc["steps"] / acc["wall"], "wall_s": acc["wall"],
-                                      "cpu_s": acc["cpu"], "host_steal_share": fig["host_steal_share"],
-                                      "host_idle_share": fig["host_idle_share"]}
+                                           "units_per_s": acc["steps"] / acc["wall"], "wall_s": acc["wall"],
+                                           "cpu_s": acc["cpu"], "host_steal_share": fig["host_steal_share"],
+                                           "host_idle_share": fig["host_idle_share"]}
             continue
         case = cases[side.label]
         share = acc["kernel_ns"] / 1e9 / acc["cpu"] if side.compiled and acc["cpu"] > 0 else None
         out["engines"][side.label] = {"method": case["method"], "transfer": case.get("transfer") or {},
-                                 "workers": case.get("workers", 1), "compiled_share": share,
-                                 "agent_steps_per_seed_episode": acc["steps"] / (seeds * episodes), **fig}
-    out |= {"agent_steps": sum(acc["steps"] for side, acc in zip(sides, sums) if not side.spin), "cpu_s": sum(a["cpu"] for a in sums),
-            "wall_s": sum(a["wall"] for a in sums)}
+                                      "workers": case.get("workers", 1), "compiled_share": share,
+                                      "agent_steps_per_seed_episode": acc["steps"] / (seeds * episodes), **fig}
+    out |= {"agent_steps": sum(acc["steps"] for side, acc in zip(sides, sums) if not side.spin),
+            "cpu_s": sum(a["cpu"] for a in sums), "wall_s": sum(a["wall"] for a in sums)}
     return out
 
 
